@@ -1,0 +1,1 @@
+# Primitex shaders (GLSL), loaded by primitex.gl.programs
