@@ -83,7 +83,7 @@ class Rig:
                 self._mix[index[t], j] += float(w)
             if not (p.min < p.max):
                 raise RigError(f"control {p.name!r}: min {p.min} must be below max {p.max}")
-        self._flat_deltas = self.deltas.reshape(len(self.target_names), -1)
+        self._flat_deltas = self.deltas.reshape(len(self.target_names), 3 * len(self.vertices))
 
     # ---- controls -------------------------------------------------------------------------------
     @property

@@ -1,0 +1,322 @@
+"""The Primitex projector: project a plate into the rig's texture space on the GPU.
+
+Two passes per texture (DESIGN.md, "Primitex"): the deformed mesh's linear camera depth at plate
+resolution (the shadow map), then every triangle drawn at its UVs, each texel projecting its surface
+point into the plate, sampling it through mipmaps and checking frame, facing and shadow map.
+Output is float32 RGBA (alpha = validity) in the glTF UV layout: row 0 of the array is v = 0.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import moderngl
+import numpy as np
+
+from ..camera import Camera, CameraError
+from ..rig.model import Rig
+from .context import activate, get_context
+from .programs import program
+
+MIN_SIZE, MAX_SIZE = 64, 4096
+FAR_AWAY = 1.0e30
+
+
+GL_SRGB8_ALPHA8 = 0x8C43
+# plate_format -> (components, moderngl dtype, GL internal format or None)
+PLATE_FORMATS: dict[str, tuple[int, str, int | None]] = {
+    "srgb8": (4, "f1", GL_SRGB8_ALPHA8), "f16": (3, "f2", None), "f32": (3, "f4", None)}
+
+
+def _srgb_lut() -> np.ndarray:
+    x = np.arange(65536, dtype=np.float64) / 65535.0
+    enc = np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+    return np.round(enc * 255.0).astype(np.uint8)
+
+
+_SRGB_LUT = _srgb_lut()
+
+
+def _encode_plate(rgb: np.ndarray, fmt: str) -> tuple[bytes, float]:
+    """Plate bytes for the texture and the scale the shader multiplies samples by."""
+    if fmt == "f32":
+        return np.ascontiguousarray(rgb, dtype=np.float32).tobytes(), 1.0
+    if fmt == "f16":
+        return np.ascontiguousarray(rgb, dtype=np.float16).tobytes(), 1.0
+    scale = float(max(rgb.max(), 1e-6))
+    idx = np.clip(rgb * (65535.0 / scale), 0, 65535).astype(np.uint16)
+    out = np.full(rgb.shape[:2] + (4,), 255, dtype=np.uint8)
+    out[:, :, :3] = _SRGB_LUT[idx]
+    return out.tobytes(), scale
+
+
+class ProjectorError(ValueError):
+    """Bad input to the projector (size, plate shape, camera); the message says which."""
+
+
+@dataclass(frozen=True)
+class ProjectorSettings:
+    """Visibility tolerances of the UV pass."""
+
+    min_cos: float = 0.05  # texels whose face is this close to edge-on are invalid
+    bias_const: float = 1.5  # shadow-map bias, in pixel widths at the texel's depth
+    bias_slope: float = 1.0  # extra bias per unit tan(view angle)
+    edge_margin: float = 1.0  # texels projecting within this many pixels of the frame edge are invalid
+    # How the plate is stored on the GPU: "srgb8" (8-bit sRGB-encoded, scaled to the plate's maximum and
+    # decoded to linear by the sampler before filtering: llvmpipe filters 8-bit textures ~3x faster than
+    # float ones), "f16" or "f32" (exact).
+    plate_format: str = "f32"
+
+
+@dataclass
+class JacobianTexture:
+    """What the solver needs from one UV pass: colours, validity, plate gradients, the UV raster."""
+
+    rgba: np.ndarray  # (T, T, 4) colour + validity
+    grad: np.ndarray  # (T, T, 3, 3) dI_c/dX (channel c, world axis) at each texel
+    raster: np.ndarray  # (T, T, 4): triangle id, b1, b2, covered (b0 = 1 - b1 - b2)
+
+
+def check_size(size: int) -> int:
+    """Validate a texture size: a power of two in 64..4096."""
+    s = int(size)
+    if s != size or s < MIN_SIZE or s > MAX_SIZE or s & (s - 1):
+        raise ProjectorError(f"texture size must be a power of two from {MIN_SIZE} to {MAX_SIZE}, got {size}")
+    return s
+
+
+class _Level:
+    """GPU targets and host buffers for one texture size."""
+
+    def __init__(self, ctx: moderngl.Context, size: int):
+        self.size = size
+        self.textures = [ctx.texture((size, size), 4, dtype="f4") for _ in range(5)]
+        for t in self.textures:
+            t.filter = (moderngl.NEAREST, moderngl.NEAREST)
+        self.fbo_color = ctx.framebuffer(color_attachments=[self.textures[0]])
+        self.fbo_jacobian = ctx.framebuffer(color_attachments=self.textures)
+        self.host = [np.empty((size, size, 4), dtype=np.float32) for _ in range(5)]
+        self.cleared: set[bool] = set()
+
+    def release(self) -> None:
+        for o in [self.fbo_color, self.fbo_jacobian, *self.textures]:
+            o.release()
+
+
+class Projector:
+    """Projects plates into a rig's UV space. Holds the mesh, plate and shadow map on the GPU.
+
+    Use: ``set_plate(image, camera)`` once per frame, ``update(theta)`` per candidate deformation,
+    then ``render(size)`` for each texture size. Arrays returned by ``render`` are this projector's
+    preallocated buffers, overwritten by the next render of the same size; copy to keep them.
+    """
+
+    def __init__(self, rig: Rig, ctx: moderngl.Context | None = None, settings: ProjectorSettings | None = None):
+        self.rig = rig
+        self.ctx = ctx or get_context()
+        self.settings = settings or ProjectorSettings()
+        self.camera: Camera | None = None
+        self._levels: dict[int, _Level] = {}
+        self._plate: moderngl.Texture | None = None
+        self._plate_fmt = ""
+        self._plate_scale = 1.0
+        self._shadow: tuple[moderngl.Texture, moderngl.Renderbuffer, moderngl.Framebuffer] | None = None
+        self.vertices = rig.vertices.copy()
+        activate(self.ctx)
+        self._depth_prog = program(self.ctx, "depth.vert", "depth.frag")
+        self._uv_prog = program(self.ctx, "uvspace.vert", "uvspace.frag")
+        self._pos = self.ctx.buffer(reserve=rig.vertices.size * 4, dynamic=True)
+        self._uvs = self.ctx.buffer(rig.uvs.astype(np.float32).tobytes())
+        self._idx = self.ctx.buffer(rig.faces.astype(np.uint32).tobytes())
+        self._vao_depth = self.ctx.vertex_array(self._depth_prog, [])
+        self._vao_uv = self.ctx.vertex_array(self._uv_prog, [])
+        self._n_vertices = 3 * len(rig.faces)
+        self._dirty_shadow = True
+        self._uploaded = False
+
+    # ---- inputs ---------------------------------------------------------------------------------
+    def set_camera(self, camera: Camera) -> None:
+        """Use `camera` for the following renders (its resolution must match the plate's)."""
+        if self._plate is not None and self._plate.size != camera.resolution:
+            raise ProjectorError(f"camera resolution {camera.resolution} differs from the plate's {self._plate.size}")
+        self.camera = camera
+        self._dirty_shadow = True
+        activate(self.ctx)
+        if self._shadow is None or self._shadow[0].size != camera.resolution:
+            if self._shadow is not None:
+                for o in self._shadow[::-1]:
+                    o.release()
+            tex = self.ctx.texture(camera.resolution, 1, dtype="f4")
+            tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
+            rb = self.ctx.depth_renderbuffer(camera.resolution)
+            self._shadow = (tex, rb, self.ctx.framebuffer(color_attachments=[tex], depth_attachment=rb))
+
+    def set_plate(self, image: np.ndarray, camera: Camera | None = None) -> None:
+        """Upload a plate (H, W, 3|4 float; row 0 = top) and build its mipmaps; optionally set the camera."""
+        img = np.asarray(image)
+        if img.ndim == 2:
+            img = img[:, :, None].repeat(3, axis=2)
+        if img.ndim != 3 or img.shape[2] not in (3, 4):
+            raise ProjectorError(f"a plate is an (H, W, 3) image, got shape {img.shape}")
+        h, w = img.shape[:2]
+        cam = camera or self.camera
+        if cam is not None and cam.resolution != (w, h):
+            raise ProjectorError(f"plate is {w}x{h} but the camera file says {cam.width}x{cam.height}")
+        fmt = self.settings.plate_format
+        if fmt not in PLATE_FORMATS:
+            raise ProjectorError(f"plate_format must be one of {sorted(PLATE_FORMATS)}, got {fmt!r}")
+        if not np.all(np.isfinite(img[:, :, :3])):
+            raise ProjectorError("the plate holds NaN or infinite values")
+        data, self._plate_scale = _encode_plate(img[:, :, :3], fmt)
+        activate(self.ctx)
+        comps, dtype, internal = PLATE_FORMATS[fmt]
+        if self._plate is None or self._plate.size != (w, h) or self._plate_fmt != fmt:
+            if self._plate is not None:
+                self._plate.release()
+            self._plate = self.ctx.texture((w, h), comps, dtype=dtype, internal_format=internal)
+            self._plate.repeat_x = self._plate.repeat_y = False
+            self._plate_fmt = fmt
+        self._plate.write(data)
+        self._plate.build_mipmaps()
+        self._plate.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.LINEAR)
+        if camera is not None:
+            self.set_camera(camera)
+
+    def update(self, theta: np.ndarray | None = None, vertices: np.ndarray | None = None) -> None:
+        """Deform the mesh (rig controls or explicit vertices) and upload it."""
+        if vertices is None:
+            vertices = self.rig.deform(self.rig.defaults() if theta is None else np.asarray(theta))
+        v = np.asarray(vertices)
+        if v.shape != self.rig.vertices.shape:
+            raise ProjectorError(f"vertices must be {self.rig.vertices.shape}, got {v.shape}")
+        self.vertices = v
+        activate(self.ctx)
+        self._pos.write(np.ascontiguousarray(v, dtype=np.float32).tobytes())
+        self._dirty_shadow = True
+        self._uploaded = True
+
+    # ---- passes ---------------------------------------------------------------------------------
+    def _bind_mesh(self) -> None:
+        self._pos.bind_to_storage_buffer(0)
+        self._uvs.bind_to_storage_buffer(1)
+        self._idx.bind_to_storage_buffer(2)
+
+    def _depth_range(self, cam: Camera) -> tuple[float, float]:
+        _, d = cam.project(self.vertices)
+        front = d[d > 0]
+        if front.size == 0:
+            raise CameraError("the camera sees none of the mesh: every vertex is behind the camera")
+        return max(float(front.min()) * 0.5, 1e-4), float(front.max()) * 2.0 + 1e-3
+
+    def _shadow_pass(self) -> None:
+        cam = self.camera
+        assert cam is not None and self._shadow is not None
+        near, far = self._depth_range(cam)
+        clip = cam.gl_projection(near, far) @ cam.camera_from_world
+        p = self._depth_prog
+        p["clip_from_world"].write(clip.T.astype("f4").tobytes())
+        p["camera_from_world"].write(cam.camera_from_world.T.astype("f4").tobytes())
+        fbo = self._shadow[2]
+        fbo.use()
+        fbo.clear(FAR_AWAY, FAR_AWAY, FAR_AWAY, FAR_AWAY, depth=1.0)
+        self.ctx.enable_only(moderngl.DEPTH_TEST)
+        self._vao_depth.render(moderngl.TRIANGLES, vertices=self._n_vertices)
+        self._dirty_shadow = False
+
+    def _level(self, size: int) -> _Level:
+        size = check_size(size)
+        if size not in self._levels:
+            activate(self.ctx)
+            self._levels[size] = _Level(self.ctx, size)
+        return self._levels[size]
+
+    def _uv_pass(self, level: _Level, jacobian: bool) -> None:
+        cam = self.camera
+        assert cam is not None and self._plate is not None and self._shadow is not None
+        s = self.settings
+        p = self._uv_prog
+        p["camera_from_world"].write(cam.camera_from_world.T.astype("f4").tobytes())
+        p["intrinsics"].value = (cam.fx, cam.fy, cam.cx, cam.cy)
+        p["plate_size"].value = (float(cam.width), float(cam.height))
+        p["camera_pos"].value = tuple(cam.position)
+        p["min_cos"].value = s.min_cos
+        p["bias_const"].value = s.bias_const
+        p["bias_slope"].value = s.bias_slope
+        p["edge_margin"].value = s.edge_margin
+        p["jacobian_mode"].value = jacobian
+        p["plate_scale"].value = self._plate_scale
+        p["plate"].value = 0
+        p["shadow_map"].value = 1
+        self._plate.use(0)
+        self._shadow[0].use(1)
+        fbo = level.fbo_jacobian if jacobian else level.fbo_color
+        fbo.use()
+        if jacobian not in level.cleared:
+            # UVs never move, so the texels no triangle covers stay as this first clear left them and
+            # every covered texel is rewritten by each pass: later passes need no clear.
+            fbo.clear(0.0, 0.0, 0.0, 0.0)
+            level.cleared.add(jacobian)
+        self.ctx.disable(moderngl.DEPTH_TEST | moderngl.CULL_FACE | moderngl.BLEND)
+        self._vao_uv.render(moderngl.TRIANGLES, vertices=self._n_vertices)
+
+    def _ready(self) -> None:
+        if self._plate is None or self.camera is None:
+            raise ProjectorError("set_plate(image, camera) must come before render()")
+        if not self._uploaded:
+            self.update()
+
+    def render(self, size: int, jacobian: bool = False) -> np.ndarray | JacobianTexture:
+        """The texture at `size` for the current plate and deformation.
+
+        Returns the (T, T, 4) float32 RGBA buffer, or with `jacobian` a JacobianTexture that also holds
+        the world-space plate gradients and the UV raster.
+        """
+        self._ready()
+        level = self._level(size)
+        activate(self.ctx)
+        self._bind_mesh()
+        if self._dirty_shadow:
+            self._shadow_pass()
+        self._uv_pass(level, jacobian)
+        n = 5 if jacobian else 1
+        for i in range(n):
+            level.fbo_jacobian.read_into(level.host[i], components=4, attachment=i, dtype="f4")
+        if not jacobian:
+            return level.host[0]
+        grad = np.stack([h[:, :, :3] for h in level.host[1:4]], axis=2)
+        return JacobianTexture(level.host[0], grad, level.host[4])
+
+    def texture(self, theta: np.ndarray | None, size: int) -> np.ndarray:
+        """A copy of the texture at `size` for controls `theta` (None keeps the current deformation)."""
+        if theta is not None:
+            self.update(theta)
+        return np.array(self.render(size), copy=True)
+
+    def pyramid(self, theta: np.ndarray | None = None, sizes: tuple[int, ...] = (256, 512, 1024, 2048)
+                ) -> dict[int, np.ndarray]:
+        """Textures at every size in one call: one deformation, one shadow pass, one UV pass per size."""
+        if theta is not None:
+            self.update(theta)
+        return {s: np.array(self.render(s), copy=True) for s in sizes}
+
+    def shadow_depth(self) -> np.ndarray:
+        """The current shadow map (H, W) of linear depths (FAR_AWAY where no surface), row 0 = top."""
+        self._ready()
+        assert self._shadow is not None and self.camera is not None
+        activate(self.ctx)
+        self._bind_mesh()
+        if self._dirty_shadow:
+            self._shadow_pass()
+        out = np.empty((self.camera.height, self.camera.width), dtype=np.float32)
+        self._shadow[2].read_into(out, components=1, dtype="f4")
+        return out
+
+    def release(self) -> None:
+        """Free the GPU objects now rather than at garbage collection."""
+        activate(self.ctx)
+        for lv in self._levels.values():
+            lv.release()
+        self._levels.clear()
+        for o in [self._pos, self._uvs, self._idx, self._plate, *(self._shadow or ())]:
+            if o is not None:
+                o.release()

@@ -1,0 +1,166 @@
+"""The Primitex projector against an independent numpy reference (UV lookup + ray casting)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from conftest import smooth_plate
+from primitex.gl.projector import Projector, ProjectorError, ProjectorSettings, check_size
+from raycast import bilinear, expected_validity, texel_surface_points
+from scenes import nosed_cylinder, oblique_camera
+
+
+@pytest.fixture(scope="module")
+def scene(gl_ctx):
+    rig = nosed_cylinder()
+    cam = oblique_camera(35.0)
+    plate = smooth_plate(cam.width, cam.height)
+    proj = Projector(rig, gl_ctx, ProjectorSettings(plate_format="f32"))
+    proj.set_plate(plate, cam)
+    return rig, cam, plate, proj
+
+
+def test_validity_matches_ray_casting(scene):
+    rig, cam, plate, proj = scene
+    size = 128
+    tex = proj.texture(rig.defaults(), size)
+    tri, pts, _ = texel_surface_points(rig.uvs, rig.faces, rig.vertices, size)
+    want, _ = expected_validity(cam, rig.vertices, rig.faces, tri, pts)
+    got = tex[:, :, 3] > 0.5
+    covered = tri >= 0
+    # every class is present: seen, hidden by the nose, facing away
+    assert want.sum() > 2000 and (covered & ~want).sum() > 1000
+    mismatch = (got != want) & covered
+    assert mismatch.sum() <= 0.01 * covered.sum(), f"{mismatch.sum()} of {covered.sum()} texels disagree"
+    # disagreements only where the reference itself changes class within two texels (silhouettes)
+    from scipy.ndimage import maximum_filter, minimum_filter
+
+    w = want.astype(np.uint8)
+    edge = maximum_filter(w, size=5) != minimum_filter(w, size=5)
+    assert not (mismatch & ~edge).any()
+    assert not got[~covered].any(), "texels no triangle covers must be invalid"
+
+
+def test_nose_hides_the_cheek_and_back_faces_are_invalid(scene):
+    rig, cam, plate, proj = scene
+    size = 128
+    tex = proj.texture(rig.defaults(), size)
+    tri, pts, _ = texel_surface_points(rig.uvs, rig.faces, rig.vertices, size)
+    from raycast import occluded
+
+    flat = tri.reshape(-1)
+    cyl = (flat >= 0) & (flat < len(rig.faces) - 4)
+    p = pts.reshape(-1, 3)
+    hidden = np.zeros(len(flat), bool)
+    idx = np.flatnonzero(cyl)
+    hidden[idx] = occluded(p[idx], rig.vertices, rig.faces, cam.position)
+    # texels on the cylinder hidden only by the nose (they face the camera)
+    to_cam = cam.position - p
+    normal = p.copy()
+    normal[:, 1] = 0
+    cos_view = np.einsum("nk,nk->n", normal, to_cam) / (np.linalg.norm(normal, axis=1) * np.linalg.norm(to_cam, axis=1))
+    facing = cos_view > 0.2
+    behind_nose = hidden & facing & cyl
+    assert behind_nose.sum() > 50
+    alpha = tex[:, :, 3].reshape(-1)
+    # away from the nose's silhouette (two texels) every hidden texel is invalid
+    from scipy.ndimage import binary_erosion
+
+    interior = binary_erosion(hidden.reshape(tri.shape), iterations=2).reshape(-1)
+    assert (behind_nose & interior).sum() > 20
+    assert alpha[behind_nose & interior].max() == 0.0
+    assert alpha[behind_nose].mean() < 0.15
+    away = cyl & ~facing & (np.einsum("nk,nk->n", normal, to_cam) < 0)
+    assert away.sum() > 500 and alpha[away].max() == 0.0
+
+
+def test_texel_colour_is_the_plate_at_its_projected_pixel(scene):
+    rig, cam, plate, proj = scene
+    size = 256
+    tex = proj.texture(rig.defaults(), size)
+    tri, pts, _ = texel_surface_points(rig.uvs, rig.faces, rig.vertices, size)
+    want, px = expected_validity(cam, rig.vertices, rig.faces, tri, pts)
+    both = want & (tex[:, :, 3] > 0.5)
+    ref = bilinear(plate.astype(np.float64), px[both])
+    err = np.abs(tex[both][:, :3] - ref)
+    assert both.sum() > 10000
+    assert np.percentile(err, 99) < 2e-3 and err.mean() < 5e-4
+
+
+def test_deformation_moves_the_texture(scene):
+    rig, cam, plate, proj = scene
+    a = proj.texture(np.array([0.0]), 128)
+    b = proj.texture(np.array([1.0]), 128)
+    nose = slice(64, 128)
+    assert not np.allclose(a[:, nose], b[:, nose])
+    np.testing.assert_allclose(a[:, :64][a[:, :64, 3] > 0][:, :3].mean(0), b[:, :64][b[:, :64, 3] > 0][:, :3].mean(0),
+                               atol=0.05)
+
+
+def test_pyramid_levels_agree(scene):
+    rig, cam, plate, proj = scene
+    pyr = proj.pyramid(rig.defaults(), sizes=(64, 128, 256))
+    assert sorted(pyr) == [64, 128, 256]
+    # downsampling the fine level's valid colours approximates the coarse level
+    fine, coarse = pyr[256], pyr[64]
+    blocks = fine.reshape(64, 4, 64, 4, 4)
+    full = blocks[..., 3].min(axis=(1, 3)) > 0.5
+    both = full & (coarse[:, :, 3] > 0.5)
+    mean = blocks[..., :3].mean(axis=(1, 3))
+    assert both.sum() > 300
+    assert np.abs(mean[both] - coarse[both][:, :3]).mean() < 0.01
+
+
+def test_jacobian_outputs_raster_and_gradients(scene):
+    rig, cam, plate, proj = scene
+    size = 128
+    proj.update(rig.defaults())
+    jt = proj.render(size, jacobian=True)
+    tri, pts, bary = texel_surface_points(rig.uvs, rig.faces, rig.vertices, size)
+    covered = tri >= 0
+    got_tri = np.where(jt.raster[:, :, 3] > 0, np.rint(jt.raster[:, :, 0]), -1).astype(int)
+    agree = (got_tri == tri)[covered].mean()
+    assert agree > 0.995
+    same = covered & (got_tri == tri)
+    np.testing.assert_allclose(jt.raster[same][:, 1:3], bary[same][:, 1:3], atol=2e-3)
+    # gradient: dI/dX . dX equals the change of the plate sample when the point moves by dX
+    valid = jt.rgba[:, :, 3] > 0.5
+    p = pts[valid]
+    step = np.array([1e-4, -5e-5, 2e-5])
+    px0, _ = cam.project(p)
+    px1, _ = cam.project(p + step)
+    dI = bilinear(plate.astype(np.float64), px1) - bilinear(plate.astype(np.float64), px0)
+    pred = jt.grad[valid] @ step
+    assert np.abs(pred - dI).mean() < 0.1 * np.abs(dI).mean() + 1e-6
+
+
+@pytest.mark.parametrize("bad", [0, 63, 100, 8192, 1.5])
+def test_texture_size_must_be_a_power_of_two_in_range(bad):
+    with pytest.raises(ProjectorError, match="power of two"):
+        check_size(bad)
+
+
+def test_plate_must_match_camera(scene, gl_ctx):
+    rig, cam, plate, _ = scene
+    proj = Projector(rig, gl_ctx)
+    with pytest.raises(ProjectorError, match="plate is 320x240 but the camera"):
+        proj.set_plate(plate[:240, :320], cam)
+    with pytest.raises(ProjectorError, match="NaN"):
+        bad = plate.copy()
+        bad[3, 3, 0] = np.nan
+        proj.set_plate(bad, cam)
+    with pytest.raises(ProjectorError, match="before render"):
+        Projector(rig, gl_ctx).render(64)
+
+
+@pytest.mark.parametrize(("fmt", "tol"), [("f16", 2e-3), ("srgb8", 0.015)])
+def test_compact_plate_formats_stay_close_to_f32(scene, gl_ctx, fmt, tol):
+    rig, cam, plate, proj = scene
+    ref = proj.texture(rig.defaults(), 128)
+    other = Projector(rig, gl_ctx, ProjectorSettings(plate_format=fmt))
+    other.set_plate(plate, cam)
+    tex = other.texture(rig.defaults(), 128)
+    np.testing.assert_array_equal(tex[:, :, 3], ref[:, :, 3])
+    v = ref[:, :, 3] > 0
+    assert np.abs(tex[v][:, :3] - ref[v][:, :3]).max() < tol
