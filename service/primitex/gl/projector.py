@@ -16,7 +16,7 @@ import numpy as np
 from ..camera import Camera, CameraError
 from ..rig.model import Rig
 from .context import activate, get_context
-from .programs import program
+from .programs import compute, program
 
 MIN_SIZE, MAX_SIZE = 64, 4096
 FAR_AWAY = 1.0e30
@@ -62,6 +62,9 @@ class ProjectorSettings:
     bias_const: float = 1.5  # shadow-map bias, in pixel widths at the texel's depth
     bias_slope: float = 1.0  # extra bias per unit tan(view angle)
     edge_margin: float = 1.0  # texels projecting within this many pixels of the frame edge are invalid
+    # half step of the plate-gradient central differences, in texels of the sampled mip level: small
+    # enough to follow the filtered plate the solver actually sees (a wide step underestimates it)
+    grad_step: float = 0.15
     # How the plate is stored on the GPU: "srgb8" (8-bit sRGB-encoded, scaled to the plate's maximum and
     # decoded to linear by the sampler before filtering: llvmpipe filters 8-bit textures ~3x faster than
     # float ones), "f16" or "f32" (exact).
@@ -75,6 +78,33 @@ class JacobianTexture:
     rgba: np.ndarray  # (T, T, 4) colour + validity
     grad: np.ndarray  # (T, T, 3, 3) dI_c/dX (channel c, world axis) at each texel
     raster: np.ndarray  # (T, T, 4): triangle id, b1, b2, covered (b0 = 1 - b1 - b2)
+
+
+@dataclass
+class TexelSet:
+    """A list of texels of one pyramid level (their fixed triangle + barycentrics), resident on the GPU.
+
+    `index` gives each texel's flat position in the T x T texture (row-major, row 0 = v 0).
+    """
+
+    size: int
+    index: np.ndarray  # (N,) int64 flat texel index
+    tri: np.ndarray  # (N,) int32 triangle id
+    bary: np.ndarray  # (N, 3) float32 barycentrics
+    buffer: moderngl.Buffer
+    out: moderngl.Buffer
+    host: np.ndarray  # (N, 16) float32 readback target
+
+    @property
+    def n(self) -> int:
+        return len(self.index)
+
+    def release(self) -> None:
+        self.buffer.release()
+        self.out.release()
+
+
+SAMPLE_FIELDS = 16  # per texel: rgb, valid, dI/dX for r, g, b (3 x 3), pixel x, y, depth
 
 
 def check_size(size: int) -> int:
@@ -125,6 +155,7 @@ class Projector:
         activate(self.ctx)
         self._depth_prog = program(self.ctx, "depth.vert", "depth.frag")
         self._uv_prog = program(self.ctx, "uvspace.vert", "uvspace.frag")
+        self._texel_prog = compute(self.ctx, "texels.comp")
         self._pos = self.ctx.buffer(reserve=rig.vertices.size * 4, dynamic=True)
         self._uvs = self.ctx.buffer(rig.uvs.astype(np.float32).tobytes())
         self._idx = self.ctx.buffer(rig.faces.astype(np.uint32).tobytes())
@@ -133,6 +164,7 @@ class Projector:
         self._n_vertices = 3 * len(rig.faces)
         self._dirty_shadow = True
         self._uploaded = False
+        self._rasters: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
     # ---- inputs ---------------------------------------------------------------------------------
     def set_camera(self, camera: Camera) -> None:
@@ -298,6 +330,83 @@ class Projector:
         if theta is not None:
             self.update(theta)
         return {s: np.array(self.render(s), copy=True) for s in sizes}
+
+    # ---- texel lists (the solver's path) ------------------------------------------------------------
+    def raster(self, size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The fixed UV raster of a level: flat index, triangle id and barycentrics of every covered texel.
+
+        UVs never move, so this is computed once per size (from the UV pass) and cached.
+        """
+        size = check_size(size)
+        if size not in self._rasters:
+            saved = self.vertices
+            if self._plate is None or self.camera is None:
+                raise ProjectorError("set_plate(image, camera) must come before raster()")
+            jt = self.render(size, jacobian=True)
+            assert isinstance(jt, JacobianTexture)
+            flat = jt.raster.reshape(-1, 4)
+            index = np.flatnonzero(flat[:, 3] > 0.5)
+            tri = np.rint(flat[index, 0]).astype(np.int32)
+            b12 = flat[index, 1:3].astype(np.float64)
+            bary = np.column_stack([1.0 - b12.sum(1), b12]).astype(np.float32)
+            self._rasters[size] = (index, tri, bary)
+            self.vertices = saved
+        return self._rasters[size]
+
+    def texel_set(self, size: int, index: np.ndarray | None = None) -> TexelSet:
+        """A GPU texel list for `size`: all covered texels, or those whose flat indices are given."""
+        all_index, tri, bary = self.raster(size)
+        if index is not None:
+            pos = np.searchsorted(all_index, index)
+            if np.any(pos >= len(all_index)) or np.any(all_index[np.minimum(pos, len(all_index) - 1)] != index):
+                raise ProjectorError("texel_set: some requested texels are not covered by any triangle")
+            all_index, tri, bary = all_index[pos], tri[pos], bary[pos]
+        packed = np.zeros((len(all_index), 4), dtype=np.float32)
+        packed[:, 0] = tri.view(np.float32)
+        packed[:, 1:3] = bary[:, 1:3]
+        activate(self.ctx)
+        buf = self.ctx.buffer(packed.tobytes())
+        out = self.ctx.buffer(reserve=max(len(all_index), 1) * SAMPLE_FIELDS * 4)
+        host = np.empty((len(all_index), SAMPLE_FIELDS), dtype=np.float32)
+        return TexelSet(size, all_index.astype(np.int64), tri, bary, buf, out, host)
+
+    def sample(self, texels: TexelSet, gradient: bool = True) -> np.ndarray:
+        """Primitex on a texel list with the current plate and deformation: (N, 16) float32 (SAMPLE_FIELDS).
+
+        The returned array is the TexelSet's own buffer, overwritten by the next sample of that set.
+        """
+        self._ready()
+        activate(self.ctx)
+        self._bind_mesh()
+        if self._dirty_shadow:
+            self._shadow_pass()
+        cam = self.camera
+        assert cam is not None and self._plate is not None and self._shadow is not None
+        s = self.settings
+        p = self._texel_prog
+        p["camera_from_world"].write(cam.camera_from_world.T.astype("f4").tobytes())
+        p["intrinsics"].value = (cam.fx, cam.fy, cam.cx, cam.cy)
+        p["plate_size"].value = (float(cam.width), float(cam.height))
+        p["camera_pos"].value = tuple(cam.position)
+        p["min_cos"].value = s.min_cos
+        p["bias_const"].value = s.bias_const
+        p["bias_slope"].value = s.bias_slope
+        p["edge_margin"].value = s.edge_margin
+        p["plate_scale"].value = self._plate_scale
+        p["tex_size"].value = float(texels.size)
+        p["n_texels"].value = texels.n
+        p["with_gradient"].value = gradient
+        p["grad_step"].value = s.grad_step
+        p["plate"].value = 0
+        p["shadow_map"].value = 1
+        self._plate.use(0)
+        self._shadow[0].use(1)
+        texels.buffer.bind_to_storage_buffer(3)
+        texels.out.bind_to_storage_buffer(4)
+        if texels.n:
+            p.run(group_x=(texels.n + 63) // 64)
+            texels.out.read_into(texels.host)
+        return texels.host
 
     def shadow_depth(self) -> np.ndarray:
         """The current shadow map (H, W) of linear depths (FAR_AWAY where no surface), row 0 = top."""

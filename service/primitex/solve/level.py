@@ -1,0 +1,244 @@
+"""One pyramid level of one frame: Levenberg-Marquardt on the texture metric with the analytic Jacobian.
+
+The texels of a level are fixed (UVs never move), so each texel's triangle and barycentrics are known
+once and for all and its surface point is X(theta) = sum_i b_i V_i(theta). The Jacobian of a texel's
+colour is then (DESIGN.md, "Jacobian")
+
+    dB/dtheta_k = grad I(pi(X)) . J_pi(X) . dX/dtheta_k,
+
+where the GPU supplies grad I . J_pi (dI/dX, per channel) and dX/dtheta_k comes from the rig: the
+blendshape deltas interpolated at the texel (precomputed per level) rotated by the head rotation, or
+the rigid motion's derivative. One GPU pass gives the cost and the whole Jacobian.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from ..gl.projector import Projector, TexelSet
+from ..rig.model import Rig
+from .metric import NormalEquations, Reference, accumulate, compress, pooled_sigma
+
+
+@dataclass(frozen=True)
+class SolveSettings:
+    """Knobs of the per-frame solve (defaults are the benchmark's best; see docs/accuracy.md)."""
+
+    levels: tuple[int, ...] = (256, 512, 1024, 2048)
+    max_texels: int = 65536  # texels per level used by the solve (a fixed random subset above this)
+    max_nfev: int = 12  # evaluations per level
+    hidden_cost: float = 1.0  # valid-set shrinkage penalty (normalised units); 0 = the paper's metric
+    temporal_weight: float = 0.0  # pull towards the previous frame's controls
+    default_weight: float = 0.0  # pull towards the rig defaults
+    anchor_weight: float = 0.5  # weight of the key frame's texture as a second reference (drift)
+    bounds: str = "active-set"  # "active-set" (lm + clamping), "trf" (scipy trf with bounds), "none"
+    jacobian: str = "analytic"  # or "fd": finite differences, one GPU pass per control (reference)
+    fd_step: float = 1e-3  # finite-difference step as a fraction of each control's range
+    ftol: float = 1e-5
+    xtol: float = 1e-5
+    seed: int = 0
+
+
+@dataclass
+class LevelResult:
+    theta: np.ndarray
+    cost: float
+    initial_cost: float
+    nfev: int
+    valid_fraction: float
+    active: list[int] = field(default_factory=list)
+
+
+class LevelData:
+    """Per-level constants: the texel list on the GPU and dX/dtheta of blendshape controls at each texel."""
+
+    def __init__(self, rig: Rig, projector: Projector, size: int, max_texels: int, weights: np.ndarray | None,
+                 seed: int = 0):
+        index, tri, bary = projector.raster(size)
+        w_all = np.ones(len(index)) if weights is None else np.asarray(weights, dtype=np.float64).reshape(-1)[index]
+        keep = np.flatnonzero(w_all > 0)
+        if len(keep) > max_texels:
+            rng = np.random.default_rng(seed + size)
+            keep = np.sort(rng.choice(keep, size=max_texels, replace=False))
+        self.size = size
+        self.texels: TexelSet = projector.texel_set(size, index[keep])
+        self.weights = w_all[keep]
+        self.tri = tri[keep]
+        self.bary = bary[keep].astype(np.float64)
+        self.corners = rig.faces[self.tri]  # (N, 3) vertex ids
+        self.blend_idx = np.flatnonzero(~rig.is_rigid())
+        # dX/dtheta_k in the head's rest frame for every blendshape control, (K, N, 3)
+        theta0 = rig.defaults()
+        dv = rig.vertex_jacobian(np.where(rig.is_rigid(), 0.0, theta0))[self.blend_idx]  # (K, V, 3)
+        # dX_rest/dtheta at every texel, (N, 3, P): blendshape columns fixed, rigid ones filled per pass
+        self.dx_full = np.zeros((self.n, 3, rig.n_params), dtype=np.float32)
+        self.dx_full[:, :, self.blend_idx] = np.einsum("nc,kncd->ndk", self.bary, dv[:, self.corners])
+
+    @property
+    def n(self) -> int:
+        return self.texels.n
+
+    def points_rest(self, blended: np.ndarray) -> np.ndarray:
+        """Texel surface points (N, 3) of blended (rest-frame) vertices."""
+        return np.einsum("nc,ncd->nd", self.bary, blended[self.corners])
+
+    def release(self) -> None:
+        self.texels.release()
+
+
+def texel_jacobian(rig: Rig, data: LevelData, samples: np.ndarray, theta: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """dB/dtheta (N, 3, len(cols)) float32 for the controls `cols` from one pass's samples.
+
+    Everything is expressed in the head's rest frame: dI/dX_rest = dI/dX . R, and dX_rest/dtheta is the
+    interpolated blendshape delta (precomputed), R^T dR/dangle (X_rest - pivot) or R^T e_axis.
+    """
+    n = data.n
+    g = samples[:, 4:13].reshape(n, 3, 3)  # dI_c/dX (world)
+    r, _ = rig.rigid_transform(theta)
+    g_rest = np.matmul(g, r.astype(np.float32))
+    dx = data.dx_full
+    local = None
+    for kind, j in rig.rigid_index().items():
+        axis = "xyz".index(kind[-1])
+        if kind.startswith("translate"):
+            dx[:, :, j] = r[axis]  # R^T e_axis
+        else:
+            if local is None:
+                local = data.points_rest(rig.blend(theta)) - rig.pivot
+            dx[:, :, j] = local @ (r.T @ rig.rotation_derivative(theta, axis)).T
+    if len(cols) != dx.shape[2] or np.any(cols != np.arange(dx.shape[2])):
+        dx = dx[:, :, cols]
+    return np.matmul(g_rest, dx)
+
+
+class LevelSolver:
+    """Solves one level: minimise the metric against the references over the free controls."""
+
+    def __init__(self, rig: Rig, projector: Projector, data: LevelData, references: list[Reference],
+                 settings: SolveSettings, prior: np.ndarray | None = None):
+        self.rig, self.projector, self.data = rig, projector, data
+        self.references = references
+        self.settings = settings
+        self.prior = prior
+        self.span = np.maximum(rig.upper - rig.lower, 1e-9)
+        self.sigma: list[np.ndarray] = []
+        self.nfev = 0
+        self._cache: tuple[bytes, np.ndarray, np.ndarray] | None = None
+
+    # ---- evaluation -------------------------------------------------------------------------------
+    def sample(self, theta: np.ndarray, gradient: bool) -> np.ndarray:
+        self.projector.update(theta)
+        return self.projector.sample(self.data.texels, gradient=gradient)
+
+    def normal_equations(self, theta: np.ndarray, cols: np.ndarray, jacobian: bool = True) -> NormalEquations:
+        """Cost and normal equations (in theta units) of all references plus regularisation."""
+        s = self.settings
+        self.nfev += 1
+        samples = self.sample(theta, gradient=jacobian and s.jacobian == "analytic")
+        rgb = samples[:, :3].astype(np.float64)
+        valid = samples[:, 3] > 0.5
+        if not self.sigma:
+            self.sigma = [pooled_sigma(ref.rgb, rgb, ref.valid & valid & (self.data.weights > 0))
+                          for ref in self.references]
+        jac = None
+        if jacobian:
+            if s.jacobian == "analytic":
+                jac = texel_jacobian(self.rig, self.data, samples, theta, cols)
+            else:
+                jac = self._fd_jacobian(theta, cols, rgb)
+                self.projector.update(theta)
+        total = NormalEquations.zeros(len(cols))
+        for ref, sig in zip(self.references, self.sigma, strict=True):
+            total.add(accumulate(ref, rgb, valid, self.data.weights, sig, jac, s.hidden_cost))
+        self._regularise(total, theta, cols)
+        self.last_valid = valid
+        return total
+
+    def _fd_jacobian(self, theta: np.ndarray, cols: np.ndarray, rgb0: np.ndarray) -> np.ndarray:
+        """Central differences with absolute steps scaled to each control's range: 2 passes per control."""
+        out = np.zeros((self.data.n, 3, len(cols)))
+        for i, c in enumerate(cols):
+            h = self.settings.fd_step * self.span[c]
+            tp, tm = theta.copy(), theta.copy()
+            tp[c] += h
+            tm[c] -= h
+            plus = self.sample(tp, gradient=False)[:, :3].astype(np.float64)
+            minus = self.sample(tm, gradient=False)[:, :3].astype(np.float64)
+            out[:, :, i] = (plus - minus) / (2 * h)
+        return out
+
+    def _regularise(self, ne: NormalEquations, theta: np.ndarray, cols: np.ndarray) -> None:
+        s = self.settings
+        inv2 = 1.0 / self.span[cols] ** 2
+        for weight, target in ((s.temporal_weight, self.prior), (s.default_weight, self.rig.defaults())):
+            if weight <= 0 or target is None:
+                continue
+            d = theta[cols] - target[cols]
+            ne.jtj[np.diag_indices(len(cols))] += weight * inv2
+            ne.jtr += weight * d * inv2
+            ne.cost += float(weight * np.sum(d * d * inv2))
+
+    # ---- LM ------------------------------------------------------------------------------------------
+    def solve(self, theta0: np.ndarray, free: np.ndarray) -> LevelResult:
+        """LM from theta0 over the `free` control indices; bounds as the settings say."""
+        s = self.settings
+        lo, hi = self.rig.lower, self.rig.upper
+        theta = np.clip(np.asarray(theta0, dtype=np.float64), lo, hi)
+        free = np.asarray(free, dtype=np.int64)
+        first = self.normal_equations(theta, free, jacobian=False)
+        initial_cost = first.cost
+        active: list[int] = []
+        cost = initial_cost
+        for _round in range(3):
+            cols = np.array([c for c in free if c not in active], dtype=np.int64)
+            if cols.size == 0:
+                break
+            theta, cost = self._lm(theta, cols, bounded=s.bounds == "trf")
+            if s.bounds == "none":
+                break
+            over = [int(c) for c in cols if theta[c] < lo[c] - 1e-12 or theta[c] > hi[c] + 1e-12]
+            theta = np.clip(theta, lo, hi)
+            if not over:
+                break
+            active += over
+        if s.bounds == "active-set" and active:
+            cost = self.normal_equations(theta, free, jacobian=False).cost
+        n_seen = max(sum(int((r.valid & (self.data.weights > 0)).sum()) for r in self.references), 1)
+        n_valid = sum(int((r.valid & self.last_valid & (self.data.weights > 0)).sum()) for r in self.references)
+        return LevelResult(theta, cost, initial_cost, self.nfev, n_valid / n_seen, active)
+
+    def _lm(self, theta: np.ndarray, cols: np.ndarray, bounded: bool) -> tuple[np.ndarray, float]:
+        s = self.settings
+        scale = self.span[cols]
+        base = theta.copy()
+        x0 = np.zeros(len(cols))
+
+        def theta_of(x: np.ndarray) -> np.ndarray:
+            t = base.copy()
+            t[cols] = base[cols] + x * scale
+            return t
+
+        def evaluate(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            key = x.tobytes()
+            if self._cache is None or self._cache[0] != key:
+                ne = self.normal_equations(theta_of(x), cols)
+                # theta units -> x units (dtheta/dx = scale)
+                ne.jtj = ne.jtj * np.outer(scale, scale)
+                ne.jtr = ne.jtr * scale
+                rt, jt = compress(ne)
+                self._cache = (key, rt, jt)
+            return self._cache[1], self._cache[2]
+
+        kwargs = dict(ftol=s.ftol, xtol=s.xtol, max_nfev=max(s.max_nfev, len(cols) + 2))
+        if bounded:
+            lo = (self.rig.lower[cols] - base[cols]) / scale
+            hi = (self.rig.upper[cols] - base[cols]) / scale
+            res = least_squares(lambda x: evaluate(x)[0], x0, jac=lambda x: evaluate(x)[1], method="trf",
+                                bounds=(np.minimum(lo, -1e-12), np.maximum(hi, 1e-12)), x_scale="jac", **kwargs)
+        else:
+            res = least_squares(lambda x: evaluate(x)[0], x0, jac=lambda x: evaluate(x)[1], method="lm",
+                                x_scale="jac", **kwargs)
+        return theta_of(res.x), float(2.0 * res.cost)

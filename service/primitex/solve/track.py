@@ -1,0 +1,201 @@
+"""Shot tracking: frame after frame from keys, coarse to fine, with segments between keys blended.
+
+Each frame is solved against the previous frame's texture (the paper) and, to stop drift over long
+shots, against the key frame's texture too (the anchor). A segment between two keys is solved forward
+from the left key and backward from the right one and the two are blended linearly, so neither end's
+drift reaches the other.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from ..camera import CameraFile
+from ..gl.projector import Projector, ProjectorSettings
+from ..plates import PlateSequence
+from ..rig.model import Rig
+from .level import LevelData, LevelSolver, SolveSettings
+from .metric import Reference
+
+MIN_VALID_FRACTION = 0.05
+
+
+class TrackError(ValueError):
+    """Bad tracking input (keys, frames, locks); the message names the key or control at fault."""
+
+
+@dataclass
+class FrameOutcome:
+    theta: np.ndarray
+    stats: dict[str, Any]
+
+
+@dataclass
+class TrackResult:
+    """Solved controls per frame with per-frame stats; `to_json` gives DESIGN.md's result JSON."""
+
+    param_names: list[str]
+    frames: dict[int, np.ndarray] = field(default_factory=dict)
+    stats: dict[int, dict[str, Any]] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "params": list(self.param_names),
+            "frames": {str(f): {n: float(v) for n, v in zip(self.param_names, th, strict=True)}
+                       for f, th in sorted(self.frames.items())},
+            "stats": {str(f): s for f, s in sorted(self.stats.items())},
+        }
+
+
+ProgressFn = Callable[[int, dict[str, Any]], None]
+
+
+class ShotTracker:
+    """Tracks a plate sequence with one rig, one camera file and one GL projector."""
+
+    def __init__(self, rig: Rig, cameras: CameraFile, plates: PlateSequence, settings: SolveSettings | None = None,
+                 mask: np.ndarray | Callable[[int], np.ndarray] | None = None, locked: tuple[str, ...] = (),
+                 projector_settings: ProjectorSettings | None = None, progress: ProgressFn | None = None):
+        self.rig, self.cameras, self.plates = rig, cameras, plates
+        self.settings = settings or SolveSettings()
+        self.mask = mask
+        unknown = [n for n in locked if n not in rig.param_names]
+        if unknown:
+            raise TrackError(f"--lock names unknown control(s): {', '.join(unknown)}")
+        self.locked = {rig.param_names.index(n) for n in locked}
+        self.free = np.array([i for i in range(rig.n_params) if i not in self.locked], dtype=np.int64)
+        self.projector = Projector(rig, settings=projector_settings)
+        self.progress = progress
+        self._levels: dict[int, LevelData] = {}
+        self._plate_cache: dict[int, np.ndarray] = {}
+
+    # ---- plumbing -----------------------------------------------------------------------------------
+    def _plate(self, frame: int) -> np.ndarray:
+        if frame not in self._plate_cache:
+            if len(self._plate_cache) > 3:
+                self._plate_cache.pop(next(iter(self._plate_cache)))
+            self._plate_cache[frame] = self.plates.read_rgb(frame)
+        return self._plate_cache[frame]
+
+    def _show(self, frame: int) -> None:
+        self.projector.set_plate(self._plate(frame), self.cameras.camera(frame))
+
+    def _level(self, size: int) -> LevelData:
+        if size not in self._levels:
+            weights = None
+            if self.mask is not None:
+                weights = self.mask(size) if callable(self.mask) else self.mask
+            self._levels[size] = LevelData(self.rig, self.projector, size, self.settings.max_texels, weights,
+                                           self.settings.seed)
+        return self._levels[size]
+
+    def references(self, theta: np.ndarray) -> dict[int, Reference]:
+        """The current plate's texture at every level for controls theta (after _show)."""
+        self.projector.update(theta)
+        out = {}
+        for size in self.settings.levels:
+            s = self.projector.sample(self._level(size).texels, gradient=False)
+            out[size] = Reference(s[:, :3].astype(np.float64), s[:, 3] > 0.5)
+        return out
+
+    # ---- one frame ------------------------------------------------------------------------------------
+    def solve_frame(self, frame: int, init: np.ndarray, previous: dict[int, Reference],
+                    anchor: dict[int, Reference] | None, prior: np.ndarray | None) -> FrameOutcome:
+        """Solve `frame` (its plate must be shown) from `init`, coarse to fine."""
+        t0 = time.perf_counter()
+        s = self.settings
+        theta = init.copy()
+        stats: dict[str, Any] = {"cost": {}, "initial_cost": {}, "iterations": {}, "valid_fraction": {},
+                                 "warnings": []}
+        for size in s.levels:
+            refs = [previous[size]]
+            if anchor is not None and anchor is not previous and s.anchor_weight > 0:
+                refs.append(replace(anchor[size], weight=s.anchor_weight))
+            solver = LevelSolver(self.rig, self.projector, self._level(size), refs, s, prior)
+            probe = solver.normal_equations(theta, self.free, jacobian=False)
+            seen = max(probe.n_seen, 1)
+            if probe.n_valid / seen < MIN_VALID_FRACTION:
+                stats["warnings"].append(
+                    f"level {size}: only {probe.n_valid} of {probe.n_seen} texels are valid in both frames "
+                    f"({probe.n_valid / seen:.1%}); kept the previous controls")
+                stats["valid_fraction"][str(size)] = probe.n_valid / seen
+                continue
+            solver.nfev = 0
+            res = solver.solve(theta, self.free)
+            theta = res.theta
+            key = str(size)
+            stats["cost"][key] = res.cost
+            stats["initial_cost"][key] = res.initial_cost
+            stats["iterations"][key] = res.nfev
+            stats["valid_fraction"][key] = res.valid_fraction
+            if res.active:
+                stats.setdefault("at_bounds", {})[key] = [self.rig.param_names[i] for i in res.active]
+        stats["time_s"] = time.perf_counter() - t0
+        return FrameOutcome(theta, stats)
+
+    def run(self, key_frame: int, key_theta: np.ndarray, frames: list[int]) -> dict[int, FrameOutcome]:
+        """Track `frames` in the given order starting from a key (forward or backward)."""
+        out: dict[int, FrameOutcome] = {}
+        self._show(key_frame)
+        anchor = self.references(key_theta)
+        previous, prev_theta = anchor, key_theta
+        for f in frames:
+            self._show(f)
+            init = prev_theta
+            o = self.solve_frame(f, init, previous, anchor, prev_theta)
+            o.stats["from_key"] = key_frame
+            out[f] = o
+            previous = self.references(o.theta)
+            prev_theta = o.theta
+            if self.progress:
+                self.progress(f, o.stats)
+        return out
+
+    def track(self, frames: list[int], keys: Mapping[int, np.ndarray], already: Mapping[int, np.ndarray] | None = None
+              ) -> TrackResult:
+        """Solve every frame in `frames` from the keys; segments between keys are solved both ways and blended."""
+        frames = sorted(set(frames))
+        if not keys:
+            raise TrackError("no key: give at least one keyed frame (--key FRAME=KEY.json)")
+        outside = [k for k in keys if k not in frames]
+        if outside:
+            raise TrackError(f"key frame(s) {', '.join(map(str, sorted(outside)))} outside the frame range "
+                             f"{frames[0]}-{frames[-1]}")
+        kf = sorted(keys)
+        result = TrackResult(self.rig.param_names)
+        for k in kf:
+            result.frames[k] = np.asarray(keys[k], dtype=np.float64)
+            result.stats[k] = {"key": True}
+        for f, th in (already or {}).items():
+            if f in frames and f not in keys:
+                result.frames[f] = np.asarray(th, dtype=np.float64)
+                result.stats[f] = {"kept": True}
+        todo = [f for f in frames if f not in result.frames]
+        before = [f for f in todo if f < kf[0]]
+        after = [f for f in todo if f > kf[-1]]
+        if before:
+            for f, o in self.run(kf[0], result.frames[kf[0]], before[::-1]).items():
+                result.frames[f], result.stats[f] = o.theta, o.stats
+        for a, b in zip(kf[:-1], kf[1:], strict=False):
+            seg = [f for f in todo if a < f < b]
+            if not seg:
+                continue
+            fwd = self.run(a, result.frames[a], seg)
+            bwd = self.run(b, result.frames[b], seg[::-1])
+            for f in seg:
+                alpha = (f - a) / (b - a)
+                theta = (1 - alpha) * fwd[f].theta + alpha * bwd[f].theta
+                stats = dict(fwd[f].stats)
+                stats["backward"] = bwd[f].stats
+                stats["blend"] = alpha
+                stats["time_s"] = fwd[f].stats["time_s"] + bwd[f].stats["time_s"]
+                result.frames[f], result.stats[f] = theta, stats
+        if after:
+            for f, o in self.run(kf[-1], result.frames[kf[-1]], after).items():
+                result.frames[f], result.stats[f] = o.theta, o.stats
+        return result
