@@ -1,0 +1,392 @@
+"""Synthetic shots: plates of a rig in smooth motion rendered by pyrender, with the truth beside them.
+
+A shot folder holds::
+
+    plates/plate.####.exr   float RGB plates (linear), one per frame
+    camera.json             the camera the tracker gets: deliberately off (focal length, position, rotation)
+    camera_true.json        the camera the plates were rendered with
+    truth.json              every control at every frame, in the result-JSON format of DESIGN.md
+    key.json                the true controls of the first frame (params JSON)
+    head.glb + rig.json     the generated head (rig.json adds the rigid controls and the pivot), or for a
+                            given rig file, rig.json only when rigid controls were added to it (else the
+                            manifest names the file)
+    albedo.exr              the texture the plates were rendered with (glTF UV layout)
+    shot.json               manifest: files, frames, moving controls, lights, calibration error, settings
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from primitex.camera import Camera, CameraFile, camera_to_dict, look_at
+from primitex.plates import read_image, write_image
+from primitex.rig import load_rig, save_gltf, save_rig_json
+from primitex.rig.model import Param, Rig
+from primitex.synth.albedo import skin_albedo
+from primitex.synth.head import RIGID_CONTROLS, make_head
+
+FPS = 24.0
+PLATE_PATTERN = "plates/plate.####.{ext}"
+Progress = Callable[[int, int], None]
+
+
+@dataclass
+class Shot:
+    """A synthetic shot on disk: its files, rig, per-frame truth and cameras (true and perturbed)."""
+
+    root: Path
+    frames: list[int]
+    rig: Rig
+    rig_path: Path  # the rig file to track with
+    plate_pattern: str  # e.g. "<root>/plates/plate.####.exr"
+    plates: dict[int, Path]
+    camera: CameraFile  # perturbed: what a tracker is given
+    camera_true: CameraFile
+    camera_path: Path
+    camera_true_path: Path
+    truth_path: Path
+    key_path: Path
+    albedo_path: Path
+    manifest_path: Path
+    truth: dict[int, np.ndarray]  # frame -> control vector in rig.param_names order
+    moving: list[str] = field(default_factory=list)
+    lights: dict[int, Any] = field(default_factory=dict)  # frame -> render.Light
+    calibration_error: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def first_frame(self) -> int:
+        """The first frame number (the key frame)."""
+        return self.frames[0]
+
+    @property
+    def last_frame(self) -> int:
+        """The last frame number."""
+        return self.frames[-1]
+
+    @property
+    def frame_range(self) -> str:
+        """The frames as a range string, e.g. '1001-1024'."""
+        return f"{self.frames[0]}-{self.frames[-1]}"
+
+    def truth_dict(self, frame: int) -> dict[str, float]:
+        """The true controls of `frame` as a params dict."""
+        return self.rig.params_to_dict(self.truth[frame])
+
+    def truth_vertices(self, frame: int) -> np.ndarray:
+        """The true deformed vertices of `frame`, (V, 3)."""
+        return self.rig.deform(self.truth[frame])
+
+
+def make_shot(out_dir: str | Path, rig: Rig | str | Path | None = None, n_frames: int = 24, first_frame: int = 1001,
+              resolution: tuple[int, int] = (1280, 720), n_moving: int = 12, rigid_motion: bool = True,
+              focal_error: float = 0.03, position_error_m: float = 0.005, rotation_error_deg: float = 0.5,
+              light_drift: float = 0.2, noise_sigma: float = 0.01, seed: int = 0, plate_ext: str = "exr",
+              albedo_size: int = 2048, progress: bool | Progress | None = None,
+              flat: bool = False, plate_dtype: str | None = None) -> Shot:
+    """Render a synthetic shot into `out_dir` (see the module docstring for the files) and return it.
+
+    `progress`: a callable (frames done, total), or True for a tqdm bar. `flat`: unlit plates (the albedo
+    as seen, no lighting). `plate_dtype`: e.g. "half" for half-float EXR plates (default float32).
+    """
+    t_start = time.perf_counter()
+    if n_frames < 1:
+        raise ValueError(f"n_frames must be at least 1, got {n_frames}")
+    root = Path(out_dir)
+    root.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    frames = list(range(first_frame, first_frame + n_frames))
+    ext = plate_ext.lstrip(".").lower()
+
+    # ---- rig -------------------------------------------------------------------------------------
+    rig_obj, rig_path = _prepare_rig(root, rig, rigid_motion)
+
+    # ---- albedo, camera, motion, lights -------------------------------------------------------------
+    albedo = skin_albedo(albedo_size, seed=seed)
+    albedo_path = write_image(root / "albedo.exr", albedo)
+    cam_true = _shot_camera(rig_obj, resolution, rng)
+    true_file = CameraFile(camera_to_dict(cam_true, (36.0, 36.0 * resolution[1] / resolution[0])))
+    cam_file, calib = _perturb_camera(true_file, focal_error, position_error_m, rotation_error_deg, rng)
+    moving, truth = _motion(rig_obj, n_frames, n_moving, rigid_motion, rng)
+    lights = _lights(cam_true, n_frames, light_drift, rng)
+
+    camera_path, camera_true_path = root / "camera.json", root / "camera_true.json"
+    cam_file.save(camera_path)
+    true_file.save(camera_true_path)
+    truth_by_frame = {f: truth[i] for i, f in enumerate(frames)}
+    truth_path = root / "truth.json"
+    _write_json(truth_path, {"params": rig_obj.param_names,
+                             "frames": {str(f): rig_obj.params_to_dict(th) for f, th in truth_by_frame.items()}})
+    key_path = root / "key.json"
+    _write_json(key_path, rig_obj.params_to_dict(truth[0]))
+
+    # ---- plates ----------------------------------------------------------------------------------
+    from primitex.synth.render import PlateRenderer  # pyrender is imported only when plates are made
+
+    pattern = str(root / PLATE_PATTERN.format(ext=ext))
+    plates = {f: _frame_path(pattern, f) for f in frames}
+    renderer = PlateRenderer(rig_obj, albedo, resolution)
+    noise_rng = np.random.default_rng(rng.integers(2**63))
+    report = _progress(progress, n_frames)
+    t_render = 0.0
+    # EXR encoding (OpenImageIO, outside the GIL) overlaps the next render; at most two plates wait
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        pending: list[Future[Path]] = []
+        done = 0
+
+        def finish_one() -> None:
+            nonlocal done
+            pending.pop(0).result()
+            done += 1
+            report(done)
+
+        try:
+            for i, f in enumerate(frames):
+                t0 = time.perf_counter()
+                img = renderer.render(truth[i], cam_true, light=lights[i], flat=flat, noise=noise_sigma,
+                                      rng=noise_rng)
+                t_render += time.perf_counter() - t0
+                pending.append(pool.submit(write_image, plates[f], img, plate_dtype))
+                while len(pending) > 2 or (pending and pending[0].done()):
+                    finish_one()
+            while pending:
+                finish_one()
+        finally:
+            renderer.close()
+            report(-1)
+
+    manifest = {
+        "format": "primitex-synthetic-shot", "version": 1,
+        "frames": [frames[0], frames[-1]], "fps": FPS, "resolution": list(resolution),
+        "rig": _rel(rig_path, root), "plates": _rel(Path(pattern), root),
+        "camera": "camera.json", "camera_true": "camera_true.json", "truth": "truth.json", "key": "key.json",
+        "albedo": "albedo.exr", "moving": moving, "rigid_motion": bool(rigid_motion),
+        "lights": {str(f): lights[i].to_dict() for i, f in enumerate(frames)},
+        "calibration_error": calib,
+        "settings": {"n_moving": n_moving, "focal_error": focal_error, "position_error_m": position_error_m,
+                     "rotation_error_deg": rotation_error_deg, "light_drift": light_drift,
+                     "noise_sigma": noise_sigma, "seed": seed, "albedo_size": albedo_size, "flat": bool(flat),
+                     "plate_dtype": plate_dtype or "float32"},
+        "timing_s": {"total": time.perf_counter() - t_start, "render": t_render},
+    }
+    manifest_path = root / "shot.json"
+    _write_json(manifest_path, manifest)
+    return Shot(root, frames, rig_obj, rig_path, pattern, plates, cam_file, true_file, camera_path, camera_true_path,
+                truth_path, key_path, albedo_path, manifest_path, truth_by_frame, moving,
+                {f: lights[i] for i, f in enumerate(frames)}, calib)
+
+
+def load_shot(out_dir: str | Path) -> Shot:
+    """Open a shot folder written by make_shot."""
+    from primitex.synth.render import Light
+
+    root = Path(out_dir)
+    manifest_path = root / "shot.json"
+    if not manifest_path.exists():
+        raise FileNotFoundError(f"{root}: not a synthetic shot (no shot.json)")
+    m = json.loads(manifest_path.read_text())
+    rig_path = (root / m["rig"]).resolve() if not Path(m["rig"]).is_absolute() else Path(m["rig"])
+    rig = load_rig(rig_path)
+    first, last = m["frames"]
+    frames = list(range(int(first), int(last) + 1))
+    pattern = str(root / m["plates"])
+    truth_doc = json.loads((root / m["truth"]).read_text())
+    truth = {int(f): rig.params_from_dict(v) for f, v in truth_doc["frames"].items()}
+    return Shot(root, frames, rig, rig_path, pattern, {f: _frame_path(pattern, f) for f in frames},
+                CameraFile.load(root / m["camera"]), CameraFile.load(root / m["camera_true"]), root / m["camera"],
+                root / m["camera_true"], root / m["truth"], root / m["key"], root / m["albedo"], manifest_path, truth,
+                list(m.get("moving", [])), {int(f): Light.from_dict(d) for f, d in m.get("lights", {}).items()},
+                dict(m.get("calibration_error", {})))
+
+
+def load_albedo(shot: Shot) -> np.ndarray:
+    """The albedo a shot was rendered with, (H, W, 3) float32."""
+    return read_image(shot.albedo_path)[..., :3]
+
+
+# ---- pieces -----------------------------------------------------------------------------------------
+def _prepare_rig(root: Path, rig: Rig | str | Path | None, rigid_motion: bool) -> tuple[Rig, Path]:
+    """The rig to render and the file that describes it (written here when it is not a file already)."""
+    if rig is None:
+        head = make_head()  # with its rigid controls even without rigid motion (they stay at 0)
+        save_gltf(head, root / "head.glb")
+        return head, save_rig_json(head, root / "rig.json", "head.glb")
+    if isinstance(rig, Rig):
+        r = _with_rigid(rig) if rigid_motion else rig
+        save_gltf(r, root / "rig.glb")
+        return r, save_rig_json(r, root / "rig.json", "rig.glb")
+    src = Path(rig).resolve()
+    r = load_rig(src)
+    if not rigid_motion or r.rigid_index():
+        return r, src
+    r = _with_rigid(r)
+    mesh, targets_dir = src, None
+    if src.suffix.lower() == ".json":  # keep referring to the mesh that rig JSON names
+        doc = json.loads(src.read_text())
+        mesh = (src.parent / doc["mesh"]).resolve()
+        if doc.get("targets_dir"):
+            targets_dir = (src.parent / doc["targets_dir"]).resolve()
+    return r, save_rig_json(r, root / "rig.json", mesh, targets_dir=targets_dir)
+
+
+def _with_rigid(rig: Rig) -> Rig:
+    """The rig with head_r*/head_t* controls added (those it lacks), pivot at a neck-ish point if it has none."""
+    have = set(rig.rigid_index())
+    names = set(rig.param_names)
+    extra = [Param(n, -r, r, 0.0, rigid=k) for n, k, r in RIGID_CONTROLS if k not in have and n not in names]
+    pivot = rig.pivot
+    if not np.any(pivot):
+        lo, hi = rig.vertices.min(0), rig.vertices.max(0)
+        pivot = np.array([(lo[0] + hi[0]) / 2, lo[1] + 0.1 * (hi[1] - lo[1]), lo[2] + 0.25 * (hi[2] - lo[2])])
+    return Rig(rig.vertices, rig.uvs, rig.faces, list(rig.target_names), rig.deltas, list(rig.params) + extra,
+               pivot, dict(rig.face_groups), rig.name)
+
+
+def _shot_camera(rig: Rig, resolution: tuple[int, int], rng: np.random.Generator) -> Camera:
+    """A 35-50 mm camera a little off-axis, the face (front half of the mesh) 60-70% of the frame height."""
+    w, h = (int(v) for v in resolution)
+    v = rig.deform(rig.defaults())
+    lo, hi = v.min(0), v.max(0)
+    v = v[v[:, 2] >= lo[2] + 0.5 * (hi[2] - lo[2])]  # the face: the front half in depth (no neck or skull)
+    lo, hi = v.min(0), v.max(0)
+    height = hi[1] - lo[1]
+    focal_mm = float(rng.uniform(35.0, 50.0))
+    fx = focal_mm / 36.0 * w
+    frac = float(rng.uniform(0.6, 0.7))
+    target = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, hi[2] - 0.35 * (hi[2] - lo[2])])
+    dist = fx * height / (frac * h)
+    yaw, pitch = np.radians(rng.uniform(-10.0, 10.0)), np.radians(rng.uniform(-4.0, 8.0))
+    direction = np.array([np.sin(yaw) * np.cos(pitch), np.sin(pitch), np.cos(yaw) * np.cos(pitch)])
+    for _ in range(4):  # set the distance so that the projected face is `frac` of the frame height
+        cam = Camera(w, h, fx, fx, w / 2.0, h / 2.0, look_at(target + dist * direction, target))
+        px, _ = cam.project(v)
+        dist *= (px[:, 1].max() - px[:, 1].min()) / (frac * h)
+    return Camera(w, h, fx, fx, w / 2.0, h / 2.0, look_at(target + dist * direction, target))
+
+
+def _perturb_camera(true_file: CameraFile, focal_error: float, position_error_m: float, rotation_error_deg: float,
+                    rng: np.random.Generator) -> tuple[CameraFile, dict[str, Any]]:
+    """The camera file with its focal length off by focal_error (either sign), and position and rotation off."""
+    d = dict(true_file.base)
+    sign = float(rng.choice([-1.0, 1.0]))
+    scale = 1.0 + sign * focal_error
+    d["focal_length_mm"] = float(d["focal_length_mm"]) * scale
+    m = np.array(d["world_from_camera"], dtype=np.float64)
+    offset = _unit(rng.normal(size=3)) * position_error_m
+    axis = _unit(rng.normal(size=3))
+    rot = _axis_angle(axis, np.radians(rotation_error_deg))
+    m[:3, :3] = rot @ m[:3, :3]  # rotate the camera about its own centre
+    m[:3, 3] += offset
+    d["world_from_camera"] = m.tolist()
+    calib = {"focal_scale": scale, "position_offset_m": offset.tolist(), "rotation_axis": axis.tolist(),
+             "rotation_deg": float(rotation_error_deg)}
+    return CameraFile(d), calib
+
+
+def _motion(rig: Rig, n_frames: int, n_moving: int, rigid_motion: bool,
+            rng: np.random.Generator) -> tuple[list[str], np.ndarray]:
+    """Smooth control curves (T, P): n_moving expression controls as sums of low-frequency sinusoids."""
+    t = np.arange(n_frames) / FPS
+    theta = np.tile(rig.defaults(), (n_frames, 1))
+    expr = [j for j, p in enumerate(rig.params) if p.rigid is None]
+    pick = sorted(rng.choice(expr, size=min(n_moving, len(expr)), replace=False).tolist()) if expr else []
+    for j in pick:
+        p = rig.params[j]
+        lo, span = p.min, p.span
+        centre = rng.uniform(0.2, 0.5)
+        amp = min(rng.uniform(0.15, 0.35), centre - 0.03, 0.85 - centre)
+        f1, f2 = rng.uniform(0.3, 1.0), rng.uniform(0.8, 2.0)  # Hz
+        w2 = rng.uniform(0.2, 0.5)
+        ph1, ph2 = rng.uniform(0, 2 * np.pi, 2)
+        g = (np.sin(2 * np.pi * f1 * t + ph1) + w2 * np.sin(2 * np.pi * f2 * t + ph2)) / (1 + w2)
+        theta[:, j] = np.clip(lo + span * (centre + amp * g), p.min, p.max)
+    if rigid_motion:
+        amp_deg = {"rotate_x": (1.0, 3.0), "rotate_y": (2.0, 5.0), "rotate_z": (0.5, 2.0)}
+        for kind, j in rig.rigid_index().items():
+            p = rig.params[j]
+            lo_a, hi_a = amp_deg.get(kind, (0.001, 0.004))  # translations: 1-4 mm
+            amp = rng.uniform(lo_a, hi_a)
+            f = rng.uniform(0.2, 0.6)
+            ph = rng.uniform(0, 2 * np.pi)
+            theta[:, j] = np.clip(p.default + amp * np.sin(2 * np.pi * f * t + ph), p.min, p.max)
+    names = [rig.params[j].name for j in pick]
+    if rigid_motion:
+        names += [rig.params[j].name for j in sorted(rig.rigid_index().values())]
+    return names, theta
+
+
+def _lights(cam: Camera, n_frames: int, drift: float, rng: np.random.Generator) -> list[Any]:
+    """Per-frame lights: intensity (and ambient) drifting by `drift` over the shot, direction turning a few degrees."""
+    from primitex.synth.render import Light
+
+    fwd = -np.asarray(cam.world_from_camera)[:3, 2]  # camera viewing direction
+    right = np.asarray(cam.world_from_camera)[:3, 0]
+    up = np.asarray(cam.world_from_camera)[:3, 1]
+    d0 = _unit(fwd + rng.uniform(0.2, 0.5) * rng.choice([-1, 1]) * right - rng.uniform(0.3, 0.6) * up)
+    axis = _unit(rng.normal(size=3))
+    turn = np.radians(rng.uniform(2.0, 6.0))
+    sign = float(rng.choice([-1.0, 1.0]))
+    s = np.linspace(0.0, 1.0, n_frames) if n_frames > 1 else np.zeros(1)
+    s = s * s * (3 - 2 * s)
+    out = []
+    for k in range(n_frames):
+        gain = 1.0 + sign * drift * s[k]
+        d = _axis_angle(axis, turn * s[k]) @ d0
+        out.append(Light(tuple(d.tolist()), 1.8 * gain, 0.2 * gain))
+    return out
+
+
+def _progress(progress: bool | Progress | None, total: int) -> Callable[[int], None]:
+    """A reporter called with frames done (and -1 at the end), from a callable, True (tqdm) or None."""
+    if progress is None or progress is False:
+        return lambda done: None
+    if callable(progress):
+        def call(done: int) -> None:
+            if done >= 0:
+                progress(done, total)
+        return call
+    from tqdm import tqdm
+
+    bar = tqdm(total=total, desc="plates", unit="frame")
+
+    def tick(done: int) -> None:
+        if done < 0:
+            bar.close()
+        else:
+            bar.update(done - bar.n)
+    return tick
+
+
+def _frame_path(pattern: str, frame: int) -> Path:
+    head, _, tail = pattern.partition("####")
+    return Path(f"{head}{frame:04d}{tail}")
+
+
+def _rel(path: Path, root: Path) -> str:
+    try:
+        return Path(path).resolve().relative_to(root.resolve()).as_posix()
+    except ValueError:
+        return str(Path(path).resolve())
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    v = np.asarray(v, dtype=np.float64)
+    return v / np.linalg.norm(v)
+
+
+def _axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
+    """Rotation matrix of `angle` radians about the unit `axis` (Rodrigues)."""
+    x, y, z = axis
+    k = np.array([[0, -z, y], [z, 0, -x], [-y, x, 0]])
+    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * (k @ k)
+
+
+def _write_json(path: Path, doc: Any) -> None:
+    path.write_text(json.dumps(doc, indent=1) + "\n")
