@@ -13,15 +13,7 @@ layout(std430, binding = 3) readonly buffer TexelList { Texel texels[]; };
 layout(std430, binding = 4) writeonly buffer Samples { float samples[]; };
 
 uniform sampler2D plate;
-uniform sampler2D shadow_map;
-uniform mat4 camera_from_world;
-uniform vec4 intrinsics;        // fx, fy, cx, cy
-uniform vec2 plate_size;
-uniform vec3 camera_pos;
-uniform float min_cos;
-uniform float bias_const;
-uniform float bias_slope;
-uniform float edge_margin;
+#include "visibility.glsl"
 uniform float plate_scale;
 uniform float tex_size;         // T of the pyramid level the texels belong to
 uniform uint n_texels;
@@ -61,19 +53,7 @@ void main() {
     vec2 st = px / plate_size;
     vec3 rgb = textureGrad(plate, st, du / plate_size, dv / plate_size).rgb * plate_scale;
 
-    vec3 n = normalize(face_normal);
-    vec3 to_cam = camera_pos - x;
-    float cos_view = dot(n, to_cam) / max(length(to_cam), 1e-12);
-    bool inside = d > 0.0 && all(greaterThanEqual(px, vec2(edge_margin)))
-                  && all(lessThanEqual(px, plate_size - edge_margin));
-    bool valid = inside && cos_view > min_cos;
-    if (valid) {
-        ivec2 pix = clamp(ivec2(floor(px)), ivec2(0), ivec2(plate_size) - 1);
-        float occluder = texelFetch(shadow_map, pix, 0).r;
-        float pixel_m = d / intrinsics.x;
-        float tan_a = sqrt(max(1.0 - cos_view * cos_view, 0.0)) / max(cos_view, 0.05);
-        valid = d <= occluder + pixel_m * (bias_const + bias_slope * tan_a);
-    }
+    bool valid = point_visible(x, face_normal, px, d, max(length(du), length(dv)));
     uint o = 16u * i;
     samples[o] = rgb.r; samples[o + 1u] = rgb.g; samples[o + 2u] = rgb.b;
     samples[o + 3u] = valid ? 1.0 : 0.0;

@@ -9,15 +9,7 @@ flat in vec3 face_normal;
 flat in uint tri_id;
 
 uniform sampler2D plate;        // RGB, mipmapped, row 0 = top of the image
-uniform sampler2D shadow_map;   // linear depth at plate resolution
-uniform mat4 camera_from_world;
-uniform vec4 intrinsics;        // fx, fy, cx, cy
-uniform vec2 plate_size;        // width, height in pixels
-uniform vec3 camera_pos;
-uniform float min_cos;          // faces seen at a grazing angle below this cosine are invalid
-uniform float bias_const;       // shadow bias in pixels' worth of metres
-uniform float bias_slope;
-uniform float edge_margin;      // pixels kept clear of the frame edge
+#include "visibility.glsl"
 uniform bool jacobian_mode;
 uniform float plate_scale;      // the plate texture holds values / plate_scale
 
@@ -36,20 +28,8 @@ void main() {
     vec3 rgb = texture(plate, st).rgb * plate_scale;
     vec2 dx = dFdx(st), dy = dFdy(st);
 
-    vec3 n = normalize(face_normal);
-    vec3 to_cam = camera_pos - world_pos;
-    float cos_view = dot(n, to_cam) / max(length(to_cam), 1e-12);
-    bool inside = d > 0.0 && all(greaterThanEqual(px, vec2(edge_margin)))
-                  && all(lessThanEqual(px, plate_size - edge_margin));
-    bool valid = inside && cos_view > min_cos;
-    if (valid) {
-        ivec2 pix = clamp(ivec2(floor(px)), ivec2(0), ivec2(plate_size) - 1);
-        float occluder = texelFetch(shadow_map, pix, 0).r;
-        float pixel_m = d / intrinsics.x;  // one pixel's width in metres at this depth
-        float tan_a = sqrt(max(1.0 - cos_view * cos_view, 0.0)) / max(cos_view, 0.05);
-        float bias = pixel_m * (bias_const + bias_slope * tan_a);
-        valid = d <= occluder + bias;
-    }
+    float footprint = max(length(dx * plate_size), length(dy * plate_size));
+    bool valid = point_visible(world_pos, face_normal, px, d, footprint);
     color_out = vec4(rgb, valid ? 1.0 : 0.0);
     if (jacobian_mode) {
         // central differences of the filtered plate at the texel's own footprint (>= 1 pixel)

@@ -16,7 +16,8 @@ def scene(gl_ctx):
     rig = nosed_cylinder()
     cam = oblique_camera(35.0)
     plate = smooth_plate(cam.width, cam.height)
-    proj = Projector(rig, gl_ctx, ProjectorSettings(plate_format="f32"))
+    # no guard band here: the reference is plain ray casting (the guard band has its own test)
+    proj = Projector(rig, gl_ctx, ProjectorSettings(plate_format="f32", edge_guard=0.0))
     proj.set_plate(plate, cam)
     return rig, cam, plate, proj
 
@@ -158,9 +159,36 @@ def test_plate_must_match_camera(scene, gl_ctx):
 def test_compact_plate_formats_stay_close_to_f32(scene, gl_ctx, fmt, tol):
     rig, cam, plate, proj = scene
     ref = proj.texture(rig.defaults(), 128)
-    other = Projector(rig, gl_ctx, ProjectorSettings(plate_format=fmt))
+    other = Projector(rig, gl_ctx, ProjectorSettings(plate_format=fmt, edge_guard=0.0))
     other.set_plate(plate, cam)
     tex = other.texture(rig.defaults(), 128)
     np.testing.assert_array_equal(tex[:, :, 3], ref[:, :, 3])
     v = ref[:, :, 3] > 0
     assert np.abs(tex[v][:, :3] - ref[v][:, :3]).max() < tol
+
+
+def test_guard_band_drops_texels_beside_silhouettes_only(scene, gl_ctx):
+    rig, cam, plate, proj = scene
+    size = 256
+    plain = proj.texture(rig.defaults(), size)[:, :, 3] > 0.5
+    guarded_proj = Projector(rig, gl_ctx, ProjectorSettings(plate_format="f32", edge_guard=2.0))
+    guarded_proj.set_plate(plate, cam)
+    guarded = guarded_proj.texture(rig.defaults(), size)[:, :, 3] > 0.5
+    assert not (guarded & ~plain).any(), "the guard band only removes texels"
+    dropped = plain & ~guarded
+    assert dropped.sum() > 50
+    # every dropped texel projects within a few pixels of a depth discontinuity of the shadow map
+    tri, pts, _ = texel_surface_points(rig.uvs, rig.faces, rig.vertices, size)
+    px, _ = cam.project(pts[dropped])
+    depth = guarded_proj.shadow_depth()
+    from scipy.ndimage import maximum_filter, minimum_filter
+
+    jump = (maximum_filter(depth, size=9) - minimum_filter(depth, size=9)) > 0.01
+    ix = np.clip(px.astype(int), 0, [cam.width - 1, cam.height - 1])
+    assert jump[ix[:, 1], ix[:, 0]].mean() > 0.98
+    # texels far from any discontinuity keep their validity
+    tri_all, pts_all, _ = texel_surface_points(rig.uvs, rig.faces, rig.vertices, size)
+    pxa, _ = cam.project(pts_all[plain])
+    ia = np.clip(pxa.astype(int), 0, [cam.width - 1, cam.height - 1])
+    calm = ~jump[ia[:, 1], ia[:, 0]]
+    assert guarded[plain][calm].mean() > 0.99

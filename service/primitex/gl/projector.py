@@ -62,6 +62,8 @@ class ProjectorSettings:
     bias_const: float = 1.5  # shadow-map bias, in pixel widths at the texel's depth
     bias_slope: float = 1.0  # extra bias per unit tan(view angle)
     edge_margin: float = 1.0  # texels projecting within this many pixels of the frame edge are invalid
+    # guard band (pixels) around silhouettes and occluder edges: texels there see mixed pixels (0 = off)
+    edge_guard: float = 1.5
     # half step of the plate-gradient central differences, in texels of the sampled mip level: small
     # enough to follow the filtered plate the solver actually sees (a wide step underestimates it)
     grad_step: float = 0.15
@@ -275,6 +277,7 @@ class Projector:
         p["bias_const"].value = s.bias_const
         p["bias_slope"].value = s.bias_slope
         p["edge_margin"].value = s.edge_margin
+        p["edge_guard"].value = s.edge_guard
         p["jacobian_mode"].value = jacobian
         p["plate_scale"].value = self._plate_scale
         p["plate"].value = 0
@@ -392,6 +395,7 @@ class Projector:
         p["bias_const"].value = s.bias_const
         p["bias_slope"].value = s.bias_slope
         p["edge_margin"].value = s.edge_margin
+        p["edge_guard"].value = s.edge_guard
         p["plate_scale"].value = self._plate_scale
         p["tex_size"].value = float(texels.size)
         p["n_texels"].value = texels.n

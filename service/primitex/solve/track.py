@@ -21,6 +21,7 @@ from ..plates import PlateSequence
 from ..rig.model import Rig
 from .level import LevelData, LevelSolver, SolveSettings
 from .metric import Reference
+from .prefilter import log_highpass
 
 MIN_VALID_FRACTION = 0.05
 
@@ -82,8 +83,21 @@ class ShotTracker:
             self._plate_cache[frame] = self.plates.read_rgb(frame)
         return self._plate_cache[frame]
 
-    def _show(self, frame: int) -> None:
-        self.projector.set_plate(self._plate(frame), self.cameras.camera(frame))
+    def _show(self, frame: int, theta: np.ndarray) -> None:
+        """Upload `frame`'s plate (pre-filtered as the settings say) with its camera."""
+        cam = self.cameras.camera(frame)
+        plate = self._plate(frame)
+        s = self.settings
+        if s.plate_filter == "log-highpass":
+            if self.projector.camera is None:
+                self.projector.set_plate(plate, cam)
+            self.projector.set_camera(cam)
+            self.projector.update(theta)
+            face = self.projector.shadow_depth() < 1e29
+            plate = log_highpass(plate, s.filter_sigma_px, face)
+        elif s.plate_filter != "none":
+            raise TrackError(f"unknown plate filter {s.plate_filter!r} (use 'log-highpass' or 'none')")
+        self.projector.set_plate(plate, cam)
 
     def _level(self, size: int) -> LevelData:
         if size not in self._levels:
@@ -141,11 +155,11 @@ class ShotTracker:
     def run(self, key_frame: int, key_theta: np.ndarray, frames: list[int]) -> dict[int, FrameOutcome]:
         """Track `frames` in the given order starting from a key (forward or backward)."""
         out: dict[int, FrameOutcome] = {}
-        self._show(key_frame)
+        self._show(key_frame, key_theta)
         anchor = self.references(key_theta)
         previous, prev_theta = anchor, key_theta
         for f in frames:
-            self._show(f)
+            self._show(f, prev_theta)
             init = prev_theta
             o = self.solve_frame(f, init, previous, anchor, prev_theta)
             o.stats["from_key"] = key_frame
