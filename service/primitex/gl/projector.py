@@ -344,7 +344,13 @@ class Projector:
         if size not in self._rasters:
             saved = self.vertices
             if self._plate is None or self.camera is None:
-                raise ProjectorError("set_plate(image, camera) must come before raster()")
+                # the raster depends on the UVs alone: any plate and camera will do
+                from ..camera import Camera, look_at
+
+                lo, hi = self.rig.vertices.min(0), self.rig.vertices.max(0)
+                centre, extent = (lo + hi) / 2, float(np.linalg.norm(hi - lo)) + 1e-6
+                eye = centre + np.array([0.0, 0.0, 3.0 * extent])
+                self.set_plate(np.zeros((8, 8, 3), np.float32), Camera(8, 8, 8.0, 8.0, 4.0, 4.0, look_at(eye, centre)))
             jt = self.render(size, jacobian=True)
             assert isinstance(jt, JacobianTexture)
             flat = jt.raster.reshape(-1, 4)

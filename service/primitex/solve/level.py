@@ -37,6 +37,9 @@ class SolveSettings:
     bounds: str = "active-set"  # "active-set" (lm + clamping), "trf" (scipy trf with bounds), "none"
     jacobian: str = "analytic"  # or "fd": finite differences, one GPU pass per control (reference)
     fd_step: float = 1e-3  # finite-difference step as a fraction of each control's range
+    refine_camera: bool = False  # experimental: estimate a correction of the camera file (calibrate.py)
+    refine_frames: int = 4
+    refine_level: int = 512
     plate_filter: str = "log-highpass"  # or "none" (the paper: plates as they are)
     filter_sigma_px: float = 8.0
     ftol: float = 1e-5
@@ -52,6 +55,7 @@ class LevelResult:
     nfev: int
     valid_fraction: float
     active: list[int] = field(default_factory=list)
+    skipped: bool = False
 
 
 class LevelData:
@@ -184,14 +188,21 @@ class LevelSolver:
             ne.cost += float(weight * np.sum(d * d * inv2))
 
     # ---- LM ------------------------------------------------------------------------------------------
-    def solve(self, theta0: np.ndarray, free: np.ndarray) -> LevelResult:
-        """LM from theta0 over the `free` control indices; bounds as the settings say."""
+    def solve(self, theta0: np.ndarray, free: np.ndarray, min_valid: float = 0.0) -> LevelResult:
+        """LM from theta0 over the `free` control indices; bounds as the settings say.
+
+        When fewer than `min_valid` of the texels the references see are valid at theta0, nothing is
+        solved and the result has `skipped` set (theta0 is returned).
+        """
         s = self.settings
         lo, hi = self.rig.lower, self.rig.upper
         theta = np.clip(np.asarray(theta0, dtype=np.float64), lo, hi)
         free = np.asarray(free, dtype=np.int64)
         first = self.normal_equations(theta, free, jacobian=False)
         initial_cost = first.cost
+        start_fraction = first.n_valid / max(first.n_seen, 1)
+        if start_fraction < min_valid:
+            return LevelResult(theta, first.cost, first.cost, self.nfev, start_fraction, skipped=True)
         active: list[int] = []
         cost = initial_cost
         for _round in range(3):

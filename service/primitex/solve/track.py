@@ -19,6 +19,7 @@ from ..camera import CameraFile
 from ..gl.projector import Projector, ProjectorSettings
 from ..plates import PlateSequence
 from ..rig.model import Rig
+from .calibrate import CameraRefiner, CorrectedCameras
 from .level import LevelData, LevelSolver, SolveSettings
 from .metric import Reference
 from .prefilter import log_highpass
@@ -43,14 +44,18 @@ class TrackResult:
     param_names: list[str]
     frames: dict[int, np.ndarray] = field(default_factory=dict)
     stats: dict[int, dict[str, Any]] = field(default_factory=dict)
+    camera_refinement: dict[str, Any] | None = None
 
     def to_json(self) -> dict[str, Any]:
-        return {
+        out = {
             "params": list(self.param_names),
             "frames": {str(f): {n: float(v) for n, v in zip(self.param_names, th, strict=True)}
                        for f, th in sorted(self.frames.items())},
             "stats": {str(f): s for f, s in sorted(self.stats.items())},
         }
+        if self.camera_refinement is not None:
+            out["camera_refinement"] = self.camera_refinement
+        return out
 
 
 ProgressFn = Callable[[int, dict[str, Any]], None]
@@ -62,7 +67,9 @@ class ShotTracker:
     def __init__(self, rig: Rig, cameras: CameraFile, plates: PlateSequence, settings: SolveSettings | None = None,
                  mask: np.ndarray | Callable[[int], np.ndarray] | None = None, locked: tuple[str, ...] = (),
                  projector_settings: ProjectorSettings | None = None, progress: ProgressFn | None = None):
-        self.rig, self.cameras, self.plates = rig, cameras, plates
+        self.rig, self.plates = rig, plates
+        self.base_cameras = cameras
+        self.cameras: CameraFile | CorrectedCameras = cameras
         self.settings = settings or SolveSettings()
         self.mask = mask
         unknown = [n for n in locked if n not in rig.param_names]
@@ -83,21 +90,50 @@ class ShotTracker:
             self._plate_cache[frame] = self.plates.read_rgb(frame)
         return self._plate_cache[frame]
 
-    def _show(self, frame: int, theta: np.ndarray) -> None:
-        """Upload `frame`'s plate (pre-filtered as the settings say) with its camera."""
+    def filtered_plate(self, frame: int, theta: np.ndarray) -> np.ndarray:
+        """`frame`'s plate as the solve sees it (pre-filtered as the settings say; the face region for the
+        filter comes from the shadow map of the mesh at `theta`)."""
         cam = self.cameras.camera(frame)
         plate = self._plate(frame)
         s = self.settings
         if s.plate_filter == "log-highpass":
-            if self.projector.camera is None:
-                self.projector.set_plate(plate, cam)
-            self.projector.set_camera(cam)
+            self.projector.set_plate(plate, cam)
             self.projector.update(theta)
             face = self.projector.shadow_depth() < 1e29
-            plate = log_highpass(plate, s.filter_sigma_px, face)
-        elif s.plate_filter != "none":
+            return log_highpass(plate, s.filter_sigma_px, face)
+        if s.plate_filter != "none":
             raise TrackError(f"unknown plate filter {s.plate_filter!r} (use 'log-highpass' or 'none')")
-        self.projector.set_plate(plate, cam)
+        return plate
+
+    def _show(self, frame: int, theta: np.ndarray) -> None:
+        """Upload `frame`'s plate (pre-filtered) with its camera."""
+        self.projector.set_plate(self.filtered_plate(frame, theta), self.cameras.camera(frame))
+
+    def refine_camera(self, key_frame: int, key_theta: np.ndarray, frames: list[int]) -> dict[str, Any]:
+        """Estimate a correction of the camera file from `key_frame` and a few of `frames`; use it from now on."""
+        s = self.settings
+        candidates = [f for f in frames if f != key_frame]
+        k = min(s.refine_frames, len(candidates))
+        if k == 0:
+            return {"skipped": "no frame besides the key"}
+        pick = [candidates[int(round(i))] for i in np.linspace(len(candidates) - 1, 0, k, endpoint=False)[::-1]]
+        pick = sorted(set(pick))
+        levels = tuple(lv for lv in s.levels if lv <= s.refine_level) or s.levels[:1]
+        coarse = replace(s, levels=levels, anchor_weight=0.0)
+        saved, self.settings = self.settings, coarse
+        try:
+            self._show(key_frame, key_theta)
+            key_refs = self.references(key_theta)
+            inits = {}
+            for f in pick:
+                self._show(f, key_theta)
+                inits[f] = self.solve_frame(f, key_theta, key_refs, None, None).theta
+            refiner = CameraRefiner(self, key_frame, key_theta, pick, levels[-1])
+            correction, _, stats = refiner.refine(inits)
+        finally:
+            self.settings = saved
+        self.cameras = CorrectedCameras(self.base_cameras, correction)
+        return stats
 
     def _level(self, size: int) -> LevelData:
         if size not in self._levels:
@@ -131,16 +167,13 @@ class ShotTracker:
             if anchor is not None and anchor is not previous and s.anchor_weight > 0:
                 refs.append(replace(anchor[size], weight=s.anchor_weight))
             solver = LevelSolver(self.rig, self.projector, self._level(size), refs, s, prior)
-            probe = solver.normal_equations(theta, self.free, jacobian=False)
-            seen = max(probe.n_seen, 1)
-            if probe.n_valid / seen < MIN_VALID_FRACTION:
+            res = solver.solve(theta, self.free, min_valid=MIN_VALID_FRACTION)
+            if res.skipped:
                 stats["warnings"].append(
-                    f"level {size}: only {probe.n_valid} of {probe.n_seen} texels are valid in both frames "
-                    f"({probe.n_valid / seen:.1%}); kept the previous controls")
-                stats["valid_fraction"][str(size)] = probe.n_valid / seen
+                    f"level {size}: only {res.valid_fraction:.1%} of the texels the reference sees are valid; "
+                    "kept the previous controls")
+                stats["valid_fraction"][str(size)] = res.valid_fraction
                 continue
-            solver.nfev = 0
-            res = solver.solve(theta, self.free)
             theta = res.theta
             key = str(size)
             stats["cost"][key] = res.cost
@@ -190,6 +223,8 @@ class ShotTracker:
                 result.frames[f] = np.asarray(th, dtype=np.float64)
                 result.stats[f] = {"kept": True}
         todo = [f for f in frames if f not in result.frames]
+        if todo and self.settings.refine_camera:
+            result.camera_refinement = self.refine_camera(kf[0], result.frames[kf[0]], frames)
         before = [f for f in todo if f < kf[0]]
         after = [f for f in todo if f > kf[-1]]
         if before:
