@@ -332,6 +332,24 @@ def _resumable(out: Path, rig: Rig, keys: dict[int, np.ndarray], frames: list[in
     return already, {f: old.stats.get(f, {}) for f in already}, ""
 
 
+class _WatchedCameras:
+    """A camera file that remembers the last frame asked for (to name the frame a mid-solve error happened at)."""
+
+    @staticmethod
+    def wrap(cameras: CameraFile) -> Any:
+        """`cameras` as a CameraFile subclass instance whose .last_frame is the last frame .camera() got."""
+        from .camera import CameraFile
+
+        class Watched(CameraFile):
+            last_frame: int | None = None
+
+            def camera(self, frame: int | None = None) -> Any:
+                self.last_frame = frame
+                return super().camera(frame)
+
+        return Watched(cameras.base, cameras.frames, cameras.source)
+
+
 def _make_tracker(rig: Rig, cameras: CameraFile, plates: PlateSequence, settings: SolveSettings,
                   mask: Any, locked: tuple[str, ...], progress: Callable[[int, dict[str, Any]], None]) -> Any:
     """A ShotTracker that also remembers the controls of every frame it solves (for incremental writes)."""
@@ -405,7 +423,7 @@ def run_track(req: TrackRequest, stdout: TextIO | None = None, stderr: TextIO | 
         raise TrackError("--lock locks every control: nothing is left to solve")
 
     # ---- camera, plates (all checked before any solve) -----------------------------------------------
-    cameras = CameraFile.load(req.camera)
+    cameras = _WatchedCameras.wrap(CameraFile.load(req.camera))
     plates = PlateSequence(req.plates, frames, req.colorspace)
     plates.check()
     w, h = plates.resolution
@@ -419,6 +437,18 @@ def run_track(req: TrackRequest, stdout: TextIO | None = None, stderr: TextIO | 
             cameras.camera(f).check_sees(rig.deform(th), f"the rig at key frame {f}")
         except CameraError as exc:
             raise CameraError(f"camera {req.camera} (frame {f}): {exc}") from None
+    # a frame whose camera sees nothing of the rig (posed as its nearest key) cannot be solved: say so now
+    blind = []
+    posed = {k: rig.deform(th) for k, th in keys.items()}
+    for f in frames:
+        nearest = min(keys, key=lambda k: (abs(k - f), k))
+        try:
+            cameras.camera(f).check_sees(posed[nearest])
+        except CameraError:
+            blind.append(f)
+    if blind:
+        raise CameraError(f"camera {req.camera} sees none of the rig at frame(s) {format_frames(blind)} (posed as "
+                          "the nearest key): check the per-frame world_from_camera overrides")
 
     # ---- settings ----------------------------------------------------------------------------------
     from dataclasses import replace
@@ -515,15 +545,19 @@ def run_track(req: TrackRequest, stdout: TextIO | None = None, stderr: TextIO | 
     tracker = _make_tracker(rig, cameras, plates, settings, mask, tuple(req.lock), on_progress)
     holder["tracker"] = tracker
     t0 = time.perf_counter()
+    cameras.last_frame = None
     try:
         result = tracker.track(frames, track_keys, already=keep) if todo else None
-    except BaseException:
+    except BaseException as exc:
         bar.close()
         n_done = len([f for f in todo if f in final])
         if n_done:
             write(force=True)
             print(f"{out}: kept the {len(final)} frame(s) solved so far ({n_done} in this run); "
                   "run the same command again to resume", file=err_s)
+        where = cameras.last_frame
+        if isinstance(exc, _user_errors()) and where is not None and f"frame {where}" not in str(exc):
+            raise CLIError(f"frame {where}: {exc}") from exc  # name the frame the failure happened at
         raise
     finally:
         bar.close()

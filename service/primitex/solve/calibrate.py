@@ -26,7 +26,7 @@ from scipy.spatial.transform import Rotation
 
 from ..camera import Camera, CameraFile
 from .level import LevelData, texel_jacobian
-from .metric import NormalEquations, Reference, accumulate, compress, pooled_sigma
+from .metric import NormalEquations, Reference, accumulate, compress, texture_sigmas
 
 N_CAM = 7
 # typical sizes of the correction's parts (rad, m, log focal), for the prior and the report
@@ -147,7 +147,7 @@ class CameraRefiner:
             sf, pf = self._pass(f, th, cam_f)
             rgb, valid = sf[:, :3].astype(np.float64), sf[:, 3] > 0.5
             if f not in self.sigma:
-                self.sigma[f] = pooled_sigma(ref.rgb, rgb, ref.valid & valid & (w > 0))
+                self.sigma[f] = texture_sigmas(ref.rgb, rgb, ref.valid & valid & (w > 0))
             jac = np.concatenate([camera_jacobian(cam_f, sf, pf) - dadc,
                                   texel_jacobian(self.t.rig, self.data, sf, th, self.free).astype(np.float64)], axis=2)
             part = accumulate(ref, rgb, valid, w, self.sigma[f], jac, self.t.settings.hidden_cost)

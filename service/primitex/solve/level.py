@@ -20,7 +20,7 @@ from scipy.optimize import least_squares
 
 from ..gl.projector import Projector, TexelSet
 from ..rig.model import Rig
-from .metric import NormalEquations, Reference, accumulate, compress, pooled_sigma
+from .metric import NormalEquations, Reference, accumulate, compress, texture_sigmas
 
 
 @dataclass(frozen=True)
@@ -147,7 +147,7 @@ class LevelSolver:
         rgb = samples[:, :3].astype(np.float64)
         valid = samples[:, 3] > 0.5
         if not self.sigma:
-            self.sigma = [pooled_sigma(ref.rgb, rgb, ref.valid & valid & (self.data.weights > 0))
+            self.sigma = [texture_sigmas(ref.rgb, rgb, ref.valid & valid & (self.data.weights > 0))
                           for ref in self.references]
         jac = None
         if jacobian:
@@ -188,11 +188,12 @@ class LevelSolver:
             ne.cost += float(weight * np.sum(d * d * inv2))
 
     # ---- LM ------------------------------------------------------------------------------------------
-    def solve(self, theta0: np.ndarray, free: np.ndarray, min_valid: float = 0.0) -> LevelResult:
+    def solve(self, theta0: np.ndarray, free: np.ndarray, min_valid: float = 0.0, min_texels: int = 0
+              ) -> LevelResult:
         """LM from theta0 over the `free` control indices; bounds as the settings say.
 
-        When fewer than `min_valid` of the texels the references see are valid at theta0, nothing is
-        solved and the result has `skipped` set (theta0 is returned).
+        When fewer than `min_valid` of the texels the references see, or fewer than `min_texels` texels,
+        are valid at theta0, nothing is solved and the result has `skipped` set (theta0 is returned).
         """
         s = self.settings
         lo, hi = self.rig.lower, self.rig.upper
@@ -201,7 +202,7 @@ class LevelSolver:
         first = self.normal_equations(theta, free, jacobian=False)
         initial_cost = first.cost
         start_fraction = first.n_valid / max(first.n_seen, 1)
-        if start_fraction < min_valid:
+        if start_fraction < min_valid or first.n_valid < min_texels:
             return LevelResult(theta, first.cost, first.cost, self.nfev, start_fraction, skipped=True)
         active: list[int] = []
         cost = initial_cost

@@ -3,9 +3,10 @@
 For a reference texture A and a candidate B (texel samples of one pyramid level):
 
 * valid set V = valid(A) & valid(B) & weight > 0;
-* each texture is centred by its own per-channel mean over V, both are divided by one per-channel
-  sigma pooled over both frames (fixed for the level's solve, so that the solver cannot win by
-  changing contrast);
+* each texture is centred by its own per-channel mean over V and divided by its own per-channel
+  standard deviation (true normalised cross-correlation: a global gain between the frames, e.g. a
+  lighting drift, costs nothing; the paper pools one sigma over both frames, which does not cancel a
+  gain). The sigmas are fixed for the level's solve, so the solver cannot win by changing contrast;
 * residual r = w (A' - B') / sqrt(N), N = the number of texels A sees (cost is a mean square);
 * valid-set shrinkage (the paper's future work 3): a texel A sees but B does not costs `hidden_cost`
   (in the same normalised units) instead of vanishing from the sum, so hiding texels is no way to
@@ -54,13 +55,11 @@ class NormalEquations:
         self.n_seen += other.n_seen
 
 
-def pooled_sigma(a: np.ndarray, b: np.ndarray, both: np.ndarray) -> np.ndarray:
-    """Per-channel standard deviation over both frames' centred values on the common valid set."""
+def texture_sigmas(a: np.ndarray, b: np.ndarray, both: np.ndarray) -> np.ndarray:
+    """Per-channel standard deviations (2, 3) of A and of B over the common valid set."""
     if both.sum() < 2:
-        return np.ones(a.shape[1])
-    ca = a[both] - a[both].mean(0)
-    cb = b[both] - b[both].mean(0)
-    s = np.sqrt(0.5 * (np.mean(ca**2, 0) + np.mean(cb**2, 0)))
+        return np.ones((2, a.shape[1]))
+    s = np.stack([a[both].std(0), b[both].std(0)])
     return np.maximum(s, 1e-6)
 
 
@@ -68,7 +67,8 @@ def accumulate(ref: Reference, rgb: np.ndarray, valid: np.ndarray, weight: np.nd
                jac: np.ndarray | None, hidden_cost: float) -> NormalEquations:
     """Normal equations of one reference against candidate samples.
 
-    rgb (N, 3), valid (N,) bool, weight (N,) mask weights, jac (N, 3, P) = dB/dtheta (None: cost only).
+    rgb (N, 3), valid (N,) bool, weight (N,) mask weights, sigma (2, 3) the sigmas of A and B,
+    jac (N, 3, P) = dB/dtheta (None: cost only).
     """
     seen = ref.valid & (weight > 0)
     both = seen & valid
@@ -80,15 +80,16 @@ def accumulate(ref: Reference, rgb: np.ndarray, valid: np.ndarray, weight: np.nd
     if n_seen == 0 or out.n_valid == 0:
         return out
     scale = np.sqrt(ref.weight / (3.0 * n_seen))
-    w = weight[both][:, None] * (scale / sigma)[None, :]  # (M, 3)
+    sa, sb = sigma[0], sigma[1]
+    w = weight[both][:, None] * scale  # (M, 1)
     a, b = ref.rgb[both], rgb[both]
-    r = w * ((a - a.mean(0)) - (b - b.mean(0)))  # (M, 3)
+    r = w * ((a - a.mean(0)) / sa - (b - b.mean(0)) / sb)  # (M, 3)
     wh = weight[hidden] * scale * hidden_cost
     out.cost = float(np.sum(r * r) + 3.0 * np.sum(wh * wh))
     if jac is not None:
         jb = jac[both]  # (M, 3, P) float32
         jb -= jb.mean(0, keepdims=True)  # the mean of B over V moves with theta too
-        jb *= w[:, :, None].astype(np.float32)
+        jb *= (w / sb[None, :])[:, :, None].astype(np.float32)
         jr = jb.reshape(-1, p)  # -dr/dtheta
         out.jtj = (jr.T @ jr).astype(np.float64)
         out.jtr = -(jr.T @ r.reshape(-1).astype(np.float32)).astype(np.float64)

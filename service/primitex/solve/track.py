@@ -24,7 +24,8 @@ from .level import LevelData, LevelSolver, SolveSettings
 from .metric import Reference
 from .prefilter import log_highpass
 
-MIN_VALID_FRACTION = 0.05
+MIN_VALID_FRACTION = 0.05  # of the texels the reference sees
+MIN_VALID_TEXELS = 64  # below this a level carries no usable signal
 
 
 class TrackError(ValueError):
@@ -167,11 +168,11 @@ class ShotTracker:
             if anchor is not None and anchor is not previous and s.anchor_weight > 0:
                 refs.append(replace(anchor[size], weight=s.anchor_weight))
             solver = LevelSolver(self.rig, self.projector, self._level(size), refs, s, prior)
-            res = solver.solve(theta, self.free, min_valid=MIN_VALID_FRACTION)
+            res = solver.solve(theta, self.free, min_valid=MIN_VALID_FRACTION, min_texels=MIN_VALID_TEXELS)
             if res.skipped:
                 stats["warnings"].append(
-                    f"level {size}: only {res.valid_fraction:.1%} of the texels the reference sees are valid; "
-                    "kept the previous controls")
+                    f"level {size}: too few texels valid in both frames ({res.valid_fraction:.1%} of those the "
+                    f"reference sees, at least {MIN_VALID_TEXELS} needed); kept the previous controls")
                 stats["valid_fraction"][str(size)] = res.valid_fraction
                 continue
             theta = res.theta

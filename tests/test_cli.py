@@ -1,0 +1,331 @@
+"""The `primitex` command end to end: project, track (resume, interruption, warnings), bad input, demo.
+
+Real files and real GL on llvmpipe, at small sizes (a 4-frame 320x180 synthetic shot, pyramid 64,128).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from primitex.camera import CameraFile
+from primitex.cli import main
+
+LEVELS = "64,128"
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def shot(gl_ctx, tmp_path_factory):
+    from primitex.synth.shot import make_shot
+
+    return make_shot(tmp_path_factory.mktemp("cli_shot"), n_frames=4, resolution=(320, 180), albedo_size=256)
+
+
+def run(argv: list[str]) -> tuple[int, str, str]:
+    """main(argv) in-process with stdout and stderr captured."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        rc = main([str(a) for a in argv])
+    return rc, out.getvalue(), err.getvalue()
+
+
+def track_argv(shot, out: Path, *extra: str, frames: str | None = None, camera: Path | None = None,
+               key: str | None = "default") -> list[str]:
+    argv = ["track", "--rig", shot.rig_path, "--camera", camera or shot.camera_path, "--plates", shot.plate_pattern,
+            "--frames", frames or shot.frame_range, "--levels", LEVELS, "--out", out]
+    if key == "default":
+        argv += ["--key", f"{shot.first_frame}={shot.key_path}"]
+    elif key is not None:
+        argv += ["--key", key]
+    return [str(a) for a in (*argv, *extra)]
+
+
+@pytest.fixture(scope="module")
+def tracked(shot, tmp_path_factory):
+    """One real `primitex track` run of the whole shot: (result path, rc, stdout, stderr)."""
+    out = tmp_path_factory.mktemp("cli_track") / "result.json"
+    rc, so, se = run(track_argv(shot, out))
+    return out, rc, so, se
+
+
+def one_line_error(err: str) -> str:
+    assert "Traceback" not in err
+    lines = [ln for ln in err.strip().splitlines() if ln.strip()]
+    assert len(lines) == 1, f"expected one line on stderr, got: {err!r}"
+    return lines[0]
+
+
+# ---- entry points -------------------------------------------------------------------------------------------
+def test_python_m_primitex_help_in_a_subprocess() -> None:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO / "service"), env.get("PYTHONPATH", "")])
+    r = subprocess.run([sys.executable, "-m", "primitex", "--help"], capture_output=True, text=True, env=env,
+                       timeout=60)
+    assert r.returncode == 0, r.stderr
+    for cmd in ("project", "track", "export", "demo"):
+        assert cmd in r.stdout
+
+
+def test_main_help_and_no_command() -> None:
+    rc, so, _ = run(["track", "--help"])
+    assert rc == 0 and "--key" in so and "--plates" in so
+    rc, _, se = run([])
+    assert rc == 2 and "COMMAND" in se
+
+
+# ---- project ------------------------------------------------------------------------------------------------
+def test_project_writes_float_rgba_exr_and_pink_preview(shot, tmp_path) -> None:
+    import OpenImageIO as oiio
+
+    from primitex.plates import read_image
+
+    tex, prev = tmp_path / "tex.exr", tmp_path / "tex.png"
+    rc, so, se = run(["project", "--rig", shot.rig_path, "--camera", shot.camera_path, "--plate",
+                      shot.plates[shot.first_frame], "--params", shot.key_path, "--size", 128, "--out", tex,
+                      "--preview", prev])
+    assert rc == 0, se
+    assert "tex.exr" in so
+    inp = oiio.ImageInput.open(str(tex))
+    spec = inp.spec()
+    inp.close()
+    assert (spec.width, spec.height, spec.nchannels) == (128, 128, 4)
+    assert spec.format == oiio.FLOAT and spec.alpha_channel == 3
+    img = read_image(tex)
+    alpha = img[:, :, 3]
+    assert set(np.unique(alpha)) <= {0.0, 1.0}
+    valid = alpha == 1.0
+    assert 0.2 < valid.mean() < 0.95  # the face is seen, the back of the head and the uncovered UV space are not
+    assert np.all(np.isfinite(img[valid, :3])) and img[valid, :3].max() > 0.01
+    p = read_image(prev)
+    assert p.shape == (128, 128, 3)
+    assert np.allclose(p[~valid], (1.0, 0.0, 1.0))  # invalid texels pink
+    pink = np.all(np.isclose(p[valid], (1.0, 0.0, 1.0), atol=0.02), axis=1)
+    assert pink.mean() < 0.01
+
+
+def test_project_frame_picks_the_camera_override(shot, tmp_path) -> None:
+    doc = json.loads(Path(shot.camera_path).read_text())
+    away = np.array(doc["world_from_camera"])
+    away[:3, :3] = away[:3, :3] @ np.diag([-1.0, 1.0, -1.0])  # turned round: sees nothing of the head
+    doc["frames"] = {"1002": {"world_from_camera": away.tolist()}}
+    cam = tmp_path / "camera_moving.json"
+    cam.write_text(json.dumps(doc))
+    base = ["project", "--rig", shot.rig_path, "--camera", cam, "--plate", shot.plates[1002], "--size", 64,
+            "--out", tmp_path / "t.exr"]
+    rc, _, se = run(base)  # plate.1002 -> the frame-1002 override
+    assert rc == 2
+    line = one_line_error(se)
+    assert "frame 1002" in line and "sees none" in line
+    rc, so, se = run([*base, "--frame", 1001])  # an explicit frame without an override: the base camera
+    assert rc == 0, se
+    assert "camera frame 1001" in so
+
+
+# ---- track --------------------------------------------------------------------------------------------------
+def test_track_end_to_end_writes_every_frame_with_stats(shot, tracked) -> None:
+    out, rc, so, se = tracked
+    assert rc == 0, se
+    doc = json.loads(out.read_text())
+    assert doc["params"] == shot.rig.param_names
+    assert sorted(map(int, doc["frames"])) == shot.frames
+    assert doc["stats"][str(shot.first_frame)].get("key") is True
+    rig = shot.rig
+    for f in shot.frames[1:]:
+        st = doc["stats"][str(f)]
+        assert set(st["cost"]) == {"64", "128"} and set(st["valid_fraction"]) == {"64", "128"}
+        assert st["valid_fraction"]["128"] > 0.5
+        theta = rig.params_from_dict(doc["frames"][str(f)])
+        assert np.all(np.isfinite(theta))
+        assert np.all(theta >= rig.lower - 1e-9) and np.all(theta <= rig.upper + 1e-9)
+    # the key frame is the key as given
+    key = rig.params_from_dict(json.loads(Path(shot.key_path).read_text()))
+    assert np.allclose(rig.params_from_dict(doc["frames"][str(shot.first_frame)]), key)
+    assert "solved 3 frame(s)" in so
+    assert "track" in se and "cost=" in se and "valid=" in se  # the progress bar, on stderr
+
+
+def test_track_rerun_keeps_every_frame(shot, tracked, tmp_path) -> None:
+    src = tracked[0]
+    out = tmp_path / "result.json"
+    shutil.copy(src, out)
+    rc, so, se = run(track_argv(shot, out, "--no-progress"))
+    assert rc == 0, se
+    assert "kept 3 frame(s)" in so and "solved 0 frame(s)" in so
+    assert json.loads(out.read_text())["frames"] == json.loads(src.read_text())["frames"]
+
+
+def test_track_resumes_after_the_last_solved_frame(shot, tracked, tmp_path) -> None:
+    doc = json.loads(tracked[0].read_text())
+    last = str(shot.last_frame)
+    del doc["frames"][last], doc["stats"][last]
+    out = tmp_path / "result.json"
+    out.write_text(json.dumps(doc))
+    rc, so, se = run(track_argv(shot, out, "--no-progress"))
+    assert rc == 0, se
+    assert "kept 2 frame(s)" in so and "solved 1 frame(s)" in so
+    new = json.loads(out.read_text())
+    for f in map(str, shot.frames[:-1]):
+        assert new["frames"][f] == doc["frames"][f]
+    assert last in new["frames"] and "cost" in new["stats"][last]
+
+
+def test_track_replaces_a_result_from_other_keys(shot, tracked, tmp_path) -> None:
+    doc = json.loads(tracked[0].read_text())
+    doc["frames"][str(shot.first_frame)]["jawOpen"] += 0.1  # as if solved from another key
+    out = tmp_path / "result.json"
+    out.write_text(json.dumps(doc))
+    frames = f"{shot.first_frame}-{shot.first_frame + 1}"
+    rc, so, se = run(track_argv(shot, out, "--no-progress", frames=frames))
+    assert rc == 0, se
+    assert "other keys" in se and "kept 0," in so and "resuming" not in so
+    assert sorted(json.loads(out.read_text())["frames"]) == [str(shot.first_frame), str(shot.first_frame + 1)]
+
+
+@pytest.mark.parametrize(("exc", "status"), [(RuntimeError("boom"), 1), (KeyboardInterrupt(), 130)])
+def test_a_failing_frame_keeps_the_frames_already_solved(shot, tmp_path, monkeypatch, exc, status) -> None:
+    from primitex.solve.track import ShotTracker
+
+    original = ShotTracker.solve_frame
+    fail_at = shot.last_frame
+
+    def solve_frame(self, frame, *args, **kwargs):
+        if frame == fail_at:
+            raise exc
+        return original(self, frame, *args, **kwargs)
+
+    monkeypatch.setattr(ShotTracker, "solve_frame", solve_frame)
+    out = tmp_path / "result.json"
+    rc, _, se = run(track_argv(shot, out, "--no-progress"))
+    assert rc == status
+    assert "Traceback" not in se
+    if status == 1:
+        assert "unexpected error: RuntimeError: boom" in se
+    assert "run the same command again to resume" in se
+    doc = json.loads(out.read_text())
+    assert sorted(map(int, doc["frames"])) == shot.frames[:-1]
+    assert all("cost" in doc["stats"][str(f)] for f in shot.frames[1:-1])
+
+
+def test_a_frame_with_almost_nothing_valid_is_a_warning_not_a_crash(shot, tmp_path) -> None:
+    rig = shot.rig
+    key = rig.params_from_dict(json.loads(Path(shot.key_path).read_text()))
+    doc = json.loads(Path(shot.camera_path).read_text())
+    base = CameraFile.from_dict(doc).camera()
+    pts = rig.deform(key)
+    m0 = np.array(doc["world_from_camera"])
+    chosen = None
+    for dx in np.linspace(0.05, 1.0, 96):  # slide the camera sideways until the head (almost) leaves the frame
+        m = m0.copy()
+        m[:3, 3] += m[:3, 0] * dx
+        px, d = type(base)(base.width, base.height, base.fx, base.fy, base.cx, base.cy, m).project(pts)
+        inside = ((d > 0) & (px[:, 0] > 2) & (px[:, 0] < base.width - 2) & (px[:, 1] > 0) &
+                  (px[:, 1] < base.height)).mean()
+        if 0 < inside < 0.01:
+            chosen = m
+            break
+    assert chosen is not None
+    doc["frames"] = {str(shot.last_frame): {"world_from_camera": chosen.tolist()}}
+    cam = tmp_path / "camera.json"
+    cam.write_text(json.dumps(doc))
+    out = tmp_path / "result.json"
+    rc, so, se = run(track_argv(shot, out, "--no-progress", camera=cam))
+    assert rc == 0, se
+    assert f"warning: frame {shot.last_frame}:" in se
+    res = json.loads(out.read_text())
+    assert sorted(map(int, res["frames"])) == shot.frames
+    assert res["stats"][str(shot.last_frame)]["warnings"]
+
+
+# ---- bad input: one line naming the problem, exit 2, before any solve ----------------------------------------
+def _write(path: Path, text: str) -> Path:
+    path.write_text(text)
+    return path
+
+
+BAD_TRACK = {
+    "unknown control in key": (lambda s, d: {"key": f"1001={_write(d / 'k.json', json.dumps({'notAControl': 0.5}))}"},
+                               ["notAControl", "k.json"]),
+    "key outside the frame range": (lambda s, d: {"key": f"999={s.key_path}"}, ["999", "outside the frame range"]),
+    "no key": (lambda s, d: {"key": None}, ["no key"]),
+    "missing plate frames": (lambda s, d: {"frames": "1001-1006"}, ["plate.1005.exr", "plate.1006.exr", "missing"]),
+    "--key without =": (lambda s, d: {"key": "1001"}, ["--key", "FRAME=KEY.json"]),
+    "--key frame not a number": (lambda s, d: {"key": f"first={s.key_path}"}, ["--key", "'first'"]),
+    "key file missing": (lambda s, d: {"key": f"1001={d / 'nope.json'}"}, ["nope.json", "not found"]),
+    "key not JSON": (lambda s, d: {"key": f"1001={_write(d / 'bad.json', '{jawOpen: 1')}"}, ["bad.json", "JSON"]),
+    "camera not JSON": (lambda s, d: {"camera": _write(d / 'cam.json', '{"resolution": [320, 180')},
+                        ["cam.json", "not valid JSON"]),
+    "camera missing a field": (lambda s, d: {"camera": _write(d / 'cam.json', json.dumps({"resolution": [320, 180]}))},
+                               ["cam.json", "focal_length_mm"]),
+    "unknown --lock name": (lambda s, d: {"extra": ["--lock", "jawOpen,noSuchControl"]}, ["--lock", "noSuchControl"]),
+    "bad --levels": (lambda s, d: {"extra": ["--levels", "64,100"]}, ["--levels", "power of two"]),
+    "bad --frames": (lambda s, d: {"frames": "1004-1001"}, ["--frames", "reversed"]),
+    "missing rig": (lambda s, d: {"rig": d / "missing.glb"}, ["missing.glb", "does not exist"]),
+    "unknown option": (lambda s, d: {"extra": ["--bogus"]}, ["--bogus"]),
+    "bad --jacobian": (lambda s, d: {"extra": ["--jacobian", "magic"]}, ["--jacobian", "magic"]),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_TRACK))
+def test_bad_track_input_is_one_clear_line_and_exit_2(shot, tmp_path, case) -> None:
+    make, expected = BAD_TRACK[case]
+    opts = make(shot, tmp_path)
+    argv = track_argv(shot, tmp_path / "result.json", *opts.get("extra", []), frames=opts.get("frames"),
+                      camera=opts.get("camera"), key=opts.get("key", "default"))
+    if "rig" in opts:
+        argv[argv.index("--rig") + 1] = str(opts["rig"])
+    rc, _, se = run(argv)
+    assert rc == 2, se
+    line = one_line_error(se)
+    for text in expected:
+        assert text in line, (case, line)
+    assert not (tmp_path / "result.json").exists()
+
+
+def test_missing_required_option_is_an_argparse_error(shot, tmp_path) -> None:
+    argv = track_argv(shot, tmp_path / "r.json")
+    i = argv.index("--out")
+    del argv[i:i + 2]
+    rc, _, se = run(argv)
+    assert rc == 2 and "--out" in one_line_error(se)
+
+
+def test_out_holding_something_else_is_refused(shot, tmp_path) -> None:
+    out = _write(tmp_path / "notes.json", "my notes")
+    rc, _, se = run(track_argv(shot, out))
+    assert rc == 2 and "notes.json" in one_line_error(se)
+    assert out.read_text() == "my notes"
+
+
+def test_bad_project_input(shot, tmp_path) -> None:
+    base = ["project", "--rig", shot.rig_path, "--camera", shot.camera_path, "--out", tmp_path / "t.exr"]
+    rc, _, se = run([*base, "--plate", tmp_path / "plate.1001.exr", "--size", 64])
+    assert rc == 2 and "plate.1001.exr" in one_line_error(se)
+    rc, _, se = run([*base, "--plate", shot.plates[1001], "--size", 100])
+    assert rc == 2 and "--size" in one_line_error(se)
+    bad = _write(tmp_path / "p.json", json.dumps({"jawOpen": 0.2, "smileX": 1}))
+    rc, _, se = run([*base, "--plate", shot.plates[1001], "--params", bad])
+    assert rc == 2 and "smileX" in one_line_error(se)
+
+
+# ---- demo ---------------------------------------------------------------------------------------------------
+def test_demo_quick_prints_the_table_and_writes_its_folder(gl_ctx, tmp_path) -> None:
+    out = tmp_path / "demo"
+    rc, so, se = run(["demo", "--quick", "--out", out, "--frames", 3, "--size", "320x180", "--levels", LEVELS])
+    assert rc == 0, se
+    for text in ("control RMSE", "vertex error mean (px", "vertex error p95 (px", "seconds per frame", str(out)):
+        assert text in so
+    for name in ("result.json", "result.csv", "result.anim", "result.glb", "previews/pyramid_64.png",
+                 "previews/pyramid_128.png", "shot/shot.json"):
+        assert (out / name).is_file(), name
+    doc = json.loads((out / "result.json").read_text())
+    assert sorted(map(int, doc["frames"])) == [1001, 1002, 1003]

@@ -1,0 +1,234 @@
+"""The solver: metric, analytic Jacobian, bounds, pyramid convergence, multi-key tracking, bad input."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from primitex.plates import PlateSequence
+from primitex.solve.level import LevelData, LevelSolver, SolveSettings, texel_jacobian
+from primitex.solve.metric import NormalEquations, Reference, accumulate, compress
+from primitex.solve.track import ShotTracker, TrackError
+
+LEVELS = (128, 256)
+
+
+@pytest.fixture(scope="module")
+def shot(tmp_path_factory, gl_ctx):
+    from primitex.synth.shot import make_shot
+
+    return make_shot(tmp_path_factory.mktemp("shot"), n_frames=6, resolution=(480, 270), albedo_size=512,
+                     noise_sigma=0.005, light_drift=0.1, seed=3)
+
+
+def settings(**kw) -> SolveSettings:
+    return replace(SolveSettings(levels=LEVELS, max_texels=20000, ftol=1e-4, xtol=1e-4, max_nfev=30), **kw)
+
+
+def tracker(shot, true_camera=True, **kw) -> ShotTracker:
+    cams = shot.camera_true if true_camera else shot.camera
+    return ShotTracker(shot.rig, cams, PlateSequence(shot.plate_pattern, shot.frames), settings(**kw))
+
+
+# ---- metric ---------------------------------------------------------------------------------------------
+def test_metric_ignores_gain_and_offset_and_penalises_hidden_texels():
+    rng = np.random.default_rng(0)
+    a = rng.random((1000, 3))
+    valid = np.ones(1000, bool)
+    w = np.ones(1000)
+    sigma = np.stack([a.std(0), a.std(0)])
+    same = accumulate(Reference(a, valid), 1.7 * a + 0.3, valid, w, sigma * [[1], [1.7]], None, 1.0)
+    other = accumulate(Reference(a, valid), rng.random((1000, 3)), valid, w, sigma, None, 1.0)
+    assert same.cost == pytest.approx(0.0, abs=1e-12) and other.cost > 1.0
+    exact = accumulate(Reference(a, valid), a, valid, w, sigma, None, 1.0)
+    assert exact.cost == pytest.approx(0.0, abs=1e-12)
+    # hiding 10% of the texels costs hidden_cost^2 each instead of vanishing from the sum
+    hidden = valid.copy()
+    hidden[:100] = False
+    hid = accumulate(Reference(a, valid), a, hidden, w, sigma, None, 1.0)
+    assert hid.cost == pytest.approx(100 / 1000, rel=1e-9)
+    assert accumulate(Reference(a, valid), a, hidden, w, sigma, None, 0.0).cost == pytest.approx(0.0, abs=1e-12)
+    # zero-weight texels do not count
+    w0 = w.copy()
+    w0[:500] = 0
+    assert accumulate(Reference(a, valid), a, hidden, w0, sigma, None, 1.0).cost == 0.0
+
+
+def test_compressed_problem_keeps_cost_and_gauss_newton_model():
+    rng = np.random.default_rng(1)
+    j = rng.normal(size=(500, 6))
+    r = rng.normal(size=500)
+    ne = NormalEquations(j.T @ j, j.T @ r, float(r @ r))
+    rt, jt = compress(ne)
+    assert rt.shape == (7,) and jt.shape == (7, 6)
+    assert rt @ rt == pytest.approx(r @ r)
+    np.testing.assert_allclose(jt.T @ jt, j.T @ j, atol=1e-9)
+    np.testing.assert_allclose(jt.T @ rt, j.T @ r, atol=1e-9)
+    d = rng.normal(size=6)
+    assert np.sum((rt + jt @ d) ** 2) == pytest.approx(np.sum((r + j @ d) ** 2))
+
+
+# ---- Jacobian -------------------------------------------------------------------------------------------
+def test_analytic_jacobian_matches_central_differences(shot):
+    tr = tracker(shot)
+    f = shot.frames[2]
+    theta = shot.truth[f]
+    tr._show(f, theta)
+    data: LevelData = tr._level(256)
+    proj = tr.projector
+    proj.update(theta)
+    samples = proj.sample(data.texels, gradient=True).copy()
+    cols = np.arange(shot.rig.n_params)
+    jac = texel_jacobian(shot.rig, data, samples, theta, cols)
+    valid = samples[:, 3] > 0.5
+    span = shot.rig.upper - shot.rig.lower
+    for k in cols:
+        h = 1e-3 * span[k]
+        tp, tm = theta.copy(), theta.copy()
+        tp[k] += h
+        tm[k] -= h
+        proj.update(tp)
+        plus = proj.sample(data.texels, gradient=False)[:, :3].copy()
+        proj.update(tm)
+        minus = proj.sample(data.texels, gradient=False)[:, :3].copy()
+        fd = ((plus - minus) / (2 * h))[valid]
+        an = jac[valid][:, :, k]
+        corr = np.corrcoef(fd.ravel(), an.ravel())[0, 1]
+        ratio = float((an * fd).sum() / (fd * fd).sum())
+        name = shot.rig.param_names[k]
+        assert corr > 0.9, f"{name}: correlation {corr:.3f}"
+        assert 0.75 < ratio < 1.25, f"{name}: analytic / finite-difference = {ratio:.3f}"
+
+
+# ---- one frame: bounds and the pyramid --------------------------------------------------------------------
+def _frame_problem(shot, f, **kw):
+    tr = tracker(shot, **kw)
+    key = shot.frames[0]
+    tr._show(key, shot.truth[key])
+    refs = tr.references(shot.truth[key])
+    tr._show(f, shot.truth[key])
+    return tr, refs
+
+
+def test_pyramid_converges_from_a_deliberately_wrong_start(shot):
+    """The paper's Figure 2: every control off by 0.3 from the truth (rigid ones by 1 degree / 3 mm)."""
+    f = shot.frames[3]
+    tr, refs = _frame_problem(shot, f, levels=(128, 256, 512))
+    rig = shot.rig
+    truth = shot.truth[f]
+    start = truth + np.where(rig.is_rigid(), 0.0, 0.3)
+    for kind, j in rig.rigid_index().items():
+        start[j] += 1.0 if kind.startswith("rotate") else 0.003
+    start = np.clip(start, rig.lower, rig.upper)
+    out = tr.solve_frame(f, start, refs, None, None)
+    blend = ~rig.is_rigid()
+    err = np.abs(out.theta - truth)
+    assert np.sqrt(np.mean((start - truth)[blend] ** 2)) > 0.2
+    # from 0.3 off to a few hundredths (a 190-pixel-high face: the weakest controls, e.g. noseSneer, lag)
+    assert np.sqrt(np.mean(err[blend] ** 2)) < 0.06, dict(zip(rig.param_names, err.round(3), strict=True))
+    assert np.median(err[blend]) < 0.02
+    for kind, j in rig.rigid_index().items():
+        assert err[j] < (0.25 if kind.startswith("rotate") else 0.0006), (kind, err[j])
+    assert all(out.stats["cost"][str(s)] <= out.stats["initial_cost"][str(s)] for s in (128, 256, 512))
+
+
+@pytest.mark.parametrize("bounds", ["active-set", "trf"])
+def test_solutions_respect_control_ranges(shot, bounds):
+    f = shot.frames[1]
+    tr, refs = _frame_problem(shot, f, bounds=bounds)
+    rig = shot.rig
+    # push every blendshape control hard against its lower bound; the truth has many near 0
+    start = np.where(rig.is_rigid(), shot.truth[f], 0.0)
+    data = tr._level(256)
+    solver = LevelSolver(rig, tr.projector, data, [refs[256]], tr.settings)
+    res = solver.solve(start, tr.free)
+    assert np.all(res.theta >= rig.lower - 1e-12) and np.all(res.theta <= rig.upper + 1e-12)
+    assert res.cost <= res.initial_cost
+
+
+def test_locked_controls_stay_at_their_key(shot):
+    tr = tracker(shot, locked=None) if False else ShotTracker(
+        shot.rig, shot.camera_true, PlateSequence(shot.plate_pattern, shot.frames), settings(),
+        locked=("jawOpen", "head_rx"))
+    frames = shot.frames[:3]
+    res = tr.track(frames, {frames[0]: shot.truth[frames[0]]})
+    j, r = shot.rig.param_names.index("jawOpen"), shot.rig.param_names.index("head_rx")
+    for f in frames:
+        assert res.frames[f][j] == shot.truth[frames[0]][j] and res.frames[f][r] == shot.truth[frames[0]][r]
+
+
+# ---- shots ----------------------------------------------------------------------------------------------
+def test_forward_tracking_is_accurate_with_the_true_camera(shot):
+    from primitex.solve.evaluate import accuracy
+
+    tr = tracker(shot)
+    res = tr.track(shot.frames, {shot.frames[0]: shot.truth[shot.frames[0]]})
+    acc = accuracy(shot.rig, res.frames, shot.truth, shot.camera_true, skip={shot.frames[0]})
+    assert acc["control_rmse"] < 0.05 and acc["vertex_error_px_mean"] < 0.5, acc
+    for f in shot.frames[1:]:
+        st = res.stats[f]
+        assert set(st["cost"]) == {"128", "256"} and st["time_s"] > 0 and not st["warnings"]
+        assert all(0.5 < v <= 1 for v in st["valid_fraction"].values())
+    doc = res.to_json()
+    assert doc["params"] == shot.rig.param_names and len(doc["frames"]) == len(shot.frames)
+
+
+def test_two_keys_solve_both_ways_and_blend(shot):
+    from primitex.solve.evaluate import accuracy
+
+    frames = shot.frames
+    keys = {frames[0]: shot.truth[frames[0]], frames[-1]: shot.truth[frames[-1]]}
+    tr = tracker(shot)
+    res = tr.track(frames, keys)
+    assert res.stats[frames[0]] == {"key": True} and res.stats[frames[-1]] == {"key": True}
+    np.testing.assert_array_equal(res.frames[frames[-1]], shot.truth[frames[-1]])
+    mid = frames[1:-1]
+    alphas = [res.stats[f]["blend"] for f in mid]
+    np.testing.assert_allclose(alphas, [(f - frames[0]) / (frames[-1] - frames[0]) for f in mid])
+    for f in mid:
+        assert res.stats[f]["backward"]["from_key"] == frames[-1] and res.stats[f]["from_key"] == frames[0]
+    acc = accuracy(shot.rig, res.frames, shot.truth, shot.camera_true, skip=set(keys))
+    assert acc["control_rmse"] < 0.05, acc
+
+
+def test_frames_before_the_first_key_are_tracked_backward_and_solved_frames_kept(shot):
+    frames = shot.frames[:4]
+    kept = {frames[1]: shot.truth[frames[1]] + 0.01}
+    res = tracker(shot).track(frames, {frames[2]: shot.truth[frames[2]]}, already=kept)
+    assert res.stats[frames[1]] == {"kept": True}
+    np.testing.assert_array_equal(res.frames[frames[1]], kept[frames[1]])
+    assert res.stats[frames[0]]["from_key"] == frames[2] and res.stats[frames[3]]["from_key"] == frames[2]
+
+
+def test_bad_tracking_input_is_named(shot):
+    tr = tracker(shot)
+    with pytest.raises(TrackError, match="no key"):
+        tr.track(shot.frames, {})
+    with pytest.raises(TrackError, match="outside the frame range"):
+        tr.track(shot.frames[:3], {2000: shot.truth[shot.frames[0]]})
+    with pytest.raises(TrackError, match="unknown control"):
+        ShotTracker(shot.rig, shot.camera_true, PlateSequence(shot.plate_pattern, shot.frames), settings(),
+                    locked=("noSuchControl",))
+    from primitex.rig.model import RigError
+
+    with pytest.raises(RigError, match="unknown control"):
+        shot.rig.params_from_dict({"jawOpen": 0.1, "jawOpenn": 0.2})
+
+
+def test_a_frame_with_almost_no_valid_texels_is_a_warning_not_a_crash(shot):
+    """Mask away everything but a sliver: the level is skipped with a warning and the previous controls kept."""
+    frames = shot.frames[:3]
+
+    def sliver(size: int) -> np.ndarray:
+        w = np.zeros((size, size), np.float32)
+        w[:2, :2] = 1.0  # a corner no triangle covers
+        w[size // 2, size // 2] = 1.0
+        return w
+
+    tr = ShotTracker(shot.rig, shot.camera_true, PlateSequence(shot.plate_pattern, frames), settings(), mask=sliver)
+    res = tr.track(frames, {frames[0]: shot.truth[frames[0]]})
+    for f in frames[1:]:
+        assert res.stats[f]["warnings"], res.stats[f]
+        np.testing.assert_array_equal(res.frames[f], shot.truth[frames[0]])
