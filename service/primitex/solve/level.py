@@ -37,9 +37,6 @@ class SolveSettings:
     bounds: str = "active-set"  # "active-set" (lm + clamping), "trf" (scipy trf with bounds), "none"
     jacobian: str = "analytic"  # or "fd": finite differences, one GPU pass per control (reference)
     fd_step: float = 1e-3  # finite-difference step as a fraction of each control's range
-    refine_camera: bool = False  # experimental: estimate a correction of the camera file (calibrate.py)
-    refine_frames: int = 4
-    refine_level: int = 512
     plate_filter: str = "log-highpass"  # or "none" (the paper: plates as they are)
     filter_sigma_px: float = 8.0
     ftol: float = 1e-5

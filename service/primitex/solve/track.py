@@ -19,7 +19,6 @@ from ..camera import CameraFile
 from ..gl.projector import Projector, ProjectorSettings
 from ..plates import PlateSequence
 from ..rig.model import Rig
-from .calibrate import CameraRefiner, CorrectedCameras
 from .level import LevelData, LevelSolver, SolveSettings
 from .metric import Reference
 from .prefilter import log_highpass
@@ -45,7 +44,6 @@ class TrackResult:
     param_names: list[str]
     frames: dict[int, np.ndarray] = field(default_factory=dict)
     stats: dict[int, dict[str, Any]] = field(default_factory=dict)
-    camera_refinement: dict[str, Any] | None = None
 
     def to_json(self) -> dict[str, Any]:
         out = {
@@ -54,8 +52,6 @@ class TrackResult:
                        for f, th in sorted(self.frames.items())},
             "stats": {str(f): s for f, s in sorted(self.stats.items())},
         }
-        if self.camera_refinement is not None:
-            out["camera_refinement"] = self.camera_refinement
         return out
 
 
@@ -69,8 +65,7 @@ class ShotTracker:
                  mask: np.ndarray | Callable[[int], np.ndarray] | None = None, locked: tuple[str, ...] = (),
                  projector_settings: ProjectorSettings | None = None, progress: ProgressFn | None = None):
         self.rig, self.plates = rig, plates
-        self.base_cameras = cameras
-        self.cameras: CameraFile | CorrectedCameras = cameras
+        self.cameras = cameras
         self.settings = settings or SolveSettings()
         self.mask = mask
         unknown = [n for n in locked if n not in rig.param_names]
@@ -109,41 +104,6 @@ class ShotTracker:
     def _show(self, frame: int, theta: np.ndarray) -> None:
         """Upload `frame`'s plate (pre-filtered) with its camera."""
         self.projector.set_plate(self.filtered_plate(frame, theta), self.cameras.camera(frame))
-
-    def refine_camera(self, key_frame: int, key_theta: np.ndarray, frames: list[int]) -> dict[str, Any]:
-        """Estimate a correction of the camera file from `key_frame` and a few of `frames`; use it from now on."""
-        s = self.settings
-        candidates = [f for f in frames if f != key_frame]
-        k = min(s.refine_frames, len(candidates))
-        if k == 0:
-            return {"skipped": "no frame besides the key"}
-        pick = [candidates[int(round(i))] for i in np.linspace(len(candidates) - 1, 0, k, endpoint=False)[::-1]]
-        pick = sorted(set(pick))
-        levels = tuple(lv for lv in s.levels if lv <= s.refine_level) or s.levels[:1]
-        coarse = replace(s, levels=levels, anchor_weight=0.0)
-        saved, self.settings = self.settings, coarse
-        try:
-            self._show(key_frame, key_theta)
-            key_refs = self.references(key_theta)
-            inits = {}
-            for f in pick:
-                self._show(f, key_theta)
-                inits[f] = self.solve_frame(f, key_theta, key_refs, None, None).theta
-            refiner = CameraRefiner(self, key_frame, key_theta, pick, levels[-1])
-            correction, _, stats = refiner.refine(inits)
-        finally:
-            self.settings = saved
-        self.cameras = CorrectedCameras(self.base_cameras, correction)
-        return stats
-
-    def _level(self, size: int) -> LevelData:
-        if size not in self._levels:
-            weights = None
-            if self.mask is not None:
-                weights = self.mask(size) if callable(self.mask) else self.mask
-            self._levels[size] = LevelData(self.rig, self.projector, size, self.settings.max_texels, weights,
-                                           self.settings.seed)
-        return self._levels[size]
 
     def references(self, theta: np.ndarray) -> dict[int, Reference]:
         """The current plate's texture at every level for controls theta (after _show)."""
@@ -224,8 +184,6 @@ class ShotTracker:
                 result.frames[f] = np.asarray(th, dtype=np.float64)
                 result.stats[f] = {"kept": True}
         todo = [f for f in frames if f not in result.frames]
-        if todo and self.settings.refine_camera:
-            result.camera_refinement = self.refine_camera(kf[0], result.frames[kf[0]], frames)
         before = [f for f in todo if f < kf[0]]
         after = [f for f in todo if f > kf[-1]]
         if before:
