@@ -105,6 +105,15 @@ class ShotTracker:
         """Upload `frame`'s plate (pre-filtered) with its camera."""
         self.projector.set_plate(self.filtered_plate(frame, theta), self.cameras.camera(frame))
 
+    def _level(self, size: int) -> LevelData:
+        if size not in self._levels:
+            weights = None
+            if self.mask is not None:
+                weights = self.mask(size) if callable(self.mask) else self.mask
+            self._levels[size] = LevelData(self.rig, self.projector, size, self.settings.max_texels, weights,
+                                           self.settings.seed)
+        return self._levels[size]
+
     def references(self, theta: np.ndarray) -> dict[int, Reference]:
         """The current plate's texture at every level for controls theta (after _show)."""
         self.projector.update(theta)
