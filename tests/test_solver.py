@@ -232,3 +232,25 @@ def test_a_frame_with_almost_no_valid_texels_is_a_warning_not_a_crash(shot):
     for f in frames[1:]:
         assert res.stats[f]["warnings"], res.stats[f]
         np.testing.assert_array_equal(res.frames[f], shot.truth[frames[0]])
+
+
+def test_log_highpass_removes_smooth_shading_and_keeps_detail():
+    from scipy.ndimage import gaussian_filter
+
+    from primitex.solve.prefilter import log_highpass
+
+    rng = np.random.default_rng(2)
+    albedo = (0.2 + 0.6 * rng.random((180, 320, 3))).astype(np.float32)
+    yy, xx = np.mgrid[0:180, 0:320]
+    shading = (0.5 + 0.4 * np.sin(xx / 320 * np.pi) * np.cos(yy / 180 * 1.5))[:, :, None].astype(np.float32)
+    mask = np.zeros((180, 320), bool)
+    mask[20:160, 40:280] = True
+    a = log_highpass(albedo, 8.0, mask)
+    b = log_highpass(albedo * shading * 1.3, 8.0, mask)
+    inner = np.zeros_like(mask)
+    inner[40:140, 60:260] = True
+    assert np.abs(a - b)[inner].mean() < 0.02 * np.abs(a[inner]).mean() + 1e-3
+    assert np.all(a[~mask] == 0)
+    # detail survives: correlation with the log albedo's own fine structure
+    fine = np.log(albedo) - gaussian_filter(np.log(albedo), (8, 8, 0))
+    assert np.corrcoef(a[inner].ravel(), fine[inner].ravel())[0, 1] > 0.95

@@ -28,7 +28,7 @@ class SolveSettings:
     """Knobs of the per-frame solve (defaults are the benchmark's best; see docs/accuracy.md)."""
 
     levels: tuple[int, ...] = (256, 512, 1024, 2048)
-    max_texels: int = 65536  # texels per level used by the solve (a fixed random subset above this)
+    max_texels: int = 32768  # texels per level used by the solve (a fixed random subset above this)
     max_nfev: int = 12  # evaluations per level
     hidden_cost: float = 1.0  # valid-set shrinkage penalty (normalised units); 0 = the paper's metric
     temporal_weight: float = 0.0  # pull towards the previous frame's controls
@@ -39,8 +39,8 @@ class SolveSettings:
     fd_step: float = 1e-3  # finite-difference step as a fraction of each control's range
     plate_filter: str = "log-highpass"  # or "none" (the paper: plates as they are)
     filter_sigma_px: float = 8.0
-    ftol: float = 1e-5
-    xtol: float = 1e-5
+    ftol: float = 1e-3
+    xtol: float = 1e-3
     seed: int = 0
 
 
