@@ -246,6 +246,19 @@ def test_a_frame_with_almost_nothing_valid_is_a_warning_not_a_crash(shot, tmp_pa
     assert res["stats"][str(shot.last_frame)]["warnings"]
 
 
+def test_track_with_a_texture_mask(shot, tmp_path) -> None:
+    mask = _write(tmp_path / "mask.json", json.dumps({"default": 1.0, "regions": [
+        {"rect": [0.0, 0.0, 1.0, 0.3], "weight": 0.0}, {"group": "skin", "weight": 0.5}]}))
+    frames = f"{shot.first_frame}-{shot.first_frame + 1}"
+    rc, so, se = run(track_argv(shot, tmp_path / "r.json", "--no-progress", "--mask", mask, frames=frames))
+    assert rc == 0, se
+    assert len(json.loads((tmp_path / "r.json").read_text())["frames"]) == 2
+    nothing = _write(tmp_path / "zero.json", json.dumps({"default": 0.0}))
+    rc, _, se = run(track_argv(shot, tmp_path / "z.json", "--no-progress", "--mask", nothing, frames=frames))
+    assert rc == 2
+    assert "zero.json" in one_line_error(se) and "zero weight" in se
+
+
 # ---- bad input: one line naming the problem, exit 2, before any solve ----------------------------------------
 def _write(path: Path, text: str) -> Path:
     path.write_text(text)
@@ -271,6 +284,10 @@ BAD_TRACK = {
     "bad --frames": (lambda s, d: {"frames": "1004-1001"}, ["--frames", "reversed"]),
     "missing rig": (lambda s, d: {"rig": d / "missing.glb"}, ["missing.glb", "does not exist"]),
     "unknown option": (lambda s, d: {"extra": ["--bogus"]}, ["--bogus"]),
+    "mask file missing": (lambda s, d: {"extra": ["--mask", d / "nomask.png"]}, ["nomask.png", "not found"]),
+    "mask names an unknown group": (
+        lambda s, d: {"extra": ["--mask", _write(d / "m.json", json.dumps({"regions": [{"group": "M_Nope"}]}))]},
+        ["m.json", "M_Nope"]),
     "bad --jacobian": (lambda s, d: {"extra": ["--jacobian", "magic"]}, ["--jacobian", "magic"]),
 }
 

@@ -293,6 +293,7 @@ class TrackSummary:
 
     @property
     def seconds_per_frame(self) -> float:
+        """Wall-clock solve time per frame solved in this run."""
         return self.seconds / max(len(self.solved), 1)
 
 
@@ -332,22 +333,21 @@ def _resumable(out: Path, rig: Rig, keys: dict[int, np.ndarray], frames: list[in
     return already, {f: old.stats.get(f, {}) for f in already}, ""
 
 
-class _WatchedCameras:
-    """A camera file that remembers the last frame asked for (to name the frame a mid-solve error happened at)."""
+def _watched_cameras(cameras: CameraFile) -> Any:
+    """`cameras` as a CameraFile whose .last_frame is the last frame .camera() was asked for.
 
-    @staticmethod
-    def wrap(cameras: CameraFile) -> Any:
-        """`cameras` as a CameraFile subclass instance whose .last_frame is the last frame .camera() got."""
-        from .camera import CameraFile
+    That names the frame a failure in the middle of a solve happened at.
+    """
+    from .camera import CameraFile
 
-        class Watched(CameraFile):
-            last_frame: int | None = None
+    class WatchedCameras(CameraFile):
+        last_frame: int | None = None
 
-            def camera(self, frame: int | None = None) -> Any:
-                self.last_frame = frame
-                return super().camera(frame)
+        def camera(self, frame: int | None = None) -> Any:
+            self.last_frame = frame
+            return super().camera(frame)
 
-        return Watched(cameras.base, cameras.frames, cameras.source)
+    return WatchedCameras(cameras.base, cameras.frames, cameras.source)
 
 
 def _make_tracker(rig: Rig, cameras: CameraFile, plates: PlateSequence, settings: SolveSettings,
@@ -423,7 +423,7 @@ def run_track(req: TrackRequest, stdout: TextIO | None = None, stderr: TextIO | 
         raise TrackError("--lock locks every control: nothing is left to solve")
 
     # ---- camera, plates (all checked before any solve) -----------------------------------------------
-    cameras = _WatchedCameras.wrap(CameraFile.load(req.camera))
+    cameras = _watched_cameras(CameraFile.load(req.camera))
     plates = PlateSequence(req.plates, frames, req.colorspace)
     plates.check()
     w, h = plates.resolution
