@@ -254,3 +254,21 @@ def test_log_highpass_removes_smooth_shading_and_keeps_detail():
     # detail survives: correlation with the log albedo's own fine structure
     fine = np.log(albedo) - gaussian_filter(np.log(albedo), (8, 8, 0))
     assert np.corrcoef(a[inner].ravel(), fine[inner].ravel())[0, 1] > 0.95
+
+
+def test_a_resumed_run_solves_against_the_last_kept_frame(shot, monkeypatch):
+    frames = shot.frames[:4]
+    kept = {f: shot.truth[f] for f in frames[1:3]}
+    tr = tracker(shot)
+    shown = []
+    original = tr._show
+
+    def spy(frame, theta):
+        shown.append(frame)
+        return original(frame, theta)
+
+    monkeypatch.setattr(tr, "_show", spy)
+    res = tr.track(frames, {frames[0]: shot.truth[frames[0]]}, already=kept)
+    assert res.stats[frames[3]]["from_key"] == frames[0]
+    # the key (anchor), then the last kept frame as the reference, then the frame itself
+    assert shown == [frames[0], frames[2], frames[3]]

@@ -155,20 +155,33 @@ class ShotTracker:
         stats["time_s"] = time.perf_counter() - t0
         return FrameOutcome(theta, stats)
 
-    def run(self, key_frame: int, key_theta: np.ndarray, frames: list[int]) -> dict[int, FrameOutcome]:
-        """Track `frames` in the given order starting from a key (forward or backward)."""
+    def run(self, key_frame: int, key_theta: np.ndarray, frames: list[int],
+            known: Mapping[int, np.ndarray] | None = None, sequence: list[int] | None = None
+            ) -> dict[int, FrameOutcome]:
+        """Track `frames` in the given order starting from a key (forward or backward).
+
+        With `known` (frames already solved) and `sequence` (all frames in travel order), each frame is
+        solved against the frame just before it in `sequence` when that one is known, not against the last
+        frame this run solved: a resumed run picks up where the earlier one stopped.
+        """
         out: dict[int, FrameOutcome] = {}
         self._show(key_frame, key_theta)
         anchor = self.references(key_theta)
-        previous, prev_theta = anchor, key_theta
+        previous, prev_theta, prev_frame = anchor, key_theta, key_frame
+        before = {} if sequence is None else {b: a for a, b in zip(sequence[:-1], sequence[1:], strict=False)}
         for f in frames:
+            p = before.get(f)
+            if known is not None and p is not None and p != prev_frame and p in known:
+                prev_theta, prev_frame = np.asarray(known[p], dtype=np.float64), p
+                self._show(p, prev_theta)
+                previous = self.references(prev_theta)
             self._show(f, prev_theta)
             init = prev_theta
             o = self.solve_frame(f, init, previous, anchor, prev_theta)
             o.stats["from_key"] = key_frame
             out[f] = o
             previous = self.references(o.theta)
-            prev_theta = o.theta
+            prev_theta, prev_frame = o.theta, f
             if self.progress:
                 self.progress(f, o.stats)
         return out
@@ -196,7 +209,8 @@ class ShotTracker:
         before = [f for f in todo if f < kf[0]]
         after = [f for f in todo if f > kf[-1]]
         if before:
-            for f, o in self.run(kf[0], result.frames[kf[0]], before[::-1]).items():
+            back = [f for f in frames if f <= kf[0]][::-1]
+            for f, o in self.run(kf[0], result.frames[kf[0]], before[::-1], result.frames, back).items():
                 result.frames[f], result.stats[f] = o.theta, o.stats
         for a, b in zip(kf[:-1], kf[1:], strict=False):
             seg = [f for f in todo if a < f < b]
@@ -213,6 +227,7 @@ class ShotTracker:
                 stats["time_s"] = fwd[f].stats["time_s"] + bwd[f].stats["time_s"]
                 result.frames[f], result.stats[f] = theta, stats
         if after:
-            for f, o in self.run(kf[-1], result.frames[kf[-1]], after).items():
+            fwd_order = [f for f in frames if f >= kf[-1]]
+            for f, o in self.run(kf[-1], result.frames[kf[-1]], after, result.frames, fwd_order).items():
                 result.frames[f], result.stats[f] = o.theta, o.stats
         return result
