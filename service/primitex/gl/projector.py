@@ -127,8 +127,14 @@ class _Level:
             t.filter = (moderngl.NEAREST, moderngl.NEAREST)
         self.fbo_color = ctx.framebuffer(color_attachments=[self.textures[0]])
         self.fbo_jacobian = ctx.framebuffer(color_attachments=self.textures)
-        self.host = [np.empty((size, size, 4), dtype=np.float32) for _ in range(5)]
+        self._host: list[np.ndarray | None] = [None] * 5  # read-back buffers, allocated on first use
         self.cleared: set[bool] = set()
+
+    def host(self, i: int) -> np.ndarray:
+        buf = self._host[i]
+        if buf is None:
+            buf = self._host[i] = np.empty((self.size, self.size, 4), dtype=np.float32)
+        return buf
 
     def release(self) -> None:
         for o in [self.fbo_color, self.fbo_jacobian, *self.textures]:
@@ -315,11 +321,11 @@ class Projector:
         self._uv_pass(level, jacobian)
         n = 5 if jacobian else 1
         for i in range(n):
-            level.fbo_jacobian.read_into(level.host[i], components=4, attachment=i, dtype="f4")
+            level.fbo_jacobian.read_into(level.host(i), components=4, attachment=i, dtype="f4")
         if not jacobian:
-            return level.host[0]
-        grad = np.stack([h[:, :, :3] for h in level.host[1:4]], axis=2)
-        return JacobianTexture(level.host[0], grad, level.host[4])
+            return level.host(0)
+        grad = np.stack([level.host(i)[:, :, :3] for i in range(1, 4)], axis=2)
+        return JacobianTexture(level.host(0), grad, level.host(4))
 
     def texture(self, theta: np.ndarray | None, size: int) -> np.ndarray:
         """A copy of the texture at `size` for controls `theta` (None keeps the current deformation)."""
