@@ -348,7 +348,6 @@ class Projector:
         """
         size = check_size(size)
         if size not in self._rasters:
-            saved = self.vertices
             if self._plate is None or self.camera is None:
                 # the raster depends on the UVs alone: any plate and camera will do
                 from ..camera import Camera, look_at
@@ -357,15 +356,20 @@ class Projector:
                 centre, extent = (lo + hi) / 2, float(np.linalg.norm(hi - lo)) + 1e-6
                 eye = centre + np.array([0.0, 0.0, 3.0 * extent])
                 self.set_plate(np.zeros((8, 8, 3), np.float32), Camera(8, 8, 8.0, 8.0, 4.0, 4.0, look_at(eye, centre)))
-            jt = self.render(size, jacobian=True)
-            assert isinstance(jt, JacobianTexture)
-            flat = jt.raster.reshape(-1, 4)
+            self._ready()
+            level = self._level(size)
+            activate(self.ctx)
+            self._bind_mesh()
+            if self._dirty_shadow:
+                self._shadow_pass()
+            self._uv_pass(level, True)
+            level.fbo_jacobian.read_into(level.host(4), components=4, attachment=4, dtype="f4")
+            flat = level.host(4).reshape(-1, 4)
             index = np.flatnonzero(flat[:, 3] > 0.5)
             tri = np.rint(flat[index, 0]).astype(np.int32)
             b12 = flat[index, 1:3].astype(np.float64)
             bary = np.column_stack([1.0 - b12.sum(1), b12]).astype(np.float32)
             self._rasters[size] = (index, tri, bary)
-            self.vertices = saved
         return self._rasters[size]
 
     def texel_set(self, size: int, index: np.ndarray | None = None) -> TexelSet:

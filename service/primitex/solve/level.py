@@ -29,7 +29,7 @@ class SolveSettings:
 
     levels: tuple[int, ...] = (256, 512, 1024, 2048)
     max_texels: int = 32768  # texels per level used by the solve (a fixed random subset above this)
-    max_nfev: int = 12  # evaluations per level
+    max_nfev: int = 6  # LM evaluations per level (later active-set rounds get half)
     hidden_cost: float = 1.0  # valid-set shrinkage penalty (normalised units); 0 = the paper's metric
     temporal_weight: float = 0.0  # pull towards the previous frame's controls
     default_weight: float = 0.0  # pull towards the rig defaults
@@ -196,18 +196,23 @@ class LevelSolver:
         lo, hi = self.rig.lower, self.rig.upper
         theta = np.clip(np.asarray(theta0, dtype=np.float64), lo, hi)
         free = np.asarray(free, dtype=np.int64)
-        first = self.normal_equations(theta, free, jacobian=False)
+        # the first evaluation (with its Jacobian) checks the valid set and seeds LM's first step
+        first = self.normal_equations(theta, free, jacobian=True)
         initial_cost = first.cost
         start_fraction = first.n_valid / max(first.n_seen, 1)
         if start_fraction < min_valid or first.n_valid < min_texels:
             return LevelResult(theta, first.cost, first.cost, self.nfev, start_fraction, skipped=True)
         active: list[int] = []
         cost = initial_cost
-        for _round in range(3):
+        prime: NormalEquations | None = first
+        for rnd in range(3):
             cols = np.array([c for c in free if c not in active], dtype=np.int64)
             if cols.size == 0:
                 break
-            theta, cost = self._lm(theta, cols, bounded=s.bounds == "trf")
+            # later active-set rounds only polish: half the evaluations
+            budget = s.max_nfev if rnd == 0 else max(2, s.max_nfev // 2)
+            theta, cost = self._lm(theta, cols, bounded=s.bounds == "trf", max_nfev=budget, prime=prime)
+            prime = None
             if s.bounds == "none":
                 break
             over = [int(c) for c in cols if theta[c] < lo[c] - 1e-12 or theta[c] > hi[c] + 1e-12]
@@ -221,7 +226,9 @@ class LevelSolver:
         n_valid = sum(int((r.valid & self.last_valid & (self.data.weights > 0)).sum()) for r in self.references)
         return LevelResult(theta, cost, initial_cost, self.nfev, n_valid / n_seen, active)
 
-    def _lm(self, theta: np.ndarray, cols: np.ndarray, bounded: bool) -> tuple[np.ndarray, float]:
+    def _lm(self, theta: np.ndarray, cols: np.ndarray, bounded: bool, max_nfev: int,
+            prime: NormalEquations | None = None) -> tuple[np.ndarray, float]:
+        """scipy LM over controls `cols` from theta; `prime` is theta's own evaluation, if already made."""
         s = self.settings
         scale = self.span[cols]
         base = theta.copy()
@@ -232,18 +239,24 @@ class LevelSolver:
             t[cols] = base[cols] + x * scale
             return t
 
+        def store(key: bytes, ne: NormalEquations) -> None:
+            # theta units -> x units (dtheta/dx = scale)
+            ne.jtj = ne.jtj * np.outer(scale, scale)
+            ne.jtr = ne.jtr * scale
+            rt, jt = compress(ne)
+            self._cache = (key, rt, jt)
+
         def evaluate(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             key = x.tobytes()
             if self._cache is None or self._cache[0] != key:
-                ne = self.normal_equations(theta_of(x), cols)
-                # theta units -> x units (dtheta/dx = scale)
-                ne.jtj = ne.jtj * np.outer(scale, scale)
-                ne.jtr = ne.jtr * scale
-                rt, jt = compress(ne)
-                self._cache = (key, rt, jt)
+                store(key, self.normal_equations(theta_of(x), cols))
+            assert self._cache is not None
             return self._cache[1], self._cache[2]
 
-        kwargs = dict(ftol=s.ftol, xtol=s.xtol, max_nfev=max(s.max_nfev, len(cols) + 2))
+        self._cache = None
+        if prime is not None and prime.jtj.shape == (len(cols), len(cols)):
+            store(x0.tobytes(), NormalEquations(prime.jtj.copy(), prime.jtr.copy(), prime.cost))
+        kwargs = dict(ftol=s.ftol, xtol=s.xtol, max_nfev=max_nfev)
         if bounded:
             lo = (self.rig.lower[cols] - base[cols]) / scale
             hi = (self.rig.upper[cols] - base[cols]) / scale
