@@ -33,10 +33,11 @@ bool point_visible(vec3 x, vec3 face_normal, vec2 px, float d, float footprint_p
         float r = edge_guard + 0.5 * footprint_px;
         // on this surface the depth changes by about r pixels' width times tan(view angle)
         float tol = r * pixel_m * (2.0 + 2.0 * tan_a) + pixel_m * bias_const;
+        const vec2 ring[8] = vec2[8](vec2(1.0, 0.0), vec2(0.7071068, 0.7071068), vec2(0.0, 1.0),
+                                     vec2(-0.7071068, 0.7071068), vec2(-1.0, 0.0), vec2(-0.7071068, -0.7071068),
+                                     vec2(0.0, -1.0), vec2(0.7071068, -0.7071068));
         for (int k = 0; k < 8; ++k) {
-            float a = 0.785398163 * float(k);
-            float dn = shadow_depth_at(px + r * vec2(cos(a), sin(a)));
-            if (abs(dn - d) > tol) return false;
+            if (abs(shadow_depth_at(px + r * ring[k]) - d) > tol) return false;
         }
     }
     return true;

@@ -60,7 +60,8 @@ def test_nose_hides_the_cheek_and_back_faces_are_invalid(scene):
     to_cam = cam.position - p
     normal = p.copy()
     normal[:, 1] = 0
-    cos_view = np.einsum("nk,nk->n", normal, to_cam) / (np.linalg.norm(normal, axis=1) * np.linalg.norm(to_cam, axis=1))
+    norms = np.maximum(np.linalg.norm(normal, axis=1) * np.linalg.norm(to_cam, axis=1), 1e-12)
+    cos_view = np.einsum("nk,nk->n", normal, to_cam) / norms
     facing = cos_view > 0.2
     behind_nose = hidden & facing & cyl
     assert behind_nose.sum() > 50

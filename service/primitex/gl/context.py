@@ -47,11 +47,11 @@ def get_context(device: int | None = None) -> moderngl.Context:
     with _lock:
         if _context is not None:
             return _context
-        for lib, pkg in (("EGL", "libegl1 (and libegl-mesa0 for llvmpipe)"), ("GL", "libgl1 / libopengl0")):
+        for lib, pkg in (("EGL", "libegl1 (and libegl-mesa0 for llvmpipe)"), ("GL", "libgl1")):
             if ctypes.util.find_library(lib) is None:
                 raise GLContextError(
                     f"lib{lib}.so was not found: install {pkg} (Debian/Ubuntu: apt-get install "
-                    "libegl1 libegl-mesa0 libgl1 libgles2) for headless OpenGL"
+                    "libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri) for headless OpenGL"
                 )
         dev = device if device is not None else egl_device_from_env()
         try:
