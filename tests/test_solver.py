@@ -134,7 +134,7 @@ def test_pyramid_converges_from_a_deliberately_wrong_start(shot):
     assert all(out.stats["cost"][str(s)] <= out.stats["initial_cost"][str(s)] for s in (128, 256, 512))
 
 
-@pytest.mark.parametrize("bounds", ["active-set", "trf"])
+@pytest.mark.parametrize("bounds", ["active-set", "clamp", "trf"])
 def test_solutions_respect_control_ranges(shot, bounds):
     f = shot.frames[1]
     tr, refs = _frame_problem(shot, f, bounds=bounds)

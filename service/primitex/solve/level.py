@@ -34,7 +34,9 @@ class SolveSettings:
     temporal_weight: float = 0.0  # pull towards the previous frame's controls
     default_weight: float = 0.0  # pull towards the rig defaults
     anchor_weight: float = 0.5  # weight of the key frame's texture as a second reference (drift)
-    bounds: str = "active-set"  # "active-set" (lm + clamping), "trf" (scipy trf with bounds), "none"
+    # "active-set" (lm, then controls past their range fixed at it and the rest solved again), "clamp"
+    # (lm, then clamped), "trf" (scipy trf with bounds), "none"
+    bounds: str = "active-set"
     jacobian: str = "analytic"  # or "fd": finite differences, one GPU pass per control (reference)
     fd_step: float = 1e-3  # finite-difference step as a fraction of each control's range
     plate_filter: str = "log-highpass"  # or "none" (the paper: plates as they are)
@@ -213,7 +215,8 @@ class LevelSolver:
             budget = s.max_nfev if rnd == 0 else max(2, s.max_nfev // 2)
             theta, cost = self._lm(theta, cols, bounded=s.bounds == "trf", max_nfev=budget, prime=prime)
             prime = None
-            if s.bounds == "none":
+            if s.bounds in ("none", "clamp"):
+                theta = np.clip(theta, lo, hi) if s.bounds == "clamp" else theta
                 break
             over = [int(c) for c in cols if theta[c] < lo[c] - 1e-12 or theta[c] > hi[c] + 1e-12]
             theta = np.clip(theta, lo, hi)
