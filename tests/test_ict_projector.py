@@ -14,8 +14,8 @@ from conftest import smooth_plate
 from primitex.camera import Camera
 from primitex.gl.projector import Projector, ProjectorSettings
 from primitex.rig.model import Rig
-from raycast import bilinear, texel_surface_points
-from test_render_roundtrip import camera, class_edges, reference_validity
+from raycast import bilinear, reference_validity, texel_surface_points
+from test_render_roundtrip import camera, class_edges
 
 pytestmark = pytest.mark.ict
 

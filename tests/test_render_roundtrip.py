@@ -23,68 +23,13 @@ from conftest import smooth_plate
 from primitex.camera import Camera, look_at
 from primitex.gl.projector import Projector, ProjectorSettings
 from primitex.rig.model import Rig
-from raycast import bilinear, occluded, texel_surface_points
+from raycast import bilinear, occluded_culled, reference_validity, texel_surface_points
 
 W, H = 640, 480
 TARGET = np.array([0.0, 0.0, 0.05])
 
 
 # ---- reference helpers (also used by test_ict_projector.py) -----------------------------------------------
-def occluded_culled(points: np.ndarray, verts: np.ndarray, faces: np.ndarray, cam: Camera, tile: int = 16
-                    ) -> np.ndarray:
-    """raycast.occluded(points, verts, faces, camera centre), per image tile, against the triangles whose
-    projected bounding box (padded by a pixel) touches the tile. Triangles not wholly in front of the camera
-    are tested everywhere."""
-    points = np.asarray(points, dtype=np.float64)
-    out = np.zeros(len(points), dtype=bool)
-    if not len(points):
-        return out
-    px, _ = cam.project(points)
-    vpx, vd = cam.project(verts)
-    tri_px = vpx[faces]
-    front = (vd[faces] > 0).all(axis=1)
-    lo = np.floor((np.nan_to_num(tri_px.min(axis=1)) - 1.0) / tile).astype(np.int64)
-    hi = np.floor((np.nan_to_num(tri_px.max(axis=1)) + 1.0) / tile).astype(np.int64)
-    key = np.floor(px / tile).astype(np.int64)
-    order = np.lexsort((key[:, 1], key[:, 0]))
-    ks = key[order]
-    starts = np.flatnonzero(np.r_[True, (ks[1:] != ks[:-1]).any(axis=1)])
-    ends = np.r_[starts[1:], len(order)]
-    origin = cam.position
-    for s, e in zip(starts, ends, strict=True):
-        tx, ty = ks[s]
-        sel = ~front | ((lo[:, 0] <= tx) & (tx <= hi[:, 0]) & (lo[:, 1] <= ty) & (ty <= hi[:, 1]))
-        idx = order[s:e]
-        if sel.any():
-            out[idx] = occluded(points[idx], verts, faces[sel], origin)
-    return out
-
-
-def reference_validity(cam: Camera, verts: np.ndarray, faces: np.ndarray, tri: np.ndarray, pts: np.ndarray,
-                       margin: float = 1.0, min_cos: float = 0.05) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Ray-cast validity of texel surface points (any shape ... x 3) as raycast.expected_validity defines it:
-    covered, inside the frame, facing the camera (face normal, cosine > min_cos) and not occluded.
-
-    Returns validity, pixel coordinates and the cosine between face normal and view direction.
-    """
-    shape = tri.shape
-    flat_tri = tri.reshape(-1)
-    flat_pts = pts.reshape(-1, 3)
-    px, depth = cam.project(flat_pts)
-    fv = verts[faces]
-    fn = np.cross(fv[:, 1] - fv[:, 0], fv[:, 2] - fv[:, 0])
-    fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-30)
-    to_cam = cam.position - flat_pts
-    cosv = np.einsum("nk,nk->n", fn[np.maximum(flat_tri, 0)], to_cam) / np.maximum(np.linalg.norm(to_cam, axis=1),
-                                                                                   1e-30)
-    inside = (depth > 0) & (px[:, 0] >= margin) & (px[:, 0] <= cam.width - margin) \
-        & (px[:, 1] >= margin) & (px[:, 1] <= cam.height - margin)
-    valid = (flat_tri >= 0) & inside & (cosv > min_cos)
-    idx = np.flatnonzero(valid)
-    valid[idx] = ~occluded_culled(flat_pts[idx], verts, faces, cam)
-    return valid.reshape(shape), px.reshape(shape + (2,)), cosv.reshape(shape)
-
-
 def class_edges(want: np.ndarray, covered: np.ndarray, radius: int = 2) -> np.ndarray:
     """Texels within `radius` texels of a change of the reference class (valid / invalid / uncovered)."""
     cls = np.where(covered, want.astype(np.int8) + 1, 0).astype(np.int8)

@@ -270,12 +270,12 @@ class Projector:
             self._levels[size] = _Level(self.ctx, size)
         return self._levels[size]
 
-    def _uv_pass(self, level: _Level, jacobian: bool) -> None:
-        cam = self.camera
+    def _bind_view(self, p: moderngl.Program | moderngl.ComputeShader) -> None:
+        """Camera, visibility tolerances, plate and shadow map: the uniforms of visibility.glsl and the plate."""
+        cam, s = self.camera, self.settings
         assert cam is not None and self._plate is not None and self._shadow is not None
-        s = self.settings
-        p = self._uv_prog
-        p["camera_from_world"].write(cam.camera_from_world.T.astype("f4").tobytes())
+        cfw = cam.camera_from_world
+        p["camera_from_world"].write(cfw.T.astype("f4").tobytes())
         p["intrinsics"].value = (cam.fx, cam.fy, cam.cx, cam.cy)
         p["plate_size"].value = (float(cam.width), float(cam.height))
         p["camera_pos"].value = tuple(cam.position)
@@ -284,12 +284,16 @@ class Projector:
         p["bias_slope"].value = s.bias_slope
         p["edge_margin"].value = s.edge_margin
         p["edge_guard"].value = s.edge_guard
-        p["jacobian_mode"].value = jacobian
         p["plate_scale"].value = self._plate_scale
         p["plate"].value = 0
         p["shadow_map"].value = 1
         self._plate.use(0)
         self._shadow[0].use(1)
+
+    def _uv_pass(self, level: _Level, jacobian: bool) -> None:
+        p = self._uv_prog
+        self._bind_view(p)
+        p["jacobian_mode"].value = jacobian
         fbo = level.fbo_jacobian if jacobian else level.fbo_color
         fbo.use()
         if jacobian not in level.cleared:
@@ -403,24 +407,11 @@ class Projector:
         assert cam is not None and self._plate is not None and self._shadow is not None
         s = self.settings
         p = self._texel_prog
-        p["camera_from_world"].write(cam.camera_from_world.T.astype("f4").tobytes())
-        p["intrinsics"].value = (cam.fx, cam.fy, cam.cx, cam.cy)
-        p["plate_size"].value = (float(cam.width), float(cam.height))
-        p["camera_pos"].value = tuple(cam.position)
-        p["min_cos"].value = s.min_cos
-        p["bias_const"].value = s.bias_const
-        p["bias_slope"].value = s.bias_slope
-        p["edge_margin"].value = s.edge_margin
-        p["edge_guard"].value = s.edge_guard
-        p["plate_scale"].value = self._plate_scale
+        self._bind_view(p)
         p["tex_size"].value = float(texels.size)
         p["n_texels"].value = texels.n
         p["with_gradient"].value = gradient
         p["grad_step"].value = s.grad_step
-        p["plate"].value = 0
-        p["shadow_map"].value = 1
-        self._plate.use(0)
-        self._shadow[0].use(1)
         texels.buffer.bind_to_storage_buffer(3)
         texels.out.bind_to_storage_buffer(4)
         if texels.n:
