@@ -304,6 +304,14 @@ class Projector:
         self.ctx.disable(moderngl.DEPTH_TEST | moderngl.CULL_FACE | moderngl.BLEND)
         self._vao_uv.render(moderngl.TRIANGLES, vertices=self._n_vertices)
 
+    def _prepare(self) -> None:
+        """Make the context current, bind the mesh, and redo the shadow map if the mesh or camera moved."""
+        self._ready()
+        activate(self.ctx)
+        self._bind_mesh()
+        if self._dirty_shadow:
+            self._shadow_pass()
+
     def _ready(self) -> None:
         if self._plate is None or self.camera is None:
             raise ProjectorError("set_plate(image, camera) must come before render()")
@@ -316,12 +324,8 @@ class Projector:
         Returns the (T, T, 4) float32 RGBA buffer, or with `jacobian` a JacobianTexture that also holds
         the world-space plate gradients and the UV raster.
         """
-        self._ready()
         level = self._level(size)
-        activate(self.ctx)
-        self._bind_mesh()
-        if self._dirty_shadow:
-            self._shadow_pass()
+        self._prepare()
         self._uv_pass(level, jacobian)
         n = 5 if jacobian else 1
         for i in range(n):
@@ -360,12 +364,8 @@ class Projector:
                 centre, extent = (lo + hi) / 2, float(np.linalg.norm(hi - lo)) + 1e-6
                 eye = centre + np.array([0.0, 0.0, 3.0 * extent])
                 self.set_plate(np.zeros((8, 8, 3), np.float32), Camera(8, 8, 8.0, 8.0, 4.0, 4.0, look_at(eye, centre)))
-            self._ready()
             level = self._level(size)
-            activate(self.ctx)
-            self._bind_mesh()
-            if self._dirty_shadow:
-                self._shadow_pass()
+            self._prepare()
             self._uv_pass(level, True)
             level.fbo_jacobian.read_into(level.host(4), components=4, attachment=4, dtype="f4")
             flat = level.host(4).reshape(-1, 4)
@@ -398,13 +398,7 @@ class Projector:
 
         The returned array is the TexelSet's own buffer, overwritten by the next sample of that set.
         """
-        self._ready()
-        activate(self.ctx)
-        self._bind_mesh()
-        if self._dirty_shadow:
-            self._shadow_pass()
-        cam = self.camera
-        assert cam is not None and self._plate is not None and self._shadow is not None
+        self._prepare()
         s = self.settings
         p = self._texel_prog
         self._bind_view(p)
@@ -421,12 +415,8 @@ class Projector:
 
     def shadow_depth(self) -> np.ndarray:
         """The current shadow map (H, W) of linear depths (FAR_AWAY where no surface), row 0 = top."""
-        self._ready()
+        self._prepare()
         assert self._shadow is not None and self.camera is not None
-        activate(self.ctx)
-        self._bind_mesh()
-        if self._dirty_shadow:
-            self._shadow_pass()
         out = np.empty((self.camera.height, self.camera.width), dtype=np.float32)
         self._shadow[2].read_into(out, components=1, dtype="f4")
         return out
