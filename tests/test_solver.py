@@ -272,3 +272,35 @@ def test_a_resumed_run_solves_against_the_last_kept_frame(shot, monkeypatch):
     assert res.stats[frames[3]]["from_key"] == frames[0]
     # the key (anchor), then the last kept frame as the reference, then the frame itself
     assert shown == [frames[0], frames[2], frames[3]]
+
+
+def test_relevance_regions_keep_only_texels_a_free_control_moves(shot):
+    rig = shot.rig
+    rigid = tuple(p.name for p in rig.params if p.rigid is not None)
+    frames = shot.frames[:3]
+    plain = ShotTracker(rig, shot.camera_true, PlateSequence(shot.plate_pattern, frames),
+                        settings(max_texels=10**6), locked=rigid)
+    relevant = ShotTracker(rig, shot.camera_true, PlateSequence(shot.plate_pattern, frames),
+                           settings(relevance=True, max_texels=10**6), locked=rigid)
+    for tr in (plain, relevant):
+        tr._show(frames[0], shot.truth[frames[0]])
+    a, b = plain._level(256), relevant._level(256)
+    assert b.n < a.n  # the forehead's and temples' texels move with no expression of this head
+    assert b.relevant is not None and b.relevant.any(axis=1).all()
+    # a control's Jacobian vanishes where it does not move the surface
+    theta = shot.truth[frames[0]]
+    relevant.projector.update(theta)
+    samples = relevant.projector.sample(b.texels, gradient=True).copy()
+    jac = texel_jacobian(rig, b, samples, theta, relevant.free)
+    jaw = list(relevant.free).index(rig.param_names.index("jawOpen"))
+    assert not b.relevant[:, rig.param_names.index("jawOpen")].all()
+    assert np.all(jac[~b.relevant[:, rig.param_names.index("jawOpen")], :, jaw] == 0)
+    # this shot's head moves, so with the rigid controls locked neither solve is exact: the regions must
+    # not make it worse
+    blend = ~rig.is_rigid()
+
+    def error(tr: ShotTracker) -> float:
+        res = tr.track(frames, {frames[0]: shot.truth[frames[0]]})
+        return float(np.sqrt(np.mean([(res.frames[f] - shot.truth[f])[blend] ** 2 for f in frames[1:]])))
+
+    assert error(relevant) <= error(plain) + 0.02

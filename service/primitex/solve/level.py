@@ -39,6 +39,11 @@ class SolveSettings:
     bounds: str = "active-set"
     jacobian: str = "analytic"  # or "fd": finite differences, one GPU pass per control (reference)
     fd_step: float = 1e-3  # finite-difference step as a fraction of each control's range
+    # per-control relevance regions (the paper's future work 1): a control's Jacobian is kept only on the
+    # texels it moves by more than relevance_min_m over its range, and texels no free control moves
+    # are left out of the solve (they carry only noise)
+    relevance: bool = False
+    relevance_min_m: float = 1e-4
     plate_filter: str = "log-highpass"  # or "none" (the paper: plates as they are)
     filter_sigma_px: float = 8.0
     ftol: float = 1e-3
@@ -61,9 +66,13 @@ class LevelData:
     """Per-level constants: the texel list on the GPU and dX/dtheta of blendshape controls at each texel."""
 
     def __init__(self, rig: Rig, projector: Projector, size: int, max_texels: int, weights: np.ndarray | None,
-                 seed: int = 0):
+                 seed: int = 0, relevance_free: np.ndarray | None = None, relevance_min_m: float = 1e-4):
         index, tri, bary = projector.raster(size)
         w_all = np.ones(len(index)) if weights is None else np.asarray(weights, dtype=np.float64).reshape(-1)[index]
+        self.relevant: np.ndarray | None = None
+        if relevance_free is not None:
+            moves = self._motion(rig, tri, bary, relevance_free) > relevance_min_m  # (N_all, P)
+            w_all = np.where(moves.any(axis=1), w_all, 0.0)
         keep = np.flatnonzero(w_all > 0)
         if len(keep) > max_texels:
             rng = np.random.default_rng(seed + size)
@@ -81,6 +90,29 @@ class LevelData:
         # dX_rest/dtheta at every texel, (N, 3, P): blendshape columns fixed, rigid ones filled per pass
         self.dx_full = np.zeros((self.n, 3, rig.n_params), dtype=np.float32)
         self.dx_full[:, :, self.blend_idx] = np.einsum("nc,kncd->ndk", self.bary, dv[:, self.corners])
+        if relevance_free is not None:
+            self.relevant = self._motion(rig, self.tri, self.bary.astype(np.float32), relevance_free) > relevance_min_m
+
+    @staticmethod
+    def _motion(rig: Rig, tri: np.ndarray, bary: np.ndarray, free: np.ndarray) -> np.ndarray:
+        """How far (metres) each control moves each texel over its whole range, (N, P); rigid controls
+        that are free move every texel (inf), locked controls none (0)."""
+        theta0 = np.where(rig.is_rigid(), 0.0, rig.defaults())
+        dv = rig.vertex_jacobian(theta0)  # (P, V, 3)
+        span = rig.upper - rig.lower
+        corners = rig.faces[tri]
+        out = np.zeros((len(tri), rig.n_params))
+        is_free = np.zeros(rig.n_params, bool)
+        is_free[np.asarray(free, dtype=np.int64)] = True
+        for k in range(rig.n_params):
+            if not is_free[k]:
+                continue
+            if rig.params[k].rigid is not None:
+                out[:, k] = np.inf
+                continue
+            d = np.einsum("nc,ncd->nd", bary, dv[k][corners])
+            out[:, k] = np.linalg.norm(d, axis=1) * span[k]
+        return out
 
     @property
     def n(self) -> int:
@@ -116,7 +148,10 @@ def texel_jacobian(rig: Rig, data: LevelData, samples: np.ndarray, theta: np.nda
             dx[:, :, j] = local @ (r.T @ rig.rotation_derivative(theta, axis)).T
     if len(cols) != dx.shape[2] or np.any(cols != np.arange(dx.shape[2])):
         dx = dx[:, :, cols]
-    return np.matmul(g_rest, dx)
+    out = np.matmul(g_rest, dx)
+    if data.relevant is not None:
+        out *= data.relevant[:, None, cols]
+    return out
 
 
 class LevelSolver:
@@ -173,6 +208,8 @@ class LevelSolver:
             plus = self.sample(tp, gradient=False)[:, :3].astype(np.float64)
             minus = self.sample(tm, gradient=False)[:, :3].astype(np.float64)
             out[:, :, i] = (plus - minus) / (2 * h)
+        if self.data.relevant is not None:
+            out *= self.data.relevant[:, None, cols]
         return out
 
     def _regularise(self, ne: NormalEquations, theta: np.ndarray, cols: np.ndarray) -> None:

@@ -110,8 +110,9 @@ class ShotTracker:
             weights = None
             if self.mask is not None:
                 weights = self.mask(size) if callable(self.mask) else self.mask
-            self._levels[size] = LevelData(self.rig, self.projector, size, self.settings.max_texels, weights,
-                                           self.settings.seed)
+            s = self.settings
+            self._levels[size] = LevelData(self.rig, self.projector, size, s.max_texels, weights, s.seed,
+                                           self.free if s.relevance else None, s.relevance_min_m)
         return self._levels[size]
 
     def references(self, theta: np.ndarray) -> dict[int, Reference]:
