@@ -31,7 +31,7 @@ class SolveSettings:
     max_texels: int = 32768  # texels per level used by the solve (a fixed random subset above this)
     max_nfev: int = 6  # LM evaluations per level (later active-set rounds get half)
     hidden_cost: float = 1.0  # valid-set shrinkage penalty (normalised units); 0 = the paper's metric
-    temporal_weight: float = 0.0  # pull towards the previous frame's controls
+    temporal_weight: float = 0.01  # pull towards the previous frame's controls (benchmark: RMSE 0.0189 -> 0.0170)
     default_weight: float = 0.0  # pull towards the rig defaults
     anchor_weight: float = 0.5  # weight of the key frame's texture as a second reference (drift)
     # "active-set" (lm, then controls past their range fixed at it and the rest solved again), "clamp"
