@@ -304,3 +304,28 @@ def test_relevance_regions_keep_only_texels_a_free_control_moves(shot):
         return float(np.sqrt(np.mean([(res.frames[f] - shot.truth[f])[blend] ** 2 for f in frames[1:]])))
 
     assert error(relevant) <= error(plain) + 0.02
+
+
+def test_each_frame_starts_at_the_constant_velocity_prediction(shot, monkeypatch):
+    frames = shot.frames[:4]
+    tr = ShotTracker(shot.rig, shot.camera_true, PlateSequence(shot.plate_pattern, frames), settings(),
+                     locked=("jawOpen",))
+    starts, solved = [], []
+    original = tr.solve_frame
+
+    def spy(frame, init, *args):
+        starts.append(init.copy())
+        out = original(frame, init, *args)
+        solved.append(out.theta.copy())
+        return out
+
+    monkeypatch.setattr(tr, "solve_frame", spy)
+    tr.track(frames, {frames[0]: shot.truth[frames[0]]})
+    key = shot.truth[frames[0]]
+    np.testing.assert_array_equal(starts[0], key)
+    np.testing.assert_allclose(starts[1], np.clip(2 * solved[0] - key, shot.rig.lower, shot.rig.upper)
+                                  * (np.arange(shot.rig.n_params) != 0) + key * (np.arange(shot.rig.n_params) == 0),
+                               atol=1e-12)
+    np.testing.assert_allclose(starts[2], np.clip(2 * solved[1] - solved[0], shot.rig.lower, shot.rig.upper)
+                               * (np.arange(shot.rig.n_params) != 0) + key * (np.arange(shot.rig.n_params) == 0),
+                               atol=1e-12)

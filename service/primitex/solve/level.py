@@ -33,6 +33,9 @@ class SolveSettings:
     hidden_cost: float = 1.0  # valid-set shrinkage penalty (normalised units); 0 = the paper's metric
     temporal_weight: float = 0.01  # pull towards the previous frame's controls (benchmark: RMSE 0.0189 -> 0.0170)
     default_weight: float = 0.0  # pull towards the rig defaults
+    # start each frame at prev + predict * (prev - the one before): constant velocity (benchmark, 12 frames,
+    # true camera: 0.240 px -> 0.133 px mean vertex error, 28 -> 25 evaluations per frame)
+    predict: float = 1.0
     anchor_weight: float = 0.5  # weight of the key frame's texture as a second reference (drift)
     # "active-set" (lm, then controls past their range fixed at it and the rest solved again), "clamp"
     # (lm, then clamped), "trf" (scipy trf with bounds), "none"

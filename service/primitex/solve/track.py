@@ -169,20 +169,26 @@ class ShotTracker:
         self._show(key_frame, key_theta)
         anchor = self.references(key_theta)
         previous, prev_theta, prev_frame = anchor, key_theta, key_frame
+        older: np.ndarray | None = None  # the frame before prev, for the motion prediction
         before = {} if sequence is None else {b: a for a, b in zip(sequence[:-1], sequence[1:], strict=False)}
         for f in frames:
             p = before.get(f)
             if known is not None and p is not None and p != prev_frame and p in known:
-                prev_theta, prev_frame = np.asarray(known[p], dtype=np.float64), p
+                prev_theta, prev_frame, older = np.asarray(known[p], dtype=np.float64), p, None
                 self._show(p, prev_theta)
                 previous = self.references(prev_theta)
             self._show(f, prev_theta)
             init = prev_theta
+            if older is not None and self.settings.predict > 0:
+                # start where the controls would be at constant velocity (damped), inside their ranges
+                guess = prev_theta + self.settings.predict * (prev_theta - older)
+                init = np.clip(guess, self.rig.lower, self.rig.upper)
+                init[list(self.locked)] = prev_theta[list(self.locked)]
             o = self.solve_frame(f, init, previous, anchor, prev_theta)
             o.stats["from_key"] = key_frame
             out[f] = o
             previous = self.references(o.theta)
-            prev_theta, prev_frame = o.theta, f
+            older, prev_theta, prev_frame = prev_theta, o.theta, f
             if self.progress:
                 self.progress(f, o.stats)
         return out
