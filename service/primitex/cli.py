@@ -472,20 +472,18 @@ def run_track(req: TrackRequest, stdout: TextIO | None = None, stderr: TextIO | 
 
     # ---- resume ---------------------------------------------------------------------------------------
     # Frames before the first key and after the last are each solved from one key, so a frame there is final
-    # as soon as it is solved: of those, the already-solved run that joins the key is kept and the solve
-    # goes on from its last frame (a "pseudo key"). A segment between two keys is kept only when complete.
+    # as soon as it is solved: of those, the already-solved run that joins the key is kept, and the tracker
+    # goes on from its last frame (still anchored to the key). A segment between two keys is kept only when
+    # complete, since it is blended from both ends.
     kf = sorted(keys)
     before = [f for f in frames if f < kf[0]][::-1]
     after = [f for f in frames if f > kf[-1]]
     kept: list[int] = []
-    pseudo: dict[int, np.ndarray] = {}
     for order in (before, after):
         n = 0
         while n < len(order) and order[n] in already:
             n += 1
         kept += order[:n]
-        if 0 < n < len(order):
-            pseudo[order[n - 1]] = already[order[n - 1]]
     n_segment = 0
     for a, b in zip(kf[:-1], kf[1:], strict=False):
         seg = [f for f in frames if a < f < b]
@@ -494,8 +492,8 @@ def run_track(req: TrackRequest, stdout: TextIO | None = None, stderr: TextIO | 
         else:
             n_segment += len(seg)
     kept.sort()
-    track_keys = {**keys, **pseudo}
-    keep = {f: already[f] for f in kept if f not in pseudo}
+    track_keys = dict(keys)
+    keep = {f: already[f] for f in kept}
     final: dict[int, np.ndarray] = dict(keys)
     stats: dict[int, dict[str, Any]] = {f: {"key": True} for f in keys}
     for f in kept:
