@@ -566,7 +566,7 @@ def run_track(req: TrackRequest, stdout: TextIO | None = None, stderr: TextIO | 
             pass
     if result is None:
         result = TrackResult(rig.param_names, dict(final), dict(stats))
-    for f in kept:  # the tracker marks kept frames and pseudo keys its own way: keep their earlier stats
+    for f in kept:  # the tracker marks kept frames its own way ({"kept": True}): keep their earlier stats
         result.frames[f] = final[f]
         result.stats[f] = stats[f]
     result.frames = dict(sorted(result.frames.items()))
