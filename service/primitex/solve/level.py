@@ -169,6 +169,7 @@ class LevelSolver:
         self.span = np.maximum(rig.upper - rig.lower, 1e-9)
         self.sigma: list[np.ndarray] = []
         self.nfev = 0
+        self.last_valid = np.zeros(data.n, dtype=bool)  # validity at the last evaluation
         self._cache: tuple[bytes, np.ndarray, np.ndarray] | None = None
 
     # ---- evaluation -------------------------------------------------------------------------------
@@ -191,7 +192,7 @@ class LevelSolver:
             if s.jacobian == "analytic":
                 jac = texel_jacobian(self.rig, self.data, samples, theta, cols)
             else:
-                jac = self._fd_jacobian(theta, cols, rgb)
+                jac = self._fd_jacobian(theta, cols)
                 self.projector.update(theta)
         total = NormalEquations.zeros(len(cols))
         for ref, sig in zip(self.references, self.sigma, strict=True):
@@ -200,7 +201,7 @@ class LevelSolver:
         self.last_valid = valid
         return total
 
-    def _fd_jacobian(self, theta: np.ndarray, cols: np.ndarray, rgb0: np.ndarray) -> np.ndarray:
+    def _fd_jacobian(self, theta: np.ndarray, cols: np.ndarray) -> np.ndarray:
         """Central differences with absolute steps scaled to each control's range: 2 passes per control."""
         out = np.zeros((self.data.n, 3, len(cols)))
         for i, c in enumerate(cols):
