@@ -329,3 +329,17 @@ def test_each_frame_starts_at_the_constant_velocity_prediction(shot, monkeypatch
     np.testing.assert_allclose(starts[2], np.clip(2 * solved[1] - solved[0], shot.rig.lower, shot.rig.upper)
                                * (np.arange(shot.rig.n_params) != 0) + key * (np.arange(shot.rig.n_params) == 0),
                                atol=1e-12)
+
+
+def test_finite_difference_jacobian_reaches_the_analytic_solution(shot):
+    """The reference path: same frame, same start, both Jacobians; the solutions agree closely."""
+    f = shot.frames[2]
+    out = {}
+    for kind in ("analytic", "fd"):
+        tr, refs = _frame_problem(shot, f, levels=(128,), jacobian=kind)
+        out[kind] = tr.solve_frame(f, shot.truth[shot.frames[0]], refs, None, None)
+    blend = ~shot.rig.is_rigid()
+    gap = np.abs(out["fd"].theta - out["analytic"].theta)[blend]
+    # at 128^2 a weakly seen control (an eyelid) may settle a few hundredths apart; the rest agree closely
+    assert np.median(gap) < 0.005 and np.sqrt(np.mean(gap**2)) < 0.02 and gap.max() < 0.06
+    assert out["fd"].stats["cost"]["128"] <= 1.05 * out["analytic"].stats["cost"]["128"] + 1e-9
