@@ -304,16 +304,16 @@ class Projector:
         self.ctx.disable(moderngl.DEPTH_TEST | moderngl.CULL_FACE | moderngl.BLEND)
         self._vao_uv.render(moderngl.TRIANGLES, vertices=self._n_vertices)
 
-    def _prepare(self) -> None:
+    def _prepare(self, need_plate: bool = True) -> None:
         """Make the context current, bind the mesh, and redo the shadow map if the mesh or camera moved."""
-        self._ready()
+        self._ready(need_plate)
         activate(self.ctx)
         self._bind_mesh()
         if self._dirty_shadow:
             self._shadow_pass()
 
-    def _ready(self) -> None:
-        if self._plate is None or self.camera is None:
+    def _ready(self, need_plate: bool = True) -> None:
+        if self.camera is None or (need_plate and self._plate is None):
             raise ProjectorError("set_plate(image, camera) must come before render()")
         if not self._uploaded:
             self.update()
@@ -356,8 +356,9 @@ class Projector:
         """
         size = check_size(size)
         if size not in self._rasters:
-            if self._plate is None or self.camera is None:
-                # the raster depends on the UVs alone: any plate and camera will do
+            stand_in = self._plate is None or self.camera is None
+            if stand_in:
+                # the raster depends on the UVs alone: any plate and camera will do, and they go again after
                 from ..camera import Camera, look_at
 
                 lo, hi = self.rig.vertices.min(0), self.rig.vertices.max(0)
@@ -368,6 +369,10 @@ class Projector:
             self._prepare()
             self._uv_pass(level, True)
             level.fbo_jacobian.read_into(level.host(4), components=4, attachment=4, dtype="f4")
+            if stand_in:
+                assert self._plate is not None
+                self._plate.release()
+                self._plate, self._plate_fmt, self.camera = None, "", None
             flat = level.host(4).reshape(-1, 4)
             index = np.flatnonzero(flat[:, 3] > 0.5)
             tri = np.rint(flat[index, 0]).astype(np.int32)
@@ -414,8 +419,10 @@ class Projector:
         return texels.host
 
     def shadow_depth(self) -> np.ndarray:
-        """The current shadow map (H, W) of linear depths (FAR_AWAY where no surface), row 0 = top."""
-        self._prepare()
+        """The current shadow map (H, W) of linear depths (FAR_AWAY where no surface), row 0 = top.
+
+        It needs a camera (set_camera or set_plate) but no plate."""
+        self._prepare(need_plate=False)
         assert self._shadow is not None and self.camera is not None
         out = np.empty((self.camera.height, self.camera.width), dtype=np.float32)
         self._shadow[2].read_into(out, components=1, dtype="f4")

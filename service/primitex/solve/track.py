@@ -93,7 +93,7 @@ class ShotTracker:
         plate = self._plate(frame)
         s = self.settings
         if s.plate_filter == "log-highpass":
-            self.projector.set_plate(plate, cam)
+            self.projector.set_camera(cam)  # the shadow map needs the camera, not the plate
             self.projector.update(theta)
             face = self.projector.shadow_depth() < 1e29
             return log_highpass(plate, s.filter_sigma_px, face)
