@@ -169,16 +169,9 @@ def _jsonable(o: Any) -> Any:
 
 def write_json_atomic(path: str | os.PathLike, doc: Any) -> Path:
     """Write JSON to a temporary file beside `path`, then rename it over `path`."""
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(f".{p.name}.tmp{os.getpid()}")
-    try:
-        tmp.write_text(json.dumps(doc, indent=1, default=_jsonable) + "\n")
-        os.replace(tmp, p)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return p
+    from .export import write_text_atomic
+
+    return write_text_atomic(Path(path), json.dumps(doc, indent=1, default=_jsonable) + "\n")
 
 
 # =================================================================================================

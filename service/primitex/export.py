@@ -143,7 +143,8 @@ def load_result(path: str | os.PathLike) -> Result:
     return result_from_dict(doc, str(path))
 
 
-def _atomic_write_text(path: Path, text: str) -> Path:
+def write_text_atomic(path: Path, text: str) -> Path:
+    """Write `text` to a temporary file beside `path`, then rename it over `path` (readers never see half)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     try:
@@ -175,7 +176,7 @@ def csv_text(result: Result, rig: Rig | None = None) -> str:
 
 def write_csv(result: Result, path: str | os.PathLike, rig: Rig | None = None) -> Path:
     """Write the CSV export."""
-    return _atomic_write_text(Path(path), csv_text(result, rig))
+    return write_text_atomic(Path(path), csv_text(result, rig))
 
 
 # ---- Maya .anim -----------------------------------------------------------------------------------------
@@ -242,7 +243,7 @@ def anim_text(result: Result, rig: Rig | None = None, fps: float = 24.0, node: s
 def write_anim(result: Result, path: str | os.PathLike, rig: Rig | None = None, fps: float = 24.0,
                node: str = "primitex_rig") -> Path:
     """Write the Maya .anim export."""
-    return _atomic_write_text(Path(path), anim_text(result, rig, fps, node))
+    return write_text_atomic(Path(path), anim_text(result, rig, fps, node))
 
 
 def parse_anim(text: str) -> dict[str, Any]:

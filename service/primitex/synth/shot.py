@@ -25,9 +25,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from primitex.camera import Camera, CameraFile, camera_to_dict, look_at
-from primitex.plates import read_image, write_image
+from primitex.plates import PlateSequence, read_image, write_image
 from primitex.rig import load_rig, save_gltf, save_rig_json
 from primitex.rig.model import Param, Rig
 from primitex.synth.albedo import skin_albedo
@@ -131,7 +132,8 @@ def make_shot(out_dir: str | Path, rig: Rig | str | Path | None = None, n_frames
     from primitex.synth.render import PlateRenderer  # pyrender is imported only when plates are made
 
     pattern = str(root / PLATE_PATTERN.format(ext=ext))
-    plates = {f: _frame_path(pattern, f) for f in frames}
+    seq = PlateSequence(pattern, frames)
+    plates = {f: seq.path(f) for f in frames}
     renderer = PlateRenderer(rig_obj, albedo, resolution)
     noise_rng = np.random.default_rng(rng.integers(2**63))
     report = _progress(progress, n_frames)
@@ -199,7 +201,8 @@ def load_shot(out_dir: str | Path) -> Shot:
     pattern = str(root / m["plates"])
     truth_doc = json.loads((root / m["truth"]).read_text())
     truth = {int(f): rig.params_from_dict(v) for f, v in truth_doc["frames"].items()}
-    return Shot(root, frames, rig, rig_path, pattern, {f: _frame_path(pattern, f) for f in frames},
+    plates = dict(zip(frames, PlateSequence(pattern, frames).paths(), strict=True))
+    return Shot(root, frames, rig, rig_path, pattern, plates,
                 CameraFile.load(root / m["camera"]), CameraFile.load(root / m["camera_true"]), root / m["camera"],
                 root / m["camera_true"], root / m["truth"], root / m["key"], root / m["albedo"], manifest_path, truth,
                 list(m.get("moving", [])), {int(f): Light.from_dict(d) for f, d in m.get("lights", {}).items()},
@@ -364,11 +367,6 @@ def _progress(progress: bool | Progress | None, total: int) -> Callable[[int], N
     return tick
 
 
-def _frame_path(pattern: str, frame: int) -> Path:
-    head, _, tail = pattern.partition("####")
-    return Path(f"{head}{frame:04d}{tail}")
-
-
 def _rel(path: Path, root: Path) -> str:
     try:
         return Path(path).resolve().relative_to(root.resolve()).as_posix()
@@ -382,10 +380,8 @@ def _unit(v: np.ndarray) -> np.ndarray:
 
 
 def _axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
-    """Rotation matrix of `angle` radians about the unit `axis` (Rodrigues)."""
-    x, y, z = axis
-    k = np.array([[0, -z, y], [z, 0, -x], [-y, x, 0]])
-    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * (k @ k)
+    """Rotation matrix of `angle` radians about the unit `axis`."""
+    return Rotation.from_rotvec(np.asarray(axis, dtype=np.float64) * angle).as_matrix()
 
 
 def _write_json(path: Path, doc: Any) -> None:
