@@ -361,25 +361,6 @@ def _make_tracker(rig: Rig, cameras: CameraFile, plates: PlateSequence, settings
     return tracker
 
 
-def _mask_function(mask_path: Path, rig: Rig, get_tracker: Callable[[], Any]) -> Callable[[int], np.ndarray]:
-    from .masks import MaskError, TextureMask
-
-    tmask = TextureMask.load(mask_path, rig)
-
-    def weights(size: int) -> np.ndarray:
-        index, tri, _ = get_tracker().projector.raster(size)
-        grid = np.full(size * size, -1, dtype=np.int64)
-        grid[index] = tri
-        w = tmask.weights(size, rig, grid.reshape(size, size))
-        covered = np.zeros(size * size, dtype=bool)
-        covered[index] = True
-        if not np.any(w.reshape(-1)[covered] > 0):
-            raise MaskError(f"mask {mask_path}: zero weight on every texel of the rig at level {size}")
-        return w
-
-    return weights
-
-
 def run_track(req: TrackRequest, stdout: TextIO | None = None, stderr: TextIO | None = None) -> TrackSummary:
     """`primitex track`'s work: validate everything, check the plates, solve the shot, write the result JSON.
 
@@ -390,6 +371,7 @@ def run_track(req: TrackRequest, stdout: TextIO | None = None, stderr: TextIO | 
     from .camera import CameraError, CameraFile
     from .plates import PlateSequence, format_frames
     from .rig import load_rig
+    from .solve.jobs import mask_function
     from .solve.level import SolveSettings
     from .solve.track import TrackError, TrackResult
 
@@ -455,7 +437,7 @@ def run_track(req: TrackRequest, stdout: TextIO | None = None, stderr: TextIO | 
         settings = replace(settings, jacobian=req.jacobian)
 
     holder: dict[str, Any] = {}
-    mask = _mask_function(req.mask, rig, lambda: holder["tracker"]) if req.mask is not None else None
+    mask = mask_function(req.mask, rig, lambda: holder["tracker"]) if req.mask is not None else None
 
     # ---- an earlier result at --out ---------------------------------------------------------------------
     out = Path(req.out)

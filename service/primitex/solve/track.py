@@ -9,7 +9,7 @@ drift reaches the other.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -159,19 +159,27 @@ class ShotTracker:
     def run(self, key_frame: int, key_theta: np.ndarray, frames: list[int],
             known: Mapping[int, np.ndarray] | None = None, sequence: list[int] | None = None
             ) -> dict[int, FrameOutcome]:
-        """Track `frames` in the given order starting from a key (forward or backward).
+        """Track `frames` in the given order starting from a key (forward or backward); see `iter_run`."""
+        return dict(self.iter_run(key_frame, key_theta, frames, known, sequence))
+
+    def iter_run(self, key_frame: int, key_theta: np.ndarray, frames: list[int],
+                 known: Mapping[int, np.ndarray] | None = None, sequence: list[int] | None = None,
+                 before_frame: Callable[[], None] | None = None) -> Iterator[tuple[int, FrameOutcome]]:
+        """Track `frames` in the given order from a key, yielding (frame, outcome) as each is solved.
 
         With `known` (frames already solved) and `sequence` (all frames in travel order), each frame is
         solved against the frame just before it in `sequence` when that one is known, not against the last
-        frame this run solved: a resumed run picks up where the earlier one stopped.
+        frame this run solved: a resumed run picks up where the earlier one stopped. `before_frame()` is
+        called before each frame's solve (it may raise to stop the run).
         """
-        out: dict[int, FrameOutcome] = {}
         self._show(key_frame, key_theta)
         anchor = self.references(key_theta)
         previous, prev_theta, prev_frame = anchor, key_theta, key_frame
         older: np.ndarray | None = None  # the frame before prev, for the motion prediction
         before = {} if sequence is None else {b: a for a, b in zip(sequence[:-1], sequence[1:], strict=False)}
         for f in frames:
+            if before_frame is not None:
+                before_frame()
             p = before.get(f)
             if known is not None and p is not None and p != prev_frame and p in known:
                 prev_theta, prev_frame, older = np.asarray(known[p], dtype=np.float64), p, None
@@ -186,12 +194,11 @@ class ShotTracker:
                 init[list(self.locked)] = prev_theta[list(self.locked)]
             o = self.solve_frame(f, init, previous, anchor, prev_theta)
             o.stats["from_key"] = key_frame
-            out[f] = o
             previous = self.references(o.theta)
             older, prev_theta, prev_frame = prev_theta, o.theta, f
             if self.progress:
                 self.progress(f, o.stats)
-        return out
+            yield f, o
 
     def track(self, frames: list[int], keys: Mapping[int, np.ndarray], already: Mapping[int, np.ndarray] | None = None
               ) -> TrackResult:
@@ -212,29 +219,9 @@ class ShotTracker:
             if f in frames and f not in keys:
                 result.frames[f] = np.asarray(th, dtype=np.float64)
                 result.stats[f] = {"kept": True}
-        todo = [f for f in frames if f not in result.frames]
-        before = [f for f in todo if f < kf[0]]
-        after = [f for f in todo if f > kf[-1]]
-        if before:
-            back = [f for f in frames if f <= kf[0]][::-1]
-            for f, o in self.run(kf[0], result.frames[kf[0]], before[::-1], result.frames, back).items():
-                result.frames[f], result.stats[f] = o.theta, o.stats
-        for a, b in zip(kf[:-1], kf[1:], strict=False):
-            seg = [f for f in todo if a < f < b]
-            if not seg:
-                continue
-            fwd = self.run(a, result.frames[a], seg)
-            bwd = self.run(b, result.frames[b], seg[::-1])
-            for f in seg:
-                alpha = (f - a) / (b - a)
-                theta = (1 - alpha) * fwd[f].theta + alpha * bwd[f].theta
-                stats = dict(fwd[f].stats)
-                stats["backward"] = bwd[f].stats
-                stats["blend"] = alpha
-                stats["time_s"] = fwd[f].stats["time_s"] + bwd[f].stats["time_s"]
-                result.frames[f], result.stats[f] = theta, stats
-        if after:
-            fwd_order = [f for f in frames if f >= kf[-1]]
-            for f, o in self.run(kf[-1], result.frames[kf[-1]], after, result.frames, fwd_order).items():
-                result.frames[f], result.stats[f] = o.theta, o.stats
+        from .segments import solve_segment, split_shot
+
+        for seg in split_shot(frames, kf):
+            for f, (theta, st) in solve_segment(self, seg, result.frames, known=result.frames).items():
+                result.frames[f], result.stats[f] = theta, st
         return result
