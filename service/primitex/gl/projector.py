@@ -398,10 +398,11 @@ class Projector:
         host = np.empty((len(all_index), SAMPLE_FIELDS), dtype=np.float32)
         return TexelSet(size, all_index.astype(np.int64), tri, bary, buf, out, host)
 
-    def sample(self, texels: TexelSet, gradient: bool = True) -> np.ndarray:
+    def sample(self, texels: TexelSet, gradient: bool = True, read: bool = True) -> np.ndarray:
         """Primitex on a texel list with the current plate and deformation: (N, 16) float32 (SAMPLE_FIELDS).
 
-        The returned array is the TexelSet's own buffer, overwritten by the next sample of that set.
+        The returned array is the TexelSet's own buffer, overwritten by the next sample of that set. With
+        `read` False the samples stay on the GPU (in texels.out, for gram.comp) and the host copy is stale.
         """
         self._prepare()
         s = self.settings
@@ -415,7 +416,8 @@ class Projector:
         texels.out.bind_to_storage_buffer(4)
         if texels.n:
             p.run(group_x=(texels.n + 63) // 64)
-            texels.out.read_into(texels.host)
+            if read:
+                texels.out.read_into(texels.host)
         return texels.host
 
     def shadow_depth(self) -> np.ndarray:

@@ -9,6 +9,13 @@ colour is then (DESIGN.md, "Jacobian")
 where the GPU supplies grad I . J_pi (dI/dX, per channel) and dX/dtheta_k comes from the rig: the
 blendshape deltas interpolated at the texel (precomputed per level) rotated by the head rotation, or
 the rigid motion's derivative. One GPU pass gives the cost and the whole Jacobian.
+
+Solver paths (`SolveSettings.solver`): "scipy" reads the samples back, reduces them with numpy and runs
+scipy's MINPACK LM on the compressed problem (the reference); "gpu" reduces J^T J, J^T r and the cost on
+the GPU (gl/gram.py) and runs our own LM on the normal equations (Marquardt scaling, Nielsen's damping
+update, MINPACK's stopping rules); "cpu" is our LM on numpy's sums. "auto" is gpu on a hardware GPU and
+cpu on llvmpipe, where numpy's BLAS beats the software rasteriser's compute shaders
+(benchmarks/bench_solver.py).
 """
 
 from __future__ import annotations
@@ -16,11 +23,14 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.linalg
 from scipy.optimize import least_squares
 
+from ..gl.context import renderer_name
+from ..gl.gram import MAX_PARAMS, GramReducer
 from ..gl.projector import Projector, TexelSet
 from ..rig.model import Rig
-from .metric import NormalEquations, Reference, accumulate, compress, texture_sigmas
+from .metric import NormalEquations, Reference, accumulate, compress, from_gram, texture_sigmas
 
 
 @dataclass(frozen=True)
@@ -52,6 +62,10 @@ class SolveSettings:
     ftol: float = 1e-3
     xtol: float = 1e-3
     seed: int = 0
+    # "gpu": J^T J, J^T r, cost reduced on the GPU + our LM on the normal equations; "cpu": numpy reductions +
+    # our LM; "scipy": numpy reductions + scipy's MINPACK LM (the reference); "auto": gpu on a hardware GPU,
+    # cpu on llvmpipe. fd Jacobians and relevance regions reduce with numpy; trf bounds use scipy.
+    solver: str = "auto"
 
 
 @dataclass
@@ -121,11 +135,20 @@ class LevelData:
     def n(self) -> int:
         return self.texels.n
 
+    def gram_reducer(self, projector: Projector) -> GramReducer:
+        """This level's GPU reduction (made on first use; the blendshape columns are uploaded once)."""
+        if getattr(self, "_gram", None) is None:
+            self._gram = GramReducer(projector, self.texels, self.dx_full[:, :, self.blend_idx])
+        return self._gram
+
     def points_rest(self, blended: np.ndarray) -> np.ndarray:
         """Texel surface points (N, 3) of blended (rest-frame) vertices."""
         return np.einsum("nc,ncd->nd", self.bary, blended[self.corners])
 
     def release(self) -> None:
+        if getattr(self, "_gram", None) is not None:
+            self._gram.release()
+            self._gram = None
         self.texels.release()
 
 
@@ -157,6 +180,62 @@ def texel_jacobian(rig: Rig, data: LevelData, samples: np.ndarray, theta: np.nda
     return out
 
 
+def gram_columns(rig: Rig, data: LevelData, theta: np.ndarray, cols: np.ndarray) -> dict[str, np.ndarray]:
+    """What gram.comp needs to form dX_rest/dtheta for the controls `cols` (see GramReducer.reduce)."""
+    r, t = rig.rigid_transform(theta)
+    slot = {int(k): i for i, k in enumerate(data.blend_idx)}
+    rigid = {j: kind for kind, j in rig.rigid_index().items()}
+    kinds, qs, vs = [], [], []
+    for c in (int(c) for c in cols):
+        if c in slot:
+            kinds.append(slot[c])
+            continue
+        kind = rigid[c]
+        axis = "xyz".index(kind[-1])
+        if kind.startswith("translate"):
+            qs.append(np.zeros((3, 3)))
+            vs.append(r[axis])  # R^T e_axis
+        else:
+            qs.append(r.T @ rig.rotation_derivative(theta, axis))
+            vs.append(np.zeros(3))
+        kinds.append(-len(qs))
+    return {"col_kind": np.array(kinds, dtype=np.int32), "rigid_q": np.array(qs).reshape(-1, 3, 3),
+            "rigid_v": np.array(vs).reshape(-1, 3), "rot": r, "origin": rig.pivot + t}
+
+
+def gpu_solver_available() -> bool:
+    """True when the GL renderer is a hardware GPU (not Mesa's software rasterisers)."""
+    name = renderer_name().lower()
+    return not any(sw in name for sw in ("llvmpipe", "softpipe", "swrast", "lavapipe"))
+
+
+SOLVERS = ("auto", "gpu", "cpu", "scipy")
+
+
+def resolve_solver(settings: SolveSettings) -> str:
+    """The solver path "auto" stands for here: gpu on a hardware GPU, cpu on llvmpipe (bench_solver.py)."""
+    if settings.solver not in SOLVERS:
+        raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {settings.solver!r}")
+    if settings.solver != "auto":
+        return settings.solver
+    return "gpu" if gpu_solver_available() else "cpu"
+
+
+def uses_gpu(settings: SolveSettings, n_cols: int) -> bool:
+    """Whether a level solve with these settings and `n_cols` free controls reduces on the GPU.
+
+    fd Jacobians and relevance regions need the per-texel Jacobian on the host, so they reduce with numpy.
+    """
+    if resolve_solver(settings) != "gpu" or settings.jacobian != "analytic" or settings.relevance:
+        return False
+    return n_cols <= MAX_PARAMS
+
+
+def uses_own_lm(settings: SolveSettings) -> bool:
+    """Whether LM runs on the normal equations (gpu, cpu) or through scipy's MINPACK (scipy; trf bounds)."""
+    return resolve_solver(settings) in ("gpu", "cpu") and settings.bounds != "trf"
+
+
 class LevelSolver:
     """Solves one level: minimise the metric against the references over the free controls."""
 
@@ -169,7 +248,7 @@ class LevelSolver:
         self.span = np.maximum(rig.upper - rig.lower, 1e-9)
         self.sigma: list[np.ndarray] = []
         self.nfev = 0
-        self.last_valid = np.zeros(data.n, dtype=bool)  # validity at the last evaluation
+        self.last_counts = (0, 0)  # texels valid in both frames and seen by the references, last evaluation
         self._cache: tuple[bytes, np.ndarray, np.ndarray] | None = None
 
     # ---- evaluation -------------------------------------------------------------------------------
@@ -179,6 +258,8 @@ class LevelSolver:
 
     def normal_equations(self, theta: np.ndarray, cols: np.ndarray, jacobian: bool = True) -> NormalEquations:
         """Cost and normal equations (in theta units) of all references plus regularisation."""
+        if uses_gpu(self.settings, len(cols)):
+            return self._gpu_normal_equations(theta, cols, jacobian)
         s = self.settings
         self.nfev += 1
         samples = self.sample(theta, gradient=jacobian and s.jacobian == "analytic")
@@ -198,7 +279,45 @@ class LevelSolver:
         for ref, sig in zip(self.references, self.sigma, strict=True):
             total.add(accumulate(ref, rgb, valid, self.data.weights, sig, jac, s.hidden_cost))
         self._regularise(total, theta, cols)
-        self.last_valid = valid
+        self.last_counts = (total.n_valid, total.n_seen)
+        return total
+
+    def _gpu_normal_equations(self, theta: np.ndarray, cols: np.ndarray, jacobian: bool) -> NormalEquations:
+        """normal_equations with the sums made on the GPU; the samples are read back only for the sigmas."""
+        s, data = self.settings, self.data
+        self.nfev += 1
+        first = not self.sigma
+        self.projector.update(theta)
+        samples = self.projector.sample(data.texels, gradient=jacobian, read=first)
+        reducer = data.gram_reducer(self.projector)
+        if first:
+            rgb = samples[:, :3].astype(np.float64)
+            valid = samples[:, 3] > 0.5
+            self._shift = []
+            for ref in self.references:
+                both = ref.valid & valid & (data.weights > 0)
+                sig = texture_sigmas(ref.rgb, rgb, both)
+                self.sigma.append(sig)
+                w2 = data.weights[both] ** 2
+                d = ref.rgb[both] / sig[0] - rgb[both] / sig[1]
+                self._shift.append(w2 @ d / max(w2.sum(), 1e-300) if both.any() else np.zeros(3))
+        if getattr(self, "_refs_on_gpu", None) is not reducer:
+            reducer.set_references([r.rgb for r in self.references],
+                                   [np.where(r.valid, data.weights, 0.0) for r in self.references])
+            self._refs_on_gpu = reducer
+        gram = reducer.reduce(**gram_columns(self.rig, data, theta, cols),
+                              inv_sa=np.array([1 / g[0] for g in self.sigma]),
+                              inv_sb=np.array([1 / g[1] for g in self.sigma]), shift=np.array(self._shift),
+                              hidden_cost=s.hidden_cost)
+        total = NormalEquations.zeros(len(cols))
+        for q, ref in enumerate(self.references):
+            n_seen = int((ref.valid & (data.weights > 0)).sum())
+            ne = from_gram(gram[q], len(cols), ref.weight, n_seen)
+            if not jacobian:
+                ne.jtj, ne.jtr = np.zeros_like(total.jtj), np.zeros_like(total.jtr)
+            total.add(ne)
+        self._regularise(total, theta, cols)
+        self.last_counts = (total.n_valid, total.n_seen)
         return total
 
     def _fd_jacobian(self, theta: np.ndarray, cols: np.ndarray) -> np.ndarray:
@@ -266,14 +385,15 @@ class LevelSolver:
             active += over
         if s.bounds == "active-set" and active:
             cost = self.normal_equations(theta, free, jacobian=False).cost
-        n_seen = max(sum(int((r.valid & (self.data.weights > 0)).sum()) for r in self.references), 1)
-        n_valid = sum(int((r.valid & self.last_valid & (self.data.weights > 0)).sum()) for r in self.references)
-        return LevelResult(theta, cost, initial_cost, self.nfev, n_valid / n_seen, active)
+        n_valid, n_seen = self.last_counts
+        return LevelResult(theta, cost, initial_cost, self.nfev, n_valid / max(n_seen, 1), active)
 
     def _lm(self, theta: np.ndarray, cols: np.ndarray, bounded: bool, max_nfev: int,
             prime: NormalEquations | None = None) -> tuple[np.ndarray, float]:
-        """scipy LM over controls `cols` from theta; `prime` is theta's own evaluation, if already made."""
+        """LM over controls `cols` from theta; `prime` is theta's own evaluation, if already made."""
         s = self.settings
+        if not bounded and uses_own_lm(s):
+            return self._lm_normal(theta, cols, max_nfev, prime)
         scale = self.span[cols]
         base = theta.copy()
         x0 = np.zeros(len(cols))
@@ -310,3 +430,62 @@ class LevelSolver:
             res = least_squares(lambda x: evaluate(x)[0], x0, jac=lambda x: evaluate(x)[1], method="lm",
                                 x_scale="jac", **kwargs)
         return theta_of(res.x), float(2.0 * res.cost)
+
+    def _lm_normal(self, theta: np.ndarray, cols: np.ndarray, max_nfev: int, prime: NormalEquations | None
+                   ) -> tuple[np.ndarray, float]:
+        """Levenberg-Marquardt on the normal equations: Marquardt's diagonal scaling, Nielsen's damping update.
+
+        Stops as MINPACK does: after `max_nfev` evaluations, when a step changes the scaled controls by less
+        than xtol (relative), or when both the actual and the predicted relative reductions of the cost are
+        below ftol.
+        """
+        s = self.settings
+        scale = self.span[cols]
+        base = theta.copy()
+
+        def theta_of(x: np.ndarray) -> np.ndarray:
+            t = base.copy()
+            t[cols] = base[cols] + x * scale
+            return t
+
+        def evaluate(x: np.ndarray) -> NormalEquations:
+            ne = self.normal_equations(theta_of(x), cols)
+            ne.jtj = ne.jtj * np.outer(scale, scale)
+            ne.jtr = ne.jtr * scale
+            return ne
+
+        x = np.zeros(len(cols))
+        if prime is not None and prime.jtj.shape == (len(cols), len(cols)):
+            ne, nfev = NormalEquations(prime.jtj * np.outer(scale, scale), prime.jtr * scale, prime.cost), 0
+        else:
+            ne, nfev = evaluate(x), 1
+        diag = np.diag(ne.jtj).copy()
+        floor = 1e-12 * max(float(diag.max(initial=0.0)), 1e-300)
+        d2 = np.maximum(diag, floor)
+        mu, nu = 1e-3, 2.0  # damping relative to the scaled diagonal
+        while nfev < max_nfev:
+            try:
+                h = scipy.linalg.solve(ne.jtj + mu * np.diag(d2), -ne.jtr, assume_a="pos")
+            except (np.linalg.LinAlgError, ValueError):
+                mu, nu = mu * nu, nu * 2
+                continue
+            dn = np.sqrt(d2)
+            if np.linalg.norm(dn * h) <= s.xtol * (np.linalg.norm(dn * x) + s.xtol):
+                break
+            trial = evaluate(x + h)
+            nfev += 1
+            predicted = -(2.0 * h @ ne.jtr + h @ ne.jtj @ h)
+            actual = ne.cost - trial.cost
+            rho = actual / predicted if predicted > 0 else -1.0
+            if rho > 0:
+                x = x + h
+                done = actual <= s.ftol * ne.cost and predicted <= s.ftol * ne.cost
+                ne = trial
+                d2 = np.maximum(d2, np.diag(ne.jtj))
+                mu *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+                nu = 2.0
+                if done:
+                    break
+            else:
+                mu, nu = mu * nu, nu * 2
+        return theta_of(x), float(ne.cost)

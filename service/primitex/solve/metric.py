@@ -3,10 +3,12 @@
 For a reference texture A and a candidate B (texel samples of one pyramid level):
 
 * valid set V = valid(A) & valid(B) & weight > 0;
-* each texture is centred by its own per-channel mean over V and divided by its own per-channel
-  standard deviation (true normalised cross-correlation: a global gain between the frames, e.g. a
-  lighting drift, costs nothing; the paper pools one sigma over both frames, which does not cancel a
-  gain). The sigmas are fixed for the level's solve, so the solver cannot win by changing contrast;
+* each texture is centred by its own per-channel mean over V (weighted by the squared texel weights,
+  so the offset removed is the one that fits best in the weighted sum; with 0/1 weights, the plain
+  mean) and divided by its own per-channel standard deviation (true normalised cross-correlation: a
+  global gain between the frames, e.g. a lighting drift, costs nothing; the paper pools one sigma
+  over both frames, which does not cancel a gain). The sigmas are fixed for the level's solve, so the
+  solver cannot win by changing contrast;
 * residual r = w (A' - B') / sqrt(N), N = the number of texels A sees (cost is a mean square);
 * valid-set shrinkage (the paper's future work 3): a texel A sees but B does not costs `hidden_cost`
   (in the same normalised units) instead of vanishing from the sum, so hiding texels is no way to
@@ -81,18 +83,79 @@ def accumulate(ref: Reference, rgb: np.ndarray, valid: np.ndarray, weight: np.nd
         return out
     scale = np.sqrt(ref.weight / (3.0 * n_seen))
     sa, sb = sigma[0], sigma[1]
-    w = weight[both][:, None] * scale  # (M, 1)
-    a, b = ref.rgb[both], rgb[both]
-    r = w * ((a - a.mean(0)) / sa - (b - b.mean(0)) / sb)  # (M, 3)
+    wv = weight[both]
+    w = wv[:, None] * scale  # (M, 1)
+    w2 = (wv * wv) / np.sum(wv * wv)  # centring weights: the offset that best fits in the weighted sum
+    d = ref.rgb[both] / sa - rgb[both] / sb
+    r = w * (d - w2 @ d)  # (M, 3)
     wh = weight[hidden] * scale * hidden_cost
     out.cost = float(np.sum(r * r) + 3.0 * np.sum(wh * wh))
     if jac is not None:
         jb = jac[both]  # (M, 3, P) float32
-        jb -= jb.mean(0, keepdims=True)  # the mean of B over V moves with theta too
+        jb -= np.tensordot(w2.astype(np.float32), jb, axes=1)[None]  # the mean of B over V moves with theta too
         jb *= (w / sb[None, :])[:, :, None].astype(np.float32)
         jr = jb.reshape(-1, p)  # -dr/dtheta
         out.jtj = (jr.T @ jr).astype(np.float64)
         out.jtr = -(jr.T @ r.reshape(-1).astype(np.float32)).astype(np.float64)
+    return out
+
+
+GRAM_EXTRA = 6  # columns of a Gram row after the P Jacobian columns: e_r, e_g, e_b, d, hidden, count
+
+
+def gram_rows(ref: Reference, rgb: np.ndarray, valid: np.ndarray, weight: np.ndarray, sigma: np.ndarray,
+              jac: np.ndarray, hidden_cost: float, shift: np.ndarray | None = None) -> np.ndarray:
+    """The rows Z (3N, P+6) whose Gram matrix Z^T Z holds all of `accumulate`'s sums (gram.comp's rows).
+
+    Row (texel i, channel c): [w j / sb_c | w e_c | w (a_c / sa_c - b_c / sb_c - shift_c) | w hidden_cost
+    if A sees i and B does not | 1 on channel 0 of a texel in V], w the texel weight where V holds it.
+    The scale 1/sqrt(3 N_seen) and the reference's weight are applied by `from_gram`.
+    """
+    n, _, p = jac.shape
+    seen = ref.valid & (weight > 0)
+    both = seen & valid
+    wb = np.where(both, weight, 0.0)
+    sa, sb = sigma[0], sigma[1]
+    sh = np.zeros(3) if shift is None else np.asarray(shift, dtype=np.float64)
+    z = np.zeros((n, 3, p + GRAM_EXTRA))
+    z[:, :, :p] = jac * (wb[:, None, None] / sb[None, :, None])
+    for c in range(3):
+        z[:, c, p + c] = wb
+    z[:, :, p + 3] = wb[:, None] * (ref.rgb / sa - rgb / sb - sh)
+    z[:, :, p + 4] = np.where(seen & ~valid, weight * hidden_cost, 0.0)[:, None]
+    z[:, 0, p + 5] = both
+    return z.reshape(3 * n, p + GRAM_EXTRA)
+
+
+def from_gram(gram: np.ndarray, n_params: int, ref_weight: float, n_seen: int) -> NormalEquations:
+    """`accumulate`'s normal equations from a Gram matrix of `gram_rows` (exact: centring included).
+
+    With A = the Jacobian columns, E_c the channel indicators and D the d column:
+    J^T J = A^T A - sum_c (A^T E_c)(A^T E_c)^T / W_c, J^T r = -(A^T D - sum_c A^T E_c (E_c^T D) / W_c),
+    cost = D^T D - sum_c (E_c^T D)^2 / W_c + H^T H, where W_c = E_c^T E_c (weighted centring).
+    """
+    p = n_params
+    out = NormalEquations.zeros(p)
+    out.n_seen = int(n_seen)
+    out.n_valid = int(round(gram[p + 5, p + 5]))
+    if n_seen == 0 or out.n_valid == 0:
+        return out
+    s2 = ref_weight / (3.0 * n_seen)
+    ata = gram[:p, :p].copy()
+    atd = gram[:p, p + 3].copy()
+    dtd = gram[p + 3, p + 3]
+    for c in range(3):
+        w = gram[p + c, p + c]
+        if w <= 0:
+            continue
+        ate = gram[:p, p + c]
+        etd = gram[p + c, p + 3]
+        ata -= np.outer(ate, ate) / w
+        atd -= ate * etd / w
+        dtd -= etd * etd / w
+    out.jtj = s2 * ata
+    out.jtr = -s2 * atd
+    out.cost = float(s2 * (max(dtd, 0.0) + gram[p + 4, p + 4]))
     return out
 
 

@@ -17,6 +17,7 @@ import numpy as np
 from primitex.rig.model import Param, Rig
 from primitex.rig.validate import uv_overlap
 
+MAX_REGIONS = 40  # extra procedural targets beyond the named expressions
 EXPRESSIONS = (
     "jawOpen", "mouthSmile_L", "mouthSmile_R", "cheekPuff", "mouthPucker", "browInnerUp",
     "browDown_L", "browDown_R", "eyeBlink_L", "eyeBlink_R", "noseSneer_L", "noseSneer_R",
@@ -36,12 +37,16 @@ _UV_MARGIN = 0.01
 
 
 def make_head(n_expressions: int = 14, resolution: int = 96, rigid: bool = True, seed: int = 0) -> Rig:
-    """The procedural head rig: `n_expressions` targets (1..20) on a `resolution` x `resolution` grid."""
-    if not 1 <= n_expressions <= len(EXPRESSIONS):
-        raise ValueError(f"n_expressions must be 1..{len(EXPRESSIONS)}, got {n_expressions}")
+    """The procedural head rig: `n_expressions` targets on a `resolution` x `resolution` grid.
+
+    The first 20 are named ARKit expressions; beyond them (up to 60, for benchmarks of many-control rigs)
+    come `region01`, `region02`, ...: smooth local displacements at seeded places on the face.
+    """
+    if not 1 <= n_expressions <= len(EXPRESSIONS) + MAX_REGIONS:
+        raise ValueError(f"n_expressions must be 1..{len(EXPRESSIONS) + MAX_REGIONS}, got {n_expressions}")
     if resolution < 32:
         raise ValueError(f"resolution must be at least 32 (the holes need a few vertices), got {resolution}")
-    f = _Features(np.random.default_rng(seed))
+    f = _Features(np.random.default_rng(seed), seed)
 
     # grid: rows top (t=0) to bottom, columns left (-x) to right (+x); UVs are the grid parameters
     s, t = np.meshgrid(np.linspace(0.0, 1.0, resolution), np.linspace(0.0, 1.0, resolution))
@@ -96,6 +101,7 @@ def make_head(n_expressions: int = 14, resolution: int = 96, rigid: bool = True,
     rig0 = Rig(verts, uvs, faces, [], np.zeros((0, len(verts), 3)), [], np.array(PIVOT), name="procedural_head")
     normals = rig0.vertex_normals()
     names = list(EXPRESSIONS[:n_expressions])
+    names += [f"region{i + 1:02d}" for i in range(n_expressions - len(names))]
     deltas = np.stack([f.target(n, verts, normals, x0, y0) * fr[:, None] for n in names]).astype(np.float32)
     params = [Param(n, 0.0, 1.0, 0.0, {n: 1.0}) for n in names]
     if rigid:
@@ -107,7 +113,8 @@ def make_head(n_expressions: int = 14, resolution: int = 96, rigid: bool = True,
 class _Features:
     """Positions and sizes of the face features (jittered a little by the seed) and the targets built on them."""
 
-    def __init__(self, rng: np.random.Generator) -> None:
+    def __init__(self, rng: np.random.Generator, seed: int = 0) -> None:
+        self.seed = seed
         def j(v: float, mm: float = 1.0) -> float:
             return float(v + rng.normal(0.0, mm * 1e-3 / 2))
 
@@ -215,6 +222,13 @@ class _Features:
             sgn = 1.0 if base == "mouthLeft" else -1.0  # the mouth slides to that side, its corner there tucks in
             add(_bump(x, y, sgn * 0.01, my, 0.036, 0.026), (sgn * 0.008, 0.0, 0.0))
             add(_bump(x, y, sgn * 0.026, my, 0.012, 0.012), (0.0, 0.002, -0.004))
+        elif base.startswith("region"):
+            # a bump of 1-2 cm at a seeded place, moving 3-6 mm in a seeded direction
+            rng = np.random.default_rng(self.seed * 1000 + int(base[6:]))
+            cx, cy = rng.uniform(-0.05, 0.05), rng.uniform(-0.06, 0.05)
+            r = rng.uniform(0.01, 0.02)
+            vec = rng.normal(size=3)
+            add(_bump(x, y, cx, cy, r, r), tuple(rng.uniform(0.003, 0.006) * vec / np.linalg.norm(vec)))
         elif base == "mouthShrugUpper":
             add(_bump(x, y, 0.0, my + 0.008, 0.026, 0.011), (0.0, 0.004, 0.002))
         else:  # pragma: no cover - EXPRESSIONS lists only the names above

@@ -1,0 +1,158 @@
+"""The solver's normal-equation sums on the GPU: Z^T Z per reference from one compute pass (gram.comp).
+
+texels.comp leaves every texel's colour, validity and plate gradient in the texel set's sample buffer;
+gram.comp turns them into the rows of Z (see `primitex.solve.metric.gram_rows` for the same rows in
+numpy) and reduces Z^T Z in workgroup partial sums, and gram_sum.comp adds those. A solver step reads
+back (P+6)^2 floats per reference instead of the texels x controls Jacobian.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import moderngl
+import numpy as np
+
+from .context import activate
+from .programs import compute
+from .projector import Projector, ProjectorError, TexelSet
+
+MAX_COLS = 72  # P + 6, as compiled into gram.comp
+MAX_PARAMS = MAX_COLS - 6
+MAX_REFS = 2
+MAX_RIGID = 8
+CHUNK = 16  # texels per workgroup step
+EXTRA_COLS = 6  # e_r, e_g, e_b, d, hidden, count
+
+
+def n_entries(n_cols: int) -> int:
+    """Entries of the upper triangle of a Gram matrix of `n_cols` columns."""
+    return n_cols * (n_cols + 1) // 2
+
+
+class GramReducer:
+    """Z^T Z of one texel list on the GPU for up to two references (a level's solve)."""
+
+    def __init__(self, projector: Projector, texels: TexelSet, blend_dx: np.ndarray, max_groups: int = 512):
+        dx = np.asarray(blend_dx, dtype=np.float32)
+        if dx.ndim != 3 or dx.shape[0] != texels.n or dx.shape[1] != 3:
+            raise ProjectorError(f"blend_dx must be (texels, 3, controls) = ({texels.n}, 3, K), got {dx.shape}")
+        self.projector, self.texels = projector, texels
+        self.ctx: moderngl.Context = projector.ctx
+        activate(self.ctx)
+        self._gram = compute(self.ctx, "gram.comp")
+        self._sum = compute(self.ctx, "gram_sum.comp")
+        n = texels.n
+        # [slot][texel][xyz]: consecutive texels of one control are adjacent
+        self._dx = self.ctx.buffer(np.ascontiguousarray(dx.transpose(2, 0, 1)).tobytes() if dx.size else b"\0" * 16)
+        self._refs = self.ctx.buffer(reserve=max(MAX_REFS * n * 16, 16))
+        self.n_refs = 0
+        self.groups = max(1, min(-(-n // CHUNK), max_groups))
+        self._partials: moderngl.Buffer | None = None
+        self._total: moderngl.Buffer | None = None
+        self._cols = 0
+
+    def set_references(self, rgb: Sequence[np.ndarray], weight: Sequence[np.ndarray]) -> None:
+        """The references' colours (N, 3) and per-texel weights (N,) (0 where a reference does not see it)."""
+        if not 1 <= len(rgb) <= MAX_REFS or len(rgb) != len(weight):
+            raise ProjectorError(f"1 to {MAX_REFS} references, each with colours and weights, got {len(rgb)}")
+        n = self.texels.n
+        packed = np.zeros((MAX_REFS, n, 4), dtype=np.float32)
+        for q, (c, w) in enumerate(zip(rgb, weight, strict=True)):
+            packed[q, :, :3] = c
+            packed[q, :, 3] = w
+        activate(self.ctx)
+        self._refs.write(packed.tobytes())
+        self.n_refs = len(rgb)
+
+    def _buffers(self, n_cols: int) -> None:
+        if self._cols == n_cols:
+            return
+        for b in (self._partials, self._total):
+            if b is not None:
+                b.release()
+        values = MAX_REFS * n_entries(n_cols)
+        self._partials = self.ctx.buffer(reserve=self.groups * values * 4)
+        self._total = self.ctx.buffer(reserve=values * 4)
+        self._cols = n_cols
+
+    def reduce(self, col_kind: np.ndarray, rigid_q: np.ndarray, rigid_v: np.ndarray, rot: np.ndarray,
+               origin: np.ndarray, inv_sa: np.ndarray, inv_sb: np.ndarray, shift: np.ndarray,
+               hidden_cost: float) -> np.ndarray:
+        """Z^T Z (n_refs, P+6, P+6) float64 from the texel set's current samples (texels.comp ran last).
+
+        col_kind (P,): the blend_dx slot of each column, or -(r+1) for rigid column r whose dX_rest/dtheta
+        is rigid_q[r] @ (X_rest - pivot) + rigid_v[r]; rot/origin: X = rot @ (X_rest - pivot) + origin;
+        inv_sa, inv_sb, shift (n_refs, 3): the metric's per-channel scales and the offset subtracted from d.
+        """
+        kinds = np.asarray(col_kind, dtype=np.int32)
+        p = len(kinds)
+        if not 1 <= p <= MAX_PARAMS:
+            raise ProjectorError(f"the GPU reduction takes 1 to {MAX_PARAMS} controls, got {p}")
+        if self.n_refs == 0:
+            raise ProjectorError("set_references() must come before reduce()")
+        c = p + EXTRA_COLS
+        activate(self.ctx)
+        self._buffers(c)
+        assert self._partials is not None and self._total is not None
+        g = self._gram
+        g["n_texels"].value = self.texels.n
+        g["n_params"].value = p
+        g["n_refs"].value = self.n_refs
+        _write_array(g, "col_kind", np.pad(kinds, (0, MAX_COLS - p)), np.int32)
+        nr = len(rigid_v)
+        if nr > MAX_RIGID:
+            raise ProjectorError(f"at most {MAX_RIGID} rigid controls, got {nr}")
+        q = np.zeros((MAX_RIGID, 3, 3), np.float32)
+        v = np.zeros((MAX_RIGID, 3), np.float32)
+        q[:nr], v[:nr] = rigid_q, rigid_v
+        _write_array(g, "rigid_q", q.transpose(0, 2, 1), np.float32)  # GLSL matrices are column-major
+        _write_array(g, "rigid_v", v, np.float32)
+        g["rot"].write(np.asarray(rot, np.float32).T.tobytes())
+        g["origin"].value = tuple(float(x) for x in origin)
+        for name, arr in (("inv_sa", inv_sa), ("inv_sb", inv_sb), ("shift", shift)):
+            full = np.zeros((MAX_REFS, 3), np.float32)
+            full[: len(arr)] = arr
+            _write_array(g, name, full, np.float32)
+        if "hidden_cost" in g:
+            g["hidden_cost"].value = float(hidden_cost)
+        pr = self.projector
+        pr._bind_mesh()
+        self.texels.buffer.bind_to_storage_buffer(3)
+        self.texels.out.bind_to_storage_buffer(4)
+        self._dx.bind_to_storage_buffer(5)
+        self._refs.bind_to_storage_buffer(6)
+        self._partials.bind_to_storage_buffer(7)
+        self.ctx.memory_barrier()
+        g.run(group_x=self.groups)
+        self.ctx.memory_barrier()
+        values = MAX_REFS * n_entries(c)
+        s = self._sum
+        s["n_values"].value = values
+        s["n_groups"].value = self.groups
+        self._total.bind_to_storage_buffer(8)
+        s.run(group_x=-(-values // 64))
+        flat = np.frombuffer(self._total.read(), dtype=np.float32).astype(np.float64)
+        out = np.zeros((self.n_refs, c, c))
+        iu = np.triu_indices(c)
+        for r in range(self.n_refs):
+            m = np.zeros((c, c))
+            m[iu] = flat[r * n_entries(c): (r + 1) * n_entries(c)]
+            out[r] = m + np.triu(m, 1).T
+        return out
+
+    def release(self) -> None:
+        """Free the GPU buffers."""
+        activate(self.ctx)
+        for b in (self._dx, self._refs, self._partials, self._total):
+            if b is not None:
+                b.release()
+
+
+def _write_array(prog: moderngl.ComputeShader, name: str, values: np.ndarray, dtype: type) -> None:
+    """Write a uniform array whole (compilers may keep fewer elements than declared: write those)."""
+    if name not in prog:
+        return
+    u = prog[name]
+    flat = np.ascontiguousarray(values, dtype=dtype).reshape(len(values), -1)
+    prog[name].write(flat[: max(u.array_length, 1)].tobytes())

@@ -1,0 +1,135 @@
+"""The GPU reduction of the normal equations (gram.comp) and the solver paths built on it.
+
+The algebra (Gram rows -> J^T J, J^T r, cost) is checked against `accumulate` in numpy; the GPU's Gram
+matrices against numpy's on a real level; and whole solves of the gpu path against the scipy path.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from primitex.plates import PlateSequence
+from primitex.solve.level import LevelSolver, SolveSettings, gram_columns, texel_jacobian, uses_gpu, uses_own_lm
+from primitex.solve.metric import Reference, accumulate, from_gram, gram_rows, texture_sigmas
+from primitex.solve.track import ShotTracker
+
+SIZE = 128
+
+
+@pytest.fixture(scope="module")
+def shot(tmp_path_factory, gl_ctx):
+    from primitex.synth.shot import make_shot
+
+    return make_shot(tmp_path_factory.mktemp("gram"), n_frames=4, resolution=(320, 180), albedo_size=256,
+                     noise_sigma=0.005, light_drift=0.1, seed=11)
+
+
+def _settings(**kw) -> SolveSettings:
+    return replace(SolveSettings(levels=(64, SIZE), max_texels=6000, max_nfev=12, ftol=1e-4, xtol=1e-4), **kw)
+
+
+def test_gram_algebra_equals_accumulate_with_weights_hidden_texels_and_any_shift():
+    rng = np.random.default_rng(4)
+    n, p = 700, 5
+    a = rng.random((n, 3))
+    b = 0.8 * a + 0.1 + 0.05 * rng.normal(size=(n, 3))
+    ref = Reference(a, rng.random(n) > 0.1, weight=0.7)
+    valid = rng.random(n) > 0.15
+    weight = np.where(rng.random(n) > 0.2, rng.uniform(0.2, 1.0, n), 0.0)  # fractional mask weights
+    jac = rng.normal(size=(n, 3, p)).astype(np.float32)
+    sigma = texture_sigmas(a, b, ref.valid & valid & (weight > 0))
+    want = accumulate(ref, b, valid, weight, sigma, jac.copy(), hidden_cost=0.8)
+    n_seen = int((ref.valid & (weight > 0)).sum())
+    for shift in (np.zeros(3), np.array([3.0, -2.0, 0.5])):  # the shift cancels exactly
+        z = gram_rows(ref, b, valid, weight, sigma, jac.astype(np.float64), 0.8, shift)
+        got = from_gram(z.T @ z, p, ref.weight, n_seen)
+        assert got.cost == pytest.approx(want.cost, rel=1e-9)
+        np.testing.assert_allclose(got.jtr, want.jtr, rtol=1e-5, atol=1e-7)
+        np.testing.assert_allclose(got.jtj, want.jtj, rtol=1e-5, atol=1e-7)
+        assert (got.n_valid, got.n_seen) == (want.n_valid, want.n_seen)
+
+
+def _level_problem(shot, solver: str, **kw):
+    tr = ShotTracker(shot.rig, shot.camera_true, PlateSequence(shot.plate_pattern, shot.frames),
+                     _settings(solver=solver, **kw))
+    f0, f1 = shot.frames[:2]
+    tr._show(f0, shot.truth[f0])
+    refs = tr.references(shot.truth[f0])
+    tr._show(f1, shot.truth[f0])
+    return tr, refs
+
+
+@pytest.mark.parametrize("n_refs", [1, 2])
+def test_gpu_gram_matches_numpy_on_a_real_level(shot, n_refs):
+    tr, refs = _level_problem(shot, "gpu")
+    rig = shot.rig
+    data = tr._level(SIZE)
+    references = [refs[SIZE], replace(refs[SIZE], weight=0.5)][:n_refs]
+    theta = shot.truth[shot.frames[0]] + np.where(rig.is_rigid(), 0.5, 0.05)
+    tr.projector.update(theta)
+    samples = tr.projector.sample(data.texels, gradient=True).copy()
+    rgb, valid = samples[:, :3].astype(np.float64), samples[:, 3] > 0.5
+    reducer = data.gram_reducer(tr.projector)
+    reducer.set_references([r.rgb for r in references], [np.where(r.valid, data.weights, 0.0) for r in references])
+    for cols in (np.arange(rig.n_params), np.array([1, 4, *np.flatnonzero(rig.is_rigid())[[0, 4]]])):
+        sig = [texture_sigmas(r.rgb, rgb, r.valid & valid) for r in references]
+        shift = np.array([[0.1, 0.2, -0.1]] * n_refs)
+        gpu = reducer.reduce(**gram_columns(rig, data, theta, cols), inv_sa=np.array([1 / s[0] for s in sig]),
+                             inv_sb=np.array([1 / s[1] for s in sig]), shift=shift, hidden_cost=0.9)
+        jac = texel_jacobian(rig, data, samples, theta, cols).astype(np.float64)
+        for q, r in enumerate(references):
+            z = gram_rows(r, rgb, valid, data.weights, sig[q], jac, 0.9, shift[q])
+            want = z.T @ z
+            scale = np.sqrt(np.outer(np.diag(want), np.diag(want))) + 1e-30
+            assert np.max(np.abs(gpu[q] - want) / scale) < 1e-4, (q, cols)
+            assert gpu[q][-1, -1] == (r.valid & valid).sum()  # the count column counts texels in V
+
+
+def test_gpu_and_cpu_normal_equations_agree(shot):
+    tr, refs = _level_problem(shot, "gpu")
+    data = tr._level(SIZE)
+    references = [refs[SIZE], replace(refs[SIZE], weight=0.5)]
+    theta = shot.truth[shot.frames[0]] + 0.02
+    cols = np.arange(shot.rig.n_params)
+    cpu = LevelSolver(shot.rig, tr.projector, data, references, _settings(solver="scipy"))
+    gpu = LevelSolver(shot.rig, tr.projector, data, references, _settings(solver="gpu"))
+    a, b = cpu.normal_equations(theta, cols), gpu.normal_equations(theta, cols)
+    assert b.cost == pytest.approx(a.cost, rel=1e-4)
+    assert (b.n_valid, b.n_seen) == (a.n_valid, a.n_seen)
+    assert np.max(np.abs(b.jtr - a.jtr)) < 1e-3 * np.max(np.abs(a.jtr))
+    assert np.max(np.abs(b.jtj - a.jtj)) < 1e-3 * np.max(np.abs(a.jtj))
+    c = gpu.normal_equations(theta, cols, jacobian=False)  # cost only: no plate gradient needed
+    assert c.cost == pytest.approx(a.cost, rel=1e-4)
+
+
+def test_solver_paths_reach_the_same_controls(shot):
+    """gpu (GPU sums + our LM), cpu (numpy sums + our LM) and scipy (MINPACK) track a shot alike."""
+    from primitex.solve.evaluate import accuracy
+
+    frames = shot.frames
+    out = {}
+    for solver in ("scipy", "cpu", "gpu"):
+        tr = ShotTracker(shot.rig, shot.camera_true, PlateSequence(shot.plate_pattern, frames),
+                         _settings(solver=solver))
+        out[solver] = tr.track(frames, {frames[0]: shot.truth[frames[0]]})
+        tr.projector.release()
+    acc = {k: accuracy(shot.rig, r.frames, shot.truth, shot.camera_true, skip={frames[0]}) for k, r in out.items()}
+    for f in frames[1:]:
+        np.testing.assert_allclose(out["gpu"].frames[f], out["cpu"].frames[f], atol=2e-3, err_msg=f"frame {f}")
+    px = {k: a["vertex_error_px_mean"] for k, a in acc.items()}
+    assert max(px.values()) < 0.6, px
+    assert px["gpu"] < 1.05 * px["scipy"] + 0.02, px
+
+
+def test_paths_that_need_the_host_jacobian_fall_back_to_numpy():
+    s = SolveSettings(solver="gpu")
+    assert uses_gpu(s, 20) and uses_own_lm(s)
+    assert not uses_gpu(replace(s, jacobian="fd"), 20)
+    assert not uses_gpu(replace(s, relevance=True), 20)
+    assert not uses_gpu(s, 200)  # more controls than gram.comp holds
+    assert not uses_own_lm(replace(s, bounds="trf")) and not uses_own_lm(replace(s, solver="scipy"))
+    with pytest.raises(ValueError, match="solver"):
+        uses_gpu(replace(s, solver="cuda"), 3)
