@@ -101,8 +101,9 @@ def test_gpu_and_cpu_normal_equations_agree(shot):
     assert (b.n_valid, b.n_seen) == (a.n_valid, a.n_seen)
     assert np.max(np.abs(b.jtr - a.jtr)) < 1e-3 * np.max(np.abs(a.jtr))
     assert np.max(np.abs(b.jtj - a.jtj)) < 1e-3 * np.max(np.abs(a.jtj))
-    c = gpu.normal_equations(theta, cols, jacobian=False)  # cost only: no plate gradient needed
-    assert c.cost == pytest.approx(a.cost, rel=1e-4)
+    for solver in (gpu, cpu):  # cost only (no plate gradient needed), still in the shape of the controls
+        c = solver.normal_equations(theta, cols, jacobian=False)
+        assert c.cost == pytest.approx(a.cost, rel=1e-4) and c.jtj.shape == (len(cols), len(cols))
 
 
 def test_solver_paths_reach_the_same_controls(shot):
@@ -133,3 +134,26 @@ def test_paths_that_need_the_host_jacobian_fall_back_to_numpy():
     assert not uses_own_lm(replace(s, bounds="trf")) and not uses_own_lm(replace(s, solver="scipy"))
     with pytest.raises(ValueError, match="solver"):
         uses_gpu(replace(s, solver="cuda"), 3)
+
+
+def test_one_pass_over_several_references_equals_their_sum():
+    from primitex.solve.metric import NormalEquations, accumulate_refs
+
+    rng = np.random.default_rng(8)
+    n, p = 900, 4
+    a = rng.random((n, 3))
+    b = 0.9 * a + 0.05 * rng.normal(size=(n, 3))
+    refs = [Reference(a, rng.random(n) > 0.1), Reference(1.2 * a + 0.1, rng.random(n) > 0.3, weight=0.5)]
+    valid = rng.random(n) > 0.1
+    weight = np.where(rng.random(n) > 0.1, rng.uniform(0.3, 1.0, n), 0.0)
+    jac = rng.normal(size=(n, 3, p)).astype(np.float32)
+    sig = [texture_sigmas(r.rgb, b, r.valid & valid & (weight > 0)) for r in refs]
+    want = NormalEquations.zeros(p)
+    for r, s in zip(refs, sig, strict=True):
+        want.add(accumulate(r, b, valid, weight, s, jac.copy(), 0.7))
+    got = accumulate_refs(refs, b, valid, weight, sig, jac, 0.7)
+    assert got.cost == pytest.approx(want.cost, rel=1e-12)
+    np.testing.assert_allclose(got.jtj, want.jtj, rtol=1e-4, atol=1e-6 * np.abs(want.jtj).max())
+    np.testing.assert_allclose(got.jtr, want.jtr, rtol=1e-4, atol=1e-6 * np.abs(want.jtr).max())
+    assert (got.n_valid, got.n_seen) == (want.n_valid, want.n_seen)
+    assert accumulate_refs(refs, b, valid, weight, sig, None, 0.7).cost == pytest.approx(want.cost, rel=1e-12)

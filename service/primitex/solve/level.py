@@ -24,13 +24,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.linalg
+import scipy.sparse
 from scipy.optimize import least_squares
 
 from ..gl.context import renderer_name
 from ..gl.gram import MAX_PARAMS, GramReducer
 from ..gl.projector import Projector, TexelSet
 from ..rig.model import Rig
-from .metric import NormalEquations, Reference, accumulate, compress, from_gram, texture_sigmas
+from .metric import NormalEquations, Reference, accumulate_refs, compress, from_gram, texture_sigmas
 
 
 @dataclass(frozen=True)
@@ -100,6 +101,10 @@ class LevelData:
         self.tri = tri[keep]
         self.bary = bary[keep].astype(np.float64)
         self.corners = rig.faces[self.tri]  # (N, 3) vertex ids
+        # texel points as one sparse product: (N, V) with each texel's barycentrics at its corners
+        self._interp = scipy.sparse.csr_matrix(
+            (self.bary.ravel(), self.corners.ravel(), np.arange(0, 3 * len(self.tri) + 1, 3)),
+            shape=(len(self.tri), len(rig.vertices)))
         self.blend_idx = np.flatnonzero(~rig.is_rigid())
         # dX/dtheta_k in the head's rest frame for every blendshape control, (K, N, 3)
         theta0 = rig.defaults()
@@ -143,7 +148,7 @@ class LevelData:
 
     def points_rest(self, blended: np.ndarray) -> np.ndarray:
         """Texel surface points (N, 3) of blended (rest-frame) vertices."""
-        return np.einsum("nc,ncd->nd", self.bary, blended[self.corners])
+        return self._interp @ blended
 
     def release(self) -> None:
         if getattr(self, "_gram", None) is not None:
@@ -161,7 +166,7 @@ def texel_jacobian(rig: Rig, data: LevelData, samples: np.ndarray, theta: np.nda
     n = data.n
     g = samples[:, 4:13].reshape(n, 3, 3)  # dI_c/dX (world)
     r, _ = rig.rigid_transform(theta)
-    g_rest = np.matmul(g, r.astype(np.float32))
+    g_rest = (g.reshape(-1, 3) @ r.astype(np.float32)).reshape(n, 3, 3)
     dx = data.dx_full
     local = None
     for kind, j in rig.rigid_index().items():
@@ -276,8 +281,7 @@ class LevelSolver:
                 jac = self._fd_jacobian(theta, cols)
                 self.projector.update(theta)
         total = NormalEquations.zeros(len(cols))
-        for ref, sig in zip(self.references, self.sigma, strict=True):
-            total.add(accumulate(ref, rgb, valid, self.data.weights, sig, jac, s.hidden_cost))
+        total.add(accumulate_refs(self.references, rgb, valid, self.data.weights, self.sigma, jac, s.hidden_cost))
         self._regularise(total, theta, cols)
         self.last_counts = (total.n_valid, total.n_seen)
         return total

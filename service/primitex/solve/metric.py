@@ -100,6 +100,56 @@ def accumulate(ref: Reference, rgb: np.ndarray, valid: np.ndarray, weight: np.nd
     return out
 
 
+def accumulate_refs(refs: list[Reference], rgb: np.ndarray, valid: np.ndarray, weight: np.ndarray,
+                    sigmas: list[np.ndarray], jac: np.ndarray | None, hidden_cost: float) -> NormalEquations:
+    """The sum of `accumulate` over several references, with one pass over the Jacobian for all of them.
+
+    J^T J = sum_ic Omega_ic j_ic j_ic^T - sum_qc W_qc / sb_qc^2 m_qc m_qc^T with Omega_ic = sum_q s_q^2
+    w_qi^2 / sb_qc^2 (one GEMM for every reference) and m_qc the weighted means of j; J^T r needs no
+    centring term, since each reference's residuals have zero weighted mean per channel.
+    """
+    p = 0 if jac is None else jac.shape[2]
+    out = NormalEquations.zeros(p)
+    n = len(rgb)
+    omega = np.zeros((n, 3))
+    big_r = np.zeros((n, 3))
+    w2s, corr = [], []
+    for ref, sigma in zip(refs, sigmas, strict=True):
+        seen = ref.valid & (weight > 0)
+        both = seen & valid
+        n_seen, n_valid = int(seen.sum()), int(both.sum())
+        out.n_seen += n_seen
+        out.n_valid += n_valid
+        if n_seen == 0 or n_valid == 0:
+            continue
+        s2 = ref.weight / (3.0 * n_seen)
+        sa, sb = sigma[0], sigma[1]
+        wv = np.where(both, weight, 0.0)
+        w2 = wv * wv
+        wsum = w2.sum()
+        d = ref.rgb / sa - rgb / sb
+        delta = (w2 @ d) / wsum
+        r = np.sqrt(s2) * wv[:, None] * (d - delta)  # zero outside V
+        wh = np.where(seen & ~valid, weight, 0.0) * np.sqrt(s2) * hidden_cost
+        out.cost += float(np.sum(r * r) + 3.0 * np.sum(wh * wh))
+        if jac is not None:
+            omega += s2 * w2[:, None] / (sb * sb)[None, :]
+            big_r += np.sqrt(s2) * wv[:, None] * r / sb[None, :]
+            w2s.append(w2 / wsum)
+            corr.append(s2 * wsum / (sb * sb))  # (3,)
+    if jac is None or not w2s:
+        return out
+    jw = jac * np.sqrt(omega).astype(np.float32)[:, :, None]
+    flat = jw.reshape(-1, p)
+    jtj = (flat.T @ flat).astype(np.float64)
+    means = np.stack([np.stack([w2.astype(np.float32) @ jac[:, c, :] for c in range(3)]) for w2 in w2s])  # (Q,3,P)
+    for m, cq in zip(means.astype(np.float64), corr, strict=True):
+        jtj -= np.einsum("c,cp,cq->pq", cq, m, m)
+    out.jtj = jtj
+    out.jtr = -(jac.reshape(-1, p).T @ big_r.reshape(-1).astype(np.float32)).astype(np.float64)
+    return out
+
+
 GRAM_EXTRA = 6  # columns of a Gram row after the P Jacobian columns: e_r, e_g, e_b, d, hidden, count
 
 
