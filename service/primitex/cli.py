@@ -765,7 +765,57 @@ def build_parser() -> argparse.ArgumentParser:
     de.add_argument("--levels", help="pyramid sizes (default 256,512,1024,2048; --quick 256,512)")
     de.add_argument("--quick", action="store_true", help="a small, fast run (smoke test)")
     de.set_defaults(func=cmd_demo)
+
+    se = sub.add_parser("serve", help="run the service: REST API, event stream and status page",
+                        description="Run the Primitex service (docs/api.md) under uvicorn: sessions, plates, keys, "
+                        "solves on a pool of worker processes, events as SSE, results. GET /health answers when ready; "
+                        "API docs at /docs.")
+    se.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
+    se.add_argument("--port", type=int, default=8000, help="port (default 8000)")
+    se.add_argument("--data-dir", default="primitex-data", help="where sessions, results and the event log are kept "
+                    "(default ./primitex-data)")
+    se.add_argument("--workers", type=int, help="solve workers (default: one per GPU, on llvmpipe cores // 2)")
+    se.add_argument("--backend", choices=("local", "ray"), default="local", help="where segments solve: local "
+                    "process pool (default) or a Ray cluster")
+    se.add_argument("--ray-address", help="Ray cluster address for --backend ray (default: start or find one)")
+    se.add_argument("--token", help="require 'Authorization: Bearer TOKEN' on every route but /health "
+                    "(default: $PRIMITEX_TOKEN, else none)")
+    se.add_argument("--allow-root", action="append", default=[], metavar="DIR",
+                    help="a folder referenced rigs, cameras and plates may come from (repeat for several)")
+    se.add_argument("--max-upload-mb", type=int, default=2048, help="largest uploaded file in MiB (default 2048)")
+    se.add_argument("--no-resume", action="store_true", help="leave interrupted solves interrupted at startup "
+                    "(the next solve call resumes them)")
+    se.add_argument("--demo", action="store_true", help="create a synthetic demo session and start solving it")
+    se.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
+    se.set_defaults(func=cmd_serve)
     return p
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    """`primitex serve`: run the service until interrupted."""
+    from .api.config import ServiceConfig
+    from .api.server import serve
+
+    if not 0 < args.port < 65536:
+        raise CLIError(f"--port {args.port}: expected 1..65535")
+    if args.workers is not None and args.workers < 1:
+        raise CLIError(f"--workers {args.workers}: at least 1")
+    if args.max_upload_mb < 1:
+        raise CLIError(f"--max-upload-mb {args.max_upload_mb}: at least 1")
+    for root in args.allow_root:
+        if not Path(root).is_dir():
+            raise CLIError(f"--allow-root {root}: not a folder")
+    if args.backend == "ray":
+        try:
+            from .api.backends import ray as _ray  # noqa: F401
+        except ImportError as exc:
+            raise CLIError(f"--backend ray is not available ({exc}); use --backend local") from None
+    opts = {"address": args.ray_address} if args.backend == "ray" and args.ray_address else {}
+    config = ServiceConfig.from_env(data_dir=Path(args.data_dir), workers=args.workers, backend=args.backend,
+                                    backend_opts=opts, token=args.token, allow_roots=list(args.allow_root),
+                                    max_upload_mb=args.max_upload_mb, demo=args.demo, resume=not args.no_resume)
+    serve(config, host=args.host, port=args.port, log_level=args.log_level)
+    return 0
 
 
 def _unexpected(exc: BaseException) -> None:

@@ -1,0 +1,118 @@
+"""create_app: the FastAPI app of `primitex serve` (docs/api.md), with its store, backend and scheduler.
+
+Startup opens the store, removes half-created session folders, starts the backend's workers and re-queues
+solves a previous run left unfinished; `/health` answers once that is done. Shutdown closes the workers.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from dataclasses import dataclass
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.responses import JSONResponse
+
+from .. import __version__
+from .backends.base import Backend, make_backend
+from .config import ServiceConfig
+from .events import Hub
+from .models import Health
+from .routes import router
+from .scheduler import Scheduler
+from .security import ApiError, Roots, TokenMiddleware
+from .sessions import Sessions
+from .store import Store
+
+log = logging.getLogger("primitex.api")
+
+
+@dataclass
+class Service:
+    """Everything the routes use, built at startup."""
+
+    config: ServiceConfig
+    store: Store
+    roots: Roots
+    sessions: Sessions
+    backend: Backend
+    scheduler: Scheduler
+    hub: Hub
+    workers: int
+
+    def exists(self, sid: str) -> bool:
+        """Whether a session is still there."""
+        return self.store.session_row(sid) is not None
+
+
+def build_service(config: ServiceConfig, backend: Backend | None = None) -> Service:
+    """Open the store and start the backend (the server process never creates a GL context)."""
+    store = Store(config.data_dir)
+    hub = Hub()
+    store.on_event = hub.publish
+    roots = Roots(config.allow_roots)
+    sessions = Sessions(store, roots, config.max_upload_bytes)
+    sessions.cleanup_orphans()
+    if backend is None:
+        from .backends.local import default_workers
+
+        backend = make_backend(config.backend, config.workers or default_workers(), **config.backend_opts)
+    workers = int(getattr(backend, "capacity", None) or config.workers or 1)
+    scheduler = Scheduler(store, sessions, backend, workers)
+    return Service(config, store, roots, sessions, backend, scheduler, hub, workers)
+
+
+def create_app(config: ServiceConfig | None = None) -> FastAPI:
+    """The app; its lifespan builds the Service (store, workers, recovery) and tears it down."""
+    config = config or ServiceConfig.from_env()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        service = await asyncio.to_thread(build_service, config)
+        service.hub.attach(asyncio.get_running_loop())
+        app.state.service = service
+        n = await asyncio.to_thread(service.scheduler.recover, config.resume)
+        if n:
+            log.info("resumed %d interrupted solve(s)", n)
+        if config.demo:
+            from .demo import start_demo
+
+            start_demo(service)
+        app.state.ready = True
+        try:
+            yield
+        finally:
+            app.state.ready = False
+            service.hub.wake_all()
+            service.scheduler.close()
+            await asyncio.to_thread(service.backend.close)
+            service.store.close()
+
+    app = FastAPI(title="Primitex", version=__version__, lifespan=lifespan,
+                  description="Markerless facial motion capture service: sessions, plates, keys, solves, events "
+                  "and results (docs/api.md).")
+    app.state.ready = False
+
+    @app.exception_handler(ApiError)
+    async def _api_error(_: Request, exc: ApiError) -> JSONResponse:
+        return JSONResponse({"detail": exc.detail}, status_code=exc.status)
+
+    @app.get("/health", response_model=Health, responses={503: {"description": "not ready"}})
+    async def health(request: Request) -> Any:
+        """200 once the service is ready (store open, workers started, interrupted solves re-queued)."""
+        if not getattr(request.app.state, "ready", False):
+            return JSONResponse({"detail": "starting or shutting down"}, status_code=503)
+        s: Service = request.app.state.service
+        return {"status": "ok", "version": __version__, "workers": s.workers, "backend": s.backend.name}
+
+    app.include_router(router)
+    from .. import web
+
+    if hasattr(web, "install"):
+        web.install(app)
+    if config.token:
+        app.add_middleware(TokenMiddleware, token=config.token)
+    return app

@@ -1,0 +1,123 @@
+"""Durable file writes for the service: atomic rename with fsync, streamed uploads with a size limit, hashes.
+
+A file the service acknowledges is fsynced and renamed into place (and its folder fsynced), so a kill -9 or
+power cut leaves either the old file or the new one, never half of one.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+from collections.abc import AsyncIterator, Iterable
+from pathlib import Path
+from typing import BinaryIO
+
+CHUNK = 1 << 20
+
+
+class UploadTooLarge(Exception):
+    """An upload went over the size limit (the partial file is removed)."""
+
+
+def fsync_dir(folder: Path) -> None:
+    """fsync a folder so a rename inside it is durable."""
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _tmp_for(path: Path) -> Path:
+    return path.with_name(f".{path.name}.part{os.getpid()}.{os.urandom(4).hex()}")
+
+
+def write_bytes_atomic(path: Path, data: bytes) -> Path:
+    """Write `data` to `path` through a fsynced temporary file and a rename."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _tmp_for(path)
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+        fsync_dir(path.parent)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
+
+
+def copy_stream_atomic(src: BinaryIO, path: Path, limit: int) -> str:
+    """Copy a file object to `path` atomically, at most `limit` bytes (UploadTooLarge); returns its SHA-256."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _tmp_for(path)
+    h = hashlib.sha256()
+    n = 0
+    try:
+        with open(tmp, "wb") as fh:
+            while chunk := src.read(CHUNK):
+                n += len(chunk)
+                if n > limit:
+                    raise UploadTooLarge(f"{path.name} is larger than the upload limit of {limit // (1 << 20)} MiB")
+                h.update(chunk)
+                fh.write(chunk)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+        fsync_dir(path.parent)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return h.hexdigest()
+
+
+async def receive_to_temp(chunks: AsyncIterator[bytes], folder: Path, name: str, limit: int) -> tuple[Path, str]:
+    """Stream request body chunks into a fsynced temporary file in `folder`; returns (temp path, SHA-256)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    tmp = _tmp_for(folder / name)
+    h = hashlib.sha256()
+    n = 0
+    ok = False
+    try:
+        with open(tmp, "wb") as fh:
+            async for chunk in chunks:
+                n += len(chunk)
+                if n > limit:
+                    raise UploadTooLarge(f"{name} is larger than the upload limit of {limit // (1 << 20)} MiB")
+                h.update(chunk)
+                fh.write(chunk)
+            fh.flush()
+            os.fsync(fh.fileno())
+        ok = True
+    finally:
+        if not ok:
+            tmp.unlink(missing_ok=True)
+    return tmp, h.hexdigest()
+
+
+def commit_temp(tmp: Path, path: Path) -> Path:
+    """Rename a fsynced temporary file over `path` and fsync the folder."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    os.replace(tmp, path)
+    fsync_dir(path.parent)
+    return path
+
+
+def sha256_file(path: Path) -> str:
+    """SHA-256 hex digest of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while chunk := fh.read(CHUNK):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def sha256_text(parts: Iterable[str]) -> str:
+    """SHA-256 hex digest of strings joined by newlines (for input fingerprints)."""
+    return hashlib.sha256("\n".join(parts).encode("utf-8")).hexdigest()
+
+
+def remove_tree(folder: Path) -> None:
+    """Remove a folder the service owns (missing is fine)."""
+    shutil.rmtree(folder, ignore_errors=True)

@@ -1,0 +1,54 @@
+"""Results assembled from the stored frames: DESIGN.md's result JSON and its CSV, Maya .anim and glTF exports."""
+
+from __future__ import annotations
+
+import os
+import secrets
+from pathlib import Path
+from typing import Any
+
+from ..rig.model import Rig
+from .security import ApiError
+from .store import Store
+
+MEDIA = {"json": "application/json", "csv": "text/csv", "anim": "text/plain", "gltf": "model/gltf-binary"}
+SUFFIX = {"json": "json", "csv": "csv", "anim": "anim", "gltf": "glb"}
+
+
+def result_doc(store: Store, sid: str, rig: Rig) -> dict[str, Any]:
+    """The result JSON: every key (stats {"key": true}) and every solved frame with its stats; 404 when none."""
+    frames = store.frames(sid)
+    if not frames:
+        raise ApiError(404, "nothing is solved yet in this session")
+    keys = store.keys(sid)
+    out_frames: dict[str, dict[str, float]] = {}
+    stats: dict[str, Any] = {}
+    for f in sorted(set(frames) | set(keys)):
+        if f in keys:
+            out_frames[str(f)] = rig.params_to_dict(rig.params_from_dict(keys[f]))
+            stats[str(f)] = {"key": True}
+        else:
+            out_frames[str(f)] = frames[f][0]
+            stats[str(f)] = frames[f][1]
+    return {"params": list(rig.param_names), "frames": out_frames, "stats": stats}
+
+
+def export_bytes(doc: dict[str, Any], fmt: str, rig: Rig, scratch: Path) -> bytes:
+    """The CSV, .anim or glTF (.glb) export of a result doc."""
+    from ..export import ExportError, anim_text, csv_text, result_from_dict, write_gltf
+
+    res = result_from_dict(doc, "result")
+    try:
+        if fmt == "csv":
+            return csv_text(res, rig).encode("utf-8")
+        if fmt == "anim":
+            return anim_text(res, rig).encode("utf-8")
+        scratch.mkdir(parents=True, exist_ok=True)
+        path = scratch / f"result-{os.getpid()}-{secrets.token_hex(4)}.glb"
+        try:
+            write_gltf(res, rig, path)
+            return path.read_bytes()
+        finally:
+            path.unlink(missing_ok=True)
+    except ExportError as exc:
+        raise ApiError(400, f"export {fmt}: {exc}") from None

@@ -1,0 +1,379 @@
+"""The /v1 routes of docs/api.md: thin handlers over Sessions, Scheduler, the store and the event stream.
+
+Blocking work (file checks, rig loading, SQLite writes) runs in the thread pool, never in the event loop.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from fastapi import APIRouter, Body, Depends, Header, Query, Request, Response
+from fastapi import Path as PathParam
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import FileResponse, JSONResponse, StreamingResponse
+from fastapi.sse import EventSourceResponse
+from pydantic import ValidationError
+from starlette.concurrency import run_in_threadpool
+
+from . import models as m
+from .events import follow, jsonl_line, parse_last_event_id, sse_item
+from .files import UploadTooLarge, receive_to_temp
+from .results import MEDIA, SUFFIX, export_bytes, result_doc
+from .scheduler import public_solve
+from .security import ApiError
+from .sessions import MASK_EXTS, MAX_FRAME, PLATE_EXT
+
+router = APIRouter(prefix="/v1")
+Frame = Annotated[int, PathParam(ge=0, le=MAX_FRAME, description="frame number")]
+ERRORS: dict[int | str, dict[str, Any]] = {s: {"model": m.ErrorOut} for s in (400, 401, 403, 404, 409, 413)}
+
+
+def svc(request: Request) -> Any:
+    """The app's Service (store, sessions, scheduler, hub, config)."""
+    return request.app.state.service
+
+
+def session_row(sid: Annotated[str, PathParam(max_length=200)], request: Request) -> dict[str, Any]:
+    """Dependency: the session named by {sid} (id or name), else 404."""
+    return svc(request).sessions.get_row(sid)
+
+
+Row = Annotated[dict[str, Any], Depends(session_row)]
+
+
+def _view(request: Request, sid: str) -> dict[str, Any]:
+    s = svc(request)
+    return s.sessions.view(s.sessions.get_row(sid))
+
+
+# ---- sessions -------------------------------------------------------------------------------------------
+_CREATE_BODY = {
+    "requestBody": {"required": True, "content": {
+        "application/json": {"schema": m.SessionReference.model_json_schema()},
+        "multipart/form-data": {"schema": {
+            "type": "object", "required": ["name", "rig", "camera"],
+            "properties": {"name": {"type": "string", "pattern": m.NAME_PATTERN},
+                           "rig": {"type": "string", "format": "binary"},
+                           "rig_files": {"type": "array", "items": {"type": "string", "format": "binary"}},
+                           "camera": {"type": "string", "format": "binary"},
+                           "settings": {"type": "string", "description": "JSON object of solve settings"}}}}}}}
+
+
+@router.post("/sessions", response_model=m.Session, status_code=201, openapi_extra=_CREATE_BODY,
+             responses={200: {"model": m.Session, "description": "the existing session (same name and inputs)"},
+                        **ERRORS})
+async def create_session(request: Request) -> Any:
+    """Create a session from uploaded files (multipart) or referenced paths (JSON); idempotent by name."""
+    s = svc(request)
+    ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    length = request.headers.get("content-length")
+    if length and length.isdigit() and int(length) > 4 * s.config.max_upload_bytes:
+        raise ApiError(413, f"request body of {int(length)} bytes is over the upload limit")
+    if ctype == "application/json":
+        try:
+            raw = await request.json()
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise ApiError(400, f"request body is not valid JSON ({exc})") from None
+        try:
+            req = m.SessionReference.model_validate(raw)
+        except ValidationError as exc:
+            raise RequestValidationError(exc.errors(include_url=False)) from None
+        row, created = await run_in_threadpool(s.sessions.create_reference, req.name, req.rig_path, req.camera_path,
+                                               req.settings)
+    elif ctype == "multipart/form-data":
+        form = await request.form(max_files=1000, max_fields=50, max_part_size=1 << 20)
+        try:
+            row, created = await run_in_threadpool(_create_from_form, s, form)
+        finally:
+            await form.close()
+    else:
+        raise ApiError(400, f"content type {ctype or 'none'!r}: send multipart/form-data (uploads) or "
+                       "application/json (referenced paths)")
+    return JSONResponse(s.sessions.view(row), status_code=201 if created else 200)
+
+
+def _create_from_form(s: Any, form: Any) -> tuple[dict[str, Any], bool]:
+    import re
+
+    unknown = sorted(set(form.keys()) - {"name", "rig", "rig_files", "camera", "settings"})
+    if unknown:
+        raise ApiError(400, f"unknown form field(s) {', '.join(unknown)}; expected name, rig, rig_files, camera, "
+                       "settings")
+    name = form.get("name")
+    if not isinstance(name, str) or not re.fullmatch(m.NAME_PATTERN, name):
+        raise ApiError(400, f"name {name if isinstance(name, str) else None!r}: required, 1-100 of A-Z a-z 0-9 . _ -")
+
+    def one_file(field: str) -> Any:
+        items = form.getlist(field)
+        if len(items) != 1 or isinstance(items[0], str):
+            raise ApiError(400, f"{field}: exactly one uploaded file is required")
+        return items[0]
+
+    rig, cam = one_file("rig"), one_file("camera")
+    extra = form.getlist("rig_files")
+    if any(isinstance(f, str) for f in extra):
+        raise ApiError(400, "rig_files: every item must be an uploaded file")
+    settings = form.get("settings")
+    if settings is not None and not isinstance(settings, str):
+        raise ApiError(400, "settings must be a JSON string, not a file")
+    for f in [rig, cam, *extra]:
+        if f.size is not None and f.size > s.config.max_upload_bytes:
+            raise ApiError(413, f"{f.filename} is larger than the upload limit of {s.config.max_upload_mb} MiB")
+    return s.sessions.create_upload(name, (rig.filename, rig.file), [(f.filename, f.file) for f in extra],
+                                    (cam.filename, cam.file), settings)
+
+
+@router.get("/sessions", response_model=m.SessionList, responses=ERRORS)
+def list_sessions(request: Request) -> Any:
+    """Every session, newest first."""
+    s = svc(request)
+    out = []
+    for sid in s.store.session_ids():
+        row = s.store.session_row(sid)
+        if row is not None:
+            out.append(s.sessions.view(row))
+    return {"sessions": out}
+
+
+@router.get("/sessions/{sid}", response_model=m.Session, responses=ERRORS)
+def get_session(row: Row, request: Request) -> Any:
+    """One session."""
+    return svc(request).sessions.view(row)
+
+
+@router.delete("/sessions/{sid}", status_code=204, responses=ERRORS)
+def delete_session(row: Row, request: Request) -> Response:
+    """Cancel the session's solve and remove it with its own files (referenced files stay)."""
+    s = svc(request)
+    sid = row["id"]
+    with s.sessions.locked(sid):
+        s.scheduler.forget_session(sid)
+        with s.store.transaction() as tx:
+            tx.delete_session(sid)
+        s.sessions.delete_files(sid)
+    s.hub.publish(sid)
+    return Response(status_code=204)
+
+
+# ---- plates ---------------------------------------------------------------------------------------------
+@router.put("/sessions/{sid}/plates/{frame}", response_model=m.Session, responses=ERRORS,
+            openapi_extra={"requestBody": {"required": True, "content": {
+                "application/octet-stream": {"schema": {"type": "string", "format": "binary"}}}}})
+async def put_plate(row: Row, frame: Frame, request: Request,
+                    ext: Annotated[str, Query(pattern=PLATE_EXT.pattern, description="file extension")] = "exr"
+                    ) -> Any:
+    """Upload one frame's plate (streamed to disk, checked, renamed into place)."""
+    s = svc(request)
+    sid = row["id"]
+    if s.scheduler.active(sid):
+        raise ApiError(409, "a solve of this session is queued or running: plates cannot change until it ends")
+    folder = s.store.session_dir(sid) / "plates"
+    try:
+        tmp, sha = await receive_to_temp(request.stream(), folder, f"plate.{frame}.{ext}", s.config.max_upload_bytes)
+    except UploadTooLarge as exc:
+        raise ApiError(413, str(exc)) from None
+
+    def commit() -> None:
+        try:
+            with s.sessions.locked(sid):
+                if s.scheduler.active(sid):
+                    raise ApiError(409, "a solve of this session is queued or running: plates cannot change until "
+                                   "it ends")
+                s.sessions.put_plate(s.sessions.get_row(sid), frame, ext, tmp, sha)
+        finally:
+            tmp.unlink(missing_ok=True)
+
+    await run_in_threadpool(commit)
+    return await run_in_threadpool(_view, request, sid)
+
+
+@router.post("/sessions/{sid}/plates", response_model=m.Session, responses=ERRORS)
+def reference_plates(row: Row, body: m.PlatesReference, request: Request) -> Any:
+    """Point the session at a plate pattern + frame range under an allowed root."""
+    s = svc(request)
+    sid = row["id"]
+    with s.sessions.locked(sid):
+        if s.scheduler.active(sid):
+            raise ApiError(409, "a solve of this session is queued or running: plates cannot change until it ends")
+        s.sessions.reference_plates(s.sessions.get_row(sid), body.pattern, body.frames, body.colorspace)
+    return _view(request, sid)
+
+
+@router.get("/sessions/{sid}/plates", response_model=m.PlatesOut, responses=ERRORS)
+def get_plates(row: Row) -> Any:
+    """The session's plates: source, pattern, frames, resolution."""
+    p = row["doc"].get("plates") or {}
+    return {"source": p.get("source"), "pattern": p.get("pattern"), "frames": p.get("frames") or [],
+            "resolution": p.get("resolution")}
+
+
+# ---- keys and mask --------------------------------------------------------------------------------------
+@router.put("/sessions/{sid}/keys/{frame}", response_model=m.KeyOut, responses=ERRORS)
+def put_key(row: Row, frame: Frame, params: Annotated[m.Params, Body(max_length=10000)], request: Request) -> Any:
+    """Set a key: a params dict of the rig's controls."""
+    return {"frame": frame, "params": svc(request).sessions.put_key(row, frame, params)}
+
+
+@router.get("/sessions/{sid}/keys", response_model=dict[str, dict[str, float]], responses=ERRORS)
+def get_keys(row: Row, request: Request) -> Any:
+    """Every key, {"frame": params}."""
+    return {str(f): p for f, p in svc(request).store.keys(row["id"]).items()}
+
+
+@router.delete("/sessions/{sid}/keys/{frame}", status_code=204, responses=ERRORS)
+def delete_key(row: Row, frame: Frame, request: Request) -> Response:
+    """Remove a key."""
+    svc(request).sessions.delete_key(row, frame)
+    return Response(status_code=204)
+
+
+@router.put("/sessions/{sid}/mask", response_model=m.Session, responses=ERRORS,
+            openapi_extra={"requestBody": {"required": True, "content": {
+                "application/octet-stream": {"schema": {"type": "string", "format": "binary"}}}}})
+async def put_mask(row: Row, request: Request,
+                   ext: Annotated[Literal[MASK_EXTS], Query(description="png, exr, json, ...")] = "png"  # type: ignore[valid-type]
+                   ) -> Any:
+    """Upload a texture-space mask (an image or a mask JSON)."""
+    s = svc(request)
+    sid = row["id"]
+    try:
+        tmp, _ = await receive_to_temp(request.stream(), s.store.session_dir(sid), "mask", s.config.max_upload_bytes)
+    except UploadTooLarge as exc:
+        raise ApiError(413, str(exc)) from None
+
+    def commit() -> None:
+        try:
+            with s.sessions.locked(sid):
+                s.sessions.put_mask(s.sessions.get_row(sid), ext, tmp)
+        finally:
+            tmp.unlink(missing_ok=True)
+
+    await run_in_threadpool(commit)
+    return await run_in_threadpool(_view, request, sid)
+
+
+@router.delete("/sessions/{sid}/mask", status_code=204, responses=ERRORS)
+def delete_mask(row: Row, request: Request) -> Response:
+    """Remove the mask."""
+    s = svc(request)
+    with s.sessions.locked(row["id"]):
+        s.sessions.delete_mask(s.sessions.get_row(row["id"]))
+    return Response(status_code=204)
+
+
+# ---- solves ---------------------------------------------------------------------------------------------
+@router.post("/sessions/{sid}/solves", response_model=m.Solve, status_code=202, responses=ERRORS)
+def start_solve(row: Row, request: Request, body: Annotated[m.SolveRequest | None, Body()] = None) -> Any:
+    """Queue a solve of a frame range (frames already solved from the same keys are kept unless resolve)."""
+    body = body or m.SolveRequest()
+    return svc(request).scheduler.start(row, body.frames, body.levels, body.resolve, body.lock, body.settings)
+
+
+@router.get("/sessions/{sid}/solves", response_model=m.SolveList, responses=ERRORS)
+def list_solves(row: Row, request: Request) -> Any:
+    """The session's solves, newest first."""
+    return {"solves": [public_solve(d) for d in svc(request).store.solves(row["id"])]}
+
+
+@router.get("/sessions/{sid}/solves/{solve_id}", response_model=m.Solve, responses=ERRORS)
+def get_solve(row: Row, solve_id: Annotated[int, PathParam(ge=1, le=1 << 31)], request: Request) -> Any:
+    """One solve."""
+    doc = svc(request).store.solve(row["id"], solve_id)
+    if doc is None:
+        raise ApiError(404, f"no solve {solve_id} in this session")
+    return public_solve(doc)
+
+
+@router.post("/sessions/{sid}/solves/{solve_id}/cancel", response_model=m.Solve, responses=ERRORS)
+def cancel_solve(row: Row, solve_id: Annotated[int, PathParam(ge=1, le=1 << 31)], request: Request) -> Any:
+    """Cancel a solve between frames (solved frames stay)."""
+    return svc(request).scheduler.cancel(row["id"], solve_id)
+
+
+# ---- events ---------------------------------------------------------------------------------------------
+def stream_start(last_event_id: Annotated[str | None, Header(alias="Last-Event-ID")] = None,
+                 after: Annotated[int | None, Query(ge=0)] = None) -> int:
+    """Dependency: the id a stream starts after (Last-Event-ID header, else ?after)."""
+    try:
+        return parse_last_event_id(last_event_id, after)
+    except ValueError:
+        raise ApiError(400, f"Last-Event-ID {last_event_id!r} is not an event id (a non-negative integer)") from None
+
+
+@router.get("/sessions/{sid}/events", response_class=EventSourceResponse, responses=ERRORS)
+async def events_sse(row: Row, request: Request, start: Annotated[int, Depends(stream_start)],
+                     until: Annotated[Literal["idle"] | None, Query()] = None) -> Any:
+    """The session's events as Server-Sent Events, from after Last-Event-ID; keeps streaming new ones."""
+    s = svc(request)
+    async for ev in follow(s.store, s.hub, row["id"], start, True, until == "idle", s.scheduler.active,
+                           s.exists):
+        yield sse_item(ev)
+
+
+@router.get("/sessions/{sid}/events.jsonl", responses={200: {"content": {"application/x-ndjson": {}}}, **ERRORS})
+async def events_jsonl(row: Row, request: Request, start: Annotated[int, Depends(stream_start)],
+                       follow_: Annotated[bool, Query(alias="follow")] = False,
+                       until: Annotated[Literal["idle"] | None, Query()] = None) -> StreamingResponse:
+    """The session's events as JSON lines; without follow it ends after the last event so far."""
+    s = svc(request)
+
+    async def gen() -> Any:
+        async for ev in follow(s.store, s.hub, row["id"], start, follow_ or until == "idle", until == "idle",
+                               s.scheduler.active, s.exists):
+            if ev is not None:
+                yield jsonl_line(ev)
+
+    return StreamingResponse(gen(), media_type="application/x-ndjson", headers={"Cache-Control": "no-cache"})
+
+
+# ---- results and previews -------------------------------------------------------------------------------
+@router.get("/sessions/{sid}/result", responses={200: {"content": {v: {} for v in MEDIA.values()}}, **ERRORS})
+def get_result(row: Row, request: Request,
+               format: Annotated[Literal["json", "csv", "anim", "gltf"], Query()] = "json") -> Response:  # noqa: A002
+    """The result JSON (keys and every solved frame) or its CSV / Maya .anim / glTF export."""
+    s = svc(request)
+    rig = s.sessions.rig(row["id"], row["doc"])
+    doc = result_doc(s.store, row["id"], rig)
+    if format == "json":
+        return JSONResponse(doc)
+    data = export_bytes(doc, format, rig, s.store.session_dir(row["id"]) / "exports")
+    name = f"{row['name']}.{SUFFIX[format]}"
+    return Response(data, media_type=MEDIA[format], headers={"Content-Disposition": f'attachment; filename="{name}"'})
+
+
+@router.get("/sessions/{sid}/frames/{frame}", response_model=m.FrameOut, responses=ERRORS)
+def get_frame(row: Row, frame: Frame, request: Request) -> Any:
+    """One solved frame's params and stats."""
+    got = svc(request).store.frame(row["id"], frame)
+    if got is None:
+        raise ApiError(404, f"frame {frame} is not solved")
+    return {"frame": frame, "params": got[0], "stats": got[1]}
+
+
+@router.get("/sessions/{sid}/preview/{kind}.png", response_class=FileResponse,
+            responses={200: {"content": {"image/png": {}}}, **ERRORS})
+def get_preview(row: Row, kind: Literal["pyramid", "overlay"], request: Request,
+                frame: Annotated[int | None, Query(ge=0, le=MAX_FRAME)] = None) -> Any:
+    """The latest preview PNG written by the worker (or the one of ?frame=N when it was kept); 404 until then."""
+    folder = svc(request).store.session_dir(row["id"]) / "previews"
+    path = folder / f"{kind}.png"
+    if frame is not None:
+        kept = folder / str(frame) / f"{kind}.png"
+        if kept.is_file():
+            path = kept
+        else:
+            meta = _preview_frame(folder)
+            if meta != frame:
+                raise ApiError(404, f"no {kind} preview of frame {frame}")
+    if not path.is_file():
+        raise ApiError(404, f"no {kind} preview yet")
+    return FileResponse(path, media_type="image/png", headers={"Cache-Control": "no-cache"})
+
+
+def _preview_frame(folder: Path) -> int | None:
+    try:
+        return int(json.loads((folder / "preview.json").read_text())["frame"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None

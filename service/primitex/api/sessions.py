@@ -1,0 +1,420 @@
+"""Sessions: create (upload or reference), look up, delete; plates, keys, mask. Every check names what is wrong.
+
+A session's files live in `DATA/sessions/ID/` (rig/, camera/, plates/, mask.*, previews/); referenced
+inputs stay where they are and only their paths are kept. The rig of each session is loaded once and cached
+(no GL here: the server process never renders).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import secrets
+import threading
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, BinaryIO
+
+from ..rig.model import Rig
+from .files import UploadTooLarge, commit_temp, copy_stream_atomic, fsync_dir, remove_tree, sha256_file, sha256_text
+from .security import ApiError, Roots, check_rig_refs
+from .store import Store, now_iso
+
+RIG_EXTS = (".glb", ".gltf", ".json", ".obj")
+FILE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,199}$")
+PLATE_EXT = re.compile(r"^[A-Za-z0-9]{1,10}$")
+MASK_EXTS = ("png", "exr", "json", "tif", "tiff", "jpg", "jpeg")
+MAX_FRAME = 10_000_000
+SOLVE_TO_SESSION = {"queued": "queued", "running": "solving", "done": "done", "failed": "failed",
+                    "cancelled": "cancelled", "interrupted": "interrupted"}
+
+
+def canonical(o: Any) -> str:
+    """Canonical JSON (sorted keys) for fingerprints."""
+    return json.dumps(o, sort_keys=True, separators=(",", ":"))
+
+
+def check_settings(settings: Any, what: str = "settings") -> dict[str, Any]:
+    """Solve settings as a dict, checked against SolveSettings (400 naming unknown fields or bad values)."""
+    from ..solve.jobs import settings_from_dict
+
+    if settings is None:
+        return {}
+    if not isinstance(settings, dict):
+        raise ApiError(400, f"{what} must be a JSON object of solve settings, e.g. {{\"max_nfev\": 6}}")
+    try:
+        settings_from_dict(settings)
+    except (ValueError, TypeError) as exc:
+        raise ApiError(400, f"{what}: {exc}") from None
+    return dict(settings)
+
+
+def safe_file_name(name: str | None, what: str, allow_targets: bool = False) -> str:
+    """A base file name for an upload (or targets/NAME.obj); 400 for folders, '..' or odd characters."""
+    raw = (name or "").replace("\\", "/")
+    parts = raw.split("/")
+    if allow_targets and len(parts) == 2 and parts[0] == "targets" and FILE_NAME.match(parts[1]):
+        return raw
+    if len(parts) != 1 or not FILE_NAME.match(raw) or raw in (".", ".."):
+        raise ApiError(400, f"{what} file name {name!r} is not allowed: use a plain name of letters, digits, '.', "
+                       "'_' and '-'" + (" (or targets/NAME.obj)" if allow_targets else ""))
+    return raw
+
+
+class Sessions:
+    """Session records and their inputs."""
+
+    def __init__(self, store: Store, roots: Roots, max_upload: int) -> None:
+        self.store = store
+        self.roots = roots
+        self.max_upload = max_upload
+        self._create_lock = threading.Lock()
+        self._rigs: dict[str, Rig] = {}
+        self._rig_lock = threading.Lock()
+        self._doc_locks: dict[str, threading.RLock] = {}
+
+    def locked(self, sid: str) -> threading.RLock:
+        """The lock that serialises read-modify-writes of one session's doc (plates, mask, solves)."""
+        with self._rig_lock:
+            return self._doc_locks.setdefault(sid, threading.RLock())
+
+    # ---- lookup ---------------------------------------------------------------------------------------
+    def get_row(self, ref: str) -> dict[str, Any]:
+        """The session row for an id or a name; 404 when there is none."""
+        row = self.store.session_row(ref)
+        if row is None:
+            raise ApiError(404, f"no session {ref!r}")
+        return row
+
+    def rig(self, sid: str, doc: dict[str, Any] | None = None) -> Rig:
+        """The session's rig (loaded once)."""
+        with self._rig_lock:
+            rig = self._rigs.get(sid)
+        if rig is None:
+            from ..rig import load_rig
+
+            doc = doc or self.get_row(sid)["doc"]
+            rig = load_rig(doc["rig"]["path"])
+            with self._rig_lock:
+                self._rigs[sid] = rig
+        return rig
+
+    def forget(self, sid: str) -> None:
+        """Drop the cached rig of a deleted session."""
+        with self._rig_lock:
+            self._rigs.pop(sid, None)
+            self._doc_locks.pop(sid, None)
+
+    def view(self, row: dict[str, Any]) -> dict[str, Any]:
+        """The Session object of docs/api.md."""
+        sid, doc = row["id"], row["doc"]
+        solves = self.store.solves(sid)
+        latest = solves[0] if solves else None
+        plates = doc.get("plates") or {}
+        from ..plates import format_frames
+
+        frames = plates.get("frames") or []
+        return {
+            "id": sid, "name": row["name"], "created": row["created"],
+            "state": SOLVE_TO_SESSION.get(latest["state"], "idle") if latest else "idle",
+            "rig": {k: doc["rig"][k] for k in ("source", "path", "params")},
+            "camera": {k: doc["camera"][k] for k in ("source", "path", "resolution")},
+            "plates": {"source": plates.get("source"), "pattern": plates.get("pattern"),
+                       "frames": format_frames(frames) if frames else None, "count": len(frames)},
+            "keys": sorted(self.store.keys(sid)),
+            "mask": bool(doc.get("mask")),
+            "settings": doc.get("settings") or {},
+            "progress": {"solved": latest["solved"] if latest else 0, "total": latest["total"] if latest else 0,
+                         "solve_id": latest["id"] if latest else None},
+            "last_event_id": self.store.last_event_id(sid),
+            "error": latest.get("error") if latest else None,
+        }
+
+    # ---- create ---------------------------------------------------------------------------------------
+    def _staging(self) -> Path:
+        folder = self.store.root / "sessions" / f".staging-{secrets.token_hex(6)}"
+        folder.mkdir(parents=True)
+        return folder
+
+    def create_upload(self, name: str, rig: tuple[str | None, BinaryIO],
+                      rig_files: Sequence[tuple[str | None, BinaryIO]], camera: tuple[str | None, BinaryIO],
+                      settings_text: str | None) -> tuple[dict[str, Any], bool]:
+        """Create a session from uploaded files; (row, created). Same name + same inputs returns the old one."""
+        settings = self._parse_settings_text(settings_text)
+        rig_name = safe_file_name(rig[0], "rig")
+        if Path(rig_name).suffix.lower() not in RIG_EXTS:
+            raise ApiError(400, f"rig file {rig_name!r}: expected one of {', '.join(RIG_EXTS)}")
+        cam_name = safe_file_name(camera[0] or "camera.json", "camera")
+        staging = self._staging()
+        try:
+            sums = {}
+            for fname, fobj, sub in ([(rig_name, rig[1], "rig")]
+                                     + [(safe_file_name(n, "rig_files", allow_targets=True), f, "rig")
+                                        for n, f in rig_files]
+                                     + [(cam_name, camera[1], "camera")]):
+                key = f"{sub}/{fname}"
+                if key in sums:
+                    raise ApiError(400, f"file {fname!r} is uploaded twice")
+                try:
+                    sums[key] = copy_stream_atomic(fobj, staging / sub / fname, self.max_upload)
+                except UploadTooLarge as exc:
+                    raise ApiError(413, str(exc)) from None
+            fingerprint = sha256_text(["upload", *(f"{k}={v}" for k, v in sorted(sums.items())), canonical(settings)])
+            with self._create_lock:
+                existing = self._existing(name, fingerprint)
+                if existing is not None:
+                    return existing, False
+                rig_path = staging / "rig" / rig_name
+                check_rig_refs(rig_path, staging / "rig")
+                params, resolution = self._validate_inputs(rig_path, staging / "camera" / cam_name)
+                sid = self._new_id()
+                final = self.store.session_dir(sid)
+                os.replace(staging, final)
+                fsync_dir(final.parent)
+                doc = {"rig": {"source": "upload", "path": str(final / "rig" / rig_name), "params": params},
+                       "camera": {"source": "upload", "path": str(final / "camera" / cam_name),
+                                  "resolution": resolution},
+                       "plates": None, "mask": None, "settings": settings}
+                return self._insert(sid, name, fingerprint, doc), True
+        finally:
+            if staging.exists():
+                remove_tree(staging)
+
+    def create_reference(self, name: str, rig_path: str, camera_path: str, settings: dict[str, Any] | None
+                         ) -> tuple[dict[str, Any], bool]:
+        """Create a session from files under an allowed root (paths kept, contents checked and fingerprinted)."""
+        settings = check_settings(settings)
+        rig = self.roots.check(rig_path, "rig_path")
+        cam = self.roots.check(camera_path, "camera_path")
+        for p, what in ((rig, "rig_path"), (cam, "camera_path")):
+            if not p.is_file():
+                raise ApiError(400, f"{what} {str(p)!r} is not a file")
+        if rig.suffix.lower() not in RIG_EXTS:
+            raise ApiError(400, f"rig_path {str(rig)!r}: expected one of {', '.join(RIG_EXTS)}")
+        check_rig_refs(rig, self.roots)
+        fingerprint = sha256_text(["reference", str(rig), sha256_file(rig), str(cam), sha256_file(cam),
+                                   canonical(settings)])
+        with self._create_lock:
+            existing = self._existing(name, fingerprint)
+            if existing is not None:
+                return existing, False
+            params, resolution = self._validate_inputs(rig, cam)
+            sid = self._new_id()
+            self.store.session_dir(sid).mkdir(parents=True, exist_ok=True)
+            doc = {"rig": {"source": "reference", "path": str(rig), "params": params},
+                   "camera": {"source": "reference", "path": str(cam), "resolution": resolution},
+                   "plates": None, "mask": None, "settings": settings}
+            return self._insert(sid, name, fingerprint, doc), True
+
+    def _parse_settings_text(self, text: str | None) -> dict[str, Any]:
+        if text is None or not text.strip():
+            return {}
+        try:
+            doc = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ApiError(400, f"settings is not valid JSON ({exc})") from None
+        return check_settings(doc)
+
+    def _existing(self, name: str, fingerprint: str) -> dict[str, Any] | None:
+        row = self.store.session_row(name)
+        if row is None or row["name"] != name:
+            return None
+        if row["fingerprint"] != fingerprint:
+            raise ApiError(409, f"session name {name!r} is taken by a session with other inputs (rig, camera or "
+                           "settings); pick another name or delete that session")
+        return row
+
+    def _validate_inputs(self, rig_path: Path, cam_path: Path) -> tuple[list[str], list[int]]:
+        from ..camera import CameraError, CameraFile
+        from ..rig import load_rig
+        from ..rig.model import RigError
+
+        try:
+            rig = load_rig(rig_path)
+        except (RigError, ValueError, OSError, KeyError) as exc:
+            raise ApiError(400, f"rig {rig_path.name}: {exc}") from None
+        try:
+            cams = CameraFile.load(cam_path)
+        except (CameraError, ValueError, OSError, KeyError) as exc:
+            raise ApiError(400, f"camera {cam_path.name}: {exc}") from None
+        cam = cams.camera(None)
+        return list(rig.param_names), [int(cam.width), int(cam.height)]
+
+    def _new_id(self) -> str:
+        while True:
+            sid = f"s_{secrets.token_hex(4)}"
+            if self.store.session_row(sid) is None:
+                return sid
+
+    def _insert(self, sid: str, name: str, fingerprint: str, doc: dict[str, Any]) -> dict[str, Any]:
+        with self.store.transaction() as tx:
+            tx.insert_session(sid, name, now_iso(), fingerprint, doc)
+            tx.event(sid, "session.created", {"name": name})
+        return self.get_row(sid)
+
+    def cleanup_orphans(self) -> None:
+        """Remove session folders with no row (a crash between the rename and the insert) and staging leftovers."""
+        known = set(self.store.session_ids())
+        folder = self.store.root / "sessions"
+        for entry in folder.iterdir():
+            if entry.is_dir() and (entry.name.startswith(".staging-") or entry.name not in known):
+                remove_tree(entry)
+
+    def delete_files(self, sid: str) -> None:
+        """Remove the session's own folder (referenced files are never touched)."""
+        remove_tree(self.store.session_dir(sid))
+        self.forget(sid)
+
+    # ---- plates ---------------------------------------------------------------------------------------
+    def put_plate(self, row: dict[str, Any], frame: int, ext: str, tmp: Path, sha: str) -> bool:
+        """Commit one uploaded plate (a fsynced temp file); True when it changed. Checks format and resolution."""
+        from ..plates import PlateError, _probe  # noqa: PLC2701 - header-only probe
+
+        sid, doc = row["id"], row["doc"]
+        ext = ext.lower()
+        plates = doc.get("plates") or None
+        if plates is not None and plates.get("source") == "reference":
+            raise ApiError(409, "this session's plates are referenced from shared storage; uploads cannot be mixed in")
+        if plates is not None and plates.get("ext") not in (None, ext):
+            raise ApiError(400, f"plate {frame}: extension .{ext} differs from the session's .{plates['ext']} plates")
+        try:
+            w, h = _probe(tmp)
+        except (PlateError, OSError, RuntimeError, ValueError) as exc:
+            raise ApiError(400, f"plate {frame}: not an image OpenImageIO can read ({exc})") from None
+        res = [int(w), int(h)]
+        want = (plates or {}).get("resolution") or doc["camera"]["resolution"]
+        if res != list(want):
+            where = "the session's other plates" if plates and plates.get("resolution") else "the camera"
+            raise ApiError(400, f"plate {frame} is {w}x{h} but {where} say{'s' if where == 'the camera' else ''} "
+                           f"{want[0]}x{want[1]}")
+        folder = self.store.session_dir(sid) / "plates"
+        path = folder / f"plate.{frame:04d}.{ext}"
+        old_sha = (plates or {}).get("sha", {}).get(str(frame))
+        if old_sha == sha and path.exists():
+            tmp.unlink(missing_ok=True)
+            return False
+        commit_temp(tmp, path)
+        plates = dict(plates or {"source": "upload", "pattern": str(folder / f"plate.####.{ext}"), "frames": [],
+                                 "ext": ext, "sha": {}, "colorspace": None})
+        plates["frames"] = sorted(set(plates["frames"]) | {frame})
+        plates["sha"] = {**plates.get("sha", {}), str(frame): sha}
+        plates["resolution"] = res
+        doc = {**doc, "plates": plates}
+        with self.store.transaction() as tx:
+            tx.update_session_doc(sid, doc)
+            tx.event(sid, "session.updated", {"what": "plates", "frame": frame})
+        return True
+
+    def reference_plates(self, row: dict[str, Any], pattern: str, frames_spec: str, colorspace: str | None) -> None:
+        """Point the session at a plate pattern on shared storage; every frame must exist and be readable."""
+        from ..plates import PlateError, PlateSequence, parse_frames
+
+        sid, doc = row["id"], row["doc"]
+        try:
+            frames = parse_frames(frames_spec)
+        except PlateError as exc:
+            raise ApiError(400, f"frames: {exc}") from None
+        if not frames:
+            raise ApiError(400, f"frames {frames_spec!r} names no frame")
+        pat = Path(pattern)
+        folder = self.roots.check(pat.parent, "pattern folder")
+        if not folder.is_dir():
+            raise ApiError(400, f"pattern folder {str(pat.parent)!r} is not a folder")
+        try:
+            seq = PlateSequence(folder / pat.name, frames, colorspace)
+        except PlateError as exc:
+            raise ApiError(400, f"pattern: {exc}") from None
+        if seq.literal:
+            raise ApiError(400, f"pattern {pattern!r} has no frame token (####, %04d or @)")
+        for f in frames:
+            p = seq.path(f)
+            if p.exists() and not p.resolve().is_relative_to(folder):
+                self.roots.check(p, f"plate of frame {f}")
+        try:
+            seq.check()
+            w, h = seq.resolution
+        except PlateError as exc:
+            raise ApiError(400, f"plates: {exc}") from None
+        cam = doc["camera"]["resolution"]
+        if [w, h] != list(cam):
+            raise ApiError(400, f"plates are {w}x{h} but the camera says {cam[0]}x{cam[1]}")
+        plates = {"source": "reference", "pattern": str(folder / pat.name), "frames": frames,
+                  "ext": pat.suffix.lstrip(".").lower(), "resolution": [w, h], "colorspace": colorspace, "sha": {}}
+        with self.store.transaction() as tx:
+            tx.update_session_doc(sid, {**doc, "plates": plates})
+            tx.event(sid, "session.updated", {"what": "plates"})
+
+    # ---- keys and mask --------------------------------------------------------------------------------
+    def put_key(self, row: dict[str, Any], frame: int, params: dict[str, float]) -> dict[str, float]:
+        """Set a key after checking every control name and range against the rig."""
+        import math
+
+        sid = row["id"]
+        rig = self.rig(sid, row["doc"])
+        by_name = {p.name: p for p in rig.params}
+        unknown = [k for k in params if k not in by_name]
+        if unknown:
+            raise ApiError(400, f"key {frame}: unknown control(s) {', '.join(map(repr, unknown))}; the rig has "
+                           f"{len(by_name)} controls")
+        for k, v in params.items():
+            p = by_name[k]
+            if not math.isfinite(float(v)):
+                raise ApiError(400, f"key {frame}: control {k!r} is not finite")
+            if not (p.min <= float(v) <= p.max):
+                raise ApiError(400, f"key {frame}: control {k!r} = {v} is outside its range [{p.min}, {p.max}]")
+        clean = {k: float(v) for k, v in params.items()}
+        with self.store.transaction() as tx:
+            tx.put_key(sid, frame, clean)
+            tx.event(sid, "session.updated", {"what": "key", "frame": frame})
+        return clean
+
+    def delete_key(self, row: dict[str, Any], frame: int) -> None:
+        """Remove a key; 404 when the frame has none."""
+        with self.store.transaction() as tx:
+            if not tx.delete_key(row["id"], frame):
+                raise ApiError(404, f"frame {frame} has no key")
+            tx.event(row["id"], "session.updated", {"what": "key", "frame": frame})
+
+    def put_mask(self, row: dict[str, Any], ext: str, tmp: Path) -> None:
+        """Check a mask (image or mask JSON without image files) against the rig, then keep it."""
+        from ..masks import MaskError, TextureMask
+
+        sid, doc = row["id"], row["doc"]
+        ext = ext.lower()
+        staged = tmp.with_name(f"{tmp.name}.{ext}")
+        os.replace(tmp, staged)
+        try:
+            if ext == "json":
+                try:
+                    mdoc = json.loads(staged.read_text())
+                except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+                    raise ApiError(400, f"mask JSON is not valid JSON ({exc})") from None
+                regions = mdoc.get("regions") if isinstance(mdoc, dict) else None
+                if isinstance(regions, list) and any(isinstance(r, dict) and "image" in r for r in regions):
+                    raise ApiError(400, "mask JSON: 'image' regions cannot be uploaded (they name files); upload the "
+                                   "image itself as the mask")
+            try:
+                TextureMask.load(staged, self.rig(sid, doc))
+            except (MaskError, ValueError, OSError, RuntimeError) as exc:
+                raise ApiError(400, f"mask: {exc}") from None
+            path = self.store.session_dir(sid) / f"mask.{ext}"
+            for old in self.store.session_dir(sid).glob("mask.*"):
+                if old != path:
+                    old.unlink(missing_ok=True)
+            commit_temp(staged, path)
+        finally:
+            staged.unlink(missing_ok=True)
+        with self.store.transaction() as tx:
+            tx.update_session_doc(sid, {**doc, "mask": str(path)})
+            tx.event(sid, "session.updated", {"what": "mask"})
+
+    def delete_mask(self, row: dict[str, Any]) -> None:
+        """Remove the mask; 404 when there is none."""
+        sid, doc = row["id"], row["doc"]
+        if not doc.get("mask"):
+            raise ApiError(404, "the session has no mask")
+        Path(doc["mask"]).unlink(missing_ok=True)
+        with self.store.transaction() as tx:
+            tx.update_session_doc(sid, {**doc, "mask": None})
+            tx.event(sid, "session.updated", {"what": "mask"})

@@ -1,0 +1,138 @@
+"""Helpers for the service tests: a real `primitex serve` on a loopback port, always killed afterwards."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import httpx
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    """A free TCP port on 127.0.0.1."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class Server:
+    """`python -m primitex serve` as a subprocess in its own process group."""
+
+    def __init__(self, data_dir: Path, *args: str, token: str | None = None) -> None:
+        self.data_dir = Path(data_dir)
+        self.args = list(args)
+        self.token = token
+        self.port = free_port()
+        self.proc: subprocess.Popen | None = None
+        self.log = self.data_dir.parent / f"{self.data_dir.name}-server.log"
+
+    @property
+    def url(self) -> str:
+        """Base URL."""
+        return f"http://127.0.0.1:{self.port}"
+
+    def start(self, timeout: float = 60.0) -> Server:
+        """Start and wait for /health."""
+        cmd = [sys.executable, "-m", "primitex", "serve", "--host", "127.0.0.1", "--port", str(self.port),
+               "--data-dir", str(self.data_dir), "--log-level", "warning", *self.args]
+        if self.token:
+            cmd += ["--token", self.token]
+        env = {**os.environ, "PYOPENGL_PLATFORM": "egl"}
+        env.pop("PRIMITEX_TOKEN", None)
+        fh = open(self.log, "ab")  # noqa: SIM115 - kept open for the child's lifetime
+        self.proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, env=env, start_new_session=True)
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"server exited with {self.proc.returncode}: {self.log.read_text()[-2000:]}")
+            try:
+                if httpx.get(self.url + "/health", timeout=1.0).status_code == 200:
+                    return self
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.2)
+        self.stop()
+        raise RuntimeError(f"server did not become healthy in {timeout} s: {self.log.read_text()[-2000:]}")
+
+    def client(self, **kw: Any) -> httpx.Client:
+        """An httpx client for the server (with the token when it has one)."""
+        headers = {"Authorization": f"Bearer {self.token}"} if self.token else {}
+        return httpx.Client(base_url=self.url, headers=headers, timeout=kw.pop("timeout", 30.0), **kw)
+
+    def kill9(self) -> None:
+        """SIGKILL the server process only (its workers die with it)."""
+        assert self.proc is not None
+        os.kill(self.proc.pid, signal.SIGKILL)
+        self.proc.wait(10)
+
+    def stop(self) -> None:
+        """Terminate the server and anything left in its process group."""
+        if self.proc is None:
+            return
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                pass
+        try:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        try:
+            self.proc.wait(5)
+        except subprocess.TimeoutExpired:
+            pass
+
+
+def wait_idle(client: httpx.Client, sid: str, timeout: float = 120.0) -> list[dict[str, Any]]:
+    """Every event of a session once no solve is queued or running (JSON lines, until=idle)."""
+    with client.stream("GET", f"/v1/sessions/{sid}/events.jsonl", params={"until": "idle"}, timeout=timeout) as r:
+        assert r.status_code == 200, r.read()
+        return [json.loads(line) for line in r.iter_lines() if line.strip()]
+
+
+def read_sse(client: httpx.Client, sid: str, headers: dict[str, str] | None = None, params: dict | None = None,
+             timeout: float = 120.0) -> list[dict[str, Any]]:
+    """Parse an SSE stream into [{'id', 'event', 'data'}] until it ends."""
+    out: list[dict[str, Any]] = []
+    cur: dict[str, Any] = {}
+    with client.stream("GET", f"/v1/sessions/{sid}/events", headers=headers or {}, params=params or {},
+                       timeout=timeout) as r:
+        assert r.status_code == 200, r.read()
+        assert r.headers["content-type"].startswith("text/event-stream")
+        for line in r.iter_lines():
+            if not line:
+                if "data" in cur:
+                    out.append(cur)
+                cur = {}
+            elif line.startswith(":"):
+                continue
+            else:
+                k, _, v = line.partition(":")
+                v = v[1:] if v.startswith(" ") else v
+                cur[k] = json.loads(v) if k == "data" else v
+    return out
+
+
+def make_session(client: httpx.Client, shot: Any, name: str, frames: str | None = None) -> str:
+    """A referenced session for a synthetic shot with its plates and first-frame key; returns its id."""
+    r = client.post("/v1/sessions", json={"name": name, "rig_path": str(shot.rig_path),
+                                          "camera_path": str(shot.camera_path)})
+    assert r.status_code in (200, 201), r.text
+    sid = r.json()["id"]
+    r = client.post(f"/v1/sessions/{sid}/plates", json={"pattern": shot.plate_pattern,
+                                                        "frames": frames or shot.frame_range})
+    assert r.status_code == 200, r.text
+    r = client.put(f"/v1/sessions/{sid}/keys/{shot.first_frame}", json=shot.truth_dict(shot.first_frame))
+    assert r.status_code == 200, r.text
+    return sid

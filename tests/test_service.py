@@ -1,0 +1,270 @@
+"""The service against a real uvicorn server on a loopback port: life cycle, streams, restarts, concurrency."""
+
+from __future__ import annotations
+
+import collections
+import json
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+
+from service_helpers import Server, make_session, read_sse, wait_idle
+
+LEVELS = [64, 128]
+
+
+def _has_previews() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("primitex.solve.previews") is not None
+
+
+@pytest.fixture(scope="module")
+def shots(tmp_path_factory):
+    """Small synthetic shots under one allowed root."""
+    from primitex.synth.shot import make_shot
+
+    root = tmp_path_factory.mktemp("shots")
+    a = make_shot(root / "a", n_frames=5, resolution=(320, 180), albedo_size=256, progress=False)
+    b = make_shot(root / "b", n_frames=12, resolution=(320, 180), albedo_size=256, progress=False, seed=1)
+    return root, a, b
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory, shots):
+    """One server (2 workers) shared by the tests of this module."""
+    root = shots[0]
+    srv = Server(tmp_path_factory.mktemp("svc") / "data", "--workers", "2", "--allow-root", str(root))
+    srv.start()
+    yield srv
+    srv.stop()
+
+
+def test_health_and_docs(server):
+    with server.client() as c:
+        h = c.get("/health").json()
+        assert h["status"] == "ok" and h["backend"] == "local" and h["workers"] == 2
+        assert c.get("/docs").status_code == 200
+        paths = c.get("/openapi.json").json()["paths"]
+        assert "/v1/sessions/{sid}/events" in paths and "/v1/sessions/{sid}/solves" in paths
+
+
+def test_upload_life_cycle(server, shots):
+    """Create by upload (idempotent, 409 on other inputs), plates, key, solve, events, results, re-solve, delete."""
+    _, shot, _ = shots
+    rig_dir = shot.rig_path.parent
+    files = [("rig", ("rig.json", shot.rig_path.read_bytes())),
+             ("rig_files", ("head.glb", (rig_dir / "head.glb").read_bytes())),
+             ("camera", ("camera.json", shot.camera_path.read_bytes()))]
+    with server.client() as c:
+        r = c.post("/v1/sessions", data={"name": "up1", "settings": json.dumps({"max_nfev": 4})}, files=files)
+        assert r.status_code == 201, r.text
+        s = r.json()
+        sid = s["id"]
+        assert s["state"] == "idle" and s["rig"]["source"] == "upload" and "jawOpen" in s["rig"]["params"]
+        assert s["camera"]["resolution"] == [320, 180]
+        again = c.post("/v1/sessions", data={"name": "up1", "settings": json.dumps({"max_nfev": 4})}, files=files)
+        assert again.status_code == 200 and again.json()["id"] == sid
+        other = [files[0], files[1], ("camera", ("camera.json", shot.camera_true_path.read_bytes()))]
+        r = c.post("/v1/sessions", data={"name": "up1", "settings": json.dumps({"max_nfev": 4})}, files=other)
+        assert r.status_code == 409 and "up1" in r.json()["detail"]
+        assert any(x["id"] == sid for x in c.get("/v1/sessions").json()["sessions"])
+        assert c.get("/v1/sessions/up1").json()["id"] == sid
+
+        for f in shot.frames:
+            r = c.put(f"/v1/sessions/{sid}/plates/{f}", params={"ext": "exr"}, content=shot.plates[f].read_bytes())
+            assert r.status_code == 200, r.text
+        r = c.put(f"/v1/sessions/{sid}/plates/{shot.frames[0]}", content=shot.plates[shot.frames[0]].read_bytes())
+        assert r.status_code == 200  # same bytes again: a no-op
+        plates = c.get(f"/v1/sessions/{sid}/plates").json()
+        assert plates["frames"] == shot.frames and plates["resolution"] == [320, 180]
+        key = shot.truth_dict(shot.first_frame)
+        assert c.put(f"/v1/sessions/{sid}/keys/{shot.first_frame}", json=key).status_code == 200
+        assert c.get(f"/v1/sessions/{sid}/keys").json()[str(shot.first_frame)]["jawOpen"] == pytest.approx(
+            key["jawOpen"])
+
+        r = c.post(f"/v1/sessions/{sid}/solves", json={"levels": LEVELS})
+        assert r.status_code == 202, r.text
+        solve = r.json()
+        assert solve["total"] == len(shot.frames) - 1 and solve["kept"] == 0
+        events = wait_idle(c, sid)
+        ids = [e["id"] for e in events]
+        assert ids == list(range(1, len(ids) + 1))
+        frames = [e["data"]["frame"] for e in events if e["type"] == "frame"]
+        assert sorted(frames) == shot.frames[1:]
+        fin = [e for e in events if e["type"] == "solve.finished"]
+        assert fin[-1]["data"]["state"] == "done" and fin[-1]["data"]["solved"] == len(shot.frames) - 1
+        ev = next(e for e in events if e["type"] == "frame")
+        assert {"cost", "valid_fraction", "time_s"} <= set(ev["data"]["stats"])
+        assert c.get(f"/v1/sessions/{sid}").json()["state"] == "done"
+
+        res = c.get(f"/v1/sessions/{sid}/result").json()
+        assert sorted(map(int, res["frames"])) == shot.frames and res["stats"][str(shot.first_frame)] == {"key": True}
+        csv = c.get(f"/v1/sessions/{sid}/result", params={"format": "csv"}).text
+        assert csv.startswith("frame,jawOpen") and len(csv.strip().splitlines()) == len(shot.frames) + 1
+        assert "animVersion" in c.get(f"/v1/sessions/{sid}/result", params={"format": "anim"}).text
+        assert c.get(f"/v1/sessions/{sid}/result", params={"format": "gltf"}).content[:4] == b"glTF"
+        if _has_previews():
+            png = c.get(f"/v1/sessions/{sid}/preview/pyramid.png")
+            assert png.status_code == 200 and png.content[:4] == b"\x89PNG"
+        fr = c.get(f"/v1/sessions/{sid}/frames/{shot.frames[2]}").json()
+        assert fr["params"] == res["frames"][str(shot.frames[2])]
+
+        # solved frames are kept: a second solve solves nothing
+        r = c.post(f"/v1/sessions/{sid}/solves", json={"levels": LEVELS})
+        assert r.status_code == 202 and r.json()["kept"] == len(shot.frames) - 1
+        last = events[-1]["id"]
+        more = wait_idle(c, sid)
+        assert not [e for e in more if e["type"] == "frame" and e["id"] > last]
+        # a changed key: its frames are solved again
+        key2 = {**key, "jawOpen": min(1.0, key["jawOpen"] + 0.05)}
+        assert c.put(f"/v1/sessions/{sid}/keys/{shot.first_frame}", json=key2).status_code == 200
+        span = f"{shot.frames[0]}-{shot.frames[2]}"
+        r = c.post(f"/v1/sessions/{sid}/solves", json={"levels": LEVELS, "frames": span})
+        assert r.status_code == 202 and r.json()["kept"] == 0 and r.json()["total"] == 2
+        last = more[-1]["id"]
+        third = [e for e in wait_idle(c, sid) if e["id"] > last and e["type"] == "frame"]
+        assert sorted(e["data"]["frame"] for e in third) == shot.frames[1:3]
+
+        assert c.delete(f"/v1/sessions/{sid}").status_code == 204
+        assert c.get(f"/v1/sessions/{sid}").status_code == 404
+        assert not (server.data_dir / "sessions" / sid).exists()
+
+
+def test_stream_resume_last_event_id(server, shots):
+    _, shot, _ = shots
+    with server.client() as c:
+        sid = make_session(c, shot, "resume1")
+        assert c.post(f"/v1/sessions/{sid}/solves", json={"levels": LEVELS}).status_code == 202
+        everything = read_sse(c, sid, params={"until": "idle"})
+        ids = [int(e["id"]) for e in everything]
+        assert ids == list(range(1, len(ids) + 1)) and len(ids) >= 6
+        assert all(e["event"] == e["data"]["type"] for e in everything)
+        cut = ids[len(ids) // 2]
+        rest = read_sse(c, sid, headers={"Last-Event-ID": str(cut)}, params={"until": "idle"})
+        assert [int(e["id"]) for e in rest] == ids[ids.index(cut) + 1:]
+        assert [e["data"] for e in rest] == [e["data"] for e in everything[ids.index(cut) + 1:]]
+        tail = c.get(f"/v1/sessions/{sid}/events.jsonl", params={"after": cut}).text.strip().splitlines()
+        assert [json.loads(x)["id"] for x in tail] == ids[ids.index(cut) + 1:]
+        r = c.get(f"/v1/sessions/{sid}/events", headers={"Last-Event-ID": "abc"})
+        assert r.status_code == 400 and "Last-Event-ID" in r.json()["detail"]
+
+
+def test_cancel_and_second_solve_conflict(server, shots):
+    _, _, shot = shots
+    with server.client() as c:
+        sid = make_session(c, shot, "cancel1")
+        r = c.post(f"/v1/sessions/{sid}/solves", json={"levels": LEVELS})
+        assert r.status_code == 202
+        solve_id = r.json()["id"]
+        r2 = c.post(f"/v1/sessions/{sid}/solves", json={"levels": LEVELS})
+        assert r2.status_code == 409 and "cancel" in r2.json()["detail"]
+        r3 = c.put(f"/v1/sessions/{sid}/plates/{shot.frames[0]}", content=b"x")
+        assert r3.status_code == 409
+        c.post(f"/v1/sessions/{sid}/solves/{solve_id}/cancel")
+        events = wait_idle(c, sid)
+        fin = [e for e in events if e["type"] == "solve.finished"][-1]["data"]
+        assert fin["state"] == "cancelled" and fin["solved"] < shot.frames[-1] - shot.frames[0]
+        assert c.get(f"/v1/sessions/{sid}/solves/{solve_id}").json()["state"] == "cancelled"
+
+
+def test_concurrent_sessions(server, shots):
+    _, shot, _ = shots
+    with server.client() as c:
+        sids = [make_session(c, shot, f"conc{i}") for i in range(3)]
+        for sid in sids:
+            assert c.post(f"/v1/sessions/{sid}/solves", json={"levels": LEVELS}).status_code == 202
+        for sid in sids:
+            events = wait_idle(c, sid)
+            frames = collections.Counter(e["data"]["frame"] for e in events if e["type"] == "frame")
+            assert sorted(frames) == shot.frames[1:] and set(frames.values()) == {1}
+            assert c.get(f"/v1/sessions/{sid}").json()["state"] == "done"
+
+
+def test_kill9_during_solve_then_restart(tmp_path, shots):
+    """kill -9 in the middle of a solve; the restarted server resumes it; every frame has exactly one event."""
+    root, _, shot = shots
+    data = tmp_path / "data"
+    srv = Server(data, "--workers", "1", "--allow-root", str(root))
+    try:
+        srv.start()
+        with srv.client() as c:
+            sid = make_session(c, shot, "crash1")
+            assert c.post(f"/v1/sessions/{sid}/solves", json={"levels": LEVELS}).status_code == 202
+            seen: list[dict] = []
+            with c.stream("GET", f"/v1/sessions/{sid}/events.jsonl", params={"follow": "true"}, timeout=60) as r:
+                for line in r.iter_lines():
+                    if line.strip():
+                        seen.append(json.loads(line))
+                        if sum(e["type"] == "frame" for e in seen) >= 3:
+                            break
+        srv.kill9()
+        acknowledged = {e["id"]: e for e in seen}
+        srv2 = Server(data, "--workers", "1", "--allow-root", str(root))
+        srv2.port = srv.port
+        srv = srv2
+        srv.start()
+        with srv.client() as c:
+            events = wait_idle(c, sid)
+            by_id = {e["id"]: e for e in events}
+            assert all(by_id[i] == e for i, e in acknowledged.items())  # nothing streamed was lost
+            assert [e["id"] for e in events] == list(range(1, len(events) + 1))
+            types = [e["type"] for e in events]
+            assert "solve.interrupted" in types
+            frames = collections.Counter(e["data"]["frame"] for e in events if e["type"] == "frame")
+            assert sorted(frames) == shot.frames[1:] and set(frames.values()) == {1}
+            solve = c.get(f"/v1/sessions/{sid}/solves").json()["solves"][0]
+            assert solve["state"] == "done" and solve["solved"] == len(shot.frames) - 1
+            res = c.get(f"/v1/sessions/{sid}/result").json()
+            assert sorted(map(int, res["frames"])) == shot.frames
+    finally:
+        srv.stop()
+
+
+def test_token(tmp_path):
+    srv = Server(tmp_path / "data", "--workers", "1", token="s3cret")
+    try:
+        srv.start()
+        assert httpx.get(srv.url + "/health").status_code == 200
+        for headers in ({}, {"Authorization": "Bearer nope"}, {"Authorization": "Basic s3cret"}):
+            r = httpx.get(srv.url + "/v1/sessions", headers=headers)
+            assert r.status_code == 401 and r.headers["www-authenticate"] == "Bearer" and r.json()["detail"]
+        assert httpx.get(srv.url + "/docs").status_code == 401
+        with srv.client() as c:
+            assert c.get("/v1/sessions").status_code == 200
+    finally:
+        srv.stop()
+
+
+def test_demo_session_is_created(tmp_path):
+    """`primitex serve --demo` makes a synthetic session and starts solving it."""
+    from primitex.api.app import build_service
+    from primitex.api.config import ServiceConfig
+    from primitex.api.demo import setup_demo
+
+    class NoBackend:
+        name = "none"
+        capacity = 1
+
+        def submit(self, task, on_frame, on_done):
+            self.task = task
+
+        def cancel(self, task_id):
+            pass
+
+        def close(self):
+            pass
+
+    service = build_service(ServiceConfig.from_env(data_dir=tmp_path / "d"), backend=NoBackend())
+    try:
+        sid = setup_demo(service, n_frames=3, resolution=(160, 90), levels=[64], albedo_size=128)
+        view = service.sessions.view(service.sessions.get_row("demo"))
+        assert view["id"] == sid and view["plates"]["count"] == 3 and view["keys"] == [1001]
+        assert view["state"] == "solving" and service.backend.task.segment["frames"] == [1002, 1003]
+        assert setup_demo(service, n_frames=3, resolution=(160, 90), levels=[64], albedo_size=128) == sid
+    finally:
+        service.store.close()
+    time.sleep(0)
+    assert Path(tmp_path / "d" / "demo-shot" / "shot.json").exists()

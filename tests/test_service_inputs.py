@@ -1,0 +1,124 @@
+"""Bad input to the live server: every case is a 4xx whose detail names what is wrong."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import pytest
+
+from service_helpers import Server, make_session
+
+
+@pytest.fixture(scope="module")
+def env(tmp_path_factory):
+    """A shot under an allowed root, a folder outside it, and a server with a 4 MiB upload limit."""
+    from primitex.synth.shot import make_shot
+
+    root = tmp_path_factory.mktemp("allowed")
+    outside = tmp_path_factory.mktemp("outside")
+    shot = make_shot(root / "shot", n_frames=3, resolution=(320, 180), albedo_size=256, progress=False)
+    (outside / "camera.json").write_text(shot.camera_path.read_text())
+    os.symlink(outside / "camera.json", root / "escape.json")
+    srv = Server(tmp_path_factory.mktemp("inputs") / "data", "--workers", "1", "--allow-root", str(root),
+                 "--max-upload-mb", "4").start()
+    yield srv, shot, root, outside
+    srv.stop()
+
+
+def _detail(r, status, *words):
+    assert r.status_code == status, (r.status_code, r.text)
+    detail = r.json()["detail"]
+    text = json.dumps(detail) if not isinstance(detail, str) else detail
+    for w in words:
+        assert w in text, (w, text)
+    return detail
+
+
+def test_session_create_errors(env):
+    srv, shot, root, outside = env
+    rig, cam = str(shot.rig_path), str(shot.camera_path)
+    with srv.client() as c:
+        _detail(c.post("/v1/sessions", json={"name": "bad/name", "rig_path": rig, "camera_path": cam}), 422, "name")
+        _detail(c.post("/v1/sessions", json={"name": "x", "rig_path": rig, "camera_path": cam, "extra": 1}), 422,
+                "extra")
+        _detail(c.post("/v1/sessions", json={"name": "x", "rig_path": f"{root}/../{outside.name}/camera.json",
+                                             "camera_path": cam}), 403, "outside the allowed roots")
+        _detail(c.post("/v1/sessions", json={"name": "x", "rig_path": rig, "camera_path": str(root / "escape.json")}),
+                403, "escape.json", "outside")
+        _detail(c.post("/v1/sessions", json={"name": "x", "rig_path": "relative/rig.json", "camera_path": cam}), 400,
+                "absolute")
+        _detail(c.post("/v1/sessions", json={"name": "x", "rig_path": str(root / "nope.glb"), "camera_path": cam}),
+                400, "does not exist")
+        _detail(c.post("/v1/sessions", json={"name": "x", "rig_path": rig, "camera_path": rig}), 400, "camera")
+        _detail(c.post("/v1/sessions", json={"name": "x", "rig_path": rig, "camera_path": cam,
+                                             "settings": {"bogus": 1}}), 400, "bogus")
+        _detail(c.post("/v1/sessions", content=b"{", headers={"content-type": "application/json"}), 400, "JSON")
+        _detail(c.post("/v1/sessions", content=b"x", headers={"content-type": "text/plain"}), 400, "multipart")
+
+        glb = (shot.rig_path.parent / "head.glb").read_bytes()
+        camb = shot.camera_path.read_bytes()
+        _detail(c.post("/v1/sessions", data={"name": "u"}, files=[("rig", ("rig.json", b"{bad")),
+                                                                  ("camera", ("camera.json", camb))]), 400, "rig")
+        _detail(c.post("/v1/sessions", data={"name": "u"}, files=[("rig", ("head.glb", glb)),
+                                                                  ("camera", ("camera.json", b"[]"))]), 400, "camera")
+        _detail(c.post("/v1/sessions", data={"name": "u"}, files=[("rig", ("../head.glb", glb)),
+                                                                  ("camera", ("camera.json", camb))]), 400, "file name")
+        _detail(c.post("/v1/sessions", data={"name": "u"}, files=[("camera", ("camera.json", camb))]), 400, "rig")
+        evil = json.dumps({"mesh": "../../../../etc/passwd", "params": []}).encode()
+        _detail(c.post("/v1/sessions", data={"name": "u"}, files=[("rig", ("rig.json", evil)),
+                                                                  ("camera", ("camera.json", camb))]), 403, "outside")
+        big = os.urandom((4 << 20) + 10)
+        _detail(c.post("/v1/sessions", data={"name": "u"}, files=[("rig", ("head.glb", big)),
+                                                                  ("camera", ("camera.json", camb))]), 413, "limit")
+        _detail(c.post("/v1/sessions", data={"name": "u", "settings": "{nope"},
+                       files=[("rig", ("head.glb", glb)), ("camera", ("camera.json", camb))]), 400, "settings")
+        assert c.get("/v1/sessions").json()["sessions"] == []
+
+
+def test_session_route_errors(env):
+    srv, shot, root, outside = env
+    with srv.client() as c:
+        _detail(c.get("/v1/sessions/nope"), 404, "nope")
+        _detail(c.post("/v1/sessions/nope/solves", json={}), 404, "nope")
+        r = c.post("/v1/sessions", json={"name": "e1", "rig_path": str(shot.rig_path),
+                                         "camera_path": str(shot.camera_path)})
+        sid = r.json()["id"]
+        _detail(c.post(f"/v1/sessions/{sid}/solves", json={}), 400, "no plates")
+        _detail(c.post(f"/v1/sessions/{sid}/plates", json={"pattern": f"{outside}/plate.####.exr",
+                                                          "frames": "1001-1003"}), 403, "outside")
+        _detail(c.post(f"/v1/sessions/{sid}/plates", json={"pattern": shot.plate_pattern, "frames": "1001-1009"}),
+                400, "1009")
+        _detail(c.post(f"/v1/sessions/{sid}/plates", json={"pattern": shot.plate_pattern, "frames": "10-x"}), 400,
+                "frames")
+        _detail(c.put(f"/v1/sessions/{sid}/plates/1001", content=b"not an image"), 400, "plate 1001")
+        _detail(c.put(f"/v1/sessions/{sid}/plates/1001", content=os.urandom((4 << 20) + 1)), 413, "limit")
+        _detail(c.put(f"/v1/sessions/{sid}/plates/1001", params={"ext": "../x"}, content=b"x"), 422, "ext")
+        _detail(c.put(f"/v1/sessions/{sid}/plates/-5", content=b"x"), 422, "frame")
+
+        _detail(c.put(f"/v1/sessions/{sid}/keys/1001", json={"notAControl": 0.1}), 400, "notAControl")
+        _detail(c.put(f"/v1/sessions/{sid}/keys/1001", json={"jawOpen": 7.0}), 400, "jawOpen", "range")
+        _detail(c.put(f"/v1/sessions/{sid}/keys/1001", json={"jawOpen": "0.5"}), 422, "jawOpen")
+        _detail(c.delete(f"/v1/sessions/{sid}/keys/1001"), 404, "1001")
+        _detail(c.put(f"/v1/sessions/{sid}/mask", params={"ext": "json"}, content=b"{oops"), 400, "mask")
+        _detail(c.put(f"/v1/sessions/{sid}/mask", params={"ext": "json"},
+                      content=json.dumps({"regions": [{"image": "/etc/passwd"}]}).encode()), 400, "image")
+        _detail(c.delete(f"/v1/sessions/{sid}/mask"), 404, "mask")
+        _detail(c.get(f"/v1/sessions/{sid}/result"), 404, "solved")
+        _detail(c.get(f"/v1/sessions/{sid}/frames/1002"), 404, "1002")
+        _detail(c.get(f"/v1/sessions/{sid}/preview/pyramid.png"), 404, "preview")
+        _detail(c.get(f"/v1/sessions/{sid}/solves/3"), 404, "3")
+
+        sid = make_session(c, shot, "e2")
+        assert c.delete(f"/v1/sessions/{sid}/keys/{shot.first_frame}").status_code == 204
+        _detail(c.post(f"/v1/sessions/{sid}/solves", json={}), 400, "no key")
+        c.put(f"/v1/sessions/{sid}/keys/{shot.frames[1]}", json={})
+        _detail(c.post(f"/v1/sessions/{sid}/solves", json={"frames": "1001"}), 400, "no key within 1001")
+        _detail(c.post(f"/v1/sessions/{sid}/solves", json={"frames": "1001-1010"}), 400, "1004-1010", "no plate")
+        _detail(c.post(f"/v1/sessions/{sid}/solves", json={"frames": "a-b"}), 400, "frames")
+        _detail(c.post(f"/v1/sessions/{sid}/solves", json={"settings": {"nope": 1}}), 400, "nope")
+        _detail(c.post(f"/v1/sessions/{sid}/solves", json={"levels": [100]}), 400, "levels")
+        _detail(c.post(f"/v1/sessions/{sid}/solves", json={"levels": [128, 64]}), 400, "increase")
+        _detail(c.post(f"/v1/sessions/{sid}/solves", json={"lock": ["ghost"]}), 400, "ghost")
+        _detail(c.post(f"/v1/sessions/{sid}/solves", json={"frames": 1001}), 422, "frames")
+        _detail(c.post(f"/v1/sessions/{sid}/solves", json={"resolve": True, "extra": 1}), 422, "extra")
