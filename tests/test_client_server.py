@@ -1,0 +1,325 @@
+"""primitex_client and primitex-client against a real `primitex serve` on 127.0.0.1 (a tiny synthetic shot)."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import re
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import primitex_client as pc
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PYTHON = sys.executable
+LEVELS = [64, 128]
+STARTUP_S = 60.0
+PROGRESS = re.compile(r"^primitex: frame (\d+) solved \((\d+)/(\d+), (\d+)%\) cost=\S+ valid=[\d.]+ t=[\d.]+s")
+
+
+def _has_serve() -> bool:
+    try:
+        from primitex.api import server  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+pytestmark = pytest.mark.skipif(not _has_serve(), reason="primitex serve is not built yet")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Server:
+    """`python -m primitex serve` as a subprocess in its own process group (so kill -9 takes its workers too)."""
+
+    def __init__(self, data_dir: Path, port: int | None = None, *extra: str) -> None:
+        self.data_dir, self.port, self.extra = data_dir, port or free_port(), list(extra)
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.proc: subprocess.Popen[bytes] | None = None
+        self.log = data_dir.parent / f"server-{self.port}.log"
+
+    def start(self) -> Server:
+        cmd = [PYTHON, "-m", "primitex", "serve", "--host", "127.0.0.1", "--port", str(self.port), "--data-dir",
+               str(self.data_dir), "--workers", "1", *self.extra]
+        env = {**os.environ, "PRIMITEX_TOKEN": ""}
+        with self.log.open("ab") as log:
+            self.proc = subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=env,
+                                         start_new_session=True)
+        deadline = time.monotonic() + STARTUP_S
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"server exited with {self.proc.returncode}: {self.log.read_text()[-2000:]}")
+            try:
+                if httpx.get(f"{self.url}/health", timeout=1.0).status_code == 200:
+                    return self
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.2)
+        self.kill()
+        raise RuntimeError(f"server not healthy within {STARTUP_S}s: {self.log.read_text()[-2000:]}")
+
+    def kill(self) -> None:
+        """kill -9 the whole process group and reap it."""
+        if self.proc is None:
+            return
+        with contextlib.suppress(ProcessLookupError, PermissionError, subprocess.TimeoutExpired):
+            os.killpg(self.proc.pid, signal.SIGKILL)
+        with contextlib.suppress(ProcessLookupError, PermissionError, subprocess.TimeoutExpired):
+            self.proc.wait(timeout=10)
+        self.proc = None
+
+
+@pytest.fixture(scope="module")
+def shot(tmp_path_factory: pytest.TempPathFactory) -> Any:
+    from primitex.synth.shot import make_shot
+
+    return make_shot(tmp_path_factory.mktemp("shot"), n_frames=4, resolution=(320, 180), albedo_size=256)
+
+
+@pytest.fixture(scope="module")
+def shared(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The server's only allowed root (farm shared storage)."""
+    return tmp_path_factory.mktemp("shared")
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory, shared: Path) -> Iterator[Server]:
+    root = tmp_path_factory.mktemp("srv")
+    srv = Server(root / "data", None, "--allow-root", str(shared))
+    srv.start()
+    try:
+        yield srv
+    finally:
+        srv.kill()
+
+
+@pytest.fixture()
+def client(server: Server) -> Iterator[pc.Client]:
+    with pc.Client(server.url, retry=pc.Retry(total_s=20, stream_total_s=90)) as c:
+        yield c
+
+
+def _key(shot: Any) -> dict[str, float]:
+    return json.loads(Path(shot.key_path).read_text())
+
+
+def _setup(c: pc.Client, shot: Any, name: str) -> pc.Session:
+    s = c.create_session(name=name, rig=shot.rig_path, camera=shot.camera_path)
+    s.add_plates(shot.plate_pattern, frames=shot.frame_range)
+    s.set_key(shot.first_frame, _key(shot))
+    return s
+
+
+def test_life_cycle(client: pc.Client, shot: Any, tmp_path: Path) -> None:
+    s = client.create_session(name="life", rig=shot.rig_path, camera=shot.camera_path)
+    assert s.created and s.state == "idle" and "jawOpen" in s.info.params
+    assert not client.create_session(name="life", rig=shot.rig_path, camera=shot.camera_path).created
+    info = s.add_plates(shot.plate_pattern, frames="1001-1004")
+    assert info.plates["count"] == 4 and s.plates()["resolution"] == [320, 180]
+    s.set_key(1001, _key(shot))
+    assert set(s.keys()) == {1001}
+    run = s.solve(frames="1001-1004", levels=LEVELS)
+    got = list(run)
+    assert [r.frame for r in got] == [1002, 1003, 1004]
+    assert all(r.params and r.cost is not None and 0 < (r.valid_fraction or 0) <= 1 for r in got)
+    assert run.solve is not None and run.solve.state == "done" and run.done == run.total == 3
+    res = s.result()
+    assert res["params"] == s.info.params and sorted(res["frames"]) == ["1001", "1002", "1003", "1004"]
+    assert res["stats"]["1001"] == {"key": True}
+    assert s.frame(1003).params == got[1].params
+    again = s.solve(frames="1001-1004", levels=LEVELS)
+    assert list(again) == [] and again.kept == 3  # nothing solved twice
+    for fmt in ("csv", "anim", "gltf"):
+        assert len(s.result(fmt)) > 100
+    out = s.save_result(tmp_path / "r.json", frames="1003-1004")
+    assert sorted(json.loads(out.read_text())["frames"]) == ["1003", "1004"]
+    assert s.refresh().state == "done" and s.info.keys == [1001]
+    s.delete()
+    with pytest.raises(pc.NotFoundError):
+        client.session("life")
+
+
+def test_reattach_by_name_and_id(client: pc.Client, server: Server, shot: Any) -> None:
+    s = _setup(client, shot, "reattach")
+    run = s.solve(frames="1001-1003", levels=LEVELS)
+    first = next(run)
+    run.close()  # the farm task dies; the solve goes on on the server
+    with pc.Client(server.url) as other:
+        by_name, by_id = other.session("reattach"), other.session(s.id)
+        assert by_name.id == by_id.id == s.id
+        by_name.wait_idle()
+        assert by_name.refresh().state == "done"
+        frames = [e.data["frame"] for e in by_name.events(until="idle") if e.type == "frame"]
+        assert frames == [1002, 1003] and first.frame == 1002
+        assert [x.name for x in other.sessions()][:1] == ["reattach"]
+
+
+def test_error_statuses(client: pc.Client, server: Server, shot: Any, tmp_path: Path) -> None:
+    s = _setup(client, shot, "errors")
+    with pytest.raises(pc.BadRequestError, match="nope") as e400:
+        s.set_key(1002, {"nope": 0.5})
+    assert e400.value.status == 400
+    with pytest.raises(pc.NotFoundError) as e404:
+        client.session("no-such-shot")
+    assert e404.value.status == 404
+    other_cam = tmp_path / "camera.json"
+    cam = json.loads(Path(shot.camera_path).read_text())
+    cam["focal_length_mm"] = cam["focal_length_mm"] * 1.1
+    other_cam.write_text(json.dumps(cam))
+    with pytest.raises(pc.NameTakenError) as e409:
+        client.create_session(name="errors", rig=shot.rig_path, camera=other_cam)
+    assert e409.value.status == 409 and "taken" in e409.value.message
+    with pytest.raises(pc.BadRequestError) as e400b:
+        s.solve(frames="1001-1009", levels=LEVELS)  # no plates there
+    assert e400b.value.status == 400
+    with pytest.raises(pc.ValidationError) as e422:
+        client.request("POST", f"/v1/sessions/{s.id}/solves", json={"levels": "many"})
+    assert e422.value.status == 422
+    bad_cam = tmp_path / "bad.json"
+    bad_cam.write_text("{}")
+    with pytest.raises(pc.BadRequestError):
+        client.create_session(name="badcam", rig=shot.rig_path, camera=bad_cam)
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    shutil.copy(shot.camera_path, outside / "camera.json")
+    shutil.copy(shot.rig_path, outside / "rig.json")
+    shutil.copy(shot.root / "head.glb", outside / "head.glb")
+    with pytest.raises(pc.PermissionDeniedError) as e403:
+        client.create_session(name="outside", rig=outside / "rig.json", camera=outside / "camera.json",
+                              reference=True)
+    assert e403.value.status == 403
+    run = s.solve(frames="1001-1004", levels=LEVELS)
+    with pytest.raises(pc.ConflictError) as busy:
+        s.solve(frames="1001-1004", levels=LEVELS, wait_if_busy=False)
+    assert busy.value.status == 409
+    assert [r.frame for r in run] == [1002, 1003, 1004]
+
+
+def test_token(tmp_path: Path, shot: Any) -> None:
+    srv = Server(tmp_path / "data", None, "--token", "sekrit").start()
+    try:
+        with pc.Client(srv.url, token="") as anon:
+            assert anon.health().status == "ok"
+            with pytest.raises(pc.AuthenticationError) as e401:
+                anon.sessions()
+            assert e401.value.status == 401
+        with pc.Client(srv.url, token="sekrit") as c:
+            assert c.sessions() == []
+    finally:
+        srv.kill()
+
+
+def test_stream_resumes_across_server_restart(tmp_path: Path, shot: Any) -> None:
+    srv = Server(tmp_path / "data").start()
+    try:
+        c = pc.Client(srv.url, retry=pc.Retry(total_s=30, stream_total_s=90))
+        s = _setup(c, shot, "restart")
+        got: list[int] = []
+        for r in s.solve(frames="1001-1004", levels=[64, 128, 256]):
+            got.append(r.frame)
+            if len(got) == 1:
+                srv.kill()  # kill -9 mid-solve
+                srv.start()  # same port, same data dir
+        assert got == [1002, 1003, 1004]  # every frame once, none missed
+        assert sorted(s.result()["frames"]) == ["1001", "1002", "1003", "1004"]
+        states = [x.state for x in s.solves()]
+        assert states and states[0] == "done"
+        kinds = [e.type for e in s.events(until="idle")]
+        assert "solve.interrupted" in kinds
+    finally:
+        srv.kill()
+
+
+# ---- the command line ----------------------------------------------------------------------------------------
+def cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([PYTHON, "-m", "primitex_client", *args], capture_output=True, text=True, timeout=timeout,
+                          cwd=ROOT, env={**os.environ, "PRIMITEX_TOKEN": ""})
+
+
+def solve_args(server: Server, shot: Any, name: str, out: Path, *extra: str, frames: str = "1001-1004") -> list[str]:
+    return ["solve", "--server", server.url, "--name", name, "--rig", str(shot.rig_path), "--camera",
+            str(shot.camera_path), "--plates", shot.plate_pattern, "--frames", frames, "--key",
+            f"1001={shot.key_path}", "--levels", "64,128", "--out", str(out), *extra]
+
+
+def test_cli_solve_idempotent_rerun(server: Server, shot: Any, tmp_path: Path) -> None:
+    out = tmp_path / "result.json"
+    p = cli(*solve_args(server, shot, "cli", out))
+    assert p.returncode == 0, p.stderr
+    frames = [int(m.group(1)) for line in p.stdout.splitlines() if (m := PROGRESS.match(line))]
+    assert frames == [1002, 1003, 1004]
+    assert sorted(json.loads(out.read_text())["frames"]) == ["1001", "1002", "1003", "1004"]
+    out.unlink()
+    p = cli(*solve_args(server, shot, "cli", out))  # a farm retry
+    assert p.returncode == 0, p.stderr
+    assert not [line for line in p.stdout.splitlines() if PROGRESS.match(line)]
+    assert "reused" in p.stdout and "0 solved while this ran, 3 kept from before" in p.stdout
+    assert sorted(json.loads(out.read_text())["frames"]) == ["1001", "1002", "1003", "1004"]
+    st = cli("status", "cli", "--server", server.url)
+    assert st.returncode == 0 and re.match(r"^primitex: cli id=s_\S+ state=done solved=3/3 ", st.stdout)
+    p = cli("result", "cli", "--server", server.url, "--format", "csv", "--out", str(tmp_path / "r.csv"))
+    assert p.returncode == 0 and (tmp_path / "r.csv").read_text().count("\n") >= 4
+
+
+def test_cli_parallel_chunks(server: Server, shot: Any, tmp_path: Path) -> None:
+    """Two farm chunks of one shot at once: each solves what it needs, neither repeats the other's frames."""
+    procs = [subprocess.Popen([PYTHON, "-m", "primitex_client",
+                               *solve_args(server, shot, "chunks", tmp_path / f"r{i}.json", frames=fr)],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+             for i, fr in enumerate(["1001-1002", "1003-1004"])]
+    outs = [p.communicate(timeout=120) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], [o[1] for o in outs]
+    solved = [int(m.group(1)) for o in outs for line in o[0].splitlines() if (m := PROGRESS.match(line))]
+    assert sorted(set(solved)) == [1002, 1003, 1004]
+    assert sorted(json.loads((tmp_path / "r0.json").read_text())["frames"]) == ["1001", "1002"]
+    assert sorted(json.loads((tmp_path / "r1.json").read_text())["frames"]) == ["1003", "1004"]
+
+
+def test_cli_exit_codes(server: Server, shot: Any, tmp_path: Path) -> None:
+    out = tmp_path / "r.json"
+    p = cli(*solve_args(server, shot, "codes", out, frames="1004-1001"))
+    assert p.returncode == 2 and p.stderr.count("\n") == 1 and "reversed" in p.stderr
+    bad_key = tmp_path / "bad_key.json"
+    bad_key.write_text(json.dumps({"noSuchControl": 0.5}))
+    args = solve_args(server, shot, "codes", out)
+    args[args.index("--key") + 1] = f"1001={bad_key}"
+    p = cli(*args)
+    assert p.returncode == 2 and "noSuchControl" in p.stderr and p.stderr.count("\n") == 1
+    args = solve_args(server, shot, "codes", out, "--retry-time", "1")
+    args[args.index("--server") + 1] = f"http://127.0.0.1:{free_port()}"
+    p = cli(*args)
+    assert p.returncode == 3 and "cannot reach" in p.stderr
+    p = cli("status", "no-such-shot", "--server", server.url)
+    assert p.returncode == 2 and "no-such-shot" in p.stderr
+
+
+def test_cli_failed_solve_exit_code(server: Server, shot: Any, shared: Path, tmp_path: Path) -> None:
+    """A referenced plate broken after the server checked it makes the worker fail: exit 4 with the reason."""
+    ref = shared / "ref_shot"
+    shutil.copytree(shot.root, ref)
+    pattern = str(ref / "plates" / "plate.####.exr")
+    with pc.Client(server.url) as c:  # an earlier task referenced the shot...
+        s = c.create_session(name="broken", rig=ref / "rig.json", camera=ref / "camera.json", reference=True)
+        s.add_plates(pattern, frames="1001-1004", reference=True)
+    (ref / "plates" / "plate.1003.exr").write_bytes(b"not an exr any more")  # ...then a plate was overwritten
+    p = cli("solve", "--server", server.url, "--name", "broken", "--rig", str(ref / "rig.json"), "--camera",
+            str(ref / "camera.json"), "--plates", pattern, "--frames", "1001-1004", "--key", f"1001={ref / 'key.json'}",
+            "--levels", "64,128", "--reference", "--out", str(tmp_path / "r.json"))
+    assert p.returncode == 4, (p.stdout, p.stderr)
+    assert "solve failed" in p.stderr and p.stderr.count("\n") == 1
+    assert "plates: 4 referenced already" in p.stdout and not (tmp_path / "r.json").exists()
