@@ -30,8 +30,9 @@ def settings_from_dict(d: Mapping[str, Any] | None) -> SolveSettings:
     unknown = sorted(set(d) - _SETTING_NAMES)
     if unknown:
         raise TrackError(f"unknown solve setting(s) {', '.join(unknown)}; known: {', '.join(sorted(_SETTING_NAMES))}")
-    if "levels" in d:
-        d["levels"] = tuple(int(x) for x in d["levels"])
+    for name in ("levels", "max_texels"):
+        if isinstance(d.get(name), list | tuple):
+            d[name] = tuple(int(x) for x in d[name])
     return replace(SolveSettings(), **d)
 
 

@@ -39,7 +39,9 @@ class SolveSettings:
     """Knobs of the per-frame solve (defaults are the benchmark's best; see docs/accuracy.md)."""
 
     levels: tuple[int, ...] = (256, 512, 1024, 2048)
-    max_texels: int = 32768  # texels per level used by the solve (a fixed random subset above this)
+    # texels per level used by the solve (a fixed random subset above this); one number for every level or
+    # one per level, coarse to fine
+    max_texels: int | tuple[int, ...] = 32768
     max_nfev: int = 6  # LM evaluations per level (later active-set rounds get half)
     hidden_cost: float = 1.0  # valid-set shrinkage penalty (normalised units); 0 = the paper's metric
     temporal_weight: float = 0.01  # pull towards the previous frame's controls (benchmark: RMSE 0.0189 -> 0.0170)
@@ -67,6 +69,15 @@ class SolveSettings:
     # our LM; "scipy": numpy reductions + scipy's MINPACK LM (the reference); "auto": gpu on a hardware GPU,
     # cpu on llvmpipe. fd Jacobians and relevance regions reduce with numpy; trf bounds use scipy.
     solver: str = "auto"
+
+    def texel_budget(self, size: int) -> int:
+        """max_texels for the level of texture size `size`."""
+        if isinstance(self.max_texels, int):
+            return self.max_texels
+        budgets = tuple(int(b) for b in self.max_texels)
+        if len(budgets) != len(self.levels):
+            raise ValueError(f"max_texels has {len(budgets)} values for {len(self.levels)} levels")
+        return budgets[self.levels.index(size)]
 
 
 @dataclass

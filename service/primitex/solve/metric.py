@@ -139,14 +139,19 @@ def accumulate_refs(refs: list[Reference], rgb: np.ndarray, valid: np.ndarray, w
             corr.append(s2 * wsum / (sb * sb))  # (3,)
     if jac is None or not w2s:
         return out
-    jw = jac * np.sqrt(omega).astype(np.float32)[:, :, None]
-    flat = jw.reshape(-1, p)
-    jtj = (flat.T @ flat).astype(np.float64)
+    # one GEMM gives J^T J and J^T r: [sqrt(Omega) j | R / sqrt(Omega)]^T [sqrt(Omega) j | ...]
+    root = np.sqrt(omega)
+    aug = np.empty((n, 3, p + 1), dtype=np.float32)
+    np.multiply(jac, root.astype(np.float32)[:, :, None], out=aug[:, :, :p])
+    aug[:, :, p] = np.divide(big_r, root, out=np.zeros_like(big_r), where=root > 0)
+    flat = aug.reshape(-1, p + 1)
+    gram = (flat.T @ flat).astype(np.float64)
+    jtj = gram[:p, :p].copy()
     means = np.stack([np.stack([w2.astype(np.float32) @ jac[:, c, :] for c in range(3)]) for w2 in w2s])  # (Q,3,P)
     for m, cq in zip(means.astype(np.float64), corr, strict=True):
         jtj -= np.einsum("c,cp,cq->pq", cq, m, m)
     out.jtj = jtj
-    out.jtr = -(jac.reshape(-1, p).T @ big_r.reshape(-1).astype(np.float32)).astype(np.float64)
+    out.jtr = -gram[:p, p]
     return out
 
 

@@ -13,6 +13,7 @@ import numpy as np
 from scipy.ndimage import gaussian_filter
 
 EPS = 1e-3
+ALIGN = 12  # every coarse-grid step (1..4) divides it
 
 
 def log_highpass(image: np.ndarray, sigma_px: float, mask: np.ndarray | None = None) -> np.ndarray:
@@ -21,7 +22,25 @@ def log_highpass(image: np.ndarray, sigma_px: float, mask: np.ndarray | None = N
     The local mean is smooth, so it is computed on a grid `step` times coarser (box-averaged) and
     interpolated back (within ~2% of the full-resolution filter inside the face, several times cheaper).
     """
-    img = np.log(np.maximum(np.asarray(image, dtype=np.float32), EPS))
+    image = np.asarray(image, dtype=np.float32)
+    if mask is not None:
+        # only the mask's bounding box matters (0 outside the mask): filter that crop alone
+        rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+        out = np.zeros(image.shape, dtype=np.float32)
+        if rows.size == 0:
+            return out
+        # a margin of the filter's reach and a start on the coarse grid keep the result that of the whole plate
+        reach, grid = int(np.ceil(3.0 * sigma_px)) + 2 * ALIGN, ALIGN
+        h, w = mask.shape
+        r0, c0 = max(0, (rows[0] - reach) // grid * grid), max(0, (cols[0] - reach) // grid * grid)
+        box = (slice(r0, min(h, rows[-1] + 1 + reach)), slice(c0, min(w, cols[-1] + 1 + reach)))
+        out[box] = _log_highpass(image[box], sigma_px, mask[box])
+        return out
+    return _log_highpass(image, sigma_px, None)
+
+
+def _log_highpass(image: np.ndarray, sigma_px: float, mask: np.ndarray | None) -> np.ndarray:
+    img = np.log(np.maximum(image, EPS))
     h, w = img.shape[:2]
     m = np.ones((h, w), dtype=np.float32) if mask is None else mask.astype(np.float32)
     step = max(1, min(4, int(sigma_px // 2)))

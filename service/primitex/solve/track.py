@@ -111,7 +111,7 @@ class ShotTracker:
             if self.mask is not None:
                 weights = self.mask(size) if callable(self.mask) else self.mask
             s = self.settings
-            self._levels[size] = LevelData(self.rig, self.projector, size, s.max_texels, weights, s.seed,
+            self._levels[size] = LevelData(self.rig, self.projector, size, s.texel_budget(size), weights, s.seed,
                                            self.free if s.relevance else None, s.relevance_min_m)
         return self._levels[size]
 

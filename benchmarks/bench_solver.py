@@ -1,0 +1,132 @@
+"""Solver benchmark (issue 4): the gpu, cpu and scipy solver paths side by side in one process.
+
+For rigs of 12, 25 and 50 controls (the procedural head: 6 rigid controls plus 6, 19 or 44 targets) on a
+synthetic 1280x720 shot with a camera 3% off, it measures
+
+* seconds per LM step (one evaluation of cost + normal equations) at each level 256..2048, split into
+  the texel pass (texels.comp) and the reduction (GPU Gram pass, or readback + numpy);
+* seconds per frame and accuracy (control RMSE, vertex error in pixels through the true camera) of
+  tracking the shot from its first frame with default settings.
+
+    python benchmarks/bench_solver.py [--controls 12 25 50] [--paths scipy cpu gpu] [--frames 6]
+                                      [--track-paths ...] [--steps 5] [--json out.json]
+
+Every path runs on the same shot in the same process; the first variant of a run pays the warm-up, so a
+throwaway warm-up solve comes first.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from primitex.gl.context import renderer_name
+from primitex.plates import PlateSequence
+from primitex.solve.evaluate import accuracy
+from primitex.solve.level import LevelSolver, SolveSettings
+from primitex.solve.track import ShotTracker
+from primitex.synth.head import make_head
+from primitex.synth.shot import Shot, make_shot
+
+LEVELS = (256, 512, 1024, 2048)
+
+
+def step_times(shot: Shot, path: str, steps: int) -> dict[str, dict[str, float]]:
+    """Mean seconds per LM step at each level, and the share of the texel pass, for one solver path."""
+    settings = SolveSettings(solver=path)
+    tracker = ShotTracker(shot.rig, shot.camera, PlateSequence(shot.plate_pattern, shot.frames), settings)
+    f0, f1 = shot.frames[:2]
+    tracker._show(f0, shot.truth[f0])
+    refs = tracker.references(shot.truth[f0])
+    tracker._show(f1, shot.truth[f0])
+    cols = np.arange(shot.rig.n_params)
+    rng = np.random.default_rng(0)
+    out: dict[str, dict[str, float]] = {}
+    for size in LEVELS:
+        data = tracker._level(size)
+        solver = LevelSolver(shot.rig, tracker.projector, data, [refs[size], replace(refs[size], weight=0.5)],
+                             settings, shot.truth[f0])
+        thetas = [shot.truth[f0] + 0.01 * rng.normal(size=shot.rig.n_params) for _ in range(steps + 1)]
+        solver.normal_equations(thetas[0], cols)  # sigmas, uploads, caches
+        t0 = time.perf_counter()
+        for th in thetas[1:]:
+            solver.normal_equations(th, cols)
+        per_step = (time.perf_counter() - t0) / steps
+        # the texel pass alone (same work the step includes), with the samples left on the GPU
+        tracker.projector.ctx.finish()
+        t0 = time.perf_counter()
+        for th in thetas[1:]:
+            tracker.projector.update(th)
+            tracker.projector.sample(data.texels, gradient=True, read=False)
+        tracker.projector.ctx.finish()
+        texel_pass = (time.perf_counter() - t0) / steps
+        out[str(size)] = {"step_s": per_step, "texel_pass_s": texel_pass, "reduce_s": max(per_step - texel_pass, 0),
+                          "texels": data.n}
+    tracker.projector.release()
+    return out
+
+
+def track(shot: Shot, path: str, frames: list[int]) -> dict[str, Any]:
+    """Track `frames` from the first one's key with default settings on one solver path."""
+    settings = SolveSettings(solver=path)
+    tracker = ShotTracker(shot.rig, shot.camera, PlateSequence(shot.plate_pattern, frames), settings)
+    t0 = time.perf_counter()
+    res = tracker.track(frames, {frames[0]: shot.truth[frames[0]]})
+    elapsed = time.perf_counter() - t0
+    tracker.projector.release()
+    acc = accuracy(shot.rig, res.frames, shot.truth, shot.camera_true, skip={frames[0]})
+    evals = [sum(s.get("iterations", {}).values()) for f, s in res.stats.items() if f != frames[0]]
+    return {"s_per_frame": elapsed / (len(frames) - 1), "control_rmse": acc["control_rmse"],
+            "vertex_px_mean": acc["vertex_error_px_mean"], "evaluations_per_frame": float(np.mean(evals))}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--controls", type=int, nargs="+", default=[12, 25, 50])
+    ap.add_argument("--paths", nargs="+", default=["scipy", "cpu", "gpu"], help="paths timed per LM step")
+    ap.add_argument("--track-paths", nargs="+", help="paths that track the shot (default: --paths)")
+    ap.add_argument("--frames", type=int, default=6, help="frames tracked per path (the first is the key)")
+    ap.add_argument("--steps", type=int, default=5, help="LM steps timed per level")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", type=Path)
+    args = ap.parse_args(argv)
+    results: dict[str, Any] = {"renderer": renderer_name(), "levels": list(LEVELS)}
+    print(f"GL renderer: {results['renderer']}", flush=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        for n in args.controls:
+            if n < 7:
+                raise SystemExit("--controls: at least 7 (6 rigid controls and a target)")
+            t0 = time.perf_counter()
+            shot = make_shot(Path(tmp) / f"c{n}", rig=make_head(n - 6), n_frames=max(args.frames, 2),
+                             resolution=(1280, 720), n_moving=12, seed=args.seed)
+            print(f"[{n} controls] shot made in {time.perf_counter() - t0:.1f} s", flush=True)
+            track(shot, "cpu", shot.frames[:2])  # warm-up: GL programs, caches
+            row: dict[str, Any] = {"step": {}, "track": {}}
+            for path in args.paths:
+                st = step_times(shot, path, args.steps)
+                row["step"][path] = st
+                cells = "  ".join(f"{s}: {v['step_s'] * 1e3:7.1f} ms ({v['texel_pass_s'] * 1e3:5.1f} texels)"
+                                  for s, v in st.items())
+                print(f"[{n} controls] {path:5s} per LM step  {cells}", flush=True)
+            for path in args.track_paths or args.paths:
+                tr = track(shot, path, shot.frames[: args.frames])
+                row["track"][path] = tr
+                print(f"[{n} controls] {path:5s} track {tr['s_per_frame']:.3f} s/frame  "
+                      f"rmse {tr['control_rmse']:.4f}  vertex {tr['vertex_px_mean']:.3f} px  "
+                      f"{tr['evaluations_per_frame']:.1f} evaluations/frame", flush=True)
+            results[str(n)] = row
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
