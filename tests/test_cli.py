@@ -346,3 +346,24 @@ def test_demo_quick_prints_the_table_and_writes_its_folder(gl_ctx, tmp_path) -> 
         assert (out / name).is_file(), name
     doc = json.loads((out / "result.json").read_text())
     assert sorted(map(int, doc["frames"])) == [1001, 1002, 1003]
+
+
+def test_track_solver_paths_agree(shot, tracked, tmp_path) -> None:
+    """--solver gpu (compute-shader sums) and --solver scipy (MINPACK) solve the same shot alike."""
+    base, rc0, _, _ = tracked
+    assert rc0 == 0
+    results = {}
+    for solver in ("gpu", "scipy"):
+        out = tmp_path / f"{solver}.json"
+        rc, _, se = run(track_argv(shot, out, "--solver", solver, "--no-progress", frames=f"{shot.frames[0]}-"
+                                   f"{shot.frames[2]}"))
+        assert rc == 0, se
+        results[solver] = json.loads(out.read_text())
+    rig = shot.rig
+    for f in shot.frames[1:3]:
+        a = rig.params_from_dict(results["gpu"]["frames"][str(f)])
+        b = rig.params_from_dict(results["scipy"]["frames"][str(f)])
+        truth = shot.truth[f]
+        # both near the truth, and near each other (MINPACK and our LM take different steps)
+        assert np.abs(a - b)[~rig.is_rigid()].max() < 0.1
+        assert np.sqrt(np.mean((a - truth)[~rig.is_rigid()] ** 2)) < 0.06

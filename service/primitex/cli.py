@@ -264,6 +264,7 @@ class TrackRequest:
     mask: Path | None = None
     lock: tuple[str, ...] = ()
     jacobian: str | None = None
+    solver: str | None = None
     colorspace: str | None = None
     settings: SolveSettings | None = None
     progress: bool = True
@@ -435,6 +436,12 @@ def run_track(req: TrackRequest, stdout: TextIO | None = None, stderr: TextIO | 
         if req.jacobian not in ("analytic", "fd"):
             raise CLIError(f"--jacobian {req.jacobian!r}: use analytic or fd")
         settings = replace(settings, jacobian=req.jacobian)
+    if req.solver is not None:
+        from .solve.level import SOLVERS
+
+        if req.solver not in SOLVERS:
+            raise CLIError(f"--solver {req.solver!r}: use {', '.join(SOLVERS)}")
+        settings = replace(settings, solver=req.solver)
 
     holder: dict[str, Any] = {}
     mask = mask_function(req.mask, rig, lambda: holder["tracker"]) if req.mask is not None else None
@@ -578,7 +585,7 @@ def cmd_track(args: argparse.Namespace) -> int:
         out=Path(args.out), levels=parse_levels(args.levels) if args.levels else None,
         mask=Path(args.mask) if args.mask else None,
         lock=tuple(n.strip() for n in (args.lock or "").split(",") if n.strip()),
-        jacobian=args.jacobian, colorspace=args.plate_colorspace, progress=not args.no_progress,
+        jacobian=args.jacobian, solver=args.solver, colorspace=args.plate_colorspace, progress=not args.no_progress,
     )
     summary = run_track(req)
     _report_track(summary, sys.stdout, sys.stderr)
@@ -737,6 +744,10 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--mask", help="texture-space mask: an image or a mask JSON")
     tr.add_argument("--lock", help="comma-separated controls to keep at their key values")
     tr.add_argument("--jacobian", choices=("analytic", "fd"), help="Jacobian: analytic (default) or fd")
+    tr.add_argument("--solver", choices=("auto", "gpu", "cpu", "scipy"),
+                    help="where the normal equations are summed and LM runs: gpu (compute shader), cpu (numpy), "
+                    "scipy (numpy + scipy's MINPACK, the reference); auto (default): gpu on a hardware GPU, cpu on "
+                    "llvmpipe")
     tr.add_argument("--plate-colorspace", help="convert plates from this colourspace to linear (OCIO name)")
     tr.add_argument("--no-progress", action="store_true", help="no progress bar")
     tr.add_argument("--out", required=True, help="result JSON")
