@@ -68,7 +68,9 @@ def test_gpu_gram_matches_numpy_on_a_real_level(shot, n_refs):
     rig = shot.rig
     data = tr._level(SIZE)
     references = [refs[SIZE], replace(refs[SIZE], weight=0.5)][:n_refs]
-    theta = shot.truth[shot.frames[0]] + np.where(rig.is_rigid(), 0.5, 0.05)
+    theta = shot.truth[shot.frames[0]] + np.where(rig.is_rigid(), 0.0, 0.05)
+    for kind, j in rig.rigid_index().items():
+        theta[j] += 0.5 if kind.startswith("rotate") else 0.001  # degrees, metres
     tr.projector.update(theta)
     samples = tr.projector.sample(data.texels, gradient=True).copy()
     rgb, valid = samples[:, :3].astype(np.float64), samples[:, 3] > 0.5
@@ -157,3 +159,40 @@ def test_one_pass_over_several_references_equals_their_sum():
     np.testing.assert_allclose(got.jtr, want.jtr, rtol=1e-4, atol=1e-6 * np.abs(want.jtr).max())
     assert (got.n_valid, got.n_seen) == (want.n_valid, want.n_seen)
     assert accumulate_refs(refs, b, valid, weight, sig, None, 0.7).cost == pytest.approx(want.cost, rel=1e-12)
+
+
+@pytest.mark.ict
+def test_gpu_normal_equations_on_the_ict_rig_with_59_controls(ict_path, gl_ctx):
+    """53 blendshapes + 6 rigid controls: the largest Gram matrices gram.comp holds in practice."""
+    from conftest import smooth_plate
+    from primitex.gl.projector import Projector
+    from primitex.rig import load_rig
+    from primitex.solve.level import LevelData
+    from primitex.synth.shot import _with_rigid
+    from test_ict_projector import H, W, orbit
+
+    rig = _with_rigid(load_rig(ict_path))
+    assert rig.n_params == 59
+    proj = Projector(rig, gl_ctx)
+    try:
+        proj.set_plate(smooth_plate(W, H) ** 2, orbit(25.0, 5.0))
+        data = LevelData(rig, proj, 256, 5000, None)
+        theta0 = rig.defaults()
+        proj.update(theta0)
+        ref_s = proj.sample(data.texels, gradient=False)
+        ref = Reference(ref_s[:, :3].astype(np.float64), ref_s[:, 3] > 0.5)
+        theta = theta0 + np.where(rig.is_rigid(), 0.0, 0.1)
+        for kind, j in rig.rigid_index().items():
+            theta[j] = 1.0 if kind.startswith("rotate") else 0.002  # degrees, metres
+        cols = np.arange(rig.n_params)
+        ne = {}
+        for solver in ("scipy", "gpu"):
+            ls = LevelSolver(rig, proj, data, [ref, replace(ref, weight=0.5)], SolveSettings(solver=solver))
+            ne[solver] = ls.normal_equations(theta, cols)
+        a, b = ne["scipy"], ne["gpu"]
+        assert b.cost == pytest.approx(a.cost, rel=1e-4) and b.n_valid == a.n_valid > 1000
+        assert np.max(np.abs(b.jtr - a.jtr)) < 1e-3 * np.max(np.abs(a.jtr))
+        assert np.max(np.abs(b.jtj - a.jtj)) < 1e-3 * np.max(np.abs(a.jtj))
+        data.release()
+    finally:
+        proj.release()
