@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Iterator, Mapping
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
+from functools import cache
 from typing import Any
 
 import numpy as np
@@ -25,6 +27,12 @@ from .prefilter import log_highpass
 
 MIN_VALID_FRACTION = 0.05  # of the texels the reference sees
 MIN_VALID_TEXELS = 64  # below this a level carries no usable signal
+
+
+@cache
+def _reader() -> ThreadPoolExecutor:
+    """One background thread for plate reads (OpenImageIO decodes without holding the GIL)."""
+    return ThreadPoolExecutor(max_workers=1, thread_name_prefix="primitex-plates")
 
 
 class TrackError(ValueError):
@@ -77,14 +85,24 @@ class ShotTracker:
         self.progress = progress
         self._levels: dict[int, LevelData] = {}
         self._plate_cache: dict[int, np.ndarray] = {}
+        self._prefetched: dict[int, Future[np.ndarray]] = {}
 
     # ---- plumbing -----------------------------------------------------------------------------------
     def _plate(self, frame: int) -> np.ndarray:
         if frame not in self._plate_cache:
             if len(self._plate_cache) > 3:
                 self._plate_cache.pop(next(iter(self._plate_cache)))
-            self._plate_cache[frame] = self.plates.read_rgb(frame)
+            pending = self._prefetched.pop(frame, None)
+            self._plate_cache[frame] = pending.result() if pending is not None else self.plates.read_rgb(frame)
         return self._plate_cache[frame]
+
+    def prefetch(self, frame: int) -> None:
+        """Start reading `frame`'s plate in the background (decoding overlaps the current frame's solve)."""
+        if frame in self._plate_cache or frame in self._prefetched:
+            return
+        if len(self._prefetched) > 2:
+            self._prefetched.pop(next(iter(self._prefetched))).cancel()
+        self._prefetched[frame] = _reader().submit(self.plates.read_rgb, frame)
 
     def filtered_plate(self, frame: int, theta: np.ndarray) -> np.ndarray:
         """`frame`'s plate as the solve sees it (pre-filtered as the settings say; the face region for the
@@ -177,9 +195,11 @@ class ShotTracker:
         previous, prev_theta, prev_frame = anchor, key_theta, key_frame
         older: np.ndarray | None = None  # the frame before prev, for the motion prediction
         before = {} if sequence is None else {b: a for a, b in zip(sequence[:-1], sequence[1:], strict=False)}
-        for f in frames:
+        for n, f in enumerate(frames):
             if before_frame is not None:
                 before_frame()
+            if n + 1 < len(frames):
+                self.prefetch(frames[n + 1])
             p = before.get(f)
             if known is not None and p is not None and p != prev_frame and p in known:
                 prev_theta, prev_frame, older = np.asarray(known[p], dtype=np.float64), p, None
