@@ -136,3 +136,57 @@ def make_session(client: httpx.Client, shot: Any, name: str, frames: str | None 
     r = client.put(f"/v1/sessions/{sid}/keys/{shot.first_frame}", json=shot.truth_dict(shot.first_frame))
     assert r.status_code == 200, r.text
     return sid
+
+
+class HoldBackend:
+    """A backend that runs nothing by itself: tests see the submitted tasks and finish them by hand."""
+
+    name = "hold"
+    capacity = 1
+
+    def __init__(self) -> None:
+        self.tasks: list[Any] = []  # (task, on_frame, on_done), in submit order
+        self.cancelled: list[str] = []
+
+    def submit(self, task: Any, on_frame: Any, on_done: Any) -> None:
+        self.tasks.append((task, on_frame, on_done))
+
+    def cancel(self, task_id: str) -> None:
+        self.cancelled.append(task_id)
+        for task, _, on_done in self.tasks:
+            if task.id == task_id:
+                on_done(task_id, "cancelled")
+
+    def finish(self, index: int = -1, params: dict[str, float] | None = None) -> None:
+        """Solve every frame of a submitted task (with `params`, default the first key's) and report it done."""
+        task, on_frame, on_done = self.tasks[index]
+        values = params if params is not None else next(iter(task.keys.values()))
+        for f in task.segment["frames"]:
+            on_frame(task.id, int(f), dict(values), {"cost": {"64": 0.1}, "valid_fraction": {"64": 0.9},
+                                                     "time_s": 0.01})
+        on_done(task.id, None)
+
+    def close(self) -> None:
+        pass
+
+
+def inprocess_client(monkeypatch: Any, data_dir: Path, backend: Any | None = None, **config: Any) -> Any:
+    """A Starlette TestClient of `create_app` whose service uses `backend` (a HoldBackend by default).
+
+    Use as a context manager (the app's lifespan runs inside it); `client.app.state.service` is the Service.
+    """
+    import warnings
+
+    with warnings.catch_warnings():  # starlette's note that its TestClient will move off httpx
+        warnings.filterwarnings("ignore", message=".*starlette.testclient.*")
+        from fastapi.testclient import TestClient
+
+    from primitex.api import app as app_mod
+    from primitex.api.config import ServiceConfig
+
+    backend = backend or HoldBackend()
+    real = app_mod.build_service
+    monkeypatch.setattr(app_mod, "build_service", lambda cfg: real(cfg, backend=backend))
+    monkeypatch.delenv("PRIMITEX_TOKEN", raising=False)
+    cfg = ServiceConfig.from_env(data_dir=data_dir, **config)
+    return TestClient(app_mod.create_app(cfg))

@@ -159,17 +159,21 @@ class Fake:
         what = rest[0]
         if what == "plates" and m == "PUT":
             body = request.read()
-            if self.active(s):  # as the real server: no plate changes while a solve runs
+            digest = hashlib.sha256(body).hexdigest()
+            frame = int(rest[1])
+            if s["plates"].get(frame) == digest:  # as the real server: the same bytes are a no-op, even busy
+                return httpx.Response(200, json=self.view(s))
+            if self.active(s):  # other bytes cannot change plates while a solve runs
                 return httpx.Response(409, json={"detail": "a solve of this session is queued or running"})
             self.bodies.append(body)
-            s["plates"][int(rest[1])] = hashlib.sha256(body).hexdigest()
+            s["plates"][frame] = digest
             s["ext"] = request.url.params["ext"]
-            return httpx.Response(200, json={"frame": int(rest[1])})
+            return httpx.Response(200, json=self.view(s))  # docs/api.md: the PUT answers the Session
         if what == "plates" and m == "GET":
             out: dict[str, Any] = {"source": "upload", "pattern": "/x/plate.####.exr", "frames": sorted(s["plates"]),
                                    "resolution": [320, 180]}
             if self.expose_sha:
-                out["sha"] = {str(k): v for k, v in s["plates"].items()}
+                out["sha256"] = {str(k): v for k, v in s["plates"].items()}
             return httpx.Response(200, json=out)
         if what == "plates" and m == "POST":
             body = json.loads(request.read())
@@ -504,6 +508,24 @@ def test_plate_upload_waits_for_a_running_solve(client: pc.Client, fake: Fake, t
     (tmp_path / "plates" / "plate.1004.exr").write_bytes(b"newer")
     with pytest.raises(pc.ConflictError):
         s.add_plates(tmp_path / "plates" / "plate.####.exr", frames="1004", wait_if_busy=False)
+
+
+def test_plate_upload_skips_unchanged_frames_while_a_solve_runs(client: pc.Client, fake: Fake,
+                                                                tmp_path: Path) -> None:
+    """Frames whose `sha256` (GET .../plates) matches are not sent, so re-running add_plates mid-solve is fine."""
+    s = _ready(client, tmp_path)
+    fake.start_solve(fake.session(s.id), [1001, 1002, 1003])  # another task's solve keeps running
+    fake.tick_hook = lambda _s: False  # ... and never finishes
+    n = len(fake.log)
+    seen: list[tuple[int, str]] = []
+    s.add_plates(tmp_path / "plates" / "plate.####.exr", frames="1001-1005", wait_if_busy=False,
+                 on_upload=lambda f, p, what: seen.append((f, what)))
+    assert seen == [(f, "skipped") for f in range(1001, 1006)]
+    assert not [m for m, *_ in fake.log[n:] if m == "PUT"]
+    assert [p for m, p, _ in fake.log[n:] if m == "GET"][0] == f"/v1/sessions/{s.id}/plates"
+    (tmp_path / "plates" / "plate.1003.exr").write_bytes(b"changed")
+    with pytest.raises(pc.ConflictError):  # other bytes: 409 while the solve runs
+        s.add_plates(tmp_path / "plates" / "plate.####.exr", frames="1003", wait_if_busy=False)
 
 
 def test_plate_upload_retries_resend_the_whole_file(client: pc.Client, fake: Fake, tmp_path: Path) -> None:

@@ -131,6 +131,10 @@ def test_life_cycle(client: pc.Client, shot: Any, tmp_path: Path) -> None:
     assert not client.create_session(name="life", rig=shot.rig_path, camera=shot.camera_path).created
     info = s.add_plates(shot.plate_pattern, frames="1001-1004")
     assert info.plates["count"] == 4 and s.plates()["resolution"] == [320, 180]
+    assert sorted(s.plates()["sha256"]) == ["1001", "1002", "1003", "1004"]
+    seen: list[tuple[int, str]] = []  # the server lists each frame's SHA-256: unchanged plates are not sent
+    s.add_plates(shot.plate_pattern, frames="1001-1004", on_upload=lambda f, p, what: seen.append((f, what)))
+    assert seen == [(f, "skipped") for f in (1001, 1002, 1003, 1004)]
     s.set_key(1001, _key(shot))
     assert set(s.keys()) == {1001}
     run = s.solve(frames="1001-1004", levels=LEVELS)

@@ -3,14 +3,16 @@
 from __future__ import annotations
 
 import collections
+import hashlib
 import json
+import os
 import time
 from pathlib import Path
 
 import httpx
 import pytest
 
-from service_helpers import Server, make_session, read_sse, wait_idle
+from service_helpers import Server, inprocess_client, make_session, read_sse, wait_idle
 
 LEVELS = [64, 128]
 
@@ -231,11 +233,160 @@ def test_token(tmp_path):
         for headers in ({}, {"Authorization": "Bearer nope"}, {"Authorization": "Basic s3cret"}):
             r = httpx.get(srv.url + "/v1/sessions", headers=headers)
             assert r.status_code == 401 and r.headers["www-authenticate"] == "Bearer" and r.json()["detail"]
-        assert httpx.get(srv.url + "/docs").status_code == 401
+        for path in ("/docs", "/openapi.json", "/v1/sessions/x", "/v1/sessions/x/preview/pyramid.png",
+                     "/v1/sessions/x/events", "/v1/sessions/x/plates"):
+            assert httpx.get(srv.url + path).status_code == 401, path
+        assert httpx.post(srv.url + "/v1/sessions", json={}).status_code == 401
+        # the status page and its files hold no data: open without the token (the page asks for it on a 401)
+        for path, params in (("/", {}), ("/", {"token": "wrong"}), ("/static/app.js", {}), ("/static/style.css", {}),
+                             ("/static/favicon.svg", {})):
+            r = httpx.get(srv.url + path, params=params)
+            assert r.status_code == 200, (path, r.status_code)
+        assert httpx.get(srv.url + "/static/nope.js").status_code == 404
+        assert "X-Primitex-Frame" in httpx.get(srv.url + "/static/app.js").text  # the page captions previews
         with srv.client() as c:
             assert c.get("/v1/sessions").status_code == 200
+        assert httpx.get(srv.url + "/v1/sessions", params={"token": "s3cret"}).status_code == 200
     finally:
         srv.stop()
+
+
+def test_upload_rig_with_files_in_subfolders(server, shots, tmp_path):
+    """rig_files keep their relative paths: a rig JSON whose OBJ mesh and targets_dir are in subfolders loads."""
+    from primitex.rig import load_rig, rig_json_dict, save_obj_set
+
+    _, shot, _ = shots
+    rig = load_rig(shot.rig_path)
+    src = tmp_path / "rig"
+    save_obj_set(rig, src / "meshes" / "face.obj", src / "blendshapes")
+    (src / "rig.json").write_text(json.dumps(rig_json_dict(rig, "meshes/face.obj", "blendshapes")))
+    targets = sorted((src / "blendshapes").glob("*.obj"))
+    assert targets
+    files = [("rig", ("rig.json", (src / "rig.json").read_bytes())),
+             ("rig_files", ("meshes/face.obj", (src / "meshes" / "face.obj").read_bytes())),
+             *[("rig_files", (f"blendshapes/{t.name}", t.read_bytes())) for t in targets],
+             ("camera", ("camera.json", shot.camera_path.read_bytes()))]
+    with server.client() as c:
+        r = c.post("/v1/sessions", data={"name": "subdirs"}, files=files)
+        assert r.status_code == 201, r.text
+        sid = r.json()["id"]
+        assert r.json()["rig"]["params"] == list(rig.param_names)
+        kept = server.data_dir / "sessions" / sid / "rig"
+        assert (kept / "meshes" / "face.obj").is_file() and (kept / "blendshapes" / targets[0].name).is_file()
+        again = c.post("/v1/sessions", data={"name": "subdirs"}, files=files)
+        assert again.status_code == 200 and again.json()["id"] == sid
+
+        # a rig JSON whose glTF mesh is sub/head.glb (sent with Windows separators: the same path)
+        doc = json.loads(shot.rig_path.read_text())
+        glb = (shot.rig_path.parent / doc["mesh"]).read_bytes()
+        doc["mesh"] = "sub/head.glb"
+        rig_json = ("rig.json", json.dumps(doc).encode())
+        cam = ("camera", ("camera.json", shot.camera_path.read_bytes()))
+        r = c.post("/v1/sessions", data={"name": "subglb"},
+                   files=[("rig", rig_json), ("rig_files", ("sub\\head.glb", glb)), cam])
+        assert r.status_code == 201, r.text
+        assert (server.data_dir / "sessions" / r.json()["id"] / "rig" / "sub" / "head.glb").is_file()
+        # sent under its base name it is not where the rig JSON looks: 400 naming the mesh
+        r = c.post("/v1/sessions", data={"name": "subglb2"}, files=[("rig", rig_json), ("rig_files", ("head.glb", glb)),
+                                                                   cam])
+        assert r.status_code == 400 and "head.glb" in r.json()["detail"], r.text
+        for name in ("subdirs", "subglb"):
+            assert c.delete(f"/v1/sessions/{name}").status_code == 204
+
+
+def _upload_session(c, shot, name="contract"):
+    files = [("rig", ("rig.json", shot.rig_path.read_bytes())),
+             ("rig_files", ("head.glb", (shot.rig_path.parent / "head.glb").read_bytes())),
+             ("camera", ("camera.json", shot.camera_path.read_bytes()))]
+    r = c.post("/v1/sessions", data={"name": name}, files=files)
+    assert r.status_code == 201, r.text
+    sid = r.json()["id"]
+    for f in shot.frames:
+        r = c.put(f"/v1/sessions/{sid}/plates/{f}", params={"ext": "exr"}, content=shot.plates[f].read_bytes())
+        assert r.status_code == 200, r.text
+    return sid
+
+
+def test_plate_digests_busy_uploads_and_keys_during_a_solve(tmp_path, shots, monkeypatch):
+    """GET plates lists sha256; while a solve runs the same bytes are a no-op 200, other bytes 409; a key PUT
+    during the solve applies to the next solve (the running one keeps its keys)."""
+    root, shot, _ = shots
+    with inprocess_client(monkeypatch, tmp_path / "d", allow_roots=[root]) as c:
+        service = c.app.state.service
+        backend = service.backend
+        sid = _upload_session(c, shot)
+        plates = c.get(f"/v1/sessions/{sid}/plates").json()
+        assert plates["sha256"] == {str(f): hashlib.sha256(shot.plates[f].read_bytes()).hexdigest()
+                                    for f in shot.frames}
+        r = c.put(f"/v1/sessions/{sid}/plates/{shot.frames[0]}", content=shot.plates[shot.frames[0]].read_bytes())
+        assert r.status_code == 200 and r.json()["id"] == sid and r.json()["plates"]["count"] == len(shot.frames)
+
+        first = shot.first_frame
+        key = shot.truth_dict(first)
+        assert c.put(f"/v1/sessions/{sid}/keys/{first}", json=key).status_code == 200
+        r = c.post(f"/v1/sessions/{sid}/solves", json={"levels": [64]})
+        assert r.status_code == 202, r.text
+        assert len(backend.tasks) == 1 and c.get(f"/v1/sessions/{sid}").json()["state"] == "solving"
+
+        last = c.get(f"/v1/sessions/{sid}").json()["last_event_id"]
+        f1 = shot.frames[1]
+        r = c.put(f"/v1/sessions/{sid}/plates/{f1}", content=shot.plates[f1].read_bytes())
+        assert r.status_code == 200, r.text
+        assert r.json()["last_event_id"] == last  # a no-op: no event
+        r = c.put(f"/v1/sessions/{sid}/plates/{f1}", content=shot.plates[shot.frames[2]].read_bytes())
+        assert r.status_code == 409 and "solve" in r.json()["detail"] and str(f1) in r.json()["detail"]
+        assert c.get(f"/v1/sessions/{sid}/plates").json()["sha256"] == plates["sha256"]
+        assert not list((service.store.session_dir(sid) / "plates").glob(".*"))  # no temp file left
+
+        key2 = {**key, "jawOpen": min(1.0, key["jawOpen"] + 0.1)}
+        assert c.put(f"/v1/sessions/{sid}/keys/{first}", json=key2).status_code == 200
+        task = backend.tasks[0][0]
+        assert task.keys[str(first)]["jawOpen"] == pytest.approx(key["jawOpen"])  # the running one keeps its keys
+        assert service.store.solve(sid, 1)["plan"][0]["keys"][str(first)]["jawOpen"] == pytest.approx(key["jawOpen"])
+        backend.finish(0)
+        done = c.get(f"/v1/sessions/{sid}/solves/1").json()
+        assert done["state"] == "done" and done["solved"] == done["total"] == len(shot.frames) - 1
+
+        # the next solve uses the new key: the frames solved from the old one are solved again
+        r = c.post(f"/v1/sessions/{sid}/solves", json={"levels": [64]})
+        assert r.status_code == 202 and r.json()["kept"] == 0, r.text
+        assert backend.tasks[1][0].keys[str(first)]["jawOpen"] == pytest.approx(key2["jawOpen"])
+        backend.finish(1)
+        r = c.post(f"/v1/sessions/{sid}/solves", json={"levels": [64]})
+        assert r.status_code == 202 and r.json()["kept"] == r.json()["total"] == len(shot.frames) - 1
+        assert len(backend.tasks) == 2
+
+
+def test_preview_frame_header(tmp_path, shots, monkeypatch):
+    """Previews carry X-Primitex-Frame from the worker's preview.json (or the kept folder's frame)."""
+    root, shot, _ = shots
+    with inprocess_client(monkeypatch, tmp_path / "d", allow_roots=[root]) as c:
+        sid = _upload_session(c, shot, "previews")
+        url = f"/v1/sessions/{sid}/preview/pyramid.png"
+        assert c.get(url).status_code == 404
+        folder = c.app.state.service.store.session_dir(sid) / "previews"
+        folder.mkdir(parents=True, exist_ok=True)
+        png, meta = folder / "pyramid.png", folder / "preview.json"
+        png.write_bytes(b"\x89PNG latest")
+        meta.write_text(json.dumps({"frame": 1003}))
+        t = time.time_ns()
+        os.utime(png, ns=(t - 10**9, t - 10**9))
+        os.utime(meta, ns=(t, t))
+        r = c.get(url)
+        assert r.status_code == 200 and r.content == b"\x89PNG latest" and r.headers["x-primitex-frame"] == "1003"
+        assert r.headers["content-type"] == "image/png"
+        assert c.get(url, params={"frame": 1003}).headers["x-primitex-frame"] == "1003"
+        assert c.get(url, params={"frame": 1002}).status_code == 404
+        (folder / "1002").mkdir()
+        (folder / "1002" / "pyramid.png").write_bytes(b"\x89PNG kept")
+        r = c.get(url, params={"frame": 1002})
+        assert r.status_code == 200 and r.content == b"\x89PNG kept" and r.headers["x-primitex-frame"] == "1002"
+        # a PNG newer than preview.json is being written with another frame: no header, no ?frame match
+        os.utime(png, ns=(t + 10**9, t + 10**9))
+        r = c.get(url)
+        assert r.status_code == 200 and "x-primitex-frame" not in r.headers
+        assert c.get(url, params={"frame": 1003}).status_code == 404
+        assert c.get(f"/v1/sessions/{sid}/preview/overlay.png").status_code == 404
 
 
 def test_demo_session_is_created(tmp_path):

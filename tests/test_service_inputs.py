@@ -73,6 +73,21 @@ def test_session_create_errors(env):
                                                                   ("camera", ("camera.json", camb))]), 413, "limit")
         _detail(c.post("/v1/sessions", data={"name": "u", "settings": "{nope"},
                        files=[("rig", ("head.glb", glb)), ("camera", ("camera.json", camb))]), 400, "settings")
+        # rig_files keep relative paths, but nothing may leave the session's rig folder (400 naming the file)
+        rig_json = shot.rig_path.read_bytes()
+        for bad in ("/etc/passwd", "../head.glb", "meshes/../../head.glb", "C:/rigs/head.glb", ".git/head.glb",
+                    "meshes/he ad.glb", "a/b/c/d/e/f/g/h/i/head.glb"):
+            _detail(c.post("/v1/sessions", data={"name": "u"}, files=[("rig", ("rig.json", rig_json)),
+                                                                      ("rig_files", (bad, glb)),
+                                                                      ("camera", ("camera.json", camb))]),
+                    400, "rig_files", repr(bad))
+        _detail(c.post("/v1/sessions", data={"name": "u"}, files=[("rig", ("rig.json", rig_json)),
+                                                                  ("rig_files", ("head.glb", glb)),
+                                                                  ("rig_files", ("./head.glb", glb)),
+                                                                  ("camera", ("camera.json", camb))]), 400, "twice")
+        _detail(c.post("/v1/sessions", data={"name": "u"}, files=[("rig", ("rig.json", rig_json)),
+                                                                  ("rig_files", ("rig.json/head.glb", glb)),
+                                                                  ("camera", ("camera.json", camb))]), 400, "folder")
         assert c.get("/v1/sessions").json()["sessions"] == []
 
 

@@ -124,9 +124,10 @@ class Session:
         """Upload a plate sequence frame by frame, or with `reference=True` point the server at it.
 
         `pattern` takes ``####``, ``%04d`` or ``@`` frame tokens. Uploads go one PUT per frame; a frame the
-        server already holds with the same SHA-256 (when it lists digests) is skipped. `on_upload(frame, path,
-        "uploaded"|"skipped")` reports each frame. Plates cannot change while a solve runs (409): with
-        `wait_if_busy` the upload waits for it to end. Returns the session as it is afterwards.
+        server already holds with the same SHA-256 (GET .../plates lists them as `sha256`) is skipped, also
+        while a solve runs. `on_upload(frame, path, "uploaded"|"skipped")` reports each frame. Other plates
+        cannot change while a solve runs (409): with `wait_if_busy` the upload waits for it to end. Returns
+        the session as it is afterwards.
         """
         if reference:
             pat = str(pattern)
@@ -195,14 +196,14 @@ class Session:
                                 timeout=self.client._upload_timeout, context=f"upload plate {p.name}")
 
     def _plate_digests(self) -> dict[int, str]:
-        """{frame: sha256} of the plates the server holds, when it lists them (else {}: upload everything)."""
+        """{frame: sha256} of the uploaded plates the server holds (GET .../plates `sha256`; {}: upload everything)."""
         try:
             body = self.plates()
         except NotFoundError:
             return {}
         if not isinstance(body, dict):
             return {}
-        raw = body.get("sha256") or body.get("sha") or body.get("digests") or {}
+        raw = body.get("sha256") or {}  # docs/api.md: {"1001": "<hex>", ...} for uploaded plates
         if not isinstance(raw, dict):
             return {}
         out: dict[int, str] = {}

@@ -110,6 +110,8 @@ class PlatesOut(BaseModel):
     pattern: str | None = None
     frames: list[int] = Field(default_factory=list)
     resolution: list[int] | None = None
+    sha256: dict[str, str] = Field(default_factory=dict, description="uploaded plates: frame -> SHA-256 hex of its "
+                                   "bytes ({} for referenced plates)")
 
 
 class KeyOut(BaseModel):

@@ -6,13 +6,14 @@ Blocking work (file checks, rig loading, SQLite writes) runs in the thread pool,
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Body, Depends, Header, Query, Request, Response
 from fastapi import Path as PathParam
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import FileResponse, JSONResponse, StreamingResponse
+from fastapi.responses import JSONResponse, StreamingResponse
 from fastapi.sse import EventSourceResponse
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
@@ -164,11 +165,13 @@ def delete_session(row: Row, request: Request) -> Response:
 async def put_plate(row: Row, frame: Frame, request: Request,
                     ext: Annotated[str, Query(pattern=PLATE_EXT.pattern, description="file extension")] = "exr"
                     ) -> Any:
-    """Upload one frame's plate (streamed to disk, checked, renamed into place)."""
+    """Upload one frame's plate (streamed to disk, checked, renamed into place); answers the Session.
+
+    The same bytes again are a no-op (200, even while a solve runs); other bytes while a solve is queued or
+    running are a 409.
+    """
     s = svc(request)
     sid = row["id"]
-    if s.scheduler.active(sid):
-        raise ApiError(409, "a solve of this session is queued or running: plates cannot change until it ends")
     folder = s.store.session_dir(sid) / "plates"
     try:
         tmp, sha = await receive_to_temp(request.stream(), folder, f"plate.{frame}.{ext}", s.config.max_upload_bytes)
@@ -178,10 +181,13 @@ async def put_plate(row: Row, frame: Frame, request: Request,
     def commit() -> None:
         try:
             with s.sessions.locked(sid):
+                current = s.sessions.get_row(sid)
+                if s.sessions.plate_unchanged(current, frame, ext, sha):
+                    return
                 if s.scheduler.active(sid):
-                    raise ApiError(409, "a solve of this session is queued or running: plates cannot change until "
-                                   "it ends")
-                s.sessions.put_plate(s.sessions.get_row(sid), frame, ext, tmp, sha)
+                    raise ApiError(409, f"plate {frame}: a solve of this session is queued or running, so plates "
+                                   "cannot change until it ends (only the same bytes again are accepted)")
+                s.sessions.put_plate(current, frame, ext, tmp, sha)
         finally:
             tmp.unlink(missing_ok=True)
 
@@ -203,10 +209,11 @@ def reference_plates(row: Row, body: m.PlatesReference, request: Request) -> Any
 
 @router.get("/sessions/{sid}/plates", response_model=m.PlatesOut, responses=ERRORS)
 def get_plates(row: Row) -> Any:
-    """The session's plates: source, pattern, frames, resolution."""
+    """The session's plates: source, pattern, frames, resolution and the SHA-256 of each uploaded frame."""
     p = row["doc"].get("plates") or {}
+    sha = (p.get("sha") or {}) if p.get("source") == "upload" else {}
     return {"source": p.get("source"), "pattern": p.get("pattern"), "frames": p.get("frames") or [],
-            "resolution": p.get("resolution")}
+            "resolution": p.get("resolution"), "sha256": {str(k): sha[k] for k in sorted(sha, key=int)}}
 
 
 # ---- keys and mask --------------------------------------------------------------------------------------
@@ -352,28 +359,62 @@ def get_frame(row: Row, frame: Frame, request: Request) -> Any:
     return {"frame": frame, "params": got[0], "stats": got[1]}
 
 
-@router.get("/sessions/{sid}/preview/{kind}.png", response_class=FileResponse,
-            responses={200: {"content": {"image/png": {}}}, **ERRORS})
+PREVIEW_HEADERS = {"X-Primitex-Frame": {"description": "the frame the preview shows (when known)",
+                                          "schema": {"type": "integer"}}}
+
+
+@router.get("/sessions/{sid}/preview/{kind}.png", response_class=Response,
+            responses={200: {"content": {"image/png": {}}, "headers": PREVIEW_HEADERS}, **ERRORS})
 def get_preview(row: Row, kind: Literal["pyramid", "overlay"], request: Request,
-                frame: Annotated[int | None, Query(ge=0, le=MAX_FRAME)] = None) -> Any:
-    """The latest preview PNG written by the worker (or the one of ?frame=N when it was kept); 404 until then."""
+                frame: Annotated[int | None, Query(ge=0, le=MAX_FRAME)] = None) -> Response:
+    """The latest preview PNG written by the worker (or the one of ?frame=N when it was kept); 404 until then.
+
+    `X-Primitex-Frame: N` says which frame it shows (from the worker's preview.json, or the kept folder's name).
+    """
     folder = svc(request).store.session_dir(row["id"]) / "previews"
-    path = folder / f"{kind}.png"
     if frame is not None:
         kept = folder / str(frame) / f"{kind}.png"
-        if kept.is_file():
-            path = kept
-        else:
-            meta = _preview_frame(folder)
-            if meta != frame:
-                raise ApiError(404, f"no {kind} preview of frame {frame}")
-    if not path.is_file():
+        data = _read(kept)
+        if data is not None:
+            return _png(data, frame)
+    data, shown = _latest_preview(folder, kind)
+    if data is None:
         raise ApiError(404, f"no {kind} preview yet")
-    return FileResponse(path, media_type="image/png", headers={"Cache-Control": "no-cache"})
+    if frame is not None and shown != frame:
+        raise ApiError(404, f"no {kind} preview of frame {frame}")
+    return _png(data, shown)
 
 
-def _preview_frame(folder: Path) -> int | None:
+def _png(data: bytes, frame: int | None) -> Response:
+    headers = {"Cache-Control": "no-cache"}
+    if frame is not None:
+        headers["X-Primitex-Frame"] = str(frame)
+    return Response(data, media_type="image/png", headers=headers)
+
+
+def _read(path: Path) -> bytes | None:
     try:
-        return int(json.loads((folder / "preview.json").read_text())["frame"])
-    except (OSError, ValueError, KeyError, TypeError):
+        return path.read_bytes()
+    except OSError:
         return None
+
+
+def _latest_preview(folder: Path, kind: str) -> tuple[bytes | None, int | None]:
+    """The latest `kind` PNG and the frame it shows (None when preview.json does not vouch for it).
+
+    The worker renames the PNGs into place first and preview.json last, so preview.json (read first) names
+    the PNG's frame when the PNG is not newer than it; a newer PNG belongs to a preview still being written.
+    """
+    meta = folder / "preview.json"
+    try:
+        meta_mtime = meta.stat().st_mtime_ns
+        shown: int | None = int(json.loads(meta.read_text())["frame"])
+    except (OSError, ValueError, KeyError, TypeError):
+        meta_mtime, shown = -1, None
+    try:
+        with open(folder / f"{kind}.png", "rb") as fh:
+            png_mtime = os.fstat(fh.fileno()).st_mtime_ns
+            data = fh.read()
+    except OSError:
+        return None, None
+    return data, shown if png_mtime <= meta_mtime else None

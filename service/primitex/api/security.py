@@ -1,4 +1,4 @@
-"""Bearer-token check (every route but /health) and the allowed-roots rule for referenced paths."""
+"""Bearer-token check (every route but /health and the status page) and the allowed-roots rule for paths."""
 
 from __future__ import annotations
 
@@ -11,7 +11,17 @@ from typing import Any
 
 from starlette.types import ASGIApp, Receive, Scope, Send
 
-OPEN_PATHS = ("/health",)
+OPEN_PATHS = ("/health", "/", "/favicon.svg")  # answered without the token: they hold no session data
+OPEN_PREFIXES = ("/static/",)  # the status page's script, style and icon
+
+
+def is_open_path(path: str) -> bool:
+    """Whether a request path needs no token: /health and the status page (its HTML and static files).
+
+    Every /v1 route (and /docs, /openapi.json) stays protected; `/static/...` is the StaticFiles mount, which
+    never routes elsewhere. The page itself asks for a token when the API answers 401.
+    """
+    return path in OPEN_PATHS or path.startswith(OPEN_PREFIXES)
 
 
 class ApiError(Exception):
@@ -24,7 +34,7 @@ class ApiError(Exception):
 
 
 class TokenMiddleware:
-    """ASGI middleware: 401 with WWW-Authenticate: Bearer unless the request carries the token.
+    """ASGI middleware: 401 with WWW-Authenticate: Bearer unless the request carries the token (or is open).
 
     The token comes as `Authorization: Bearer TOKEN`, or as `?token=TOKEN` for browsers' EventSource, which
     cannot set headers.
@@ -35,7 +45,7 @@ class TokenMiddleware:
         self.token = token.encode("utf-8")
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http" or scope.get("path") in OPEN_PATHS:
+        if scope["type"] != "http" or is_open_path(scope.get("path") or ""):
             await self.app(scope, receive, send)
             return
         given = _bearer(scope)

@@ -26,6 +26,7 @@ FILE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,199}$")
 PLATE_EXT = re.compile(r"^[A-Za-z0-9]{1,10}$")
 MASK_EXTS = ("png", "exr", "json", "tif", "tiff", "jpg", "jpeg")
 MAX_FRAME = 10_000_000
+MAX_REL_DEPTH = 8
 SOLVE_TO_SESSION = {"queued": "queued", "running": "solving", "done": "done", "failed": "failed",
                     "cancelled": "cancelled", "interrupted": "interrupted"}
 
@@ -50,16 +51,57 @@ def check_settings(settings: Any, what: str = "settings") -> dict[str, Any]:
     return dict(settings)
 
 
-def safe_file_name(name: str | None, what: str, allow_targets: bool = False) -> str:
-    """A base file name for an upload (or targets/NAME.obj); 400 for folders, '..' or odd characters."""
+def safe_file_name(name: str | None, what: str) -> str:
+    """A base file name for an upload; 400 for folders, '..' or odd characters."""
     raw = (name or "").replace("\\", "/")
-    parts = raw.split("/")
-    if allow_targets and len(parts) == 2 and parts[0] == "targets" and FILE_NAME.match(parts[1]):
-        return raw
-    if len(parts) != 1 or not FILE_NAME.match(raw) or raw in (".", ".."):
+    if "/" in raw or not FILE_NAME.match(raw) or raw in (".", ".."):
         raise ApiError(400, f"{what} file name {name!r} is not allowed: use a plain name of letters, digits, '.', "
-                       "'_' and '-'" + (" (or targets/NAME.obj)" if allow_targets else ""))
+                       "'_' and '-'")
     return raw
+
+
+def safe_relative_path(name: str | None, what: str) -> str:
+    """A relative upload path kept under the session's rig folder (e.g. `meshes/face.glb`, `targets/smile.obj`).
+
+    Backslashes count as '/', and '.' or empty parts are dropped; 400 naming the file for an absolute path, a
+    drive letter, a '..' part, a part that is not a plain name (letters, digits, '.', '_', '-', not starting
+    with '.'), or more than MAX_REL_DEPTH parts.
+    """
+    raw = name or ""
+    text = raw.replace("\\", "/")
+    parts = [x for x in text.split("/") if x not in ("", ".")]
+
+    def bad(why: str) -> ApiError:
+        return ApiError(400, f"{what} file {raw!r} is not allowed: {why}")
+
+    if text.startswith("/") or re.match(r"^[A-Za-z]:", text):
+        raise bad("give a path relative to the rig file, not an absolute one")
+    if ".." in parts:
+        raise bad("'..' would leave the session's folder")
+    if not parts:
+        raise bad("the file name is empty")
+    if len(parts) > MAX_REL_DEPTH:
+        raise bad(f"at most {MAX_REL_DEPTH} folder levels")
+    odd = [x for x in parts if not FILE_NAME.match(x)]
+    if odd:
+        raise bad(f"{odd[0]!r} is not a plain name of letters, digits, '.', '_' and '-' (not starting with '.')")
+    return "/".join(parts)
+
+
+def check_upload_layout(paths: Sequence[str], what: str = "rig_files") -> None:
+    """400 when two uploads share a path, or one's path is a folder of another's (a file cannot be both)."""
+    seen: set[str] = set()
+    for p in paths:
+        if p in seen:
+            raise ApiError(400, f"{what}: file {p!r} is uploaded twice")
+        seen.add(p)
+    for p in paths:
+        parts = p.split("/")
+        for i in range(1, len(parts)):
+            folder = "/".join(parts[:i])
+            if folder in seen:
+                raise ApiError(400, f"{what}: file {p!r} needs {folder!r} to be a folder, but {folder!r} is uploaded "
+                               "as a file")
 
 
 class Sessions:
@@ -146,18 +188,22 @@ class Sessions:
         if Path(rig_name).suffix.lower() not in RIG_EXTS:
             raise ApiError(400, f"rig file {rig_name!r}: expected one of {', '.join(RIG_EXTS)}")
         cam_name = safe_file_name(camera[0] or "camera.json", "camera")
+        extra = [(safe_relative_path(n, "rig_files"), f) for n, f in rig_files]
+        check_upload_layout([rig_name, *(n for n, _ in extra)])
         staging = self._staging()
         try:
             sums = {}
-            for fname, fobj, sub in ([(rig_name, rig[1], "rig")]
-                                     + [(safe_file_name(n, "rig_files", allow_targets=True), f, "rig")
-                                        for n, f in rig_files]
-                                     + [(cam_name, camera[1], "camera")]):
+            rig_root = (staging / "rig").resolve()
+            for fname, fobj, sub in [(rig_name, rig[1], "rig"), *((n, f, "rig") for n, f in extra),
+                                     (cam_name, camera[1], "camera")]:
                 key = f"{sub}/{fname}"
                 if key in sums:
                     raise ApiError(400, f"file {fname!r} is uploaded twice")
+                dest = staging / sub / fname
+                if sub == "rig" and not dest.resolve().is_relative_to(rig_root):
+                    raise ApiError(400, f"rig_files file {fname!r} is not allowed: it would leave the session's folder")
                 try:
-                    sums[key] = copy_stream_atomic(fobj, staging / sub / fname, self.max_upload)
+                    sums[key] = copy_stream_atomic(fobj, dest, self.max_upload)
                 except UploadTooLarge as exc:
                     raise ApiError(413, str(exc)) from None
             fingerprint = sha256_text(["upload", *(f"{k}={v}" for k, v in sorted(sums.items())), canonical(settings)])
@@ -267,6 +313,17 @@ class Sessions:
         self.forget(sid)
 
     # ---- plates ---------------------------------------------------------------------------------------
+    def plate_path(self, sid: str, frame: int, ext: str) -> Path:
+        """Where an uploaded plate of `frame` is kept."""
+        return self.store.session_dir(sid) / "plates" / f"plate.{frame:04d}.{ext.lower()}"
+
+    def plate_unchanged(self, row: dict[str, Any], frame: int, ext: str, sha: str) -> bool:
+        """Whether the session already holds exactly these bytes (same SHA-256 and extension) as `frame`'s plate."""
+        plates = row["doc"].get("plates") or {}
+        return (plates.get("source") == "upload" and plates.get("ext") == ext.lower()
+                and (plates.get("sha") or {}).get(str(frame)) == sha and frame in (plates.get("frames") or [])
+                and self.plate_path(row["id"], frame, ext).is_file())
+
     def put_plate(self, row: dict[str, Any], frame: int, ext: str, tmp: Path, sha: str) -> bool:
         """Commit one uploaded plate (a fsynced temp file); True when it changed. Checks format and resolution."""
         from ..plates import PlateError, _probe  # noqa: PLC2701 - header-only probe
@@ -289,9 +346,8 @@ class Sessions:
             raise ApiError(400, f"plate {frame} is {w}x{h} but {where} say{'s' if where == 'the camera' else ''} "
                            f"{want[0]}x{want[1]}")
         folder = self.store.session_dir(sid) / "plates"
-        path = folder / f"plate.{frame:04d}.{ext}"
-        old_sha = (plates or {}).get("sha", {}).get(str(frame))
-        if old_sha == sha and path.exists():
+        path = self.plate_path(sid, frame, ext)
+        if self.plate_unchanged(row, frame, ext, sha):
             tmp.unlink(missing_ok=True)
             return False
         commit_temp(tmp, path)
