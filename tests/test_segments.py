@@ -91,3 +91,23 @@ def test_a_resumed_one_key_segment_goes_on_after_the_known_frames_and_can_be_can
         worker.solve(spec, seg, key, on_frame=lambda f, p, st: emitted.append(f), should_stop=stop)
     assert emitted == [frames[1]]
     worker.close()
+
+
+def test_a_resumed_segment_ends_where_the_uninterrupted_one_does(shot):
+    """Resuming after frames solved earlier gives the same controls as one uninterrupted run (a farm retry,
+    a restarted worker): the reference, the anchor and the motion prediction are rebuilt from them."""
+    frames = shot.frames[:5]
+    names = shot.rig.param_names
+    key = {frames[0]: dict(zip(names, map(float, shot.truth[frames[0]]), strict=True))}
+    spec = ShotSpec(str(shot.rig_path), str(shot.camera_true_path), shot.plate_pattern, tuple(frames),
+                    settings=(("levels", (128,)),))
+    (seg,) = split_shot(frames, [frames[0]])
+    worker = SegmentWorker()
+    whole = worker.solve(spec, seg, key)
+    known = {f: whole[f][0] for f in frames[1:3]}
+    resumed = worker.solve(spec, seg, key, known=known)
+    worker.close()
+    assert sorted(resumed) == frames[3:]
+    for f in frames[3:]:
+        np.testing.assert_allclose([resumed[f][0][n] for n in names], [whole[f][0][n] for n in names], atol=1e-5,
+                                   err_msg=f"frame {f}")

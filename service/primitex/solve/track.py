@@ -202,7 +202,10 @@ class ShotTracker:
                 self.prefetch(frames[n + 1])
             p = before.get(f)
             if known is not None and p is not None and p != prev_frame and p in known:
-                prev_theta, prev_frame, older = np.asarray(known[p], dtype=np.float64), p, None
+                # resume after a known frame: as if this run had solved it (the motion prediction included)
+                pp = before.get(p)
+                older = np.asarray(known[pp], dtype=np.float64) if pp is not None and pp in known else None
+                prev_theta, prev_frame = np.asarray(known[p], dtype=np.float64), p
                 self._show(p, prev_theta)
                 previous = self.references(prev_theta)
             self._show(f, prev_theta)

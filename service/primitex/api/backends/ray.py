@@ -110,13 +110,21 @@ class SegmentActor:
         self._stop: set[str] = set()
         self._lock = threading.Lock()
         self._worker: Any = None
+        self._renderer: str | None = None
+        self._gl_ready = threading.Event()
         self._thread = threading.Thread(target=self._gl_loop, name="primitex-gl", daemon=True)
         self._thread.start()
 
     def _gl_loop(self) -> None:
+        from ...gl.context import get_context, renderer_name
         from ...solve.jobs import SegmentWorker
 
+        try:  # the GL context starts with the actor, on this thread, and stays warm
+            self._renderer = renderer_name(get_context())
+        except Exception as exc:  # noqa: BLE001 - reported by info(); every segment then fails with the reason
+            self._renderer = f"no GL: {_one_line(exc)}"
         self._worker = SegmentWorker()
+        self._gl_ready.set()
         while True:
             call = self._calls.get()
             if call is None:
@@ -124,33 +132,17 @@ class SegmentActor:
             call()
         self._worker.close()
 
-    def _on_gl_thread(self, fn: Callable[[], Any]) -> Any:
-        """Run `fn` on the GL thread and return its result (or raise its exception)."""
-        box: queue.Queue[tuple[bool, Any]] = queue.Queue(maxsize=1)
-
-        def call() -> None:
-            try:
-                box.put((True, fn()))
-            except BaseException as exc:  # noqa: BLE001 - handed back to the caller
-                box.put((False, exc))
-
-        self._calls.put(call)
-        ok, value = box.get()
-        if not ok:
-            raise value
-        return value
-
     @ray.method(concurrency_group="control")
     def info(self) -> dict[str, Any]:
-        """Process id, node, GPU ids, the EGL device chosen and the GL renderer (starts GL if needed)."""
-        from ...gl.context import renderer_name
-
+        """Process id, node, GPU ids, the EGL device chosen and the GL renderer."""
+        self._gl_ready.wait(PING_TIMEOUT_S)
         return {"pid": os.getpid(), "node": ray.util.get_node_ip_address(), "gpu_ids": self.gpu_ids,
-                "egl_device": os.environ.get(EGL_DEVICE_ENV), "renderer": self._on_gl_thread(renderer_name)}
+                "egl_device": os.environ.get(EGL_DEVICE_ENV), "renderer": self._renderer}
 
     @ray.method(concurrency_group="control")
     def ping(self) -> int:
-        """The actor's process id (answers while a segment solves)."""
+        """The actor's process id, once its GL context is up (answers while a segment solves)."""
+        self._gl_ready.wait(PING_TIMEOUT_S)
         return os.getpid()
 
     @ray.method(concurrency_group="control")
@@ -221,7 +213,17 @@ class _Slot:
     index: int
     actor: Any
     thread: threading.Thread | None = None
-    restarts_seen: int = 0
+
+
+# A Ray instance this process starts on its own machine stays on the loopback interface: Ray otherwise
+# picks the machine's outward IP for its node address, and reports usage statistics to the internet.
+LOCAL_RAY_ENV = {"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "RAY_USAGE_STATS_ENABLED": "0"}
+
+
+def init_local_ray(**kwargs: Any) -> None:
+    """ray.init for a single-machine instance bound to 127.0.0.1 (no outside address, no usage reports)."""
+    os.environ.update(LOCAL_RAY_ENV)  # inherited by the raylet, GCS and workers Ray spawns
+    ray.init(_node_ip_address="127.0.0.1", **kwargs)
 
 
 class RayBackend:
@@ -238,7 +240,10 @@ class RayBackend:
         if not ray.is_initialized():
             kwargs: dict[str, Any] = {"include_dashboard": False, "ignore_reinit_error": True}
             kwargs.update(ray_init or {})
-            ray.init(address=address, **kwargs)
+            if address:
+                ray.init(address=address, **kwargs)
+            else:
+                init_local_ray(**kwargs)
             self._owns_ray = True
         elif address:
             log.info("ray is already initialised in this process; --ray-address %s is not used", address)
@@ -284,7 +289,6 @@ class RayBackend:
             self._queue.append(job)
             self._cond.notify()
 
-    @ray.method(concurrency_group="control")
     def cancel(self, task_id: str) -> None:
         """Drop `task_id` from the queue or stop it before its next frame; its on_done gets "cancelled"."""
         with self._cond:
@@ -346,7 +350,6 @@ class RayBackend:
             job = self._jobs.get(task_id)
             return None if job is None else job.running_on
 
-    @ray.method(concurrency_group="control")
     def info(self) -> list[dict[str, Any]]:
         """Each actor's pid, node, GPU ids, EGL device and GL renderer."""
         return ray.get([s.actor.info.remote() for s in self._slots], timeout=PING_TIMEOUT_S)
@@ -399,7 +402,8 @@ class RayBackend:
         task = job.task
         with self._cond:
             if job.cancelled:
-                self._jobs.pop(task.id, None)
+                if self._jobs.get(task.id) is job:
+                    del self._jobs[task.id]
                 cancelled = True
             else:
                 job.running_on = slot.actor
