@@ -68,10 +68,16 @@ class Server:
         headers = {"Authorization": f"Bearer {self.token}"} if self.token else {}
         return httpx.Client(base_url=self.url, headers=headers, timeout=kw.pop("timeout", 30.0), **kw)
 
-    def kill9(self) -> None:
-        """SIGKILL the server process only (its workers die with it)."""
+    def kill9(self, group: bool = False) -> None:
+        """SIGKILL the server process only (its workers die with it), or with `group` its whole process group."""
         assert self.proc is not None
-        os.kill(self.proc.pid, signal.SIGKILL)
+        if group:
+            try:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        else:
+            os.kill(self.proc.pid, signal.SIGKILL)
         self.proc.wait(10)
 
     def stop(self) -> None:

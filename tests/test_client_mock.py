@@ -403,6 +403,57 @@ def test_create_reference_sends_absolute_paths(client: pc.Client, fake: Fake, tm
                                                      "frames": "1001-1005", "colorspace": None}
 
 
+def test_create_upload_sends_rig_files_under_their_relative_paths(client: pc.Client, fake: Fake,
+                                                                  tmp_path: Path) -> None:
+    """A rig JSON's mesh, its targets_dir OBJs and extra rig_files go under their paths relative to the rig."""
+    outside = tmp_path
+    folder = tmp_path / "shot"  # the rig's folder
+    folder.mkdir()
+    files = _shot(folder)
+    (folder / "meshes").mkdir()
+    (folder / "meshes" / "face.obj").write_text("v 0 0 0\n")
+    (folder / "shapes" / "mouth").mkdir(parents=True)
+    for n in ("smile", "jawOpen"):
+        (folder / "shapes" / "mouth" / f"{n}.obj").write_text(f"# {n}\n")
+    (folder / "shapes" / "mouth" / "notes.txt").write_text("not a target")
+    rig = folder / "rig_obj.json"
+    rig.write_text(json.dumps({"mesh": "meshes/face.obj", "targets_dir": "shapes/mouth", "params": []}))
+    extra_in, extra_out = folder / "meshes" / "albedo.png", outside / "lut.png"
+    extra_in.write_bytes(b"png")
+    extra_out.write_bytes(b"lut")
+    s = client.create_session(name="subdirs", rig=rig, camera=files["camera"],
+                              rig_files=[extra_in, extra_out, folder / "meshes" / "face.obj"])
+    assert s.created
+    names = re.findall(rb'name="rig_files"; filename="([^"]*)"', fake.bodies[-1])
+    assert names == [b"meshes/face.obj", b"shapes/mouth/jawOpen.obj", b"shapes/mouth/smile.obj",
+                     b"meshes/albedo.png", extra_out.name.encode()]  # face.obj named twice: sent once
+    # an OBJ rig in a subfolder finds <stem>_targets/ beside its mesh
+    (folder / "meshes" / "face_targets").mkdir()
+    (folder / "meshes" / "face_targets" / "blink.obj").write_text("# blink\n")
+    rig.write_text(json.dumps({"mesh": "meshes/face.obj", "params": []}))
+    client.create_session(name="stem-targets", rig=rig, camera=files["camera"])
+    names = re.findall(rb'name="rig_files"; filename="([^"]*)"', fake.bodies[-1])
+    assert names == [b"meshes/face.obj", b"meshes/face_targets/blink.obj"]
+
+    n_bodies = len(fake.bodies)
+    (outside / "outside.glb").write_bytes(b"glb")
+    (outside / "abs.glb").write_bytes(b"glb")
+    (outside / "elsewhere").mkdir()
+    (outside / "elsewhere" / "x.obj").write_text("# x\n")
+    for doc, bad in (({"mesh": "../outside.glb"}, "outside.glb"),
+                     ({"mesh": str(outside / "abs.glb")}, "abs.glb"),
+                     ({"mesh": "meshes/face.obj", "targets_dir": "../elsewhere"}, "x.obj")):
+        rig.write_text(json.dumps({**doc, "params": []}))
+        with pytest.raises(pc.InputError, match="outside the rig's folder") as ei:
+            client.create_session(name="outside", rig=rig, camera=files["camera"])
+        assert bad in str(ei.value)
+    assert len(fake.bodies) == n_bodies  # refused before anything was sent
+    (outside / "elsewhere" / "head.glb").write_bytes(b"another glb")  # sent as its base name: a clash
+    with pytest.raises(pc.InputError, match="both be uploaded as 'head.glb'"):
+        client.create_session(name="clash", rig=files["rig"], camera=files["camera"],
+                              rig_files=[outside / "elsewhere" / "head.glb"])
+
+
 def test_token_from_env_and_401(fake: Fake, monkeypatch: pytest.MonkeyPatch) -> None:
     fake.token = "sekrit"
     monkeypatch.setenv("PRIMITEX_TOKEN", "sekrit")

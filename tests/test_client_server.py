@@ -2,28 +2,24 @@
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import re
 import shutil
-import signal
-import socket
 import subprocess
 import sys
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-import httpx
 import primitex_client as pc
 import pytest
+
+from service_helpers import Server, free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 PYTHON = sys.executable
 LEVELS = [64, 128]
-STARTUP_S = 60.0
 PROGRESS = re.compile(r"^primitex: frame (\d+) solved \((\d+)/(\d+), (\d+)%\) cost=\S+ valid=[\d.]+ t=[\d.]+s")
 
 
@@ -38,50 +34,9 @@ def _has_serve() -> bool:
 pytestmark = pytest.mark.skipif(not _has_serve(), reason="primitex serve is not built yet")
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class Server:
-    """`python -m primitex serve` as a subprocess in its own process group (so kill -9 takes its workers too)."""
-
-    def __init__(self, data_dir: Path, port: int | None = None, *extra: str) -> None:
-        self.data_dir, self.port, self.extra = data_dir, port or free_port(), list(extra)
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.proc: subprocess.Popen[bytes] | None = None
-        self.log = data_dir.parent / f"server-{self.port}.log"
-
-    def start(self) -> Server:
-        cmd = [PYTHON, "-m", "primitex", "serve", "--host", "127.0.0.1", "--port", str(self.port), "--data-dir",
-               str(self.data_dir), "--workers", "1", *self.extra]
-        env = {**os.environ, "PRIMITEX_TOKEN": ""}
-        with self.log.open("ab") as log:
-            self.proc = subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=env,
-                                         start_new_session=True)
-        deadline = time.monotonic() + STARTUP_S
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"server exited with {self.proc.returncode}: {self.log.read_text()[-2000:]}")
-            try:
-                if httpx.get(f"{self.url}/health", timeout=1.0).status_code == 200:
-                    return self
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.2)
-        self.kill()
-        raise RuntimeError(f"server not healthy within {STARTUP_S}s: {self.log.read_text()[-2000:]}")
-
-    def kill(self) -> None:
-        """kill -9 the whole process group and reap it."""
-        if self.proc is None:
-            return
-        with contextlib.suppress(ProcessLookupError, PermissionError, subprocess.TimeoutExpired):
-            os.killpg(self.proc.pid, signal.SIGKILL)
-        with contextlib.suppress(ProcessLookupError, PermissionError, subprocess.TimeoutExpired):
-            self.proc.wait(timeout=10)
-        self.proc = None
+def serve(data_dir: Path, *args: str, token: str | None = None) -> Server:
+    """A `primitex serve` with one worker (not started)."""
+    return Server(data_dir, "--workers", "1", *args, token=token)
 
 
 @pytest.fixture(scope="module")
@@ -100,12 +55,11 @@ def shared(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory, shared: Path) -> Iterator[Server]:
     root = tmp_path_factory.mktemp("srv")
-    srv = Server(root / "data", None, "--allow-root", str(shared))
-    srv.start()
+    srv = serve(root / "data", "--allow-root", str(shared)).start()
     try:
         yield srv
     finally:
-        srv.kill()
+        srv.stop()
 
 
 @pytest.fixture()
@@ -156,6 +110,31 @@ def test_life_cycle(client: pc.Client, shot: Any, tmp_path: Path) -> None:
     s.delete()
     with pytest.raises(pc.NotFoundError):
         client.session("life")
+
+
+def test_upload_rig_with_files_in_subfolders(client: pc.Client, server: Server, shot: Any, tmp_path: Path) -> None:
+    """A rig JSON whose OBJ mesh is in meshes/ and whose targets are in a custom targets_dir uploads and loads:
+    each file goes under its path relative to the rig's folder, where the server stores it."""
+    from primitex.rig import load_rig, rig_json_dict, save_obj_set
+
+    rig = load_rig(shot.rig_path)
+    src = tmp_path / "rig"
+    save_obj_set(rig, src / "meshes" / "face.obj", src / "shapes" / "face")
+    (src / "rig.json").write_text(json.dumps(rig_json_dict(rig, "meshes/face.obj", "shapes/face")))
+    targets = sorted((src / "shapes" / "face").glob("*.obj"))
+    assert targets
+    s = client.create_session(name="subfolders", rig=src / "rig.json", camera=shot.camera_path)
+    assert s.created and s.info.params == list(rig.param_names)
+    kept = server.data_dir / "sessions" / s.id / "rig"
+    assert (kept / "meshes" / "face.obj").read_bytes() == (src / "meshes" / "face.obj").read_bytes()
+    assert sorted(p.name for p in (kept / "shapes" / "face").glob("*.obj")) == [t.name for t in targets]
+    assert not client.create_session(name="subfolders", rig=src / "rig.json", camera=shot.camera_path).created
+    # a dependency outside the rig's folder cannot be stored beside it: refused before anything is sent
+    shutil.copy(src / "meshes" / "face.obj", tmp_path / "face.obj")
+    (src / "outside.json").write_text(json.dumps(rig_json_dict(rig, "../face.obj", "shapes/face")))
+    with pytest.raises(pc.InputError, match="outside the rig's folder"):
+        client.create_session(name="subfolders-out", rig=src / "outside.json", camera=shot.camera_path)
+    s.delete()
 
 
 def test_reattach_by_name_and_id(client: pc.Client, server: Server, shot: Any) -> None:
@@ -215,7 +194,7 @@ def test_error_statuses(client: pc.Client, server: Server, shot: Any, tmp_path: 
 
 
 def test_token(tmp_path: Path, shot: Any) -> None:
-    srv = Server(tmp_path / "data", None, "--token", "sekrit").start()
+    srv = serve(tmp_path / "data", token="sekrit").start()
     try:
         with pc.Client(srv.url, token="") as anon:
             assert anon.health().status == "ok"
@@ -225,11 +204,11 @@ def test_token(tmp_path: Path, shot: Any) -> None:
         with pc.Client(srv.url, token="sekrit") as c:
             assert c.sessions() == []
     finally:
-        srv.kill()
+        srv.stop()
 
 
 def test_stream_resumes_across_server_restart(tmp_path: Path, shot: Any) -> None:
-    srv = Server(tmp_path / "data").start()
+    srv = serve(tmp_path / "data").start()
     try:
         c = pc.Client(srv.url, retry=pc.Retry(total_s=30, stream_total_s=90))
         s = _setup(c, shot, "restart")
@@ -237,7 +216,7 @@ def test_stream_resumes_across_server_restart(tmp_path: Path, shot: Any) -> None
         for r in s.solve(frames="1001-1004", levels=[64, 128, 256]):
             got.append(r.frame)
             if len(got) == 1:
-                srv.kill()  # kill -9 mid-solve
+                srv.kill9(group=True)  # kill -9 mid-solve, workers too
                 srv.start()  # same port, same data dir
         assert got == [1002, 1003, 1004]  # every frame once, none missed
         assert sorted(s.result()["frames"]) == ["1001", "1002", "1003", "1004"]
@@ -246,7 +225,7 @@ def test_stream_resumes_across_server_restart(tmp_path: Path, shot: Any) -> None
         kinds = [e.type for e in s.events(until="idle")]
         assert "solve.interrupted" in kinds
     finally:
-        srv.kill()
+        srv.stop()
 
 
 # ---- the command line ----------------------------------------------------------------------------------------

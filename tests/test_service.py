@@ -251,6 +251,17 @@ def test_token(tmp_path):
         srv.stop()
 
 
+def test_docs_page_passes_its_token_query_to_the_schema(tmp_path, monkeypatch):
+    """/docs?token=T makes Swagger UI fetch /openapi.json?token=T (the status page links there); the token is
+    percent-encoded, never written raw into the page's script."""
+    c = inprocess_client(monkeypatch, tmp_path / "d")  # no lifespan needed: /docs reads no service state
+    assert "url: '/openapi.json'" in c.get("/docs").text
+    odd = "a'b\"<c> d&e/"
+    r = c.get("/docs", params={"token": odd})
+    assert r.status_code == 200 and "url: '/openapi.json?token=a%27b%22%3Cc%3E+d%26e%2F'" in r.text
+    assert odd not in r.text
+
+
 def test_upload_rig_with_files_in_subfolders(server, shots, tmp_path):
     """rig_files keep their relative paths: a rig JSON whose OBJ mesh and targets_dir are in subfolders loads."""
     from primitex.rig import load_rig, rig_json_dict, save_obj_set
@@ -355,6 +366,48 @@ def test_plate_digests_busy_uploads_and_keys_during_a_solve(tmp_path, shots, mon
         r = c.post(f"/v1/sessions/{sid}/solves", json={"levels": [64]})
         assert r.status_code == 202 and r.json()["kept"] == r.json()["total"] == len(shot.frames) - 1
         assert len(backend.tasks) == 2
+
+
+def test_mask_cannot_change_during_a_solve(tmp_path, shots, monkeypatch):
+    """While a solve is queued or running the same mask bytes are a no-op 200, other bytes or a DELETE a 409
+    (the worker may be reading the file); once it ends the mask can change again."""
+    root, shot, _ = shots
+    with inprocess_client(monkeypatch, tmp_path / "d", allow_roots=[root]) as c:
+        backend = c.app.state.service.backend
+        sid = make_session(c, shot, "masked")
+        mask = json.dumps({"default": 1.0, "regions": [{"rect": [0.0, 0.0, 0.3, 1.0], "weight": 0.0}]}).encode()
+        other = json.dumps({"default": 1.0, "regions": [{"rect": [0.5, 0.0, 1.0, 1.0], "weight": 0.0}]}).encode()
+        url = f"/v1/sessions/{sid}/mask"
+        r = c.put(url, params={"ext": "json"}, content=mask)
+        assert r.status_code == 200 and r.json()["mask"] is True, r.text
+        last = r.json()["last_event_id"]
+        r = c.put(url, params={"ext": "json"}, content=mask)  # the same bytes: nothing rewritten, no event
+        assert r.status_code == 200 and r.json()["last_event_id"] == last
+        path = Path(c.app.state.service.store.session_row(sid)["doc"]["mask"])
+        stat = path.stat()
+
+        r = c.post(f"/v1/sessions/{sid}/solves", json={"levels": [64]})
+        assert r.status_code == 202, r.text
+        assert len(backend.tasks) == 1
+        last = c.get(f"/v1/sessions/{sid}").json()["last_event_id"]
+        r = c.put(url, params={"ext": "json"}, content=mask)
+        assert r.status_code == 200 and r.json()["last_event_id"] == last and r.json()["state"] == "solving"
+        for ext, body in (("json", other), ("png", mask)):
+            r = c.put(url, params={"ext": ext}, content=body)
+            assert r.status_code == 409 and "mask" in r.json()["detail"] and "solve" in r.json()["detail"], r.text
+        r = c.delete(url)
+        assert r.status_code == 409 and "mask" in r.json()["detail"] and "solve" in r.json()["detail"], r.text
+        assert path.read_bytes() == mask and path.stat().st_mtime_ns == stat.st_mtime_ns
+        assert [p.name for p in path.parent.iterdir() if p.name.startswith((".", "mask"))] == [path.name]
+        assert c.get(f"/v1/sessions/{sid}").json()["last_event_id"] == last
+
+        backend.finish(0)
+        assert c.get(f"/v1/sessions/{sid}").json()["state"] == "done"
+        r = c.put(url, params={"ext": "json"}, content=other)
+        assert r.status_code == 200 and r.json()["last_event_id"] > last and path.read_bytes() == other
+        assert c.delete(url).status_code == 204
+        assert c.get(f"/v1/sessions/{sid}").json()["mask"] is False and not path.exists()
+        assert c.delete(url).status_code == 404
 
 
 def test_preview_frame_header(tmp_path, shots, monkeypatch):

@@ -201,3 +201,31 @@ def test_page_and_assets_are_served_without_outside_resources(server):
         a = httpx.get(f"{server}/static/{asset}", params={"token": TOKEN}, timeout=10)
         assert a.status_code == 200, asset
         assert "https://" not in a.text and "http://" not in a.text.replace("http://www.w3.org/2000/svg", ""), asset
+
+
+def test_docs_link_carries_the_token(server, browser):
+    """/docs stays protected; the page's link to it carries the token, and the docs fetch the schema with it."""
+    import html as html_mod
+    import re
+
+    assert httpx.get(f"{server}/docs", timeout=10).status_code == 401
+    page_html = httpx.get(f"{server}/", params={"token": TOKEN}, timeout=10).text
+    links = [html_mod.unescape(h) for h in re.findall(r'<a href="([^"]*)" data-docs>', page_html)]
+    assert links == [f"/docs?token={TOKEN}"]
+    assert re.findall(r'<a href="([^"]*)" data-docs>', httpx.get(f"{server}/", timeout=10).text) == ["/docs"]
+    docs = httpx.get(server + links[0], timeout=10)
+    assert docs.status_code == 200 and "swagger" in docs.text.lower()
+    schema_url = re.search(r"url: '([^']*)'", docs.text).group(1)
+    assert schema_url == f"/openapi.json?token={TOKEN}"
+    schema = httpx.get(server + schema_url, timeout=10)
+    assert schema.status_code == 200 and "/v1/sessions" in schema.json()["paths"]
+    # a token pasted into the page (opened without one) updates the link
+    page = browser.new_page()
+    page.goto(f"{server}/", timeout=20_000)
+    page.wait_for_selector(".alert.error form input", timeout=15_000)
+    assert page.get_attribute("footer a[data-docs]", "href") == "/docs"
+    page.fill(".alert.error form input", TOKEN)
+    page.click(".alert.error form button")
+    page.wait_for_function(f"document.querySelector('footer a[data-docs]').getAttribute('href') === "
+                           f"'/docs?token={TOKEN}'", timeout=15_000)
+    page.close()

@@ -193,8 +193,10 @@ class Client:
 
         With `reference=True` the paths are sent, not the files: they must be on storage the server sees,
         under one of its allowed roots. Uploading sends the files a rig refers to as well (a rig JSON's mesh,
-        an OBJ's targets, a .gltf's buffers and images), plus any `rig_files`. Raises NameTakenError (409)
-        when `name` exists with other inputs. `Session.created` says whether it is new.
+        an OBJ's targets, a .gltf's buffers and images), each under its path relative to the rig's folder, plus
+        any `rig_files` (under that relative path when inside the rig's folder, else under their base name, so
+        the server keeps them beside the rig). Raises NameTakenError (409) when `name` exists with other
+        inputs. `Session.created` says whether it is new.
         """
         if not isinstance(name, str) or not NAME_RE.fullmatch(name):
             raise InputError(f"session name must be 1-100 of A-Z a-z 0-9 . _ -, got {name!r}")
@@ -210,10 +212,7 @@ class Client:
             kwargs: dict[str, Any] = {"json": payload}
             body = None
         else:
-            extra = rig_dependencies(rig_p) + [(Path(p).name, Path(p)) for p in rig_files or ()]
-            for _, p in extra:
-                if not p.is_file():
-                    raise InputError(f"rig file not found: {p}")
+            extra = upload_rig_files(rig_p, rig_files or ())
 
             def body(stack: contextlib.ExitStack) -> dict[str, Any]:
                 files = [("rig", (rig_p.name, stack.enter_context(rig_p.open("rb")), "application/octet-stream")),
@@ -259,10 +258,39 @@ def _retry_after(resp: httpx.Response) -> float | None:
         return None
 
 
+def upload_rig_files(rig: Path, rig_files: Sequence[str | os.PathLike[str]] = ()) -> list[tuple[str, Path]]:
+    """Every file to send beside `rig` as (upload name, local path): its dependencies, then the extra `rig_files`.
+
+    An extra file inside the rig's folder goes under its relative path, one outside under its base name (the
+    server keeps it beside the rig). InputError when a file is missing or two different files would get the
+    same upload name; the same file named twice is sent once.
+    """
+    out = rig_dependencies(rig)
+    for p in map(Path, rig_files):
+        out.append((relative_to_rig(rig, p) or p.name, p))
+    seen: dict[str, Path] = {}
+    unique: list[tuple[str, Path]] = []
+    for name, p in out:
+        if not p.is_file():
+            raise InputError(f"rig file not found: {p}")
+        if name in seen:
+            if os.path.samefile(seen[name], p):
+                continue
+            raise InputError(f"rig files {seen[name]} and {p} would both be uploaded as {name!r}")
+        seen[name] = p
+        unique.append((name, p))
+    return unique
+
+
 def rig_dependencies(rig: Path) -> list[tuple[str, Path]]:
-    """Files a rig refers to, as (upload name, local path): a rig JSON's mesh and targets, glTF buffers/images."""
+    """Files a rig refers to, as (upload name, local path): a rig JSON's mesh and targets, glTF buffers/images.
+
+    The upload name is the file's path relative to the rig file's folder (`meshes/face.obj`,
+    `blendshapes/smile.obj`), which is where the server stores it (docs/api.md). A file outside the rig's
+    folder (an absolute path or `..`) cannot be stored there: InputError naming it.
+    """
     suffix = rig.suffix.lower()
-    out: list[tuple[str, Path]] = []
+    deps: list[Path] = []
     if suffix == ".json":
         try:
             doc = json.loads(rig.read_text())
@@ -273,34 +301,55 @@ def rig_dependencies(rig: Path) -> list[tuple[str, Path]]:
         mesh = doc.get("mesh")
         if isinstance(mesh, str):
             mesh_p = rig.parent / mesh
-            out.append((mesh_p.name, mesh_p))
+            deps.append(mesh_p)
             if mesh_p.suffix.lower() == ".gltf":
-                out += _gltf_dependencies(mesh_p)
+                deps += _gltf_dependencies(mesh_p)
             elif mesh_p.suffix.lower() == ".obj":
                 tdir = doc.get("targets_dir")
-                out += _obj_targets(mesh_p, rig.parent / tdir if isinstance(tdir, str) else None)
+                deps += _obj_targets(mesh_p, rig.parent / tdir if isinstance(tdir, str) else None)
     elif suffix == ".gltf":
-        out += _gltf_dependencies(rig)
+        deps += _gltf_dependencies(rig)
     elif suffix == ".obj":
-        out += _obj_targets(rig, None)
+        deps += _obj_targets(rig, None)
+    out: list[tuple[str, Path]] = []
+    for p in deps:
+        rel = relative_to_rig(rig, p)
+        if rel is None:
+            raise InputError(f"rig {rig} refers to {p}, which is outside the rig's folder {rig.parent}: the server "
+                             "stores a rig's files beside it, so move the file into that folder (or use "
+                             "--reference)")
+        out.append((rel, p))
     return out
 
 
-def _gltf_dependencies(gltf: Path) -> list[tuple[str, Path]]:
+def relative_to_rig(rig: Path, path: Path) -> str | None:
+    """`path` relative to the rig file's folder with '/' separators, or None when it lies outside that folder."""
+    base = os.path.normpath(os.path.abspath(rig.parent))
+    full = os.path.normpath(os.path.abspath(path))
+    try:
+        rel = os.path.relpath(full, base)
+    except ValueError:  # another drive (Windows)
+        return None
+    if os.path.isabs(rel) or rel == os.curdir or rel == os.pardir or rel.startswith(os.pardir + os.sep):
+        return None
+    return Path(rel).as_posix()
+
+
+def _gltf_dependencies(gltf: Path) -> list[Path]:
     """External buffers and images of a .gltf (data: URIs need nothing)."""
     try:
         doc = json.loads(gltf.read_text())
     except (OSError, ValueError):
         return []  # missing or broken: the server's check names the problem
     uris = [b.get("uri") for key in ("buffers", "images") for b in doc.get(key) or [] if isinstance(b, dict)]
-    return [(Path(u).name, gltf.parent / u) for u in uris if isinstance(u, str) and not u.startswith("data:")]
+    return [gltf.parent / u for u in uris if isinstance(u, str) and not u.startswith("data:")]
 
 
-def _obj_targets(obj: Path, targets_dir: Path | None) -> list[tuple[str, Path]]:
-    """An OBJ rig's target OBJs (its targets_dir, or <stem>_targets/ or targets/ beside it) as targets/NAME.obj."""
+def _obj_targets(obj: Path, targets_dir: Path | None) -> list[Path]:
+    """An OBJ rig's target OBJs: those in its targets_dir, or else in <stem>_targets/ or targets/ beside it."""
     cands = [targets_dir] if targets_dir is not None else [obj.with_name(f"{obj.stem}_targets"),
                                                            obj.with_name("targets")]
     for d in cands:
         if d is not None and d.is_dir():
-            return [(f"targets/{p.name}", p) for p in sorted(d.iterdir()) if p.suffix.lower() == ".obj" and p.is_file()]
+            return [p for p in sorted(d.iterdir()) if p.suffix.lower() == ".obj" and p.is_file()]
     return []

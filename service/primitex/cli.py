@@ -21,6 +21,8 @@ from typing import TYPE_CHECKING, Any, TextIO
 
 import numpy as np
 
+from .jsonutil import json_default
+
 if TYPE_CHECKING:
     from .camera import CameraFile
     from .plates import PlateSequence
@@ -155,23 +157,11 @@ def _frames(spec: str) -> list[int]:
         raise CLIError(f"--frames: {exc}") from None
 
 
-def _jsonable(o: Any) -> Any:
-    if isinstance(o, np.integer):
-        return int(o)
-    if isinstance(o, np.floating):
-        return float(o)
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, set | tuple):
-        return list(o)
-    raise TypeError(f"{type(o).__name__} is not JSON serialisable")
-
-
 def write_json_atomic(path: str | os.PathLike, doc: Any) -> Path:
     """Write JSON to a temporary file beside `path`, then rename it over `path`."""
     from .export import write_text_atomic
 
-    return write_text_atomic(Path(path), json.dumps(doc, indent=1, default=_jsonable) + "\n")
+    return write_text_atomic(Path(path), json.dumps(doc, indent=1, default=json_default) + "\n")
 
 
 # =================================================================================================
@@ -675,7 +665,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     written += _demo_previews(summary, shot.last_frame, levels, out / "previews")
     (out / "accuracy.json").write_text(json.dumps({**acc, "seconds_per_frame": summary.seconds_per_frame,
                                                    "levels": list(levels), "frames": n_frames,
-                                                   "resolution": list(size)}, indent=1, default=_jsonable) + "\n")
+                                                   "resolution": list(size)}, indent=1, default=json_default) + "\n")
     written.append(out / "accuracy.json")
     print(f"wrote {out.resolve()}/ in {time.perf_counter() - t_all:.0f} s: "
           + ", ".join(str(p.relative_to(out)) for p in written) + ", shot/")

@@ -8,13 +8,16 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import os
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from dataclasses import dataclass
 from typing import Any
+from urllib.parse import urlencode
 
 from fastapi import FastAPI, Request
-from fastapi.responses import JSONResponse
+from fastapi.openapi.docs import get_swagger_ui_html
+from fastapi.responses import HTMLResponse, JSONResponse
 
 from .. import __version__
 from .backends.base import Backend, make_backend
@@ -57,9 +60,18 @@ def build_service(config: ServiceConfig, backend: Backend | None = None) -> Serv
     sessions = Sessions(store, roots, config.max_upload_bytes)
     sessions.cleanup_orphans()
     if backend is None:
-        from .backends.local import default_workers
+        from .backends.local import default_workers, nvidia_gpus
 
-        backend = make_backend(config.backend, config.workers or default_workers(), **config.backend_opts)
+        opts = dict(config.backend_opts)
+        if config.backend == "ray":  # no --workers: as many actors as the cluster has GPUs (or CPU shares)
+            backend = make_backend("ray", config.workers, **opts)
+        else:
+            n = config.workers or default_workers()
+            gpus = nvidia_gpus()
+            pinned = bool(os.environ.get("PRIMITEX_EGL_DEVICE", "").strip())  # the user chose one device
+            if gpus and not pinned and "gpu_devices" not in opts:  # worker i renders on GPU i mod the GPU count
+                opts["gpu_devices"] = [i % gpus for i in range(n)]
+            backend = make_backend("local", n, **opts)
     workers = int(getattr(backend, "capacity", None) or config.workers or 1)
     scheduler = Scheduler(store, sessions, backend, workers)
     return Service(config, store, roots, sessions, backend, scheduler, hub, workers)
@@ -91,7 +103,7 @@ def create_app(config: ServiceConfig | None = None) -> FastAPI:
             await asyncio.to_thread(service.backend.close)
             service.store.close()
 
-    app = FastAPI(title="Primitex", version=__version__, lifespan=lifespan,
+    app = FastAPI(title="Primitex", version=__version__, lifespan=lifespan, docs_url=None,
                   description="Markerless facial motion capture service: sessions, plates, keys, solves, events "
                   "and results (docs/api.md).")
     app.state.ready = False
@@ -107,6 +119,16 @@ def create_app(config: ServiceConfig | None = None) -> FastAPI:
             return JSONResponse({"detail": "starting or shutting down"}, status_code=503)
         s: Service = request.app.state.service
         return {"status": "ok", "version": __version__, "workers": s.workers, "backend": s.backend.name}
+
+    @app.get("/docs", include_in_schema=False)
+    async def docs(request: Request) -> HTMLResponse:
+        """Swagger UI. Opened as `/docs?token=TOKEN` (the status page's link), its schema request carries the
+        token as well, since the page cannot send the header."""
+        url = request.scope.get("root_path", "").rstrip("/") + (app.openapi_url or "/openapi.json")
+        token = request.query_params.get("token")
+        if token:
+            url += "?" + urlencode({"token": token})  # percent-encoded: safe inside the page's script
+        return get_swagger_ui_html(openapi_url=url, title=f"{app.title} - Swagger UI")
 
     app.include_router(router)
     from .. import web

@@ -9,7 +9,8 @@ from __future__ import annotations
 import hashlib
 import os
 import shutil
-from collections.abc import AsyncIterator, Iterable
+from collections.abc import AsyncIterator, Iterable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import BinaryIO
 
@@ -33,74 +34,71 @@ def _tmp_for(path: Path) -> Path:
     return path.with_name(f".{path.name}.part{os.getpid()}.{os.urandom(4).hex()}")
 
 
-def write_bytes_atomic(path: Path, data: bytes) -> Path:
-    """Write `data` to `path` through a fsynced temporary file and a rename."""
+@contextmanager
+def _temp_writer(path: Path) -> Iterator[tuple[Path, BinaryIO]]:
+    """A temporary file beside `path` to write in the block: fsynced when it ends, removed when it raises."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = _tmp_for(path)
     try:
         with open(tmp, "wb") as fh:
-            fh.write(data)
+            yield tmp, fh
             fh.flush()
             os.fsync(fh.fileno())
-        os.replace(tmp, path)
-        fsync_dir(path.parent)
-    finally:
+    except BaseException:
         tmp.unlink(missing_ok=True)
-    return path
+        raise
+
+
+class _LimitedHash:
+    """Writes chunks to a file, hashing them, until more than `limit` bytes came (UploadTooLarge)."""
+
+    def __init__(self, fh: BinaryIO, name: str, limit: int) -> None:
+        self.fh, self.name, self.limit = fh, name, limit
+        self.size = 0
+        self.sha = hashlib.sha256()
+
+    def write(self, chunk: bytes) -> None:
+        self.size += len(chunk)
+        if self.size > self.limit:
+            raise UploadTooLarge(f"{self.name} is larger than the upload limit of {self.limit // (1 << 20)} MiB")
+        self.sha.update(chunk)
+        self.fh.write(chunk)
+
+
+def write_bytes_atomic(path: Path, data: bytes) -> Path:
+    """Write `data` to `path` through a fsynced temporary file and a rename."""
+    with _temp_writer(path) as (tmp, fh):
+        fh.write(data)
+    return commit_temp(tmp, path)
 
 
 def copy_stream_atomic(src: BinaryIO, path: Path, limit: int) -> str:
     """Copy a file object to `path` atomically, at most `limit` bytes (UploadTooLarge); returns its SHA-256."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp_for(path)
-    h = hashlib.sha256()
-    n = 0
-    try:
-        with open(tmp, "wb") as fh:
-            while chunk := src.read(CHUNK):
-                n += len(chunk)
-                if n > limit:
-                    raise UploadTooLarge(f"{path.name} is larger than the upload limit of {limit // (1 << 20)} MiB")
-                h.update(chunk)
-                fh.write(chunk)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-        fsync_dir(path.parent)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return h.hexdigest()
+    with _temp_writer(path) as (tmp, fh):
+        out = _LimitedHash(fh, path.name, limit)
+        while chunk := src.read(CHUNK):
+            out.write(chunk)
+    commit_temp(tmp, path)
+    return out.sha.hexdigest()
 
 
 async def receive_to_temp(chunks: AsyncIterator[bytes], folder: Path, name: str, limit: int) -> tuple[Path, str]:
     """Stream request body chunks into a fsynced temporary file in `folder`; returns (temp path, SHA-256)."""
-    folder.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp_for(folder / name)
-    h = hashlib.sha256()
-    n = 0
-    ok = False
-    try:
-        with open(tmp, "wb") as fh:
-            async for chunk in chunks:
-                n += len(chunk)
-                if n > limit:
-                    raise UploadTooLarge(f"{name} is larger than the upload limit of {limit // (1 << 20)} MiB")
-                h.update(chunk)
-                fh.write(chunk)
-            fh.flush()
-            os.fsync(fh.fileno())
-        ok = True
-    finally:
-        if not ok:
-            tmp.unlink(missing_ok=True)
-    return tmp, h.hexdigest()
+    with _temp_writer(folder / name) as (tmp, fh):
+        out = _LimitedHash(fh, name, limit)
+        async for chunk in chunks:
+            out.write(chunk)
+    return tmp, out.sha.hexdigest()
 
 
 def commit_temp(tmp: Path, path: Path) -> Path:
-    """Rename a fsynced temporary file over `path` and fsync the folder."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    os.replace(tmp, path)
-    fsync_dir(path.parent)
+    """Rename a fsynced temporary file over `path` and fsync the folder (the temporary file is gone either way)."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(tmp, path)
+        fsync_dir(path.parent)
+    finally:
+        tmp.unlink(missing_ok=True)
     return path
 
 

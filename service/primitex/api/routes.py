@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -172,9 +173,21 @@ async def put_plate(row: Row, frame: Frame, request: Request,
     """
     s = svc(request)
     sid = row["id"]
-    folder = s.store.session_dir(sid) / "plates"
+    return await _receive_upload(
+        request, sid, s.store.session_dir(sid) / "plates", f"plate.{frame}.{ext}", f"plate {frame}", "plates",
+        lambda cur, sha: s.sessions.plate_unchanged(cur, frame, ext, sha),
+        lambda cur, tmp, sha: s.sessions.put_plate(cur, frame, ext, tmp, sha))
+
+
+async def _receive_upload(request: Request, sid: str, folder: Path, name: str, what: str, things: str,
+                          unchanged: Callable[[dict[str, Any], str], bool],
+                          put: Callable[[dict[str, Any], Path, str], object]) -> Any:
+    """Stream a body into a temporary file in `folder`, then, under the session's lock: nothing when
+    `unchanged(row, sha)` (the same bytes again), 409 while a solve is queued or running (a worker may be reading
+    the file), else `put(row, tmp, sha)`. Answers the Session."""
+    s = svc(request)
     try:
-        tmp, sha = await receive_to_temp(request.stream(), folder, f"plate.{frame}.{ext}", s.config.max_upload_bytes)
+        tmp, sha = await receive_to_temp(request.stream(), folder, name, s.config.max_upload_bytes)
     except UploadTooLarge as exc:
         raise ApiError(413, str(exc)) from None
 
@@ -182,12 +195,12 @@ async def put_plate(row: Row, frame: Frame, request: Request,
         try:
             with s.sessions.locked(sid):
                 current = s.sessions.get_row(sid)
-                if s.sessions.plate_unchanged(current, frame, ext, sha):
+                if unchanged(current, sha):
                     return
                 if s.scheduler.active(sid):
-                    raise ApiError(409, f"plate {frame}: a solve of this session is queued or running, so plates "
-                                   "cannot change until it ends (only the same bytes again are accepted)")
-                s.sessions.put_plate(current, frame, ext, tmp, sha)
+                    raise ApiError(409, f"{what}: a solve of this session is queued or running, so {things} cannot "
+                                   "change until it ends (only the same bytes again are accepted)")
+                put(current, tmp, sha)
         finally:
             tmp.unlink(missing_ok=True)
 
@@ -242,31 +255,29 @@ def delete_key(row: Row, frame: Frame, request: Request) -> Response:
 async def put_mask(row: Row, request: Request,
                    ext: Annotated[Literal[MASK_EXTS], Query(description="png, exr, json, ...")] = "png"  # type: ignore[valid-type]
                    ) -> Any:
-    """Upload a texture-space mask (an image or a mask JSON)."""
+    """Upload a texture-space mask (an image or a mask JSON); answers the Session.
+
+    The same bytes again are a no-op (200, even while a solve runs); other bytes while a solve is queued or
+    running are a 409 (a worker may be reading the mask).
+    """
     s = svc(request)
     sid = row["id"]
-    try:
-        tmp, _ = await receive_to_temp(request.stream(), s.store.session_dir(sid), "mask", s.config.max_upload_bytes)
-    except UploadTooLarge as exc:
-        raise ApiError(413, str(exc)) from None
-
-    def commit() -> None:
-        try:
-            with s.sessions.locked(sid):
-                s.sessions.put_mask(s.sessions.get_row(sid), ext, tmp)
-        finally:
-            tmp.unlink(missing_ok=True)
-
-    await run_in_threadpool(commit)
-    return await run_in_threadpool(_view, request, sid)
+    return await _receive_upload(request, sid, s.store.session_dir(sid), "mask", "mask", "the mask",
+                                 lambda cur, sha: s.sessions.mask_unchanged(cur, ext, sha),
+                                 lambda cur, tmp, sha: s.sessions.put_mask(cur, ext, tmp))
 
 
 @router.delete("/sessions/{sid}/mask", status_code=204, responses=ERRORS)
 def delete_mask(row: Row, request: Request) -> Response:
-    """Remove the mask."""
+    """Remove the mask (409 while a solve is queued or running: a worker may be reading it)."""
     s = svc(request)
-    with s.sessions.locked(row["id"]):
-        s.sessions.delete_mask(s.sessions.get_row(row["id"]))
+    sid = row["id"]
+    with s.sessions.locked(sid):
+        current = s.sessions.get_row(sid)
+        if current["doc"].get("mask") and s.scheduler.active(sid):
+            raise ApiError(409, "mask: a solve of this session is queued or running, so the mask cannot be removed "
+                           "until it ends")
+        s.sessions.delete_mask(current)
     return Response(status_code=204)
 
 

@@ -432,6 +432,17 @@ class Sessions:
                 raise ApiError(404, f"frame {frame} has no key")
             tx.event(row["id"], "session.updated", {"what": "key", "frame": frame})
 
+    def mask_unchanged(self, row: dict[str, Any], ext: str, sha: str) -> bool:
+        """Whether the session's mask is already exactly these bytes (same SHA-256) with this extension."""
+        current = row["doc"].get("mask")
+        if not current:
+            return False
+        path = Path(current)
+        try:
+            return path.suffix.lower() == f".{ext.lower()}" and path.is_file() and sha256_file(path) == sha
+        except OSError:
+            return False
+
     def put_mask(self, row: dict[str, Any], ext: str, tmp: Path) -> None:
         """Check a mask (image or mask JSON without image files) against the rig, then keep it."""
         from ..masks import MaskError, TextureMask

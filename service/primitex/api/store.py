@@ -18,6 +18,8 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from ..jsonutil import json_default
+
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS sessions (
   id TEXT PRIMARY KEY, name TEXT UNIQUE NOT NULL, created TEXT NOT NULL, fingerprint TEXT NOT NULL,
@@ -61,21 +63,7 @@ class Event:
 
 
 def _dumps(o: Any) -> str:
-    return json.dumps(o, separators=(",", ":"), allow_nan=False, default=_default)
-
-
-def _default(o: Any) -> Any:
-    import numpy as np
-
-    if isinstance(o, np.integer):
-        return int(o)
-    if isinstance(o, np.floating):
-        return float(o)
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, set | tuple):
-        return list(o)
-    raise TypeError(f"{type(o).__name__} is not JSON serialisable")
+    return json.dumps(o, separators=(",", ":"), allow_nan=False, default=json_default)
 
 
 def clean_json(o: Any) -> Any:
@@ -91,7 +79,7 @@ def clean_json(o: Any) -> Any:
     if isinstance(o, bool | int | str) or o is None:
         return o
     try:
-        return clean_json(json.loads(json.dumps(o, default=_default)))
+        return clean_json(json.loads(json.dumps(o, default=json_default)))
     except (TypeError, ValueError):
         return str(o)
 

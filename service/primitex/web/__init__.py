@@ -19,15 +19,23 @@ TOKEN_PARAM = "token"  # the query parameter that carries the bearer token where
 
 
 def page_html(token: str | None = None) -> str:
-    """The status page's HTML; asset URLs carry the version (cache busting) and the token when one is given."""
+    """The status page's HTML; asset URLs carry the version (cache busting) and the token when one is given.
+
+    The link to the API docs carries the token too (`/docs?token=...`): /docs is protected like the API, and
+    the docs page passes the token on to its schema request. The script updates the link when a token is
+    pasted into the page.
+    """
     from .. import __version__
 
     query = {"v": __version__}
+    docs = "/docs"
     if token:
         query[TOKEN_PARAM] = token
+        docs += "?" + urlencode({TOKEN_PARAM: token})
     text = (STATIC_DIR / "index.html").read_text(encoding="utf-8")
-    return text.replace("{{asset_query}}", html.escape("?" + urlencode(query), quote=True)).replace(
-        "{{version}}", html.escape(__version__))
+    return (text.replace("{{asset_query}}", html.escape("?" + urlencode(query), quote=True))
+            .replace("{{docs_href}}", html.escape(docs, quote=True))
+            .replace("{{version}}", html.escape(__version__)))
 
 
 def install(app: FastAPI) -> None:

@@ -108,8 +108,9 @@ def run_segment_task(worker: SegmentWorker, task: SegmentTask, on_frame: Callabl
     worker.solve(spec, task.segment, task.keys, task.known, frame_cb, should_stop)
 
 
-def make_backend(name: str, workers: int, **opts: Any) -> Backend:
-    """The backend called `name` ("local" or "ray") with `workers` workers; ValueError for an unknown name."""
+def make_backend(name: str, workers: int | None, **opts: Any) -> Backend:
+    """The backend called `name` ("local" or "ray") with `workers` workers (None: its default); ValueError for
+    an unknown name."""
     if name == "local":
         from .local import LocalBackend
 

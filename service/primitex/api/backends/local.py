@@ -25,14 +25,15 @@ from .base import CANCELLED, OnDone, OnFrame, SegmentTask
 log = logging.getLogger("primitex.api.backends.local")
 
 
+def nvidia_gpus() -> int:
+    """How many NVIDIA GPUs the driver lists (0 without the driver)."""
+    gpus = "/proc/driver/nvidia/gpus"
+    return len(os.listdir(gpus)) if os.path.isdir(gpus) else 0
+
+
 def default_workers() -> int:
     """One worker per NVIDIA GPU; on llvmpipe one per two CPU cores (at least one)."""
-    gpus = "/proc/driver/nvidia/gpus"
-    if os.path.isdir(gpus):
-        n = len(os.listdir(gpus))
-        if n:
-            return n
-    return max(1, (os.cpu_count() or 2) // 2)
+    return nvidia_gpus() or max(1, (os.cpu_count() or 2) // 2)
 
 
 def _die_with_parent() -> None:

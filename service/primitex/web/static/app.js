@@ -56,10 +56,17 @@ const api = {
     const given = params.get(TOKEN_PARAM);
     if (given) sessionStorage.setItem(TOKEN_KEY, given);
     this.token = sessionStorage.getItem(TOKEN_KEY);
+    this.linkDocs();
   },
   setToken(t) {
     this.token = t || null;
     if (t) sessionStorage.setItem(TOKEN_KEY, t); else sessionStorage.removeItem(TOKEN_KEY);
+    this.linkDocs();
+  },
+  /** The API docs' URL: /docs needs the token too, and a link cannot send a header, so it goes in the query. */
+  docsUrl() { return this.url("/docs", null, true); },
+  linkDocs() {
+    for (const a of document.querySelectorAll("a[data-docs]")) a.setAttribute("href", this.docsUrl());
   },
   /** A same-origin URL with query parameters (and the token, for requests that cannot carry headers). */
   url(path, params, withToken) {
@@ -391,7 +398,7 @@ class ListView {
     if (!sessions.length) {
       clear(this.body).append(h("p", { class: "empty" }, "No sessions yet. Create one with ",
         h("code", { text: "primitex_client" }), " or ", h("code", { text: "POST /v1/sessions" }),
-        " (see the ", h("a", { href: "/docs", text: "API docs" }), ")."));
+        " (see the ", h("a", { href: api.docsUrl(), "data-docs": "", text: "API docs" }), ")."));
       return;
     }
     const rows = sessions.map((ss) => {
