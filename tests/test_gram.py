@@ -196,3 +196,24 @@ def test_gpu_normal_equations_on_the_ict_rig_with_59_controls(ict_path, gl_ctx):
         data.release()
     finally:
         proj.release()
+
+
+def test_factored_jacobian_sums_equal_the_full_jacobian_sums():
+    """accumulate_factored (weights on the 3x3 plate-gradient factor) = accumulate_refs on j = grad @ dx."""
+    from primitex.solve.metric import accumulate_factored, accumulate_refs
+
+    rng = np.random.default_rng(9)
+    n, p = 800, 6
+    a = rng.random((n, 3))
+    b = 0.9 * a + 0.05 * rng.normal(size=(n, 3))
+    refs = [Reference(a, rng.random(n) > 0.1), Reference(a + 0.1, rng.random(n) > 0.3, weight=0.5)]
+    valid = rng.random(n) > 0.1
+    weight = np.where(rng.random(n) > 0.1, rng.uniform(0.3, 1.0, n), 0.0)
+    grad = rng.normal(size=(n, 3, 3)).astype(np.float32)
+    dx = rng.normal(size=(n, 3, p)).astype(np.float32)
+    sig = [texture_sigmas(r.rgb, b, r.valid & valid & (weight > 0)) for r in refs]
+    want = accumulate_refs(refs, b, valid, weight, sig, np.matmul(grad, dx), 0.7)
+    got = accumulate_factored(refs, b, valid, weight, sig, grad, dx, 0.7)
+    assert got.cost == pytest.approx(want.cost, rel=1e-12)
+    np.testing.assert_allclose(got.jtj, want.jtj, rtol=1e-4, atol=1e-5 * np.abs(want.jtj).max())
+    np.testing.assert_allclose(got.jtr, want.jtr, rtol=1e-4, atol=1e-5 * np.abs(want.jtr).max())

@@ -31,7 +31,15 @@ from ..gl.context import renderer_name
 from ..gl.gram import MAX_PARAMS, GramReducer
 from ..gl.projector import Projector, TexelSet
 from ..rig.model import Rig
-from .metric import NormalEquations, Reference, accumulate_refs, compress, from_gram, texture_sigmas
+from .metric import (
+    NormalEquations,
+    Reference,
+    accumulate_factored,
+    accumulate_refs,
+    compress,
+    from_gram,
+    texture_sigmas,
+)
 
 
 @dataclass(frozen=True)
@@ -168,11 +176,13 @@ class LevelData:
         self.texels.release()
 
 
-def texel_jacobian(rig: Rig, data: LevelData, samples: np.ndarray, theta: np.ndarray, cols: np.ndarray) -> np.ndarray:
-    """dB/dtheta (N, 3, len(cols)) float32 for the controls `cols` from one pass's samples.
+def texel_dx(rig: Rig, data: LevelData, samples: np.ndarray, theta: np.ndarray, cols: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """dI_c/dX_rest (N, 3, 3) and dX_rest/dtheta (N, 3, len(cols)) float32 from one pass's samples.
 
     Everything is expressed in the head's rest frame: dI/dX_rest = dI/dX . R, and dX_rest/dtheta is the
-    interpolated blendshape delta (precomputed), R^T dR/dangle (X_rest - pivot) or R^T e_axis.
+    interpolated blendshape delta (precomputed), R^T dR/dangle (X_rest - pivot) or R^T e_axis; their product
+    is dB/dtheta. Relevance regions zero a control's columns where it does not move the texel.
     """
     n = data.n
     g = samples[:, 4:13].reshape(n, 3, 3)  # dI_c/dX (world)
@@ -190,10 +200,15 @@ def texel_jacobian(rig: Rig, data: LevelData, samples: np.ndarray, theta: np.nda
             dx[:, :, j] = local @ (r.T @ rig.rotation_derivative(theta, axis)).T
     if len(cols) != dx.shape[2] or np.any(cols != np.arange(dx.shape[2])):
         dx = dx[:, :, cols]
-    out = np.matmul(g_rest, dx)
     if data.relevant is not None:
-        out *= data.relevant[:, None, cols]
-    return out
+        dx = dx * data.relevant[:, None, cols]
+    return g_rest, dx
+
+
+def texel_jacobian(rig: Rig, data: LevelData, samples: np.ndarray, theta: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """dB/dtheta (N, 3, len(cols)) float32 for the controls `cols` from one pass's samples (see texel_dx)."""
+    g_rest, dx = texel_dx(rig, data, samples, theta, cols)
+    return np.matmul(g_rest, dx)
 
 
 def gram_columns(rig: Rig, data: LevelData, theta: np.ndarray, cols: np.ndarray) -> dict[str, np.ndarray]:
@@ -284,15 +299,18 @@ class LevelSolver:
         if not self.sigma:
             self.sigma = [texture_sigmas(ref.rgb, rgb, ref.valid & valid & (self.data.weights > 0))
                           for ref in self.references]
-        jac = None
-        if jacobian:
-            if s.jacobian == "analytic":
-                jac = texel_jacobian(self.rig, self.data, samples, theta, cols)
-            else:
+        total = NormalEquations.zeros(len(cols))
+        if jacobian and s.jacobian == "analytic":
+            g_rest, dx = texel_dx(self.rig, self.data, samples, theta, cols)
+            total.add(accumulate_factored(self.references, rgb, valid, self.data.weights, self.sigma, g_rest, dx,
+                                          s.hidden_cost))
+        else:
+            jac = None
+            if jacobian:
                 jac = self._fd_jacobian(theta, cols)
                 self.projector.update(theta)
-        total = NormalEquations.zeros(len(cols))
-        total.add(accumulate_refs(self.references, rgb, valid, self.data.weights, self.sigma, jac, s.hidden_cost))
+            total.add(accumulate_refs(self.references, rgb, valid, self.data.weights, self.sigma, jac,
+                                      s.hidden_cost))
         self._regularise(total, theta, cols)
         self.last_counts = (total.n_valid, total.n_seen)
         return total

@@ -100,16 +100,11 @@ def accumulate(ref: Reference, rgb: np.ndarray, valid: np.ndarray, weight: np.nd
     return out
 
 
-def accumulate_refs(refs: list[Reference], rgb: np.ndarray, valid: np.ndarray, weight: np.ndarray,
-                    sigmas: list[np.ndarray], jac: np.ndarray | None, hidden_cost: float) -> NormalEquations:
-    """The sum of `accumulate` over several references, with one pass over the Jacobian for all of them.
-
-    J^T J = sum_ic Omega_ic j_ic j_ic^T - sum_qc W_qc / sb_qc^2 m_qc m_qc^T with Omega_ic = sum_q s_q^2
-    w_qi^2 / sb_qc^2 (one GEMM for every reference) and m_qc the weighted means of j; J^T r needs no
-    centring term, since each reference's residuals have zero weighted mean per channel.
-    """
-    p = 0 if jac is None else jac.shape[2]
-    out = NormalEquations.zeros(p)
+def _residual_sums(refs: list[Reference], rgb: np.ndarray, valid: np.ndarray, weight: np.ndarray,
+                   sigmas: list[np.ndarray], hidden_cost: float, out: NormalEquations
+                   ) -> tuple[np.ndarray, np.ndarray, list, list]:
+    """Cost and counts into `out`; per texel and channel the Jacobian weights Omega and the weighted residual
+    R (both summed over the references), and per reference the centring weights and correction factors."""
     n = len(rgb)
     omega = np.zeros((n, 3))
     big_r = np.zeros((n, 3))
@@ -132,22 +127,65 @@ def accumulate_refs(refs: list[Reference], rgb: np.ndarray, valid: np.ndarray, w
         r = np.sqrt(s2) * wv[:, None] * (d - delta)  # zero outside V
         wh = np.where(seen & ~valid, weight, 0.0) * np.sqrt(s2) * hidden_cost
         out.cost += float(np.sum(r * r) + 3.0 * np.sum(wh * wh))
-        if jac is not None:
-            omega += s2 * w2[:, None] / (sb * sb)[None, :]
-            big_r += np.sqrt(s2) * wv[:, None] * r / sb[None, :]
-            w2s.append(w2 / wsum)
-            corr.append(s2 * wsum / (sb * sb))  # (3,)
+        omega += s2 * w2[:, None] / (sb * sb)[None, :]
+        big_r += np.sqrt(s2) * wv[:, None] * r / sb[None, :]
+        w2s.append(w2 / wsum)
+        corr.append(s2 * wsum / (sb * sb))  # (3,)
+    return omega, big_r, w2s, corr
+
+
+def accumulate_refs(refs: list[Reference], rgb: np.ndarray, valid: np.ndarray, weight: np.ndarray,
+                    sigmas: list[np.ndarray], jac: np.ndarray | None, hidden_cost: float) -> NormalEquations:
+    """The sum of `accumulate` over several references, with one pass over the Jacobian for all of them.
+
+    J^T J = sum_ic Omega_ic j_ic j_ic^T - sum_qc W_qc / sb_qc^2 m_qc m_qc^T with Omega_ic = sum_q s_q^2
+    w_qi^2 / sb_qc^2 (one GEMM for every reference) and m_qc the weighted means of j; J^T r needs no
+    centring term, since each reference's residuals have zero weighted mean per channel.
+    """
+    p = 0 if jac is None else jac.shape[2]
+    out = NormalEquations.zeros(p)
+    omega, big_r, w2s, corr = _residual_sums(refs, rgb, valid, weight, sigmas, hidden_cost, out)
     if jac is None or not w2s:
         return out
     # one GEMM gives J^T J and J^T r: [sqrt(Omega) j | R / sqrt(Omega)]^T [sqrt(Omega) j | ...]
     root = np.sqrt(omega)
-    aug = np.empty((n, 3, p + 1), dtype=np.float32)
+    aug = np.empty((len(rgb), 3, p + 1), dtype=np.float32)
     np.multiply(jac, root.astype(np.float32)[:, :, None], out=aug[:, :, :p])
     aug[:, :, p] = np.divide(big_r, root, out=np.zeros_like(big_r), where=root > 0)
+    means = np.stack([np.stack([w2.astype(np.float32) @ jac[:, c, :] for c in range(3)]) for w2 in w2s])
+    return _finish(out, aug, means, corr)
+
+
+def accumulate_factored(refs: list[Reference], rgb: np.ndarray, valid: np.ndarray, weight: np.ndarray,
+                        sigmas: list[np.ndarray], grad: np.ndarray, dx: np.ndarray, hidden_cost: float
+                        ) -> NormalEquations:
+    """`accumulate_refs` for a Jacobian that factors per texel as j_i = grad_i (3x3) @ dx_i (3xP).
+
+    The weights go onto the 3x3 factor (sqrt(Omega) grad, 9 numbers a texel) before one batched product,
+    and the means come from one GEMM over dx: the (N, 3, P) Jacobian is never formed unweighted.
+    """
+    p = dx.shape[2]
+    n = len(rgb)
+    out = NormalEquations.zeros(p)
+    omega, big_r, w2s, corr = _residual_sums(refs, rgb, valid, weight, sigmas, hidden_cost, out)
+    if not w2s:
+        return out
+    root = np.sqrt(omega)
+    aug = np.empty((n, 3, p + 1), dtype=np.float32)
+    np.matmul(grad * root.astype(np.float32)[:, :, None], dx, out=aug[:, :, :p])
+    aug[:, :, p] = np.divide(big_r, root, out=np.zeros_like(big_r), where=root > 0)
+    # m_qc = sum_i w2_qi grad_ic . dx_i: one GEMM of U (3Q columns, rows (i, d)) with dx as (3N, P)
+    u = np.stack([w2.astype(np.float32)[:, None, None] * grad for w2 in w2s], 1)  # (N, Q, 3c, 3d)
+    u = u.transpose(0, 3, 1, 2).reshape(3 * n, -1)  # rows (i, d), columns (q, c)
+    means = (u.T @ dx.reshape(3 * n, p)).reshape(len(w2s), 3, p)
+    return _finish(out, aug, means, corr)
+
+
+def _finish(out: NormalEquations, aug: np.ndarray, means: np.ndarray, corr: list) -> NormalEquations:
+    p = aug.shape[2] - 1
     flat = aug.reshape(-1, p + 1)
     gram = (flat.T @ flat).astype(np.float64)
     jtj = gram[:p, :p].copy()
-    means = np.stack([np.stack([w2.astype(np.float32) @ jac[:, c, :] for c in range(3)]) for w2 in w2s])  # (Q,3,P)
     for m, cq in zip(means.astype(np.float64), corr, strict=True):
         jtj -= np.einsum("c,cp,cq->pq", cq, m, m)
     out.jtj = jtj
