@@ -163,7 +163,13 @@ def test_head_controls() -> None:
     assert rig.pivot[1] < -0.05 and rig.pivot[2] < 0.0  # neck-ish
     assert not make_head(rigid=False).rigid_index()
     with pytest.raises(ValueError):
-        make_head(n_expressions=21)
+        make_head(n_expressions=61)
+    many = make_head(n_expressions=44, resolution=48)  # the 50-control benchmark rig: seeded region targets
+    assert many.n_params == 50 and many.target_names[20:22] == ["region01", "region02"]
+    moved = np.linalg.norm(many.deltas[20:], axis=2).max(axis=1)
+    assert np.all(moved > 1e-3)  # every region target moves the surface (by millimetres)
+    peaks = {int(np.argmax(np.linalg.norm(d, axis=1))) for d in many.deltas[20:]}
+    assert len(peaks) >= 20  # at different places on the face
 
 
 def test_skin_albedo_detail_at_every_scale() -> None:
