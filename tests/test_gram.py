@@ -217,3 +217,31 @@ def test_factored_jacobian_sums_equal_the_full_jacobian_sums():
     assert got.cost == pytest.approx(want.cost, rel=1e-12)
     np.testing.assert_allclose(got.jtj, want.jtj, rtol=1e-4, atol=1e-5 * np.abs(want.jtj).max())
     np.testing.assert_allclose(got.jtr, want.jtr, rtol=1e-4, atol=1e-5 * np.abs(want.jtr).max())
+
+
+def test_a_gpu_reduction_that_disagrees_with_numpy_is_caught_on_first_use(shot, monkeypatch, caplog):
+    """A driver that miscompiles gram.comp: auto falls back to numpy (with a warning), gpu raises."""
+    import primitex.solve.level as level
+    from primitex.gl.gram import GramReducer
+
+    monkeypatch.setattr(level, "_gpu_unusable", [])
+    monkeypatch.setattr(level, "_gpu_checked", [])
+    monkeypatch.setattr(level, "gpu_solver_available", lambda: True)  # as on a hardware GPU
+    honest = GramReducer.reduce
+    monkeypatch.setattr(GramReducer, "reduce", lambda self, **kw: 1.5 * honest(self, **kw))
+    tr, refs = _level_problem(shot, "auto")
+    data = tr._level(SIZE)
+    theta = shot.truth[shot.frames[0]] + 0.02
+    cols = np.arange(shot.rig.n_params)
+    want = LevelSolver(shot.rig, tr.projector, data, [refs[SIZE]], _settings(solver="cpu")).normal_equations(theta,
+                                                                                                         cols)
+    auto = LevelSolver(shot.rig, tr.projector, data, [refs[SIZE]], _settings(solver="auto"))
+    with caplog.at_level("WARNING", logger="primitex.solve"):
+        got = auto.normal_equations(theta, cols)
+    assert got.cost == pytest.approx(want.cost, rel=1e-9)
+    assert "unusable" in caplog.text and "numpy" in caplog.text
+    assert not uses_gpu(_settings(solver="auto"), 5)  # the rest of the process stays on numpy
+    monkeypatch.setattr(level, "_gpu_checked", [])
+    strict = LevelSolver(shot.rig, tr.projector, data, [refs[SIZE]], _settings(solver="gpu"))
+    with pytest.raises(level.GpuSolverError, match="--solver cpu"):
+        strict.normal_equations(theta, cols)

@@ -20,6 +20,7 @@ cpu on llvmpipe, where numpy's BLAS beats the software rasteriser's compute shad
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -40,6 +41,8 @@ from .metric import (
     from_gram,
     texture_sigmas,
 )
+
+log = logging.getLogger("primitex.solve")
 
 
 @dataclass(frozen=True)
@@ -252,6 +255,27 @@ def resolve_solver(settings: SolveSettings) -> str:
     return "gpu" if gpu_solver_available() else "cpu"
 
 
+class GpuSolverError(RuntimeError):
+    """The GPU reduction failed or disagreed with numpy's on this machine (solver="gpu" was asked for)."""
+
+
+# Set when the GPU reduction failed its first-use check in this process: "auto" then stays on numpy.
+_gpu_unusable: list[str] = []
+_gpu_checked: list[bool] = []  # the first-use check ran
+
+
+def _disagreement(gpu: NormalEquations, ref: NormalEquations, tol: float = 1e-3) -> str:
+    """Why the GPU's normal equations are not numpy's (relative to each one's scale), or ''."""
+    if gpu.n_valid != ref.n_valid:
+        return f"{gpu.n_valid} valid texels against numpy's {ref.n_valid}"
+    for name, a, b in (("cost", gpu.cost, ref.cost), ("J^T r", gpu.jtr, ref.jtr), ("J^T J", gpu.jtj, ref.jtj)):
+        a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+        scale = max(float(np.max(np.abs(b))), 1e-300)
+        if not np.all(np.isfinite(a)) or float(np.max(np.abs(a - b))) > tol * scale:
+            return f"{name} differs from numpy's by {float(np.max(np.abs(a - b))) / scale:.1e} (relative)"
+    return ""
+
+
 def uses_gpu(settings: SolveSettings, n_cols: int) -> bool:
     """Whether a level solve with these settings and `n_cols` free controls reduces on the GPU.
 
@@ -259,7 +283,19 @@ def uses_gpu(settings: SolveSettings, n_cols: int) -> bool:
     """
     if resolve_solver(settings) != "gpu" or settings.jacobian != "analytic" or settings.relevance:
         return False
+    if _gpu_unusable and settings.solver == "auto":
+        return False
     return n_cols <= MAX_PARAMS
+
+
+def _gpu_check_failed(settings: SolveSettings, why: str) -> None:
+    """The first GPU reduction of the process disagreed with numpy's (or failed): stop using it."""
+    message = f"the GPU reduction of the normal equations is unusable on {renderer_name()}: {why}"
+    if settings.solver == "gpu":
+        raise GpuSolverError(message + " (use --solver cpu)")
+    if not _gpu_unusable:
+        log.warning("%s; solving with numpy's sums instead", message)
+    _gpu_unusable.append(why)
 
 
 def uses_own_lm(settings: SolveSettings) -> bool:
@@ -290,7 +326,13 @@ class LevelSolver:
     def normal_equations(self, theta: np.ndarray, cols: np.ndarray, jacobian: bool = True) -> NormalEquations:
         """Cost and normal equations (in theta units) of all references plus regularisation."""
         if uses_gpu(self.settings, len(cols)):
-            return self._gpu_normal_equations(theta, cols, jacobian)
+            try:
+                return self._gpu_normal_equations(theta, cols, jacobian)
+            except GpuSolverError:
+                raise
+            except Exception as exc:  # noqa: BLE001 - a driver's compile or run failure: numpy takes over
+                _gpu_check_failed(self.settings, f"{type(exc).__name__}: {exc}")
+                self.nfev -= 1
         s = self.settings
         self.nfev += 1
         samples = self.sample(theta, gradient=jacobian and s.jacobian == "analytic")
@@ -349,6 +391,16 @@ class LevelSolver:
             if not jacobian:
                 ne.jtj, ne.jtr = np.zeros_like(total.jtj), np.zeros_like(total.jtr)
             total.add(ne)
+        if first and jacobian and not _gpu_checked:
+            # once per process: the GPU's sums must be numpy's (a driver that miscompiles gram.comp is caught)
+            g_rest, dx = texel_dx(self.rig, data, samples, theta, cols)
+            ref_ne = accumulate_factored(self.references, rgb, valid, data.weights, self.sigma, g_rest, dx,
+                                         s.hidden_cost)
+            why = _disagreement(total, ref_ne)
+            _gpu_checked.append(True)
+            if why:
+                _gpu_check_failed(s, why)
+                total = ref_ne
         self._regularise(total, theta, cols)
         self.last_counts = (total.n_valid, total.n_seen)
         return total
