@@ -238,10 +238,34 @@ def test_a_gpu_reduction_that_disagrees_with_numpy_is_caught_on_first_use(shot, 
     auto = LevelSolver(shot.rig, tr.projector, data, [refs[SIZE]], _settings(solver="auto"))
     with caplog.at_level("WARNING", logger="primitex.solve"):
         got = auto.normal_equations(theta, cols)
-    assert got.cost == pytest.approx(want.cost, rel=1e-9)
+    assert got.cost == pytest.approx(want.cost, rel=1e-6)  # numpy's sums (the sigmas came from the GPU's)
     assert "unusable" in caplog.text and "numpy" in caplog.text
     assert not uses_gpu(_settings(solver="auto"), 5)  # the rest of the process stays on numpy
     monkeypatch.setattr(level, "_gpu_checked", [])
     strict = LevelSolver(shot.rig, tr.projector, data, [refs[SIZE]], _settings(solver="gpu"))
     with pytest.raises(level.GpuSolverError, match="--solver cpu"):
         strict.normal_equations(theta, cols)
+
+
+def test_texture_statistics_on_the_gpu_give_numpys_sigmas(shot):
+    """texstats.comp's sums give the weighted sigmas and residual offset numpy computes from read-back samples."""
+    from primitex.solve.metric import sigmas_from_stats
+
+    tr, refs = _level_problem(shot, "gpu")
+    data = tr._level(SIZE)
+    rng = np.random.default_rng(3)
+    weights = np.where(rng.random(data.n) > 0.2, rng.uniform(0.3, 1.0, data.n), 0.0)  # a soft mask
+    references = [refs[SIZE], replace(refs[SIZE], valid=refs[SIZE].valid & (rng.random(data.n) > 0.3))]
+    tr.projector.update(shot.truth[shot.frames[0]] + 0.03)
+    samples = tr.projector.sample(data.texels, gradient=False).copy()
+    rgb, valid = samples[:, :3].astype(np.float64), samples[:, 3] > 0.5
+    reducer = data.gram_reducer(tr.projector)
+    reducer.set_references([r.rgb for r in references], [np.where(r.valid, weights, 0.0) for r in references])
+    for q, st in enumerate(reducer.texture_stats()):
+        both = references[q].valid & valid & (weights > 0)
+        sig, shift = sigmas_from_stats(st)
+        want = texture_sigmas(references[q].rgb, rgb, both, weights)
+        np.testing.assert_allclose(sig, want, rtol=1e-4)
+        w2 = weights[both] ** 2
+        d = references[q].rgb[both] / want[0] - rgb[both] / want[1]
+        np.testing.assert_allclose(shift, w2 @ d / w2.sum(), rtol=1e-3, atol=1e-4)

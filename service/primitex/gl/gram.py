@@ -23,6 +23,7 @@ MAX_REFS = 2
 MAX_RIGID = 8
 CHUNK = 16  # texels per workgroup step
 EXTRA_COLS = 6  # e_r, e_g, e_b, d, hidden, count
+N_STATS = 13  # texstats.comp: w^2, then (a, a^2, b, b^2) per channel
 
 
 def n_entries(n_cols: int) -> int:
@@ -42,6 +43,8 @@ class GramReducer:
         activate(self.ctx)
         self._gram = compute(self.ctx, "gram.comp")
         self._sum = compute(self.ctx, "gram_sum.comp")
+        self._texstats = compute(self.ctx, "texstats.comp")
+        self._stats: tuple[moderngl.Buffer, moderngl.Buffer] | None = None
         n = texels.n
         # [slot][texel][xyz]: consecutive texels of one control are adjacent
         self._dx = self.ctx.buffer(np.ascontiguousarray(dx.transpose(2, 0, 1)).tobytes() if dx.size else b"\0" * 16)
@@ -141,10 +144,38 @@ class GramReducer:
             out[r] = m + np.triu(m, 1).T
         return out
 
+    def texture_stats(self) -> np.ndarray:
+        """(n_refs, 13) float64 sums over the texels both frames see, weights squared: w^2, then per channel
+        w^2 a, w^2 a^2, w^2 b, w^2 b^2 (texstats.comp) from the texel set's current samples."""
+        if self.n_refs == 0:
+            raise ProjectorError("set_references() must come before texture_stats()")
+        activate(self.ctx)
+        groups = max(1, min(-(-self.texels.n // 256), 64))
+        values = MAX_REFS * N_STATS
+        if self._stats is None:
+            self._stats = (self.ctx.buffer(reserve=64 * values * 4), self.ctx.buffer(reserve=values * 4))
+        partials, total = self._stats
+        p = self._texstats
+        p["n_texels"].value = self.texels.n
+        p["n_refs"].value = self.n_refs
+        self.texels.out.bind_to_storage_buffer(4)
+        self._refs.bind_to_storage_buffer(6)
+        partials.bind_to_storage_buffer(7)
+        self.ctx.memory_barrier()
+        p.run(group_x=groups)
+        self.ctx.memory_barrier()
+        s = self._sum
+        s["n_values"].value = values
+        s["n_groups"].value = groups
+        total.bind_to_storage_buffer(8)
+        s.run(group_x=-(-values // 64))
+        flat = np.frombuffer(total.read(), dtype=np.float32).astype(np.float64)
+        return flat.reshape(MAX_REFS, N_STATS)[: self.n_refs]
+
     def release(self) -> None:
         """Free the GPU buffers."""
         activate(self.ctx)
-        for b in (self._dx, self._refs, self._partials, self._total):
+        for b in (self._dx, self._refs, self._partials, self._total, *(self._stats or ())):
             if b is not None:
                 b.release()
 

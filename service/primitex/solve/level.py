@@ -39,6 +39,7 @@ from .metric import (
     accumulate_refs,
     compress,
     from_gram,
+    sigmas_from_stats,
     texture_sigmas,
 )
 
@@ -339,7 +340,7 @@ class LevelSolver:
         rgb = samples[:, :3].astype(np.float64)
         valid = samples[:, 3] > 0.5
         if not self.sigma:
-            self.sigma = [texture_sigmas(ref.rgb, rgb, ref.valid & valid & (self.data.weights > 0))
+            self.sigma = [texture_sigmas(ref.rgb, rgb, ref.valid & valid & (self.data.weights > 0), self.data.weights)
                           for ref in self.references]
         total = NormalEquations.zeros(len(cols))
         if jacobian and s.jacobian == "analytic":
@@ -358,28 +359,22 @@ class LevelSolver:
         return total
 
     def _gpu_normal_equations(self, theta: np.ndarray, cols: np.ndarray, jacobian: bool) -> NormalEquations:
-        """normal_equations with the sums made on the GPU; the samples are read back only for the sigmas."""
+        """normal_equations with the sums made on the GPU: only a few kilobytes come back."""
         s, data = self.settings, self.data
         self.nfev += 1
         first = not self.sigma
+        check = first and jacobian and not _gpu_checked  # the once-per-process check needs the samples here
         self.projector.update(theta)
-        samples = self.projector.sample(data.texels, gradient=jacobian, read=first)
+        samples = self.projector.sample(data.texels, gradient=jacobian, read=check)
         reducer = data.gram_reducer(self.projector)
-        if first:
-            rgb = samples[:, :3].astype(np.float64)
-            valid = samples[:, 3] > 0.5
-            self._shift = []
-            for ref in self.references:
-                both = ref.valid & valid & (data.weights > 0)
-                sig = texture_sigmas(ref.rgb, rgb, both)
-                self.sigma.append(sig)
-                w2 = data.weights[both] ** 2
-                d = ref.rgb[both] / sig[0] - rgb[both] / sig[1]
-                self._shift.append(w2 @ d / max(w2.sum(), 1e-300) if both.any() else np.zeros(3))
         if getattr(self, "_refs_on_gpu", None) is not reducer:
             reducer.set_references([r.rgb for r in self.references],
                                    [np.where(r.valid, data.weights, 0.0) for r in self.references])
             self._refs_on_gpu = reducer
+        if first:  # the sigmas and the residual offset, from sums made on the GPU (no read-back of samples)
+            stats = [sigmas_from_stats(st) for st in reducer.texture_stats()]
+            self.sigma = [sig for sig, _ in stats]
+            self._shift = [shift for _, shift in stats]
         gram = reducer.reduce(**gram_columns(self.rig, data, theta, cols),
                               inv_sa=np.array([1 / g[0] for g in self.sigma]),
                               inv_sb=np.array([1 / g[1] for g in self.sigma]), shift=np.array(self._shift),
@@ -391,8 +386,9 @@ class LevelSolver:
             if not jacobian:
                 ne.jtj, ne.jtr = np.zeros_like(total.jtj), np.zeros_like(total.jtr)
             total.add(ne)
-        if first and jacobian and not _gpu_checked:
+        if check:
             # once per process: the GPU's sums must be numpy's (a driver that miscompiles gram.comp is caught)
+            rgb, valid = samples[:, :3].astype(np.float64), samples[:, 3] > 0.5
             g_rest, dx = texel_dx(self.rig, data, samples, theta, cols)
             ref_ne = accumulate_factored(self.references, rgb, valid, data.weights, self.sigma, g_rest, dx,
                                          s.hidden_cost)

@@ -57,12 +57,33 @@ class NormalEquations:
         self.n_seen += other.n_seen
 
 
-def texture_sigmas(a: np.ndarray, b: np.ndarray, both: np.ndarray) -> np.ndarray:
-    """Per-channel standard deviations (2, 3) of A and of B over the common valid set."""
+def texture_sigmas(a: np.ndarray, b: np.ndarray, both: np.ndarray, weight: np.ndarray | None = None) -> np.ndarray:
+    """Per-channel standard deviations (2, 3) of A and of B over the common valid set (weighted by the
+    squared texel weights when given, as the centring is; 0/1 weights give the plain deviations)."""
     if both.sum() < 2:
         return np.ones((2, a.shape[1]))
-    s = np.stack([a[both].std(0), b[both].std(0)])
+    w2 = None if weight is None else weight[both] ** 2
+    s = np.stack([_weighted_std(a[both], w2), _weighted_std(b[both], w2)])
     return np.maximum(s, 1e-6)
+
+
+def _weighted_std(x: np.ndarray, w2: np.ndarray | None) -> np.ndarray:
+    if w2 is None:
+        return x.std(0)
+    mean = (w2 @ x) / w2.sum()
+    return np.sqrt(np.maximum((w2 @ (x - mean) ** 2) / w2.sum(), 0.0))
+
+
+def sigmas_from_stats(stats: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Sigmas (2, 3) and the residual offset (3,) from texstats.comp's 13 sums (one reference)."""
+    w = stats[0]
+    if w <= 0:
+        return np.ones((2, 3)), np.zeros(3)
+    per = stats[1:].reshape(3, 4) / w  # rows: channels; columns: mean a, mean a^2, mean b, mean b^2
+    sa = np.sqrt(np.maximum(per[:, 1] - per[:, 0] ** 2, 0.0))
+    sb = np.sqrt(np.maximum(per[:, 3] - per[:, 2] ** 2, 0.0))
+    sig = np.maximum(np.stack([sa, sb]), 1e-6)
+    return sig, per[:, 0] / sig[0] - per[:, 2] / sig[1]
 
 
 def accumulate(ref: Reference, rgb: np.ndarray, valid: np.ndarray, weight: np.ndarray, sigma: np.ndarray,
