@@ -193,3 +193,37 @@ def test_guard_band_drops_texels_beside_silhouettes_only(scene, gl_ctx):
     ia = np.clip(pxa.astype(int), 0, [cam.width - 1, cam.height - 1])
     calm = ~jump[ia[:, 1], ia[:, 0]]
     assert guarded[plain][calm].mean() > 0.99
+
+
+def test_the_mesh_deformed_on_the_gpu_is_the_cpu_deformation(gl_ctx):
+    """deform.comp (blendshapes + rigid motion on the GPU) writes the vertices Rig.deform computes, and the
+    shadow map it leads to is the same."""
+    from primitex.camera import Camera, look_at
+    from primitex.gl.projector import Projector
+    from primitex.synth.head import make_head
+
+    rig = make_head(n_expressions=8, resolution=48)
+    rng = np.random.default_rng(2)
+    theta = rig.defaults() + np.where(rig.is_rigid(), 0.0, rng.uniform(0, 0.8, rig.n_params))
+    for kind, j in rig.rigid_index().items():
+        theta[j] = 6.0 if kind.startswith("rotate") else 0.01
+    cam = Camera(320, 240, 300.0, 300.0, 160.0, 120.0, look_at(np.array([0.0, 0.02, 0.45]), np.zeros(3)))
+    cpu, gpu = Projector(rig, gl_ctx), Projector(rig, gl_ctx)
+    try:
+        cpu.set_camera(cam)
+        gpu.set_camera(cam)
+        cpu.update(theta)
+        gpu.update_on_gpu(theta)
+        on_gpu = np.frombuffer(gpu._pos.read(), dtype=np.float32).reshape(-1, 3)
+        np.testing.assert_allclose(on_gpu, rig.deform(theta), atol=2e-6)
+        near, far = gpu._depth_range(cam)
+        _, d = cam.project(rig.deform(theta))
+        assert near < d.min() and far > d.max()  # the bound holds the mesh
+        depth_gpu, depth_cpu = gpu.shadow_depth(), cpu.shadow_depth()
+        face = depth_cpu < 1e29
+        assert face.sum() > 1000 and np.array_equal(face, depth_gpu < 1e29)
+        np.testing.assert_allclose(depth_gpu[face], depth_cpu[face], atol=1e-5)
+        np.testing.assert_allclose(gpu.vertices, rig.deform(theta))  # asked for: computed on the CPU
+    finally:
+        cpu.release()
+        gpu.release()

@@ -159,7 +159,10 @@ class Projector:
         self._plate_fmt = ""
         self._plate_scale = 1.0
         self._shadow: tuple[moderngl.Texture, moderngl.Renderbuffer, moderngl.Framebuffer] | None = None
-        self.vertices = rig.vertices.copy()
+        self._vertices: np.ndarray | None = rig.vertices.copy()
+        self._gpu_theta: np.ndarray | None = None  # set when the mesh was last deformed on the GPU
+        self._deform: tuple | None = None  # rest positions, deltas, weights buffers and deform.comp
+        self._bound: tuple[np.ndarray, float, np.ndarray] = (np.zeros(3), 0.0, np.zeros(0))
         activate(self.ctx)
         self._depth_prog = program(self.ctx, "depth.vert", "depth.frag")
         self._uv_prog = program(self.ctx, "uvspace.vert", "uvspace.frag")
@@ -229,11 +232,58 @@ class Projector:
         v = np.asarray(vertices)
         if v.shape != self.rig.vertices.shape:
             raise ProjectorError(f"vertices must be {self.rig.vertices.shape}, got {v.shape}")
-        self.vertices = v
+        self._vertices, self._gpu_theta = v, None
         activate(self.ctx)
         self._pos.write(np.ascontiguousarray(v, dtype=np.float32).tobytes())
         self._dirty_shadow = True
         self._uploaded = True
+
+    def update_on_gpu(self, theta: np.ndarray) -> None:
+        """Deform the mesh on the GPU (deform.comp): only the target weights and the rigid motion go up.
+
+        The solver's GPU path calls this every step. `vertices` is then computed on the CPU only if asked
+        for; the shadow map's depth range comes from a bound of the mesh instead.
+        """
+        theta = np.asarray(theta, dtype=np.float64)
+        activate(self.ctx)
+        if self._deform is None:
+            rig = self.rig
+            deltas = np.ascontiguousarray(rig.deltas, dtype=np.float32)
+            self._deform = (self.ctx.buffer(np.ascontiguousarray(rig.vertices, dtype=np.float32).tobytes()),
+                            self.ctx.buffer(deltas.tobytes() if deltas.size else b"\0" * 16),
+                            self.ctx.buffer(reserve=max(len(rig.target_names), 1) * 4),
+                            compute(self.ctx, "deform.comp"))
+            centre = 0.5 * (rig.vertices.min(0) + rig.vertices.max(0))
+            reach = np.linalg.norm(deltas, axis=2).max(axis=1) if deltas.size else np.zeros(0)
+            self._bound = (centre, float(np.linalg.norm(rig.vertices - centre, axis=1).max()), reach)
+        rest, deltas_buf, weights_buf, prog = self._deform
+        w = self.rig.target_weights(theta).astype(np.float32)
+        if w.size:
+            weights_buf.write(w.tobytes())
+        r, t = self.rig.rigid_transform(theta)
+        prog["n_vertices"].value = len(self.rig.vertices)
+        prog["n_targets"].value = len(w)
+        prog["rot"].write(r.astype(np.float32).T.tobytes())
+        for name, value in (("pivot", self.rig.pivot), ("trans", t)):
+            if name in prog:
+                prog[name].value = tuple(float(x) for x in value)
+        self._pos.bind_to_storage_buffer(0)
+        rest.bind_to_storage_buffer(9)
+        deltas_buf.bind_to_storage_buffer(10)
+        weights_buf.bind_to_storage_buffer(11)
+        prog.run(group_x=-(-len(self.rig.vertices) // 64))
+        self.ctx.memory_barrier()
+        self._vertices, self._gpu_theta = None, theta.copy()
+        self._dirty_shadow = True
+        self._uploaded = True
+
+    @property
+    def vertices(self) -> np.ndarray:
+        """The current deformed vertices (V, 3) (computed on the CPU after a GPU deformation)."""
+        if self._vertices is None:
+            assert self._gpu_theta is not None
+            self._vertices = self.rig.deform(self._gpu_theta)
+        return self._vertices
 
     # ---- passes ---------------------------------------------------------------------------------
     def _bind_mesh(self) -> None:
@@ -242,11 +292,25 @@ class Projector:
         self._idx.bind_to_storage_buffer(2)
 
     def _depth_range(self, cam: Camera) -> tuple[float, float]:
+        if self._vertices is None and self._gpu_theta is not None:
+            return self._bounded_depth_range(cam, self._gpu_theta)
         _, d = cam.project(self.vertices)
         front = d[d > 0]
         if front.size == 0:
             raise CameraError("the camera sees none of the mesh: every vertex is behind the camera")
         return max(float(front.min()) * 0.5, 1e-4), float(front.max()) * 2.0 + 1e-3
+
+    def _bounded_depth_range(self, cam: Camera, theta: np.ndarray) -> tuple[float, float]:
+        """Near and far planes from a sphere around the mesh (rest bound plus the largest target motions)."""
+        centre, radius, reach = self._bound
+        w = np.abs(self.rig.target_weights(theta))
+        radius += float(w @ reach) if reach.size else 0.0
+        r, t = self.rig.rigid_transform(theta)
+        c = r @ (centre - self.rig.pivot) + self.rig.pivot + t
+        _, d = cam.project(c[None])
+        if d[0] + radius <= 0:
+            raise CameraError("the camera sees none of the mesh: every vertex is behind the camera")
+        return max((float(d[0]) - radius) * 0.5, 1e-4), (float(d[0]) + radius) * 2.0 + 1e-3
 
     def _shadow_pass(self) -> None:
         cam = self.camera
@@ -436,6 +500,6 @@ class Projector:
         for lv in self._levels.values():
             lv.release()
         self._levels.clear()
-        for o in [self._pos, self._uvs, self._idx, self._plate, *(self._shadow or ())]:
+        for o in [self._pos, self._uvs, self._idx, self._plate, *(self._shadow or ()), *(self._deform or ())[:3]]:
             if o is not None:
                 o.release()

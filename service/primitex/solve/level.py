@@ -364,7 +364,7 @@ class LevelSolver:
         self.nfev += 1
         first = not self.sigma
         check = first and jacobian and not _gpu_checked  # the once-per-process check needs the samples here
-        self.projector.update(theta)
+        self.projector.update_on_gpu(theta)
         samples = self.projector.sample(data.texels, gradient=jacobian, read=check)
         reducer = data.gram_reducer(self.projector)
         if getattr(self, "_refs_on_gpu", None) is not reducer:
