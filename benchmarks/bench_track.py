@@ -6,8 +6,11 @@ Shots (issue 3): 24 frames at 1280x720, 12 controls moving, the camera file off 
 
     python benchmarks/bench_track.py [--frames 24] [--fd-frames 4] [--rig head|ict|both] [--json out.json]
 
-Reports control RMSE (blendshape controls), vertex error in pixels through the TRUE camera (mean, p95),
-seconds per frame; and the analytic vs finite-difference Jacobian on the first `--fd-frames` frames.
+Reports control RMSE (blendshape controls), vertex error in pixels through the TRUE camera (mean, p95), the
+error on the plate (the solved mesh through the tracker's camera against the truth), seconds per frame; and
+the analytic vs finite-difference Jacobian on the first `--fd-frames` frames. "key set through the camera"
+tracks from the key an artist would set through the tracker's camera (`key_camera.json`: the head lined up
+with the plate), instead of the true pose, which no camera-consistent key gives when the camera is off.
 """
 
 from __future__ import annotations
@@ -30,17 +33,24 @@ from primitex.synth.shot import Shot, make_shot
 ICT = Path(__file__).resolve().parents[1].parent / "shared" / "assets" / "ict-face" / "ict_face.glb"
 
 
-def run_variant(shot: Shot, settings: SolveSettings, frames: list[int], true_camera: bool = False) -> dict[str, Any]:
-    """Track `frames` of the shot from its first frame's key; accuracy against the truth and timing."""
+def run_variant(shot: Shot, settings: SolveSettings, frames: list[int], true_camera: bool = False,
+                camera_key: bool = False) -> dict[str, Any]:
+    """Track `frames` of the shot from its first frame's key; accuracy against the truth and timing.
+
+    `camera_key`: the key an artist sets through the tracker's camera (`key_camera.json`) instead of the
+    true pose; the plate error is then the measure (the solved head sits elsewhere in the world).
+    """
     cams = shot.camera_true if true_camera else shot.camera
     tracker = ShotTracker(shot.rig, cams, PlateSequence(shot.plate_pattern, frames), settings)
+    key = shot.key_camera if camera_key and shot.key_camera is not None else shot.truth[frames[0]]
     t0 = time.perf_counter()
-    result = tracker.track(frames, {frames[0]: shot.truth[frames[0]]})
+    result = tracker.track(frames, {frames[0]: key})
     elapsed = time.perf_counter() - t0
-    acc = accuracy(shot.rig, result.frames, shot.truth, shot.camera_true, skip={frames[0]})
+    acc = accuracy(shot.rig, result.frames, shot.truth, shot.camera_true, skip={frames[0]}, camera_tracked=cams)
     evals = [sum(s.get("iterations", {}).values()) for f, s in result.stats.items() if f != frames[0]]
     return {"s_per_frame": elapsed / (len(frames) - 1), "control_rmse": acc["control_rmse"],
             "vertex_px_mean": acc["vertex_error_px_mean"], "vertex_px_p95": acc["vertex_error_px_p95"],
+            "plate_px_mean": acc["plate_error_px_mean"], "plate_px_p95": acc["plate_error_px_p95"],
             "evaluations_per_frame": sum(evals) / max(len(evals), 1), "rigid_rmse": acc.get("rigid_rmse", {}),
             "worst_controls": sorted(acc["per_control_rmse"].items(), key=lambda kv: -kv[1])[:3]}
 
@@ -55,22 +65,25 @@ def bench_rig(name: str, rig_arg: Any, args: argparse.Namespace, root: Path) -> 
     base = SolveSettings()
     frames = shot.frames
     fd_frames = frames[: args.fd_frames + 1]
-    variants: list[tuple[str, SolveSettings, list[int], bool]] = [
-        ("default", base, frames, False),
-        ("default, true camera", base, frames, True),
+    variants: list[tuple[str, SolveSettings, list[int], bool, bool]] = [
+        ("default", base, frames, False, False),
+        ("default, key set through the camera", base, frames, False, True),
+        ("default, true camera", base, frames, True, False),
         ("paper metric (no filter, no anchor, no shrinkage)",
-         replace(base, plate_filter="none", anchor_weight=0.0, hidden_cost=0.0), frames, False),
-        (f"analytic J, first {args.fd_frames} frames", base, fd_frames, False),
-        (f"finite-difference J, first {args.fd_frames} frames", replace(base, jacobian="fd"), fd_frames, False),
+         replace(base, plate_filter="none", anchor_weight=0.0, hidden_cost=0.0), frames, False, False),
+        (f"analytic J, first {args.fd_frames} frames", base, fd_frames, False, False),
+        (f"finite-difference J, first {args.fd_frames} frames", replace(base, jacobian="fd"), fd_frames, False,
+         False),
     ]
     if args.only:
         variants = [v for v in variants if any(o in v[0] for o in args.only)]
     out = {}
-    for label, settings, fr, truecam in variants:
-        r = run_variant(shot, settings, fr, truecam)
+    for label, settings, fr, truecam, camkey in variants:
+        r = run_variant(shot, settings, fr, truecam, camkey)
         out[label] = r
         print(f"[{name}] {label:55s} rmse {r['control_rmse']:.4f}  vertex mean {r['vertex_px_mean']:.3f} px  "
-              f"p95 {r['vertex_px_p95']:.3f} px  {r['s_per_frame']:.2f} s/frame  "
+              f"p95 {r['vertex_px_p95']:.3f} px  on the plate {r['plate_px_mean']:.3f} px  "
+              f"{r['s_per_frame']:.2f} s/frame  "
               f"({r['evaluations_per_frame']:.0f} evaluations/frame)", flush=True)
     return out
 

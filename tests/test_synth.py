@@ -427,3 +427,25 @@ def test_make_shot_ict(tmp_path: Path) -> None:
     assert not (tmp_path / "head.glb").exists()
     series = np.array([shot.truth[f] for f in shot.frames])
     assert (np.ptp(series, axis=0) > 0).sum() == 5 + 6
+
+
+def test_the_key_set_through_the_camera_lines_the_mesh_up_with_the_plate(tmp_path, gl_ctx) -> None:
+    """key_camera.json: the true expressions, the head moved so that through the (wrong) camera file it lands
+    where the true pose lands through the true camera."""
+    from primitex.synth.shot import key_through_camera, load_shot, make_shot
+
+    shot = make_shot(tmp_path / "k", n_frames=2, resolution=(320, 180), albedo_size=128, seed=4)
+    rig, f = shot.rig, shot.frames[0]
+    key = shot.key_camera
+    assert key is not None and shot.key_camera_path is not None and shot.key_camera_path.exists()
+    blend = ~rig.is_rigid()
+    np.testing.assert_allclose(key[blend], shot.truth[f][blend])
+    assert np.abs(key - shot.truth[f])[~blend].max() > 1e-4  # the camera is off: the head had to move
+    on_plate, _ = shot.camera_true.camera(f).project(rig.deform(shot.truth[f]))
+    before, _ = shot.camera.camera(f).project(rig.deform(shot.truth[f]))
+    after, _ = shot.camera.camera(f).project(rig.deform(key))
+    assert np.linalg.norm(before - on_plate, axis=1).mean() > 3.0  # the true pose is off the plate
+    assert np.linalg.norm(after - on_plate, axis=1).mean() < 0.3 * np.linalg.norm(before - on_plate, axis=1).mean()
+    np.testing.assert_allclose(load_shot(shot.root).key_camera, key)
+    same = key_through_camera(rig, shot.truth[f], shot.camera_true, shot.camera_true, f)
+    np.testing.assert_allclose(same, shot.truth[f], atol=1e-6)  # an exact camera keeps the true pose

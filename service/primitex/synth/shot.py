@@ -7,6 +7,9 @@ A shot folder holds::
     camera_true.json        the camera the plates were rendered with
     truth.json              every control at every frame, in the result-JSON format of DESIGN.md
     key.json                the true controls of the first frame (params JSON)
+    key_camera.json         the first frame keyed through camera.json, as an artist keys: the true expression
+                            controls, with the head's rigid controls set so the mesh lines up with the plate
+                            through the tracker's (wrong) camera (see `key_through_camera`)
     head.glb + rig.json     the generated head (rig.json adds the rigid controls and the pivot), or for a
                             given rig file, rig.json only when rigid controls were added to it (else the
                             manifest names the file)
@@ -61,6 +64,8 @@ class Shot:
     moving: list[str] = field(default_factory=list)
     lights: dict[int, Any] = field(default_factory=dict)  # frame -> render.Light
     calibration_error: dict[str, Any] = field(default_factory=dict)
+    key_camera_path: Path | None = None  # the first frame keyed through `camera` (key_through_camera)
+    key_camera: np.ndarray | None = None
 
     @property
     def first_frame(self) -> int:
@@ -127,6 +132,8 @@ def make_shot(out_dir: str | Path, rig: Rig | str | Path | None = None, n_frames
                              "frames": {str(f): rig_obj.params_to_dict(th) for f, th in truth_by_frame.items()}})
     key_path = root / "key.json"
     _write_json(key_path, rig_obj.params_to_dict(truth[0]))
+    key_camera = key_through_camera(rig_obj, truth[0], cam_file, true_file, frames[0])
+    _write_json(root / "key_camera.json", rig_obj.params_to_dict(key_camera))
 
     # ---- plates ----------------------------------------------------------------------------------
     from primitex.synth.render import PlateRenderer  # pyrender is imported only when plates are made
@@ -169,6 +176,7 @@ def make_shot(out_dir: str | Path, rig: Rig | str | Path | None = None, n_frames
         "frames": [frames[0], frames[-1]], "fps": FPS, "resolution": list(resolution),
         "rig": _rel(rig_path, root), "plates": _rel(Path(pattern), root),
         "camera": "camera.json", "camera_true": "camera_true.json", "truth": "truth.json", "key": "key.json",
+        "key_camera": "key_camera.json",
         "albedo": "albedo.exr", "moving": moving, "rigid_motion": bool(rigid_motion),
         "lights": {str(f): lights[i].to_dict() for i, f in enumerate(frames)},
         "calibration_error": calib,
@@ -182,7 +190,7 @@ def make_shot(out_dir: str | Path, rig: Rig | str | Path | None = None, n_frames
     _write_json(manifest_path, manifest)
     return Shot(root, frames, rig_obj, rig_path, pattern, plates, cam_file, true_file, camera_path, camera_true_path,
                 truth_path, key_path, albedo_path, manifest_path, truth_by_frame, moving,
-                {f: lights[i] for i, f in enumerate(frames)}, calib)
+                {f: lights[i] for i, f in enumerate(frames)}, calib, root / "key_camera.json", key_camera)
 
 
 def load_shot(out_dir: str | Path) -> Shot:
@@ -206,7 +214,44 @@ def load_shot(out_dir: str | Path) -> Shot:
                 CameraFile.load(root / m["camera"]), CameraFile.load(root / m["camera_true"]), root / m["camera"],
                 root / m["camera_true"], root / m["truth"], root / m["key"], root / m["albedo"], manifest_path, truth,
                 list(m.get("moving", [])), {int(f): Light.from_dict(d) for f, d in m.get("lights", {}).items()},
-                dict(m.get("calibration_error", {})))
+                dict(m.get("calibration_error", {})), *_key_camera(root, m, rig))
+
+
+def _key_camera(root: Path, manifest: dict[str, Any], rig: Rig) -> tuple[Path | None, np.ndarray | None]:
+    """The camera-consistent key of a shot folder, when it has one (shots made before it did not)."""
+    name = manifest.get("key_camera")
+    if not name or not (root / name).exists():
+        return None, None
+    return root / name, rig.params_from_dict(json.loads((root / name).read_text()))
+
+
+def key_through_camera(rig: Rig, theta: np.ndarray, camera: CameraFile, camera_true: CameraFile,
+                       frame: int | None = None) -> np.ndarray:
+    """`theta` with its rigid controls re-fitted so the mesh, seen through `camera`, lands where the true
+    pose lands through `camera_true`: the key an artist sets by lining the rig up with the plate.
+
+    The expression controls stay as they are. With an exact camera it returns theta; with one a few
+    millimetres or a few percent off, it moves (and for the focal length, brings nearer or further) the
+    head so that it lines up with the plate anyway.
+    """
+    from scipy.optimize import least_squares
+
+    rigid = np.flatnonzero(rig.is_rigid())
+    if rigid.size == 0:
+        return np.asarray(theta, dtype=np.float64).copy()
+    target, _ = camera_true.camera(frame).project(rig.deform(theta))
+    cam = camera.camera(frame)
+
+    def residual(x: np.ndarray) -> np.ndarray:
+        th = np.array(theta, dtype=np.float64)
+        th[rigid] = x
+        p, _ = cam.project(rig.deform(th))
+        return (p - target).ravel()
+
+    sol = least_squares(residual, np.asarray(theta, dtype=np.float64)[rigid], method="lm", x_scale="jac")
+    out = np.array(theta, dtype=np.float64)
+    out[rigid] = sol.x
+    return out
 
 
 def load_albedo(shot: Shot) -> np.ndarray:
