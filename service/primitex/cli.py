@@ -603,15 +603,16 @@ def cmd_export(args: argparse.Namespace) -> int:
 # demo
 # =================================================================================================
 def _demo_table(summary: TrackSummary, acc: dict[str, Any], n_moving: int) -> str:
+    # The tracker's camera is off, so the solved head sits elsewhere in the world than the true one (by the
+    # camera's error): what counts is the mesh on the plate, the solved mesh through the tracker's camera
+    # against the true mesh through the true camera.
     rows = [
         ("control RMSE (blendshapes)", f"{acc['control_rmse']:.4f}"),
         ("control max |error|", f"{acc['control_max_abs']:.4f}"),
-        ("vertex error mean (px, true camera)", f"{acc['vertex_error_px_mean']:.3f}"),
-        ("vertex error p95 (px, true camera)", f"{acc['vertex_error_px_p95']:.3f}"),
+        ("vertex error mean (px, on the plate)", f"{acc['plate_error_px_mean']:.3f}"),
+        ("vertex error p95 (px, on the plate)", f"{acc['plate_error_px_p95']:.3f}"),
+        ("seconds per frame", f"{summary.seconds_per_frame:.2f}"),
     ]
-    for name, v in (acc.get("rigid_rmse") or {}).items():
-        rows.append((f"head {name.replace('_', ' ')} RMSE", f"{v:.3f}"))
-    rows.append(("seconds per frame", f"{summary.seconds_per_frame:.2f}"))
     width = max(len(r[0]) for r in rows) + 2
     lines = [f"accuracy against the truth ({acc['frames']} solved frames, {n_moving} controls moving):",
              f"  {'metric'.ljust(width)}value", f"  {'-' * (width + 8)}"]
@@ -645,15 +646,20 @@ def cmd_demo(args: argparse.Namespace) -> int:
     result_path = out / "result.json"
     if result_path.exists():
         result_path.unlink()  # a fresh solve, never a resume of another shot
+    # the key as an artist sets it: through the tracker's (wrong) camera, the head lined up with the plate
+    key_path = shot.key_camera_path or shot.key_path
+    print(f"key: frame {shot.first_frame} from {key_path.name} (the true expressions, the head lined up with the "
+          "plate through the tracker's camera)", flush=True)
     req = TrackRequest(rig=shot.rig_path, camera=shot.camera_path, plates=shot.plate_pattern, frames=shot.frames,
-                       keys={shot.first_frame: shot.key_path}, out=result_path, levels=levels)
+                       keys={shot.first_frame: key_path}, out=result_path, levels=levels)
     summary = run_track(req)
     _report_track(summary, sys.stdout, sys.stderr)
 
     from .solve.evaluate import accuracy
 
     rig = summary.rig
-    acc = accuracy(rig, summary.result.frames, shot.truth, shot.camera_true, skip={shot.first_frame})
+    acc = accuracy(rig, summary.result.frames, shot.truth, shot.camera_true, skip={shot.first_frame},
+                   camera_tracked=shot.camera)
     print(_demo_table(summary, acc, len(shot.moving)))
 
     from .export import export, load_result

@@ -40,7 +40,9 @@ def setup_demo(service: Any, n_frames: int = DEMO_FRAMES, resolution: tuple[int,
                                               None)
     row = service.sessions.get_row(sid)
     if not service.store.keys(sid):
-        service.sessions.put_key(row, int(frames[0]), json.loads((root / "key.json").read_text()))
+        # the key an artist sets through the session's camera (key_camera.json), else the true one
+        key = root / "key_camera.json" if (root / "key_camera.json").exists() else root / "key.json"
+        service.sessions.put_key(row, int(frames[0]), json.loads(key.read_text()))
     if not service.store.solves(sid):
         service.scheduler.start(service.sessions.get_row(sid), None, levels or DEMO_LEVELS, False, [], {})
     return sid
