@@ -61,7 +61,9 @@ class SolveSettings:
     # start each frame at prev + predict * (prev - the one before): constant velocity (benchmark, 12 frames,
     # true camera: 0.240 px -> 0.133 px mean vertex error, 28 -> 25 evaluations per frame)
     predict: float = 1.0
-    anchor_weight: float = 0.5  # weight of the key frame's texture as a second reference (drift)
+    # weight of the key frame's texture as a second reference (drift); 1.0 with keys set through the camera: head
+    # RMSE 0.0213 -> 0.0182, ICT 0.469 -> 0.447 px on the plate against 0.5 (docs/accuracy.md)
+    anchor_weight: float = 1.0
     # "active-set" (lm, then controls past their range fixed at it and the rest solved again), "clamp"
     # (lm, then clamped), "trf" (scipy trf with bounds), "none"
     bounds: str = "active-set"

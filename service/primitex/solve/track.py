@@ -217,6 +217,9 @@ class ShotTracker:
                 init[list(self.locked)] = prev_theta[list(self.locked)]
             o = self.solve_frame(f, init, previous, anchor, prev_theta)
             o.stats["from_key"] = key_frame
+            # the next frame's reference: this plate filtered with the face where it was solved (as a
+            # resumed run rebuilds it from the solved controls, so both give the same reference)
+            self._show(f, o.theta)
             previous = self.references(o.theta)
             older, prev_theta, prev_frame = prev_theta, o.theta, f
             if self.progress:
