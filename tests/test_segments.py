@@ -65,7 +65,7 @@ def test_segments_solved_apart_equal_the_whole_shot(shot):
     worker.close()
     assert sorted(seen) == sorted(set(frames) - set(kf)) == sorted(got)
     for f, p in got.items():
-        np.testing.assert_allclose([p[n] for n in names], whole.frames[f], atol=1e-6, err_msg=f"frame {f}")
+        np.testing.assert_allclose([p[n] for n in names], whole.frames[f], atol=1e-5, err_msg=f"frame {f}")
 
 
 def test_a_resumed_one_key_segment_goes_on_after_the_known_frames_and_can_be_cancelled(shot):

@@ -270,9 +270,8 @@ def test_a_resumed_run_solves_against_the_last_kept_frame(shot, monkeypatch):
     monkeypatch.setattr(tr, "_show", spy)
     res = tr.track(frames, {frames[0]: shot.truth[frames[0]]}, already=kept)
     assert res.stats[frames[3]]["from_key"] == frames[0]
-    # the key (anchor), then the last kept frame as the reference, then the frame itself (solved, then shown
-    # again filtered where it was solved, for the next frame's reference)
-    assert shown == [frames[0], frames[2], frames[3], frames[3]]
+    # the key (anchor), then the last kept frame as the reference, then the frame itself
+    assert shown == [frames[0], frames[2], frames[3]]
 
 
 def test_relevance_regions_keep_only_texels_a_free_control_moves(shot):

@@ -206,7 +206,9 @@ class ShotTracker:
                 pp = before.get(p)
                 older = np.asarray(known[pp], dtype=np.float64) if pp is not None and pp in known else None
                 prev_theta, prev_frame = np.asarray(known[p], dtype=np.float64), p
-                self._show(p, prev_theta)
+                # p's plate filtered as the run that solved it filtered it: with the face where the frame
+                # before it was (its start), so the reference is the one an uninterrupted run would have
+                self._show(p, older if older is not None else prev_theta)
                 previous = self.references(prev_theta)
             self._show(f, prev_theta)
             init = prev_theta
@@ -217,9 +219,6 @@ class ShotTracker:
                 init[list(self.locked)] = prev_theta[list(self.locked)]
             o = self.solve_frame(f, init, previous, anchor, prev_theta)
             o.stats["from_key"] = key_frame
-            # the next frame's reference: this plate filtered with the face where it was solved (as a
-            # resumed run rebuilds it from the solved controls, so both give the same reference)
-            self._show(f, o.theta)
             previous = self.references(o.theta)
             older, prev_theta, prev_frame = prev_theta, o.theta, f
             if self.progress:
