@@ -7,7 +7,7 @@ as {control: value} dicts. Results come back the same way, one frame at a time.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
@@ -153,12 +153,3 @@ def mask_function(path: Path, rig: Any, get_tracker: Callable[[], ShotTracker]) 
 
     return weights
 
-
-def segment_keys(segment: Segment, keys: Mapping[int, Any]) -> dict[int, Any]:
-    """The subset of `keys` a segment needs (what to ship with it)."""
-    return {k: keys[k] for k in segment.keys}
-
-
-def frames_of(segments: Sequence[Segment]) -> list[int]:
-    """All frames the segments solve, ascending."""
-    return sorted(f for s in segments for f in s.frames)

@@ -121,6 +121,7 @@ class LevelData:
             rng = np.random.default_rng(seed + size)
             keep = np.sort(rng.choice(keep, size=max_texels, replace=False))
         self.size = size
+        self._gram: GramReducer | None = None  # the GPU reduction, made on first use
         self.texels: TexelSet = projector.texel_set(size, index[keep])
         self.weights = w_all[keep]
         self.tri = tri[keep]
@@ -167,7 +168,7 @@ class LevelData:
 
     def gram_reducer(self, projector: Projector) -> GramReducer:
         """This level's GPU reduction (made on first use; the blendshape columns are uploaded once)."""
-        if getattr(self, "_gram", None) is None:
+        if self._gram is None:
             self._gram = GramReducer(projector, self.texels, self.dx_full[:, :, self.blend_idx])
         return self._gram
 
@@ -176,7 +177,7 @@ class LevelData:
         return self._interp @ blended
 
     def release(self) -> None:
-        if getattr(self, "_gram", None) is not None:
+        if self._gram is not None:
             self._gram.release()
             self._gram = None
         self.texels.release()
@@ -215,6 +216,11 @@ def texel_jacobian(rig: Rig, data: LevelData, samples: np.ndarray, theta: np.nda
     """dB/dtheta (N, 3, len(cols)) float32 for the controls `cols` from one pass's samples (see texel_dx)."""
     g_rest, dx = texel_dx(rig, data, samples, theta, cols)
     return np.matmul(g_rest, dx)
+
+
+def _in_x_units(ne: NormalEquations, scale: np.ndarray) -> NormalEquations:
+    """Normal equations in LM's scaled controls x (theta = base + x * scale): a copy, counts kept."""
+    return NormalEquations(ne.jtj * np.outer(scale, scale), ne.jtr * scale, ne.cost, ne.n_valid, ne.n_seen)
 
 
 def gram_columns(rig: Rig, data: LevelData, theta: np.ndarray, cols: np.ndarray) -> dict[str, np.ndarray]:
@@ -320,6 +326,10 @@ class LevelSolver:
         self.nfev = 0
         self.last_counts = (0, 0)  # texels valid in both frames and seen by the references, last evaluation
         self._cache: tuple[bytes, np.ndarray, np.ndarray] | None = None
+        # gpu path: the reducer holding this solve's references, their texel counts, the residual offsets
+        self._refs_on_gpu: GramReducer | None = None
+        self._n_seen: list[int] | None = None
+        self._shift: list[np.ndarray] = []
 
     # ---- evaluation -------------------------------------------------------------------------------
     def sample(self, theta: np.ndarray, gradient: bool) -> np.ndarray:
@@ -369,7 +379,7 @@ class LevelSolver:
         self.projector.update_on_gpu(theta)
         samples = self.projector.sample(data.texels, gradient=jacobian, read=check)
         reducer = data.gram_reducer(self.projector)
-        if getattr(self, "_refs_on_gpu", None) is not reducer:
+        if self._refs_on_gpu is not reducer:
             reducer.set_references([r.rgb for r in self.references],
                                    [np.where(r.valid, data.weights, 0.0) for r in self.references])
             self._refs_on_gpu = reducer
@@ -382,9 +392,10 @@ class LevelSolver:
                               inv_sb=np.array([1 / g[1] for g in self.sigma]), shift=np.array(self._shift),
                               hidden_cost=s.hidden_cost)
         total = NormalEquations.zeros(len(cols))
+        if self._n_seen is None:  # the texels each reference sees: fixed for the level's solve
+            self._n_seen = [int((r.valid & (data.weights > 0)).sum()) for r in self.references]
         for q, ref in enumerate(self.references):
-            n_seen = int((ref.valid & (data.weights > 0)).sum())
-            ne = from_gram(gram[q], len(cols), ref.weight, n_seen)
+            ne = from_gram(gram[q], len(cols), ref.weight, self._n_seen[q])
             if not jacobian:
                 ne.jtj, ne.jtr = np.zeros_like(total.jtj), np.zeros_like(total.jtr)
             total.add(ne)
@@ -487,10 +498,7 @@ class LevelSolver:
             return t
 
         def store(key: bytes, ne: NormalEquations) -> None:
-            # theta units -> x units (dtheta/dx = scale)
-            ne.jtj = ne.jtj * np.outer(scale, scale)
-            ne.jtr = ne.jtr * scale
-            rt, jt = compress(ne)
+            rt, jt = compress(_in_x_units(ne, scale))
             self._cache = (key, rt, jt)
 
         def evaluate(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -502,7 +510,7 @@ class LevelSolver:
 
         self._cache = None
         if prime is not None and prime.jtj.shape == (len(cols), len(cols)):
-            store(x0.tobytes(), NormalEquations(prime.jtj.copy(), prime.jtr.copy(), prime.cost))
+            store(x0.tobytes(), prime)
         kwargs = dict(ftol=s.ftol, xtol=s.xtol, max_nfev=max_nfev)
         if bounded:
             lo = (self.rig.lower[cols] - base[cols]) / scale
@@ -532,14 +540,11 @@ class LevelSolver:
             return t
 
         def evaluate(x: np.ndarray) -> NormalEquations:
-            ne = self.normal_equations(theta_of(x), cols)
-            ne.jtj = ne.jtj * np.outer(scale, scale)
-            ne.jtr = ne.jtr * scale
-            return ne
+            return _in_x_units(self.normal_equations(theta_of(x), cols), scale)
 
         x = np.zeros(len(cols))
         if prime is not None and prime.jtj.shape == (len(cols), len(cols)):
-            ne, nfev = NormalEquations(prime.jtj * np.outer(scale, scale), prime.jtr * scale, prime.cost), 0
+            ne, nfev = _in_x_units(prime, scale), 0
         else:
             ne, nfev = evaluate(x), 1
         diag = np.diag(ne.jtj).copy()
@@ -550,6 +555,8 @@ class LevelSolver:
             try:
                 h = scipy.linalg.solve(ne.jtj + mu * np.diag(d2), -ne.jtr, assume_a="pos")
             except (np.linalg.LinAlgError, ValueError):
+                if not np.isfinite(mu * nu) or mu > 1e16:
+                    break  # no damping makes the system solvable (non-finite sums): keep the last good x
                 mu, nu = mu * nu, nu * 2
                 continue
             dn = np.sqrt(d2)
