@@ -134,7 +134,7 @@ def test_pyramid_converges_from_a_deliberately_wrong_start(shot):
     assert all(out.stats["cost"][str(s)] <= out.stats["initial_cost"][str(s)] for s in (128, 256, 512))
 
 
-@pytest.mark.parametrize("bounds", ["active-set", "clamp", "trf"])
+@pytest.mark.parametrize("bounds", ["projected", "active-set", "clamp", "trf"])
 def test_solutions_respect_control_ranges(shot, bounds):
     f = shot.frames[1]
     tr, refs = _frame_problem(shot, f, bounds=bounds)
@@ -146,6 +146,47 @@ def test_solutions_respect_control_ranges(shot, bounds):
     res = solver.solve(start, tr.free)
     assert np.all(res.theta >= rig.lower - 1e-12) and np.all(res.theta <= rig.upper + 1e-12)
     assert res.cost <= res.initial_cost
+
+
+def test_projected_bounds_hold_controls_at_zero_in_one_lm_run(shot):
+    """Controls the truth has at 0, started at 0 with the data pushing them below: held at the bound in-step,
+    at a cost no worse than the active-set rounds' and in fewer evaluations."""
+    f = shot.frames[2]
+    rig = shot.rig
+    results = {}
+    for bounds in ("projected", "active-set"):
+        tr, refs = _frame_problem(shot, f, bounds=bounds, max_nfev=8)
+        start = np.where(rig.is_rigid(), shot.truth[f], 0.0)
+        solver = LevelSolver(rig, tr.projector, tr._level(256), [refs[256]], tr.settings)
+        results[bounds] = solver.solve(start, tr.free)
+    proj, act = results["projected"], results["active-set"]
+    assert np.all(proj.theta >= rig.lower) and np.all(proj.theta <= rig.upper)
+    assert proj.active, "some controls should end held at their lower bound"
+    assert all(proj.theta[k] == rig.lower[k] for k in proj.active)
+    assert proj.cost <= act.cost * 1.02 and proj.nfev <= act.nfev
+    blend = ~rig.is_rigid()
+
+    def rmse(res):
+        return np.sqrt(np.mean((res.theta - shot.truth[f])[blend] ** 2))
+
+    assert rmse(proj) < 0.1 and rmse(proj) <= 1.1 * rmse(act)
+
+
+def test_lazy_evaluation_equals_eager_and_refuses_stale_samples(shot):
+    f = shot.frames[2]
+    tr, refs = _frame_problem(shot, f)
+    solver = LevelSolver(shot.rig, tr.projector, tr._level(256), [refs[256]], tr.settings, prior=shot.truth[f])
+    theta = shot.truth[f] + np.where(shot.rig.is_rigid(), 0.0, 0.05)
+    eager = solver.normal_equations(theta, tr.free)
+    lazy = solver.evaluate(theta, tr.free)
+    assert lazy.cost == pytest.approx(eager.cost, rel=1e-12) and not lazy.ne.jtj.any()
+    done = lazy.complete()
+    np.testing.assert_allclose(done.jtj, eager.jtj, rtol=1e-6, atol=1e-12)
+    np.testing.assert_allclose(done.jtr, eager.jtr, rtol=1e-6, atol=1e-12)
+    stale = solver.evaluate(theta, tr.free)
+    solver.evaluate(shot.truth[f], tr.free)  # overwrites the texel set's samples
+    with pytest.raises(RuntimeError, match="overwrote"):
+        stale.complete()
 
 
 def test_locked_controls_stay_at_their_key(shot):

@@ -21,6 +21,7 @@ cpu on llvmpipe, where numpy's BLAS beats the software rasteriser's compute shad
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -38,7 +39,9 @@ from .metric import (
     accumulate_factored,
     accumulate_refs,
     compress,
+    factored_jacobian_sums,
     from_gram,
+    residual_sums,
     sigmas_from_stats,
     texture_sigmas,
 )
@@ -64,9 +67,11 @@ class SolveSettings:
     # weight of the key frame's texture as a second reference (drift); 1.0 with keys set through the camera: head
     # RMSE 0.0213 -> 0.0182, ICT 0.469 -> 0.447 px on the plate against 0.5 (docs/accuracy.md)
     anchor_weight: float = 1.0
-    # "active-set" (lm, then controls past their range fixed at it and the rest solved again), "clamp"
-    # (lm, then clamped), "trf" (scipy trf with bounds), "none"
-    bounds: str = "active-set"
+    # "projected" (our LM keeps controls in range at every step: those at a bound that the gradient pushes out
+    # are held there, the others stepped and the step clipped to the box; the scipy solver does "active-set"
+    # instead), "active-set" (lm, then controls past their range fixed at it and the rest solved again),
+    # "clamp" (lm, then clamped), "trf" (scipy trf with bounds), "none"
+    bounds: str = "projected"
     jacobian: str = "analytic"  # or "fd": finite differences, one GPU pass per control (reference)
     fd_step: float = 1e-3  # finite-difference step as a fraction of each control's range
     # per-control relevance regions (the paper's future work 1): a control's Jacobian is kept only on the
@@ -103,6 +108,33 @@ class LevelResult:
     valid_fraction: float
     active: list[int] = field(default_factory=list)
     skipped: bool = False
+
+
+class Evaluation:
+    """One evaluation: its cost and counts at once, its J^T J and J^T r when `complete()` asks for them.
+
+    LM needs the Jacobian only of the steps it accepts and goes on from, so a rejected or final trial never
+    pays for it. The samples it finishes from are the texel set's buffer: complete before the next evaluation.
+    """
+
+    def __init__(self, ne: NormalEquations, finish: Callable[[NormalEquations], None] | None = None,
+                 check: Callable[[], bool] | None = None):
+        self.ne = ne
+        self._finish = finish
+        self._check = check
+
+    @property
+    def cost(self) -> float:
+        return self.ne.cost
+
+    def complete(self) -> NormalEquations:
+        """The full normal equations (computed on the first call)."""
+        if self._finish is not None:
+            if self._check is not None and not self._check():
+                raise RuntimeError("an evaluation was completed after a later one overwrote its samples")
+            self._finish(self.ne)
+            self._finish = None
+        return self.ne
 
 
 class LevelData:
@@ -338,9 +370,13 @@ class LevelSolver:
 
     def normal_equations(self, theta: np.ndarray, cols: np.ndarray, jacobian: bool = True) -> NormalEquations:
         """Cost and normal equations (in theta units) of all references plus regularisation."""
+        return self.evaluate(theta, cols, jacobian).complete()
+
+    def evaluate(self, theta: np.ndarray, cols: np.ndarray, jacobian: bool = True) -> Evaluation:
+        """`normal_equations` with the Jacobian sums of the numpy analytic path left until `complete()`."""
         if uses_gpu(self.settings, len(cols)):
             try:
-                return self._gpu_normal_equations(theta, cols, jacobian)
+                return Evaluation(self._gpu_normal_equations(theta, cols, jacobian))
             except GpuSolverError:
                 raise
             except Exception as exc:  # noqa: BLE001 - a driver's compile or run failure: numpy takes over
@@ -348,27 +384,38 @@ class LevelSolver:
                 self.nfev -= 1
         s = self.settings
         self.nfev += 1
-        samples = self.sample(theta, gradient=jacobian and s.jacobian == "analytic")
+        analytic = jacobian and s.jacobian == "analytic"
+        samples = self.sample(theta, gradient=analytic)
         rgb = samples[:, :3].astype(np.float64)
         valid = samples[:, 3] > 0.5
         if not self.sigma:
             self.sigma = [texture_sigmas(ref.rgb, rgb, ref.valid & valid & (self.data.weights > 0), self.data.weights)
                           for ref in self.references]
+        reg = NormalEquations.zeros(len(cols))
+        self._regularise(reg, theta, cols)
+        if analytic:
+            total, sums = residual_sums(self.references, rgb, valid, self.data.weights, self.sigma, s.hidden_cost,
+                                        len(cols))
+            self.last_counts = (total.n_valid, total.n_seen)
+            total.cost += reg.cost
+            theta, generation = theta.copy(), self.nfev
+
+            def finish(ne: NormalEquations) -> None:
+                g_rest, dx = texel_dx(self.rig, self.data, samples, theta, cols)
+                factored_jacobian_sums(ne, sums, g_rest, dx)
+                ne.jtj += reg.jtj
+                ne.jtr += reg.jtr
+
+            return Evaluation(total, finish, lambda: self.nfev == generation)
         total = NormalEquations.zeros(len(cols))
-        if jacobian and s.jacobian == "analytic":
-            g_rest, dx = texel_dx(self.rig, self.data, samples, theta, cols)
-            total.add(accumulate_factored(self.references, rgb, valid, self.data.weights, self.sigma, g_rest, dx,
-                                          s.hidden_cost))
-        else:
-            jac = None
-            if jacobian:
-                jac = self._fd_jacobian(theta, cols)
-                self.projector.update(theta)
-            total.add(accumulate_refs(self.references, rgb, valid, self.data.weights, self.sigma, jac,
-                                      s.hidden_cost))
-        self._regularise(total, theta, cols)
+        jac = None
+        if jacobian:
+            jac = self._fd_jacobian(theta, cols)
+            self.projector.update(theta)
+        total.add(accumulate_refs(self.references, rgb, valid, self.data.weights, self.sigma, jac, s.hidden_cost))
+        total.add(reg)
         self.last_counts = (total.n_valid, total.n_seen)
-        return total
+        return Evaluation(total)
 
     def _gpu_normal_equations(self, theta: np.ndarray, cols: np.ndarray, jacobian: bool) -> NormalEquations:
         """normal_equations with the sums made on the GPU: only a few kilobytes come back."""
@@ -458,7 +505,11 @@ class LevelSolver:
         start_fraction = first.n_valid / max(first.n_seen, 1)
         if start_fraction < min_valid or first.n_valid < min_texels:
             return LevelResult(theta, first.cost, first.cost, self.nfev, start_fraction, skipped=True)
-        active: list[int] = []
+        if s.bounds == "projected" and uses_own_lm(s):
+            theta, cost, active = self._lm_normal(theta, free, s.max_nfev, first, project=True)
+            n_valid, n_seen = self.last_counts
+            return LevelResult(theta, cost, initial_cost, self.nfev, n_valid / max(n_seen, 1), active)
+        active = []
         cost = initial_cost
         prime: NormalEquations | None = first
         for rnd in range(3):
@@ -477,7 +528,7 @@ class LevelSolver:
             if not over:
                 break
             active += over
-        if s.bounds == "active-set" and active:
+        if s.bounds in ("active-set", "projected") and active:
             cost = self.normal_equations(theta, free, jacobian=False).cost
         n_valid, n_seen = self.last_counts
         return LevelResult(theta, cost, initial_cost, self.nfev, n_valid / max(n_seen, 1), active)
@@ -487,7 +538,8 @@ class LevelSolver:
         """LM over controls `cols` from theta; `prime` is theta's own evaluation, if already made."""
         s = self.settings
         if not bounded and uses_own_lm(s):
-            return self._lm_normal(theta, cols, max_nfev, prime)
+            theta, cost, _ = self._lm_normal(theta, cols, max_nfev, prime)
+            return theta, cost
         scale = self.span[cols]
         base = theta.copy()
         x0 = np.zeros(len(cols))
@@ -522,60 +574,76 @@ class LevelSolver:
                                 x_scale="jac", **kwargs)
         return theta_of(res.x), float(2.0 * res.cost)
 
-    def _lm_normal(self, theta: np.ndarray, cols: np.ndarray, max_nfev: int, prime: NormalEquations | None
-                   ) -> tuple[np.ndarray, float]:
+    def _lm_normal(self, theta: np.ndarray, cols: np.ndarray, max_nfev: int, prime: NormalEquations | None,
+                   project: bool = False) -> tuple[np.ndarray, float, list[int]]:
         """Levenberg-Marquardt on the normal equations: Marquardt's diagonal scaling, Nielsen's damping update.
 
         Stops as MINPACK does: after `max_nfev` evaluations, when a step changes the scaled controls by less
         than xtol (relative), or when both the actual and the predicted relative reductions of the cost are
-        below ftol.
+        below ftol. With `project`, every step stays inside the controls' ranges: a control at a bound whose
+        gradient points out of the range is held there for the step, and the step of the others is clipped to
+        the box (its predicted reduction is the clipped step's). Returns theta, its cost and the controls held
+        at a bound by the last step.
         """
         s = self.settings
         scale = self.span[cols]
         base = theta.copy()
+        lo = (self.rig.lower[cols] - base[cols]) / scale
+        hi = (self.rig.upper[cols] - base[cols]) / scale
 
         def theta_of(x: np.ndarray) -> np.ndarray:
             t = base.copy()
             t[cols] = base[cols] + x * scale
             return t
 
-        def evaluate(x: np.ndarray) -> NormalEquations:
-            return _in_x_units(self.normal_equations(theta_of(x), cols), scale)
-
         x = np.zeros(len(cols))
         if prime is not None and prime.jtj.shape == (len(cols), len(cols)):
             ne, nfev = _in_x_units(prime, scale), 0
         else:
-            ne, nfev = evaluate(x), 1
+            ne, nfev = _in_x_units(self.normal_equations(theta_of(x), cols), scale), 1
+        cost = ne.cost
         diag = np.diag(ne.jtj).copy()
         floor = 1e-12 * max(float(diag.max(initial=0.0)), 1e-300)
         d2 = np.maximum(diag, floor)
         mu, nu = 1e-3, 2.0  # damping relative to the scaled diagonal
+        held = np.zeros(len(cols), dtype=bool)
         while nfev < max_nfev:
+            if project:  # at a bound with the descent direction (-J^T r) pointing out: held this step
+                eps = 1e-12
+                held = ((x <= lo + eps) & (ne.jtr > 0)) | ((x >= hi - eps) & (ne.jtr < 0))
+            step = ~held
+            if not step.any():
+                break
             try:
-                h = scipy.linalg.solve(ne.jtj + mu * np.diag(d2), -ne.jtr, assume_a="pos")
+                h = np.zeros(len(cols))
+                sub = np.ix_(step, step)
+                h[step] = scipy.linalg.solve(ne.jtj[sub] + mu * np.diag(d2[step]), -ne.jtr[step], assume_a="pos")
             except (np.linalg.LinAlgError, ValueError):
                 if not np.isfinite(mu * nu) or mu > 1e16:
                     break  # no damping makes the system solvable (non-finite sums): keep the last good x
                 mu, nu = mu * nu, nu * 2
                 continue
+            if project:
+                h = np.clip(x + h, lo, hi) - x
             dn = np.sqrt(d2)
             if np.linalg.norm(dn * h) <= s.xtol * (np.linalg.norm(dn * x) + s.xtol):
                 break
-            trial = evaluate(x + h)
+            trial = self.evaluate(theta_of(x + h), cols)
             nfev += 1
             predicted = -(2.0 * h @ ne.jtr + h @ ne.jtj @ h)
-            actual = ne.cost - trial.cost
+            actual = cost - trial.cost
             rho = actual / predicted if predicted > 0 else -1.0
             if rho > 0:
                 x = x + h
-                done = actual <= s.ftol * ne.cost and predicted <= s.ftol * ne.cost
-                ne = trial
+                done = actual <= s.ftol * cost and predicted <= s.ftol * cost
+                cost = trial.cost
+                if done or nfev >= max_nfev:
+                    break  # the accepted point's Jacobian is never needed
+                ne = _in_x_units(trial.complete(), scale)
                 d2 = np.maximum(d2, np.diag(ne.jtj))
                 mu *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
                 nu = 2.0
-                if done:
-                    break
             else:
                 mu, nu = mu * nu, nu * 2
-        return theta_of(x), float(ne.cost)
+        at_bound = (x <= lo + 1e-12) | (x >= hi - 1e-12)
+        return theta_of(x), float(cost), [int(c) for c in cols[held & at_bound]]

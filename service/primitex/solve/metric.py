@@ -185,12 +185,28 @@ def accumulate_factored(refs: list[Reference], rgb: np.ndarray, valid: np.ndarra
     The weights go onto the 3x3 factor (sqrt(Omega) grad, 9 numbers a texel) before one batched product,
     and the means come from one GEMM over dx: the (N, 3, P) Jacobian is never formed unweighted.
     """
-    p = dx.shape[2]
-    n = len(rgb)
-    out = NormalEquations.zeros(p)
-    omega, big_r, w2s, corr = _residual_sums(refs, rgb, valid, weight, sigmas, hidden_cost, out)
+    out = NormalEquations.zeros(dx.shape[2])
+    sums = _residual_sums(refs, rgb, valid, weight, sigmas, hidden_cost, out)
+    return factored_jacobian_sums(out, sums, grad, dx)
+
+
+def residual_sums(refs: list[Reference], rgb: np.ndarray, valid: np.ndarray, weight: np.ndarray,
+                  sigmas: list[np.ndarray], hidden_cost: float, n_params: int
+                  ) -> tuple[NormalEquations, tuple[np.ndarray, np.ndarray, list, list]]:
+    """The cost and counts of `accumulate_refs` alone (J^T J, J^T r zero), and what `factored_jacobian_sums`
+    needs to add them later: LM's rejected and last trial steps never pay for their Jacobian."""
+    out = NormalEquations.zeros(n_params)
+    return out, _residual_sums(refs, rgb, valid, weight, sigmas, hidden_cost, out)
+
+
+def factored_jacobian_sums(out: NormalEquations, sums: tuple[np.ndarray, np.ndarray, list, list],
+                           grad: np.ndarray, dx: np.ndarray) -> NormalEquations:
+    """J^T J and J^T r of `accumulate_factored` into `out` (which holds the cost from `residual_sums`)."""
+    omega, big_r, w2s, corr = sums
     if not w2s:
         return out
+    p = dx.shape[2]
+    n = len(omega)
     root = np.sqrt(omega)
     aug = np.empty((n, 3, p + 1), dtype=np.float32)
     np.matmul(grad * root.astype(np.float32)[:, :, None], dx, out=aug[:, :, :p])
