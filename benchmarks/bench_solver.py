@@ -5,8 +5,9 @@ synthetic 1280x720 shot with a camera 3% off, it measures
 
 * seconds per LM step (one evaluation of cost + normal equations) at each level 256..2048, split into
   the texel pass (texels.comp) and the reduction (GPU Gram pass, or readback + numpy);
-* seconds per frame and accuracy (control RMSE, vertex error in pixels through the true camera) of
-  tracking the shot from its first frame with default settings.
+* seconds per frame and accuracy (control RMSE, mean error on the plate in pixels: the solved mesh through
+  the tracker's camera against the truth) of tracking the shot with default settings from the key an artist
+  sets through that camera (`key_camera.json`). The once-per-shot set-up of the levels is timed apart.
 
     python benchmarks/bench_solver.py [--controls 12 25 50] [--paths scipy cpu gpu] [--frames 6]
                                       [--track-paths ...] [--steps 5] [--json out.json]
@@ -75,17 +76,27 @@ def step_times(shot: Shot, path: str, steps: int) -> dict[str, dict[str, float]]
 
 
 def track(shot: Shot, path: str, frames: list[int]) -> dict[str, Any]:
-    """Track `frames` from the first one's key with default settings on one solver path."""
+    """Track `frames` with default settings on one solver path, from the key set through the tracker's camera.
+
+    Each level's texel set and rig columns are made once per shot, before the clock starts (timed apart as
+    `setup_s`): per frame is what a shot of any length costs per frame.
+    """
     settings = SolveSettings(solver=path)
     tracker = ShotTracker(shot.rig, shot.camera, PlateSequence(shot.plate_pattern, frames), settings)
+    key = shot.key_camera if shot.key_camera is not None else shot.truth[frames[0]]
     t0 = time.perf_counter()
-    res = tracker.track(frames, {frames[0]: shot.truth[frames[0]]})
+    tracker._show(frames[0], key)
+    for size in settings.levels:
+        tracker._level(size)
+    setup = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    res = tracker.track(frames, {frames[0]: key})
     elapsed = time.perf_counter() - t0
     tracker.projector.release()
-    acc = accuracy(shot.rig, res.frames, shot.truth, shot.camera_true, skip={frames[0]})
+    acc = accuracy(shot.rig, res.frames, shot.truth, shot.camera_true, skip={frames[0]}, camera_tracked=shot.camera)
     evals = [sum(s.get("iterations", {}).values()) for f, s in res.stats.items() if f != frames[0]]
-    return {"s_per_frame": elapsed / (len(frames) - 1), "control_rmse": acc["control_rmse"],
-            "vertex_px_mean": acc["vertex_error_px_mean"], "evaluations_per_frame": float(np.mean(evals))}
+    return {"s_per_frame": elapsed / (len(frames) - 1), "setup_s": setup, "control_rmse": acc["control_rmse"],
+            "plate_px_mean": acc["plate_error_px_mean"], "evaluations_per_frame": float(np.mean(evals))}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -120,8 +131,9 @@ def main(argv: list[str] | None = None) -> int:
                 tr = track(shot, path, shot.frames[: args.frames])
                 row["track"][path] = tr
                 print(f"[{n} controls] {path:5s} track {tr['s_per_frame']:.3f} s/frame  "
-                      f"rmse {tr['control_rmse']:.4f}  vertex {tr['vertex_px_mean']:.3f} px  "
-                      f"{tr['evaluations_per_frame']:.1f} evaluations/frame", flush=True)
+                      f"rmse {tr['control_rmse']:.4f}  on the plate {tr['plate_px_mean']:.3f} px  "
+                      f"{tr['evaluations_per_frame']:.1f} evaluations/frame  (set-up once per shot "
+                      f"{tr['setup_s']:.2f} s)", flush=True)
             results[str(n)] = row
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))

@@ -121,19 +121,47 @@ def accumulate(ref: Reference, rgb: np.ndarray, valid: np.ndarray, weight: np.nd
     return out
 
 
+@dataclass
+class _RefResidual:
+    """One reference's weighted residual r (N, 3) and what its Jacobian sums need (see _residual_sums)."""
+
+    r: np.ndarray
+    wv: np.ndarray  # texel weights on the common valid set, 0 elsewhere
+    s2: float  # the reference's weight / (3 N_seen)
+    sb: np.ndarray  # sigmas of B (3,)
+
+
+class ResidualSums:
+    """The residuals of one evaluation against every reference; `weights()` gives the Jacobian weights."""
+
+    def __init__(self, n: int, parts: list[_RefResidual]):
+        self.n, self.parts = n, parts
+
+    def weights(self) -> tuple[np.ndarray, np.ndarray, list, list]:
+        """Per texel and channel the Jacobian weights Omega and the weighted residual R (both summed over the
+        references), and per reference the centring weights and correction factors."""
+        omega = np.zeros((self.n, 3))
+        big_r = np.zeros((self.n, 3))
+        w2s, corr = [], []
+        for part in self.parts:
+            w2 = part.wv * part.wv
+            wsum = w2.sum()
+            inv_sb = 1.0 / part.sb
+            omega += (part.s2 * w2)[:, None] * (inv_sb * inv_sb)[None, :]
+            big_r += (np.sqrt(part.s2) * part.wv)[:, None] * part.r * inv_sb[None, :]
+            w2s.append(w2 / wsum)
+            corr.append(part.s2 * wsum * inv_sb * inv_sb)  # (3,)
+        return omega, big_r, w2s, corr
+
+
 def _residual_sums(refs: list[Reference], rgb: np.ndarray, valid: np.ndarray, weight: np.ndarray,
-                   sigmas: list[np.ndarray], hidden_cost: float, out: NormalEquations
-                   ) -> tuple[np.ndarray, np.ndarray, list, list]:
-    """Cost and counts into `out`; per texel and channel the Jacobian weights Omega and the weighted residual
-    R (both summed over the references), and per reference the centring weights and correction factors."""
-    n = len(rgb)
-    omega = np.zeros((n, 3))
-    big_r = np.zeros((n, 3))
-    w2s, corr = [], []
+                   sigmas: list[np.ndarray], hidden_cost: float, out: NormalEquations) -> ResidualSums:
+    """Cost and counts into `out`, and each reference's residuals for the Jacobian sums."""
+    parts = []
     for ref, sigma in zip(refs, sigmas, strict=True):
         seen = ref.valid & (weight > 0)
         both = seen & valid
-        n_seen, n_valid = int(seen.sum()), int(both.sum())
+        n_seen, n_valid = int(np.count_nonzero(seen)), int(np.count_nonzero(both))
         out.n_seen += n_seen
         out.n_valid += n_valid
         if n_seen == 0 or n_valid == 0:
@@ -142,17 +170,13 @@ def _residual_sums(refs: list[Reference], rgb: np.ndarray, valid: np.ndarray, we
         sa, sb = sigma[0], sigma[1]
         wv = np.where(both, weight, 0.0)
         w2 = wv * wv
-        wsum = w2.sum()
-        d = ref.rgb / sa - rgb / sb
-        delta = (w2 @ d) / wsum
-        r = np.sqrt(s2) * wv[:, None] * (d - delta)  # zero outside V
-        wh = np.where(seen & ~valid, weight, 0.0) * np.sqrt(s2) * hidden_cost
-        out.cost += float(np.sum(r * r) + 3.0 * np.sum(wh * wh))
-        omega += s2 * w2[:, None] / (sb * sb)[None, :]
-        big_r += np.sqrt(s2) * wv[:, None] * r / sb[None, :]
-        w2s.append(w2 / wsum)
-        corr.append(s2 * wsum / (sb * sb))  # (3,)
-    return omega, big_r, w2s, corr
+        d = ref.rgb * (1.0 / sa) - rgb * (1.0 / sb)
+        d -= (w2 @ d) / w2.sum()
+        r = (np.sqrt(s2) * wv)[:, None] * d  # zero outside V
+        hidden_w = weight[seen & ~valid]
+        out.cost += float(np.dot(r.ravel(), r.ravel()) + 3.0 * s2 * hidden_cost ** 2 * np.dot(hidden_w, hidden_w))
+        parts.append(_RefResidual(r, wv, s2, sb))
+    return ResidualSums(len(rgb), parts)
 
 
 def accumulate_refs(refs: list[Reference], rgb: np.ndarray, valid: np.ndarray, weight: np.ndarray,
@@ -165,7 +189,7 @@ def accumulate_refs(refs: list[Reference], rgb: np.ndarray, valid: np.ndarray, w
     """
     p = 0 if jac is None else jac.shape[2]
     out = NormalEquations.zeros(p)
-    omega, big_r, w2s, corr = _residual_sums(refs, rgb, valid, weight, sigmas, hidden_cost, out)
+    omega, big_r, w2s, corr = _residual_sums(refs, rgb, valid, weight, sigmas, hidden_cost, out).weights()
     if jac is None or not w2s:
         return out
     # one GEMM gives J^T J and J^T r: [sqrt(Omega) j | R / sqrt(Omega)]^T [sqrt(Omega) j | ...]
@@ -192,17 +216,17 @@ def accumulate_factored(refs: list[Reference], rgb: np.ndarray, valid: np.ndarra
 
 def residual_sums(refs: list[Reference], rgb: np.ndarray, valid: np.ndarray, weight: np.ndarray,
                   sigmas: list[np.ndarray], hidden_cost: float, n_params: int
-                  ) -> tuple[NormalEquations, tuple[np.ndarray, np.ndarray, list, list]]:
+                  ) -> tuple[NormalEquations, ResidualSums]:
     """The cost and counts of `accumulate_refs` alone (J^T J, J^T r zero), and what `factored_jacobian_sums`
     needs to add them later: LM's rejected and last trial steps never pay for their Jacobian."""
     out = NormalEquations.zeros(n_params)
     return out, _residual_sums(refs, rgb, valid, weight, sigmas, hidden_cost, out)
 
 
-def factored_jacobian_sums(out: NormalEquations, sums: tuple[np.ndarray, np.ndarray, list, list],
-                           grad: np.ndarray, dx: np.ndarray) -> NormalEquations:
+def factored_jacobian_sums(out: NormalEquations, sums: ResidualSums, grad: np.ndarray, dx: np.ndarray
+                           ) -> NormalEquations:
     """J^T J and J^T r of `accumulate_factored` into `out` (which holds the cost from `residual_sums`)."""
-    omega, big_r, w2s, corr = sums
+    omega, big_r, w2s, corr = sums.weights()
     if not w2s:
         return out
     p = dx.shape[2]
