@@ -407,15 +407,22 @@ class LevelSolver:
                 ne.jtr += reg.jtr
 
             return Evaluation(total, finish, lambda: self.nfev == generation)
-        total = NormalEquations.zeros(len(cols))
-        jac = None
-        if jacobian:
-            jac = self._fd_jacobian(theta, cols)
-            self.projector.update(theta)
-        total.add(accumulate_refs(self.references, rgb, valid, self.data.weights, self.sigma, jac, s.hidden_cost))
+        total = accumulate_refs(self.references, rgb, valid, self.data.weights, self.sigma, None, s.hidden_cost)
+        total.jtj, total.jtr = np.zeros((len(cols), len(cols))), np.zeros(len(cols))
         total.add(reg)
         self.last_counts = (total.n_valid, total.n_seen)
-        return Evaluation(total)
+        if not jacobian:
+            return Evaluation(total)
+        theta, generation = theta.copy(), self.nfev
+
+        def finish_fd(ne: NormalEquations) -> None:  # 2 passes per control, paid only where LM needs them
+            jac = self._fd_jacobian(theta, cols)
+            self.projector.update(theta)
+            full = accumulate_refs(self.references, rgb, valid, self.data.weights, self.sigma, jac, s.hidden_cost)
+            ne.jtj = full.jtj + reg.jtj
+            ne.jtr = full.jtr + reg.jtr
+
+        return Evaluation(total, finish_fd, lambda: self.nfev == generation)
 
     def _gpu_normal_equations(self, theta: np.ndarray, cols: np.ndarray, jacobian: bool) -> NormalEquations:
         """normal_equations with the sums made on the GPU: only a few kilobytes come back."""
