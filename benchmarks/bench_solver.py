@@ -10,7 +10,7 @@ synthetic 1280x720 shot with a camera 3% off, it measures
   sets through that camera (`key_camera.json`). The once-per-shot set-up of the levels is timed apart.
 
     python benchmarks/bench_solver.py [--controls 12 25 50] [--paths scipy cpu gpu] [--frames 6]
-                                      [--track-paths ...] [--steps 5] [--json out.json]
+                                      [--track-paths ...] [--steps 5] [--repeats 1] [--json out.json]
 
 Every path runs on the same shot in the same process; the first variant of a run pays the warm-up, so a
 throwaway warm-up solve comes first.
@@ -106,6 +106,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--track-paths", nargs="+", help="paths that track the shot (default: --paths)")
     ap.add_argument("--frames", type=int, default=6, help="frames tracked per path (the first is the key)")
     ap.add_argument("--steps", type=int, default=5, help="LM steps timed per level")
+    ap.add_argument("--repeats", type=int, default=1, help="tracking runs per path (the median is reported)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
@@ -128,8 +129,13 @@ def main(argv: list[str] | None = None) -> int:
                                   for s, v in st.items())
                 print(f"[{n} controls] {path:5s} per LM step  {cells}", flush=True)
             for path in args.track_paths or args.paths:
-                tr = track(shot, path, shot.frames[: args.frames])
+                runs = [track(shot, path, shot.frames[: args.frames]) for _ in range(args.repeats)]
+                times = sorted(r["s_per_frame"] for r in runs)
+                tr = dict(runs[0], s_per_frame=float(np.median(times)), s_per_frame_runs=times)
                 row["track"][path] = tr
+                if args.repeats > 1:
+                    print(f"[{n} controls] {path:5s} track runs: " + ", ".join(f"{t:.3f}" for t in times)
+                          + " s/frame (median below)", flush=True)
                 print(f"[{n} controls] {path:5s} track {tr['s_per_frame']:.3f} s/frame  "
                       f"rmse {tr['control_rmse']:.4f}  on the plate {tr['plate_px_mean']:.3f} px  "
                       f"{tr['evaluations_per_frame']:.1f} evaluations/frame  (set-up once per shot "
