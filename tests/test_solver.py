@@ -148,6 +148,12 @@ def test_solutions_respect_control_ranges(shot, bounds):
     assert res.cost <= res.initial_cost
 
 
+@pytest.mark.parametrize("field", ["bounds", "jacobian", "solver", "plate_filter"])
+def test_settings_name_a_bad_choice(field):
+    with pytest.raises(ValueError, match=f"{field} must be one of .*got 'bogus'"):
+        SolveSettings(**{field: "bogus"})
+
+
 def test_projected_bounds_hold_controls_at_zero_in_one_lm_run(shot):
     """Controls the truth has at 0, started at 0 with the data pushing them below: held at the bound in-step,
     at a cost no worse than the active-set rounds' and in fewer evaluations."""

@@ -49,6 +49,10 @@ from .metric import (
 log = logging.getLogger("primitex.solve")
 
 
+BOUNDS = ("projected", "active-set", "clamp", "trf", "none")
+SOLVERS = ("auto", "gpu", "cpu", "scipy")
+
+
 @dataclass(frozen=True)
 class SolveSettings:
     """Knobs of the per-frame solve (defaults are the benchmark's best; see docs/accuracy.md)."""
@@ -88,6 +92,13 @@ class SolveSettings:
     # our LM; "scipy": numpy reductions + scipy's MINPACK LM (the reference); "auto": gpu on a hardware GPU,
     # cpu on llvmpipe. fd Jacobians and relevance regions reduce with numpy; trf bounds use scipy.
     solver: str = "auto"
+
+    def __post_init__(self) -> None:
+        for name, allowed in (("bounds", BOUNDS), ("jacobian", ("analytic", "fd")), ("solver", SOLVERS),
+                              ("plate_filter", ("log-highpass", "none"))):
+            value = getattr(self, name)
+            if value not in allowed:
+                raise ValueError(f"{name} must be one of {', '.join(allowed)}, got {value!r}")
 
     def texel_budget(self, size: int) -> int:
         """max_texels for the level of texture size `size`."""
@@ -282,9 +293,6 @@ def gpu_solver_available() -> bool:
     """True when the GL renderer is a hardware GPU (not Mesa's software rasterisers)."""
     name = renderer_name().lower()
     return not any(sw in name for sw in ("llvmpipe", "softpipe", "swrast", "lavapipe"))
-
-
-SOLVERS = ("auto", "gpu", "cpu", "scipy")
 
 
 def resolve_solver(settings: SolveSettings) -> str:
