@@ -289,6 +289,7 @@ BAD_TRACK = {
         lambda s, d: {"extra": ["--mask", _write(d / "m.json", json.dumps({"regions": [{"group": "M_Nope"}]}))]},
         ["m.json", "M_Nope"]),
     "bad --jacobian": (lambda s, d: {"extra": ["--jacobian", "magic"]}, ["--jacobian", "magic"]),
+    "negative --robust": (lambda s, d: {"extra": ["--robust", "-1"]}, ["--robust", "-1"]),
 }
 
 
@@ -346,6 +347,22 @@ def test_demo_quick_prints_the_table_and_writes_its_folder(gl_ctx, tmp_path) -> 
         assert (out / name).is_file(), name
     doc = json.loads((out / "result.json").read_text())
     assert sorted(map(int, doc["frames"])) == [1001, 1002, 1003]
+
+
+def test_track_robust_weights(shot, tracked, tmp_path) -> None:
+    """--robust C solves with robust texel weights: close to the plain solve on a clean shot, and different."""
+    base, rc0, _, _ = tracked
+    assert rc0 == 0
+    out = tmp_path / "robust.json"
+    frames = f"{shot.frames[0]}-{shot.frames[2]}"
+    rc, _, se = run(track_argv(shot, out, "--robust", "0.5", "--no-progress", frames=frames))
+    assert rc == 0, se
+    rig = shot.rig
+    doc, plain = json.loads(out.read_text()), json.loads(base.read_text())
+    for f in shot.frames[1:3]:
+        a, b = rig.params_from_dict(doc["frames"][str(f)]), rig.params_from_dict(plain["frames"][str(f)])
+        assert 0 < np.abs(a - b)[~rig.is_rigid()].max() < 0.1
+        assert np.sqrt(np.mean((a - shot.truth[f])[~rig.is_rigid()] ** 2)) < 0.1
 
 
 def test_track_solver_paths_agree(shot, tracked, tmp_path) -> None:

@@ -390,3 +390,43 @@ def test_finite_difference_jacobian_reaches_the_analytic_solution(shot):
     # at 128^2 a weakly seen control (an eyelid) may settle a few hundredths apart; the rest agree closely
     assert np.median(gap) < 0.005 and np.sqrt(np.mean(gap**2)) < 0.02 and gap.max() < 0.06
     assert out["fd"].stats["cost"]["128"] <= 1.05 * out["analytic"].stats["cost"]["128"] + 1e-9
+
+
+def test_robust_weights_are_cauchy_in_the_residual():
+    from primitex.solve.level import robust_weights
+
+    rng = np.random.default_rng(2)
+    a = rng.random((400, 3))
+    b = a.copy()
+    b[:50] += np.where(np.arange(50) % 2 == 0, 1.0, -1.0)[:, None] * (1.0 + rng.random((50, 3)))  # nothing explains
+    valid = np.ones(400, bool)
+    w = np.ones(400)
+    sig = np.stack([a.std(0), a.std(0)])
+    rw = robust_weights([Reference(a, valid)], b, valid, w, [sig], 0.5)
+    assert rw.shape == (400,) and np.all((rw > 0) & (rw <= 1))
+    assert rw[:50].max() < 0.2 and rw[50:].min() > 0.8
+    hidden = valid.copy()
+    hidden[:10] = False  # texels the candidate does not see keep weight 1 (the hidden-cost term handles them)
+    assert np.all(robust_weights([Reference(a, valid)], b, hidden, w, [sig], 0.5)[:10] == 1.0)
+
+
+def test_robust_weights_keep_an_occluder_from_dragging_the_solve(shot):
+    """A patch of the plate that no motion explains (an occluder over part of the face): with robust weights
+    the frame's solve stays closer to the truth than without."""
+    f0, f = shot.frames[1], shot.frames[2]
+    errors = {}
+    for c in (0.0, 0.5):
+        tr = tracker(shot, robust_c=c)
+        tr._show(f0, shot.truth[f0])
+        refs = tr.references(shot.truth[f0])
+        plate = tr.filtered_plate(f, shot.truth[f0]).copy()
+        ys, xs = np.nonzero(np.abs(plate).sum(axis=2) > 0)
+        y0, x0 = int(np.quantile(ys, 0.55)), int(np.quantile(xs, 0.5))
+        patch = plate[y0:y0 + 25, x0:x0 + 30]
+        patch[:] = np.random.default_rng(5).normal(0.0, 3.0 * plate[ys, xs].std(), patch.shape)
+        tr.projector.set_plate(plate, shot.camera_true.camera(f))
+        start = shot.truth[f0] + 0.5 * (shot.truth[f0] - shot.truth[shot.frames[0]])
+        out = tr.solve_frame(f, np.clip(start, shot.rig.lower, shot.rig.upper), refs, None, shot.truth[f0])
+        blend = ~shot.rig.is_rigid()
+        errors[c] = float(np.sqrt(np.mean((out.theta - shot.truth[f])[blend] ** 2)))
+    assert errors[0.5] < errors[0.0], errors

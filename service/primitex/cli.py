@@ -255,6 +255,7 @@ class TrackRequest:
     lock: tuple[str, ...] = ()
     jacobian: str | None = None
     solver: str | None = None
+    robust: float | None = None
     colorspace: str | None = None
     settings: SolveSettings | None = None
     progress: bool = True
@@ -432,6 +433,10 @@ def run_track(req: TrackRequest, stdout: TextIO | None = None, stderr: TextIO | 
         if req.solver not in SOLVERS:
             raise CLIError(f"--solver {req.solver!r}: use {', '.join(SOLVERS)}")
         settings = replace(settings, solver=req.solver)
+    if req.robust is not None:
+        if not req.robust >= 0:
+            raise CLIError(f"--robust {req.robust!r}: use 0 (off) or a positive scale, e.g. 0.5")
+        settings = replace(settings, robust_c=float(req.robust))
 
     holder: dict[str, Any] = {}
     mask = mask_function(req.mask, rig, lambda: holder["tracker"]) if req.mask is not None else None
@@ -575,7 +580,8 @@ def cmd_track(args: argparse.Namespace) -> int:
         out=Path(args.out), levels=parse_levels(args.levels) if args.levels else None,
         mask=Path(args.mask) if args.mask else None,
         lock=tuple(n.strip() for n in (args.lock or "").split(",") if n.strip()),
-        jacobian=args.jacobian, solver=args.solver, colorspace=args.plate_colorspace, progress=not args.no_progress,
+        jacobian=args.jacobian, solver=args.solver, robust=args.robust, colorspace=args.plate_colorspace,
+        progress=not args.no_progress,
     )
     summary = run_track(req)
     _report_track(summary, sys.stdout, sys.stderr)
@@ -744,6 +750,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="where the normal equations are summed and LM runs: gpu (compute shader), cpu (numpy), "
                     "scipy (numpy + scipy's MINPACK, the reference); auto (default): gpu on a hardware GPU, cpu on "
                     "llvmpipe")
+    tr.add_argument("--robust", type=float, metavar="C",
+                    help="robust texel weights 1/sqrt(1 + r^2/C^2) (off by default; 0.5 for lit rigs whose shading "
+                    "changes on moving lips: docs/accuracy.md)")
     tr.add_argument("--plate-colorspace", help="convert plates from this colourspace to linear (OCIO name)")
     tr.add_argument("--no-progress", action="store_true", help="no progress bar")
     tr.add_argument("--out", required=True, help="result JSON")

@@ -84,6 +84,12 @@ class SolveSettings:
     relevance: bool = False
     relevance_min_m: float = 1e-4
     plate_filter: str = "log-highpass"  # or "none" (the paper: plates as they are)
+    # robust weights (opt-in): each level's texels weighted by 1/sqrt(1 + r^2/c^2), r their residual where the
+    # level's solve starts (normalised units), so texels no motion explains (shading that changes on a moving
+    # lip, occluders) pull less. 0 = off. It helps the lit ICT face (24 frames: RMSE 0.0533 -> 0.0338 at 0.5)
+    # and hurts the procedural head (0.0197 -> 0.0260 at 1.0), whose lips carry mouthPucker's signal in
+    # exactly such texels: docs/accuracy.md. The numpy paths only (the gpu path falls back to cpu).
+    robust_c: float = 0.0
     filter_sigma_px: float = 8.0
     ftol: float = 1e-3
     xtol: float = 1e-3
@@ -99,6 +105,8 @@ class SolveSettings:
             value = getattr(self, name)
             if value not in allowed:
                 raise ValueError(f"{name} must be one of {', '.join(allowed)}, got {value!r}")
+        if not self.robust_c >= 0:
+            raise ValueError(f"robust_c must be 0 (off) or positive, got {self.robust_c!r}")
 
     def texel_budget(self, size: int) -> int:
         """max_texels for the level of texture size `size`."""
@@ -226,6 +234,21 @@ class LevelData:
         self.texels.release()
 
 
+def robust_weights(references: list[Reference], rgb: np.ndarray, valid: np.ndarray, weights: np.ndarray,
+                   sigmas: list[np.ndarray], c: float) -> np.ndarray:
+    """Cauchy weights 1/sqrt(1 + r^2/c^2) per texel, r^2 its squared residual (centred, normalised, mean over
+    channels and references) against candidate samples rgb, valid (N,): 1 where no reference sees it."""
+    r2 = np.zeros(len(rgb))
+    for ref, sigma in zip(references, sigmas, strict=True):
+        both = ref.valid & valid & (weights > 0)
+        if not both.any():
+            continue
+        d = ref.rgb / sigma[0] - rgb / sigma[1]
+        d -= d[both].mean(axis=0)
+        r2 += np.where(both, (d * d).mean(axis=1), 0.0)
+    return 1.0 / np.sqrt(1.0 + r2 / (len(references) * c * c))
+
+
 def texel_dx(rig: Rig, data: LevelData, samples: np.ndarray, theta: np.ndarray, cols: np.ndarray
              ) -> tuple[np.ndarray, np.ndarray]:
     """dI_c/dX_rest (N, 3, 3) and dX_rest/dtheta (N, 3, len(cols)) float32 from one pass's samples.
@@ -330,7 +353,8 @@ def uses_gpu(settings: SolveSettings, n_cols: int) -> bool:
 
     fd Jacobians and relevance regions need the per-texel Jacobian on the host, so they reduce with numpy.
     """
-    if resolve_solver(settings) != "gpu" or settings.jacobian != "analytic" or settings.relevance:
+    if (resolve_solver(settings) != "gpu" or settings.jacobian != "analytic" or settings.relevance
+            or settings.robust_c > 0):
         return False
     if _gpu_unusable and settings.solver == "auto":
         return False
@@ -362,6 +386,7 @@ class LevelSolver:
         self.settings = settings
         self.prior = prior
         self.span = np.maximum(rig.upper - rig.lower, 1e-9)
+        self.weights = data.weights  # the texel weights of the cost: the mask's, times the robust weights if on
         self.sigma: list[np.ndarray] = []
         self.nfev = 0
         self.last_counts = (0, 0)  # texels valid in both frames and seen by the references, last evaluation
@@ -399,10 +424,13 @@ class LevelSolver:
         if not self.sigma:
             self.sigma = [texture_sigmas(ref.rgb, rgb, ref.valid & valid & (self.data.weights > 0), self.data.weights)
                           for ref in self.references]
+            if s.robust_c > 0:  # fixed for the level's solve, as the sigmas are
+                self.weights = self.data.weights * robust_weights(self.references, rgb, valid, self.data.weights,
+                                                                  self.sigma, s.robust_c)
         reg = NormalEquations.zeros(len(cols))
         self._regularise(reg, theta, cols)
         if analytic:
-            total, sums = residual_sums(self.references, rgb, valid, self.data.weights, self.sigma, s.hidden_cost,
+            total, sums = residual_sums(self.references, rgb, valid, self.weights, self.sigma, s.hidden_cost,
                                         len(cols))
             self.last_counts = (total.n_valid, total.n_seen)
             total.cost += reg.cost
@@ -415,7 +443,7 @@ class LevelSolver:
                 ne.jtr += reg.jtr
 
             return Evaluation(total, finish, lambda: self.nfev == generation)
-        total = accumulate_refs(self.references, rgb, valid, self.data.weights, self.sigma, None, s.hidden_cost)
+        total = accumulate_refs(self.references, rgb, valid, self.weights, self.sigma, None, s.hidden_cost)
         total.jtj, total.jtr = np.zeros((len(cols), len(cols))), np.zeros(len(cols))
         total.add(reg)
         self.last_counts = (total.n_valid, total.n_seen)
@@ -426,7 +454,7 @@ class LevelSolver:
         def finish_fd(ne: NormalEquations) -> None:  # 2 passes per control, paid only where LM needs them
             jac = self._fd_jacobian(theta, cols)
             self.projector.update(theta)
-            full = accumulate_refs(self.references, rgb, valid, self.data.weights, self.sigma, jac, s.hidden_cost)
+            full = accumulate_refs(self.references, rgb, valid, self.weights, self.sigma, jac, s.hidden_cost)
             ne.jtj = full.jtj + reg.jtj
             ne.jtr = full.jtr + reg.jtr
 
