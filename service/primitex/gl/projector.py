@@ -214,7 +214,7 @@ class Projector:
         activate(self.ctx)
         comps, dtype, internal = PLATE_FORMATS[fmt]
         if self._plate is None or self._plate.size != (w, h) or self._plate_fmt != fmt:
-            if self._plate is not None:
+            if self._plate is not None and self._plate_fmt != "external":
                 self._plate.release()
             self._plate = self.ctx.texture((w, h), comps, dtype=dtype, internal_format=internal)
             self._plate.repeat_x = self._plate.repeat_y = False
@@ -224,6 +224,21 @@ class Projector:
         self._plate.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.LINEAR)
         if camera is not None:
             self.set_camera(camera)
+
+    def shadow_texture(self) -> moderngl.Texture:
+        """The shadow map (linear depth, FAR_AWAY where no surface) for the current mesh and camera, on the GPU."""
+        self._prepare(need_plate=False)
+        assert self._shadow is not None
+        return self._shadow[0]
+
+    def use_plate_texture(self, texture: moderngl.Texture) -> None:
+        """Sample `texture` (float RGB(A), linear, mipmapped, the camera's resolution) as the plate from now on:
+        a plate made on the GPU (gl/highpass.py). The projector does not own it."""
+        if self.camera is not None and texture.size != self.camera.resolution:
+            raise ProjectorError(f"plate texture is {texture.size}, the camera {self.camera.resolution}")
+        if self._plate is not None and self._plate_fmt != "external":
+            self._plate.release()
+        self._plate, self._plate_fmt, self._plate_scale = texture, "external", 1.0
 
     def update(self, theta: np.ndarray | None = None, vertices: np.ndarray | None = None) -> None:
         """Deform the mesh (rig controls or explicit vertices) and upload it."""
@@ -500,6 +515,7 @@ class Projector:
         for lv in self._levels.values():
             lv.release()
         self._levels.clear()
-        for o in [self._pos, self._uvs, self._idx, self._plate, *(self._shadow or ()), *(self._deform or ())[:3]]:
+        own_plate = self._plate if self._plate_fmt != "external" else None
+        for o in [self._pos, self._uvs, self._idx, own_plate, *(self._shadow or ()), *(self._deform or ())[:3]]:
             if o is not None:
                 o.release()

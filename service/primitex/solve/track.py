@@ -8,6 +8,7 @@ drift reaches the other.
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Callable, Iterator, Mapping
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -15,15 +16,20 @@ from dataclasses import dataclass, field, replace
 from functools import cache
 from typing import Any
 
+import moderngl
 import numpy as np
 
 from ..camera import CameraFile
+from ..gl.programs import ShaderError
 from ..gl.projector import Projector, ProjectorSettings
 from ..plates import PlateSequence
 from ..rig.model import Rig
-from .level import LevelData, LevelSolver, SolveSettings
+from .level import LevelData, LevelSolver, SolveSettings, uses_gpu
 from .metric import Reference
+from .prefilter import EPS as PLATE_EPS
 from .prefilter import log_highpass
+
+log = logging.getLogger("primitex.solve")
 
 MIN_VALID_FRACTION = 0.05  # of the texels the reference sees
 MIN_VALID_TEXELS = 64  # below this a level carries no usable signal
@@ -86,6 +92,8 @@ class ShotTracker:
         self._levels: dict[int, LevelData] = {}
         self._plate_cache: dict[int, np.ndarray] = {}
         self._prefetched: dict[int, Future[np.ndarray]] = {}
+        self._highpass: Any = None  # gl.highpass.GpuHighpass, made on the gpu path's first plate
+        self._highpass_failed = False
 
     # ---- plumbing -----------------------------------------------------------------------------------
     def _plate(self, frame: int) -> np.ndarray:
@@ -120,8 +128,30 @@ class ShotTracker:
         return plate
 
     def _show(self, frame: int, theta: np.ndarray) -> None:
-        """Upload `frame`'s plate (pre-filtered) with its camera."""
-        self.projector.set_plate(self.filtered_plate(frame, theta), self.cameras.camera(frame))
+        """Upload `frame`'s plate (pre-filtered) with its camera.
+
+        On the gpu solver path the high-pass runs on the GPU (gl/highpass.py: the same filter, and the face
+        mask is the shadow map already there), so no plate-sized image goes through numpy each frame.
+        """
+        cam = self.cameras.camera(frame)
+        if self._filter_on_gpu():
+            try:
+                self.projector.set_camera(cam)
+                self.projector.update(theta)
+                if self._highpass is None:
+                    from ..gl.highpass import GpuHighpass
+
+                    self._highpass = GpuHighpass(self.projector)
+                self._highpass.set_plate(self._plate(frame), self.settings.filter_sigma_px, PLATE_EPS)
+                return
+            except (ShaderError, moderngl.Error) as exc:  # a driver that cannot run it: numpy's filter
+                log.warning("the GPU plate filter is unusable on this machine (%s); filtering with numpy", exc)
+                self._highpass_failed = True
+        self.projector.set_plate(self.filtered_plate(frame, theta), cam)
+
+    def _filter_on_gpu(self) -> bool:
+        s = self.settings
+        return (s.plate_filter == "log-highpass" and not self._highpass_failed and uses_gpu(s, len(self.free)))
 
     def _level(self, size: int) -> LevelData:
         if size not in self._levels:
