@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -31,9 +32,12 @@ class Camera:
     cy: float
     world_from_camera: np.ndarray  # (4, 4)
 
-    @property
+    @cached_property
     def camera_from_world(self) -> np.ndarray:
-        return np.linalg.inv(self.world_from_camera)
+        """The inverse of world_from_camera (computed once; read-only, as the solver asks for it every step)."""
+        m = np.linalg.inv(self.world_from_camera)
+        m.setflags(write=False)
+        return m
 
     @property
     def position(self) -> np.ndarray:
@@ -70,7 +74,7 @@ class Camera:
 
     def gl_view(self) -> np.ndarray:
         """The 4x4 view matrix (camera_from_world), row-major."""
-        return self.camera_from_world
+        return self.camera_from_world.copy()
 
     def gl_projection(self, near: float, far: float, flip_y: bool = True) -> np.ndarray:
         """OpenGL clip-from-camera matrix (row-major) reproducing the pinhole model.

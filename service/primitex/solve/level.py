@@ -173,6 +173,7 @@ class LevelData:
             keep = np.sort(rng.choice(keep, size=max_texels, replace=False))
         self.size = size
         self._gram: GramReducer | None = None  # the GPU reduction, made on first use
+        self.gram_layouts: dict[bytes, tuple[np.ndarray, list[str]]] = {}  # gram_columns' layouts per column set
         self.texels: TexelSet = projector.texel_set(size, index[keep])
         self.weights = w_all[keep]
         self.tri = tri[keep]
@@ -290,26 +291,37 @@ def _in_x_units(ne: NormalEquations, scale: np.ndarray) -> NormalEquations:
 
 
 def gram_columns(rig: Rig, data: LevelData, theta: np.ndarray, cols: np.ndarray) -> dict[str, np.ndarray]:
-    """What gram.comp needs to form dX_rest/dtheta for the controls `cols` (see GramReducer.reduce)."""
+    """What gram.comp needs to form dX_rest/dtheta for the controls `cols` (see GramReducer.reduce).
+
+    The column layout (blendshape slots, rigid entries) depends only on `cols` and is kept per level; each
+    step fills in the rigid motion's derivatives at theta.
+    """
+    key = np.asarray(cols, dtype=np.int64).tobytes()
+    layout = data.gram_layouts.get(key)
+    if layout is None:
+        slot = {int(k): i for i, k in enumerate(data.blend_idx)}
+        rigid = {j: kind for kind, j in rig.rigid_index().items()}
+        kinds, entries = [], []
+        for c in (int(c) for c in cols):
+            if c in slot:
+                kinds.append(slot[c])
+            else:
+                entries.append(rigid[c])
+                kinds.append(-len(entries))
+        layout = (np.array(kinds, dtype=np.int32), entries)
+        data.gram_layouts[key] = layout
+    kinds, entries = layout
     r, t = rig.rigid_transform(theta)
-    slot = {int(k): i for i, k in enumerate(data.blend_idx)}
-    rigid = {j: kind for kind, j in rig.rigid_index().items()}
-    kinds, qs, vs = [], [], []
-    for c in (int(c) for c in cols):
-        if c in slot:
-            kinds.append(slot[c])
-            continue
-        kind = rigid[c]
+    qs = np.zeros((len(entries), 3, 3))
+    vs = np.zeros((len(entries), 3))
+    for i, kind in enumerate(entries):
         axis = "xyz".index(kind[-1])
         if kind.startswith("translate"):
-            qs.append(np.zeros((3, 3)))
-            vs.append(r[axis])  # R^T e_axis
+            vs[i] = r[axis]  # R^T e_axis
         else:
-            qs.append(r.T @ rig.rotation_derivative(theta, axis))
-            vs.append(np.zeros(3))
-        kinds.append(-len(qs))
-    return {"col_kind": np.array(kinds, dtype=np.int32), "rigid_q": np.array(qs).reshape(-1, 3, 3),
-            "rigid_v": np.array(vs).reshape(-1, 3), "rot": r, "origin": rig.pivot + t}
+            qs[i] = r.T @ rig.rotation_derivative(theta, axis)
+    return {"col_kind": kinds, "rigid_q": qs.reshape(-1, 3, 3), "rigid_v": vs.reshape(-1, 3), "rot": r,
+            "origin": rig.pivot + t}
 
 
 def gpu_solver_available() -> bool:
