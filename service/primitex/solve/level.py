@@ -16,6 +16,10 @@ the GPU (gl/gram.py) and runs our own LM on the normal equations (Marquardt scal
 update, MINPACK's stopping rules); "cpu" is our LM on numpy's sums. "auto" is gpu on a hardware GPU and
 cpu on llvmpipe, where numpy's BLAS beats the software rasteriser's compute shaders
 (benchmarks/bench_solver.py).
+
+Our LM keeps the controls inside their ranges at every step ("projected" bounds) and asks an evaluation
+for its Jacobian sums only when it goes on from that step (`Evaluation.complete`), so rejected and final
+steps cost one texel pass and the residuals, not the Jacobian.
 """
 
 from __future__ import annotations
