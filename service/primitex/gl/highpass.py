@@ -10,23 +10,29 @@ is the numpy filter's (same grid, kernel and border rule), which tests/test_high
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import moderngl
 import numpy as np
 
 from .context import activate
-from .programs import compute
+from .programs import ShaderError, compute
 from .projector import Projector, ProjectorError
 
 MAX_RADIUS = 32  # as compiled into highpass_blur.comp (weights[65])
 GROUP = 8
 
 
+@lru_cache(maxsize=8)
 def gaussian_weights(sigma: float, truncate: float = 3.0) -> np.ndarray:
-    """scipy.ndimage.gaussian_filter's 1-D kernel for `sigma` (radius int(truncate sigma + 0.5))."""
+    """scipy.ndimage.gaussian_filter's 1-D kernel for `sigma` (radius int(truncate sigma + 0.5)); read-only,
+    kept per sigma (every frame asks for the same one)."""
     radius = int(truncate * float(sigma) + 0.5)
     x = np.arange(-radius, radius + 1, dtype=np.float64)
     w = np.exp(-0.5 * (x / float(sigma)) ** 2)
-    return w / w.sum()
+    w /= w.sum()
+    w.setflags(write=False)
+    return w
 
 
 class GpuHighpass:
@@ -47,7 +53,7 @@ class GpuHighpass:
     def set_plate(self, image: np.ndarray, sigma_px: float, eps: float) -> None:
         """Upload the raw plate (H, W, 3) and make the projector sample its log high-pass over the face mask
         (the shadow map of the current mesh and camera: set them first); `eps` floors the plate before the log
-        (solve.prefilter.EPS)."""
+        (solve.prefilter.EPS). A driver that cannot run the passes raises ShaderError."""
         img = np.asarray(image, dtype=np.float32)
         cam = self.projector.camera
         if cam is None:
@@ -61,6 +67,18 @@ class GpuHighpass:
         radius = len(weights) // 2
         if radius > MAX_RADIUS:
             raise ProjectorError(f"filter sigma {sigma_px} px is too wide for the GPU high-pass (radius {radius})")
+        try:
+            self._run(img, step, weights, eps)
+        except moderngl.Error as exc:
+            raise ShaderError(f"the GPU plate high-pass failed: {exc}") from None
+        assert self._out is not None
+        self.projector.use_plate_texture(self._out)
+
+    def _run(self, img: np.ndarray, step: int, weights: np.ndarray, eps: float) -> None:
+        """The three passes into self._out (see the module docstring)."""
+        cam = self.projector.camera
+        assert cam is not None
+        radius = len(weights) // 2
         shadow = self.projector.shadow_texture()
         activate(self.ctx)
         self._textures(cam.resolution, step)
@@ -92,7 +110,6 @@ class GpuHighpass:
         self.ctx.memory_barrier()
         self._out.build_mipmaps()
         self._out.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.LINEAR)
-        self.projector.use_plate_texture(self._out)
 
     def read(self) -> np.ndarray:
         """The filtered plate (H, W, 3) float32, row 0 = top (for tests and previews)."""

@@ -336,9 +336,7 @@ def gpu_solver_available() -> bool:
 
 def resolve_solver(settings: SolveSettings) -> str:
     """The solver path "auto" stands for here: gpu on a hardware GPU, cpu on llvmpipe (bench_solver.py)."""
-    if settings.solver not in SOLVERS:
-        raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {settings.solver!r}")
-    if settings.solver != "auto":
+    if settings.solver != "auto":  # SolveSettings checked the name
         return settings.solver
     return "gpu" if gpu_solver_available() else "cpu"
 
@@ -666,9 +664,9 @@ class LevelSolver:
         d2 = np.maximum(diag, floor)
         mu, nu = 1e-3, 2.0  # damping relative to the scaled diagonal
         held = np.zeros(len(cols), dtype=bool)
+        eps = 1e-12  # how close to a bound counts as at it (scaled units)
         while nfev < max_nfev:
             if project:  # at a bound with the descent direction (-J^T r) pointing out: held this step
-                eps = 1e-12
                 held = ((x <= lo + eps) & (ne.jtr > 0)) | ((x >= hi - eps) & (ne.jtr < 0))
             step = ~held
             if not step.any():
@@ -704,5 +702,5 @@ class LevelSolver:
                 nu = 2.0
             else:
                 mu, nu = mu * nu, nu * 2
-        at_bound = (x <= lo + 1e-12) | (x >= hi - 1e-12)
+        at_bound = (x <= lo + eps) | (x >= hi - eps)
         return theta_of(x), float(cost), [int(c) for c in cols[held & at_bound]]

@@ -16,10 +16,10 @@ from dataclasses import dataclass, field, replace
 from functools import cache
 from typing import Any
 
-import moderngl
 import numpy as np
 
 from ..camera import CameraFile
+from ..gl.highpass import GpuHighpass
 from ..gl.programs import ShaderError
 from ..gl.projector import Projector, ProjectorSettings
 from ..plates import PlateSequence
@@ -92,7 +92,7 @@ class ShotTracker:
         self._levels: dict[int, LevelData] = {}
         self._plate_cache: dict[int, np.ndarray] = {}
         self._prefetched: dict[int, Future[np.ndarray]] = {}
-        self._highpass: Any = None  # gl.highpass.GpuHighpass, made on the gpu path's first plate
+        self._highpass: GpuHighpass | None = None  # made on the gpu path's first plate
         self._highpass_failed = False
 
     # ---- plumbing -----------------------------------------------------------------------------------
@@ -139,12 +139,10 @@ class ShotTracker:
                 self.projector.set_camera(cam)
                 self.projector.update(theta)
                 if self._highpass is None:
-                    from ..gl.highpass import GpuHighpass
-
                     self._highpass = GpuHighpass(self.projector)
                 self._highpass.set_plate(self._plate(frame), self.settings.filter_sigma_px, PLATE_EPS)
                 return
-            except (ShaderError, moderngl.Error) as exc:  # a driver that cannot run it: numpy's filter
+            except ShaderError as exc:  # a driver that cannot run it: numpy's filter
                 log.warning("the GPU plate filter is unusable on this machine (%s); filtering with numpy", exc)
                 self._highpass_failed = True
         self.projector.set_plate(self.filtered_plate(frame, theta), cam)
