@@ -269,3 +269,32 @@ def test_texture_statistics_on_the_gpu_give_numpys_sigmas(shot):
         w2 = weights[both] ** 2
         d = references[q].rgb[both] / want[0] - rgb[both] / want[1]
         np.testing.assert_allclose(shift, w2 @ d / w2.sum(), rtol=1e-3, atol=1e-4)
+
+
+def test_interleaved_reductions_of_two_levels_keep_their_own_constants(shot):
+    """gram.comp is shared by every level's reducer and each writes its per-solve uniforms only when they
+    change: reductions of two levels in turn (other texels, references, sigmas, columns) each stay numpy's."""
+    tr, refs = _level_problem(shot, "gpu")
+    rig = shot.rig
+    theta = shot.truth[shot.frames[0]] + np.where(rig.is_rigid(), 0.1, 0.03)
+    tr.projector.update(theta)
+    jobs = []
+    for size, cols, sig, hidden in ((64, np.arange(rig.n_params), 0.8, 0.5),
+                                    (SIZE, np.array([0, 2, *np.flatnonzero(rig.is_rigid())[:3]]), 1.3, 1.0)):
+        data = tr._level(size)
+        reducer = data.gram_reducer(tr.projector)
+        reducer.set_references([refs[size].rgb], [np.where(refs[size].valid, data.weights, 0.0)])
+        shift = np.array([0.05, 0.0, -0.05])
+        kw = dict(gram_columns(rig, data, theta, cols), inv_sa=np.array([[1 / sig] * 3]),
+                  inv_sb=np.array([[1.0] * 3]), shift=shift[None], hidden_cost=hidden)
+        samples = tr.projector.sample(data.texels, gradient=True).copy()
+        rgb, valid = samples[:, :3].astype(np.float64), samples[:, 3] > 0.5
+        jac = texel_jacobian(rig, data, samples, theta, cols).astype(np.float64)
+        z = gram_rows(refs[size], rgb, valid, data.weights, (np.full(3, sig), np.ones(3)), jac, hidden, shift)
+        jobs.append((data, reducer, kw, z.T @ z))
+    for _ in range(2):
+        for data, reducer, kw, want in jobs:
+            tr.projector.sample(data.texels, gradient=True, read=False)
+            got = reducer.reduce(**kw)[0]
+            scale = np.sqrt(np.outer(np.diag(want), np.diag(want))) + 1e-30
+            assert np.max(np.abs(got - want) / scale) < 1e-4, data.size

@@ -227,3 +227,40 @@ def test_the_mesh_deformed_on_the_gpu_is_the_cpu_deformation(gl_ctx):
     finally:
         cpu.release()
         gpu.release()
+
+
+def test_projectors_sharing_a_context_keep_their_own_views(gl_ctx):
+    """Programs are shared per context and the projector skips rewriting unchanged view uniforms: interleaved
+    samples of two projectors (other cameras, plates, settings, texel sets) are each what a projector alone
+    gives, and a new camera on the same projector is taken up."""
+    rig = nosed_cylinder()
+    cam_a, cam_b = oblique_camera(35.0), oblique_camera(-20.0, dist=0.5)
+    plate_a, plate_b = smooth_plate(cam_a.width, cam_a.height), smooth_plate(cam_b.width, cam_b.height)[::-1].copy()
+
+    def fresh(cam, plate, settings, size):
+        p = Projector(rig, gl_ctx, settings)
+        p.set_plate(plate, cam)
+        p.update(rig.defaults())
+        out = p.sample(p.texel_set(size), gradient=True).copy()
+        p.release()
+        return out
+
+    set_a, set_b = ProjectorSettings(plate_format="f32"), ProjectorSettings(plate_format="f32", min_cos=0.3)
+    want_a, want_b = fresh(cam_a, plate_a, set_a, 128), fresh(cam_b, plate_b, set_b, 64)
+    want_a_as_b = fresh(cam_b, plate_b, set_a, 128)
+    a, b = Projector(rig, gl_ctx, set_a), Projector(rig, gl_ctx, set_b)
+    try:
+        a.set_plate(plate_a, cam_a)
+        b.set_plate(plate_b, cam_b)
+        a.update(rig.defaults())
+        b.update(rig.defaults())
+        ta, tb = a.texel_set(128), b.texel_set(64)
+        for _ in range(2):
+            np.testing.assert_array_equal(a.sample(ta, gradient=True), want_a)
+            np.testing.assert_array_equal(b.sample(tb, gradient=True), want_b)
+        assert (want_a[:, 3] > 0.5).sum() != (want_a_as_b[:, 3] > 0.5).sum()  # the views differ
+        a.set_plate(plate_b, cam_b)
+        np.testing.assert_array_equal(a.sample(ta, gradient=True), want_a_as_b)
+    finally:
+        a.release()
+        b.release()

@@ -8,13 +8,15 @@ back (P+6)^2 floats per reference instead of the texels x controls Jacobian.
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Sequence
+from functools import cache
 
 import moderngl
 import numpy as np
 
 from .context import activate
-from .programs import compute
+from .programs import compute, mark_uniforms, uniforms_hold
 from .projector import Projector, ProjectorError, TexelSet
 
 MAX_COLS = 72  # P + 6, as compiled into gram.comp
@@ -24,6 +26,9 @@ MAX_RIGID = 8
 CHUNK = 16  # texels per workgroup step
 EXTRA_COLS = 6  # e_r, e_g, e_b, d, hidden, count
 N_STATS = 13  # texstats.comp: w^2, then (a, a^2, b, b^2) per channel
+
+
+_owners = itertools.count(1)
 
 
 def n_entries(n_cols: int) -> int:
@@ -50,6 +55,8 @@ class GramReducer:
         self._dx = self.ctx.buffer(np.ascontiguousarray(dx.transpose(2, 0, 1)).tobytes() if dx.size else b"\0" * 16)
         self._refs = self.ctx.buffer(reserve=max(MAX_REFS * n * 16, 16))
         self.n_refs = 0
+        self._token = next(_owners)  # names this reducer's uniforms in the shared gram.comp
+        self._refs_version = 0
         self.groups = max(1, min(-(-n // CHUNK), max_groups))
         self._partials: moderngl.Buffer | None = None
         self._total: moderngl.Buffer | None = None
@@ -67,6 +74,7 @@ class GramReducer:
         activate(self.ctx)
         self._refs.write(packed.tobytes())
         self.n_refs = len(rgb)
+        self._refs_version += 1
 
     def _buffers(self, n_cols: int) -> None:
         if self._cols == n_cols:
@@ -95,30 +103,35 @@ class GramReducer:
         if self.n_refs == 0:
             raise ProjectorError("set_references() must come before reduce()")
         c = p + EXTRA_COLS
+        nr = len(rigid_v)
+        if nr > MAX_RIGID:
+            raise ProjectorError(f"at most {MAX_RIGID} rigid controls, got {nr}")
         activate(self.ctx)
         self._buffers(c)
         assert self._partials is not None and self._total is not None
         g = self._gram
-        g["n_texels"].value = self.texels.n
-        g["n_params"].value = p
-        g["n_refs"].value = self.n_refs
-        _write_array(g, "col_kind", np.pad(kinds, (0, MAX_COLS - p)), np.int32)
-        nr = len(rigid_v)
-        if nr > MAX_RIGID:
-            raise ProjectorError(f"at most {MAX_RIGID} rigid controls, got {nr}")
-        q = np.zeros((MAX_RIGID, 3, 3), np.float32)
-        v = np.zeros((MAX_RIGID, 3), np.float32)
-        q[:nr], v[:nr] = rigid_q, rigid_v
-        _write_array(g, "rigid_q", q.transpose(0, 2, 1), np.float32)  # GLSL matrices are column-major
-        _write_array(g, "rigid_v", v, np.float32)
+        scales = [np.asarray(a, np.float32) for a in (inv_sa, inv_sb, shift)]
+        key = (self._token, self._refs_version, kinds.tobytes(), *(a.tobytes() for a in scales), float(hidden_cost))
+        if not uniforms_hold(g, "solve", key):  # constant over a level's solve: written once
+            g["n_texels"].value = self.texels.n
+            g["n_params"].value = p
+            g["n_refs"].value = self.n_refs
+            _write_array(g, "col_kind", np.pad(kinds, (0, MAX_COLS - p)), np.int32)
+            for name, arr in zip(("inv_sa", "inv_sb", "shift"), scales, strict=True):
+                full = np.zeros((MAX_REFS, 3), np.float32)
+                full[: len(arr)] = arr
+                _write_array(g, name, full, np.float32)
+            if "hidden_cost" in g:
+                g["hidden_cost"].value = float(hidden_cost)
+            mark_uniforms(g, "solve", key)
+        if nr:
+            q = np.zeros((MAX_RIGID, 3, 3), np.float32)
+            v = np.zeros((MAX_RIGID, 3), np.float32)
+            q[:nr], v[:nr] = rigid_q, rigid_v
+            _write_array(g, "rigid_q", q.transpose(0, 2, 1), np.float32)  # GLSL matrices are column-major
+            _write_array(g, "rigid_v", v, np.float32)
         g["rot"].write(np.asarray(rot, np.float32).T.tobytes())
-        g["origin"].value = tuple(float(x) for x in origin)
-        for name, arr in (("inv_sa", inv_sa), ("inv_sb", inv_sb), ("shift", shift)):
-            full = np.zeros((MAX_REFS, 3), np.float32)
-            full[: len(arr)] = arr
-            _write_array(g, name, full, np.float32)
-        if "hidden_cost" in g:
-            g["hidden_cost"].value = float(hidden_cost)
+        g["origin"].write(np.asarray(origin, np.float32).tobytes())
         pr = self.projector
         pr._bind_mesh()
         self.texels.buffer.bind_to_storage_buffer(3)
@@ -136,12 +149,11 @@ class GramReducer:
         self._total.bind_to_storage_buffer(8)
         s.run(group_x=-(-values // 64))
         flat = np.frombuffer(self._total.read(), dtype=np.float32).astype(np.float64)
-        out = np.zeros((self.n_refs, c, c))
-        iu = np.triu_indices(c)
-        for r in range(self.n_refs):
-            m = np.zeros((c, c))
-            m[iu] = flat[r * n_entries(c): (r + 1) * n_entries(c)]
-            out[r] = m + np.triu(m, 1).T
+        iu, il = _triangle(c)
+        upper = flat.reshape(MAX_REFS, -1)[: self.n_refs]
+        out = np.empty((self.n_refs, c, c))
+        out[:, iu[0], iu[1]] = upper
+        out[:, il[0], il[1]] = upper[:, _mirror(c)]
         return out
 
     def texture_stats(self) -> np.ndarray:
@@ -178,6 +190,22 @@ class GramReducer:
         for b in (self._dx, self._refs, self._partials, self._total, *(self._stats or ())):
             if b is not None:
                 b.release()
+
+
+@cache
+def _triangle(n_cols: int) -> tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]:
+    """Row/column indices of a Gram matrix's upper triangle (the order gram.comp writes) and strict lower one."""
+    return np.triu_indices(n_cols), np.tril_indices(n_cols, -1)
+
+
+@cache
+def _mirror(n_cols: int) -> np.ndarray:
+    """For each strict-lower entry (i > j), the position of (j, i) in the packed upper triangle."""
+    iu = np.triu_indices(n_cols)
+    pos = np.full((n_cols, n_cols), -1, dtype=np.int64)
+    pos[iu] = np.arange(len(iu[0]))
+    il = np.tril_indices(n_cols, -1)
+    return pos[il[1], il[0]]
 
 
 def _write_array(prog: moderngl.ComputeShader, name: str, values: np.ndarray, dtype: type) -> None:

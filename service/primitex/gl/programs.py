@@ -55,3 +55,17 @@ def compute(ctx: moderngl.Context, name: str) -> moderngl.ComputeShader:
         except moderngl.Error as e:
             raise ShaderError(f"{name}: {e}") from None
     return _programs[key]  # type: ignore[return-value]
+
+
+
+def uniforms_hold(prog: moderngl.Program | moderngl.ComputeShader, group: str, key: object) -> bool:
+    """Whether `prog`'s uniforms of `group` are still those a caller wrote under `key` (programs are shared per
+    context, so the key must name its owner too): callers skip rewriting uniforms that have not changed."""
+    return prog.extra is not None and prog.extra.get(group) == key
+
+
+def mark_uniforms(prog: moderngl.Program | moderngl.ComputeShader, group: str, key: object) -> None:
+    """Record that `prog`'s uniforms of `group` now hold what `key` names (after writing them)."""
+    if prog.extra is None:
+        prog.extra = {}
+    prog.extra[group] = key

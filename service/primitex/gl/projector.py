@@ -8,7 +8,8 @@ Output is float32 RGBA (alpha = validity) in the glTF UV layout: row 0 of the ar
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import itertools
+from dataclasses import dataclass, field
 
 import moderngl
 import numpy as np
@@ -16,10 +17,11 @@ import numpy as np
 from ..camera import Camera, CameraError
 from ..rig.model import Rig
 from .context import activate, get_context
-from .programs import compute, program
+from .programs import compute, mark_uniforms, program, uniforms_hold
 
 MIN_SIZE, MAX_SIZE = 64, 4096
 FAR_AWAY = 1.0e30
+_owners = itertools.count(1)  # tokens naming whose uniforms a shared program holds
 
 
 GL_SRGB8_ALPHA8 = 0x8C43
@@ -96,6 +98,7 @@ class TexelSet:
     buffer: moderngl.Buffer
     out: moderngl.Buffer
     host: np.ndarray  # (N, 16) float32 readback target
+    token: int = field(default_factory=lambda: next(_owners))  # names this set's uniforms in shared programs
 
     @property
     def n(self) -> int:
@@ -152,8 +155,10 @@ class Projector:
     def __init__(self, rig: Rig, ctx: moderngl.Context | None = None, settings: ProjectorSettings | None = None):
         self.rig = rig
         self.ctx = ctx or get_context()
-        self.settings = settings or ProjectorSettings()
-        self.camera: Camera | None = None
+        self._settings = settings or ProjectorSettings()
+        self._camera: Camera | None = None
+        # what the view uniforms (camera, plate scale, settings) were written for: programs skip rewriting them
+        self._view_key = (next(_owners), 0)
         self._levels: dict[int, _Level] = {}
         self._plate: moderngl.Texture | None = None
         self._plate_fmt = ""
@@ -178,6 +183,27 @@ class Projector:
         self._rasters: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
     # ---- inputs ---------------------------------------------------------------------------------
+    @property
+    def settings(self) -> ProjectorSettings:
+        return self._settings
+
+    @settings.setter
+    def settings(self, value: ProjectorSettings) -> None:
+        self._settings = value
+        self._view_changed()
+
+    @property
+    def camera(self) -> Camera | None:
+        return self._camera
+
+    @camera.setter
+    def camera(self, value: Camera | None) -> None:
+        self._camera = value
+        self._view_changed()
+
+    def _view_changed(self) -> None:
+        self._view_key = (self._view_key[0], self._view_key[1] + 1)
+
     def set_camera(self, camera: Camera) -> None:
         """Use `camera` for the following renders (its resolution must match the plate's)."""
         if self._plate is not None and self._plate.size != camera.resolution:
@@ -211,6 +237,7 @@ class Projector:
         if not np.all(np.isfinite(img[:, :, :3])):
             raise ProjectorError("the plate holds NaN or infinite values")
         data, self._plate_scale = _encode_plate(img[:, :, :3], fmt)
+        self._view_changed()
         activate(self.ctx)
         comps, dtype, internal = PLATE_FORMATS[fmt]
         if self._plate is None or self._plate.size != (w, h) or self._plate_fmt != fmt:
@@ -239,6 +266,7 @@ class Projector:
         if self._plate is not None and self._plate_fmt != "external":
             self._plate.release()
         self._plate, self._plate_fmt, self._plate_scale = texture, "external", 1.0
+        self._view_changed()
 
     def update(self, theta: np.ndarray | None = None, vertices: np.ndarray | None = None) -> None:
         """Deform the mesh (rig controls or explicit vertices) and upload it."""
@@ -276,12 +304,15 @@ class Projector:
         if w.size:
             weights_buf.write(w.tobytes())
         r, t = self.rig.rigid_transform(theta)
-        prog["n_vertices"].value = len(self.rig.vertices)
-        prog["n_targets"].value = len(w)
+        if not uniforms_hold(prog, "rig", self._view_key[0]):
+            prog["n_vertices"].value = len(self.rig.vertices)
+            prog["n_targets"].value = len(w)
+            if "pivot" in prog:
+                prog["pivot"].value = tuple(float(x) for x in self.rig.pivot)
+            mark_uniforms(prog, "rig", self._view_key[0])
         prog["rot"].write(r.astype(np.float32).T.tobytes())
-        for name, value in (("pivot", self.rig.pivot), ("trans", t)):
-            if name in prog:
-                prog[name].value = tuple(float(x) for x in value)
+        if "trans" in prog:
+            prog["trans"].write(t.astype(np.float32).tobytes())
         self._pos.bind_to_storage_buffer(0)
         rest.bind_to_storage_buffer(9)
         deltas_buf.bind_to_storage_buffer(10)
@@ -350,22 +381,27 @@ class Projector:
         return self._levels[size]
 
     def _bind_view(self, p: moderngl.Program | moderngl.ComputeShader) -> None:
-        """Camera, visibility tolerances, plate and shadow map: the uniforms of visibility.glsl and the plate."""
+        """Camera, visibility tolerances, plate and shadow map: the uniforms of visibility.glsl and the plate.
+
+        The uniforms are written only when the view changed since this projector last wrote them to `p`
+        (the solver samples many times per view); the textures are bound every time."""
         cam, s = self.camera, self.settings
         assert cam is not None and self._plate is not None and self._shadow is not None
-        cfw = cam.camera_from_world
-        p["camera_from_world"].write(cfw.T.astype("f4").tobytes())
-        p["intrinsics"].value = (cam.fx, cam.fy, cam.cx, cam.cy)
-        p["plate_size"].value = (float(cam.width), float(cam.height))
-        p["camera_pos"].value = tuple(cam.position)
-        p["min_cos"].value = s.min_cos
-        p["bias_const"].value = s.bias_const
-        p["bias_slope"].value = s.bias_slope
-        p["edge_margin"].value = s.edge_margin
-        p["edge_guard"].value = s.edge_guard
-        p["plate_scale"].value = self._plate_scale
-        p["plate"].value = 0
-        p["shadow_map"].value = 1
+        if not uniforms_hold(p, "view", self._view_key):
+            cfw = cam.camera_from_world
+            p["camera_from_world"].write(cfw.T.astype("f4").tobytes())
+            p["intrinsics"].value = (cam.fx, cam.fy, cam.cx, cam.cy)
+            p["plate_size"].value = (float(cam.width), float(cam.height))
+            p["camera_pos"].value = tuple(cam.position)
+            p["min_cos"].value = s.min_cos
+            p["bias_const"].value = s.bias_const
+            p["bias_slope"].value = s.bias_slope
+            p["edge_margin"].value = s.edge_margin
+            p["edge_guard"].value = s.edge_guard
+            p["plate_scale"].value = self._plate_scale
+            p["plate"].value = 0
+            p["shadow_map"].value = 1
+            mark_uniforms(p, "view", self._view_key)
         self._plate.use(0)
         self._shadow[0].use(1)
 
@@ -487,10 +523,13 @@ class Projector:
         s = self.settings
         p = self._texel_prog
         self._bind_view(p)
-        p["tex_size"].value = float(texels.size)
-        p["n_texels"].value = texels.n
-        p["with_gradient"].value = gradient
-        p["grad_step"].value = s.grad_step
+        key = (texels.token, gradient, s.grad_step)
+        if not uniforms_hold(p, "texels", key):
+            p["tex_size"].value = float(texels.size)
+            p["n_texels"].value = texels.n
+            p["with_gradient"].value = gradient
+            p["grad_step"].value = s.grad_step
+            mark_uniforms(p, "texels", key)
         texels.buffer.bind_to_storage_buffer(3)
         texels.out.bind_to_storage_buffer(4)
         if texels.n:

@@ -142,7 +142,19 @@ class Rig:
         return self.vertices + (w[nz].astype(np.float32) @ self._flat_deltas[nz]).reshape(-1, 3)
 
     def rigid_transform(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Rotation matrix and translation of the head (R, t): X = R (B - pivot) + pivot + t."""
+        """Rotation matrix and translation of the head (R, t): X = R (B - pivot) + pivot + t.
+
+        The last result is kept (read-only): a solver step asks for it several times at one theta."""
+        key = tuple(float(theta[j]) for j in self._rigid.values())
+        last = self.__dict__.get("_last_rigid")
+        if last is not None and last[0] == key:
+            return last[1], last[2]
+        r, t = self._rigid_transform(theta)
+        r.flags.writeable = t.flags.writeable = False
+        self.__dict__["_last_rigid"] = (key, r, t)
+        return r, t
+
+    def _rigid_transform(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         ang = [0.0, 0.0, 0.0]
         t = np.zeros(3)
         for kind, j in self._rigid.items():

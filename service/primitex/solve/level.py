@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.linalg
+import scipy.linalg.lapack
 import scipy.sparse
 from scipy.optimize import least_squares
 
@@ -326,6 +327,24 @@ def gram_columns(rig: Rig, data: LevelData, theta: np.ndarray, cols: np.ndarray)
             qs[i] = r.T @ rig.rotation_derivative(theta, axis)
     return {"col_kind": kinds, "rigid_q": qs.reshape(-1, 3, 3), "rigid_v": vs.reshape(-1, 3), "rot": r,
             "origin": rig.pivot + t}
+
+
+def _solve_damped(jtj: np.ndarray, jtr: np.ndarray, damping: np.ndarray, step: np.ndarray) -> np.ndarray:
+    """The LM step h of the `step` controls: (J^T J + diag(damping)) h = -J^T r on them, by Cholesky (LAPACK's
+    dposv: one call, no checks, since LM solves one per evaluation). Raises LinAlgError when the damped
+    system is not positive definite or not finite, so LM raises the damping."""
+    if step.all():
+        a, b, dmp = jtj.copy(), -jtr, damping
+    else:
+        idx = np.flatnonzero(step)
+        a, b, dmp = jtj[np.ix_(idx, idx)], -jtr[idx], damping[idx]
+    a[np.diag_indices(len(b))] += dmp
+    if not (np.isfinite(a).all() and np.isfinite(b).all()):
+        raise np.linalg.LinAlgError("the damped normal equations are not finite")
+    _, h, info = scipy.linalg.lapack.dposv(a, b, overwrite_a=True)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"the damped normal equations are not positive definite (dposv info {info})")
+    return h
 
 
 def gpu_solver_available() -> bool:
@@ -673,9 +692,8 @@ class LevelSolver:
                 break
             try:
                 h = np.zeros(len(cols))
-                sub = np.ix_(step, step)
-                h[step] = scipy.linalg.solve(ne.jtj[sub] + mu * np.diag(d2[step]), -ne.jtr[step], assume_a="pos")
-            except (np.linalg.LinAlgError, ValueError):
+                h[step] = _solve_damped(ne.jtj, ne.jtr, mu * d2, step)
+            except np.linalg.LinAlgError:
                 if not np.isfinite(mu * nu) or mu > 1e16:
                     break  # no damping makes the system solvable (non-finite sums): keep the last good x
                 mu, nu = mu * nu, nu * 2

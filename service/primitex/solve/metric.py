@@ -295,20 +295,14 @@ def from_gram(gram: np.ndarray, n_params: int, ref_weight: float, n_seen: int) -
     if n_seen == 0 or out.n_valid == 0:
         return out
     s2 = ref_weight / (3.0 * n_seen)
-    ata = gram[:p, :p].copy()
-    atd = gram[:p, p + 3].copy()
-    dtd = gram[p + 3, p + 3]
-    for c in range(3):
-        w = gram[p + c, p + c]
-        if w <= 0:
-            continue
-        ate = gram[:p, p + c]
-        etd = gram[p + c, p + 3]
-        ata -= np.outer(ate, ate) / w
-        atd -= ate * etd / w
-        dtd -= etd * etd / w
-    out.jtj = s2 * ata
-    out.jtr = -s2 * atd
+    w = np.diagonal(gram)[p: p + 3]
+    ch = np.flatnonzero(w > 0)  # the channels with weight (all three unless no texel is in V)
+    ate = gram[:p, p + ch]  # (P, C)
+    etd = gram[p + ch, p + 3]  # (C,)
+    ate_w = ate / w[ch]
+    out.jtj = s2 * (gram[:p, :p] - ate_w @ ate.T)
+    out.jtr = -s2 * (gram[:p, p + 3] - ate_w @ etd)
+    dtd = gram[p + 3, p + 3] - float(etd @ (etd / w[ch]))
     out.cost = float(s2 * (max(dtd, 0.0) + gram[p + 4, p + 4]))
     return out
 

@@ -137,7 +137,7 @@ class ShotTracker:
         if self._filter_on_gpu():
             try:
                 self.projector.set_camera(cam)
-                self.projector.update(theta)
+                self.projector.update_on_gpu(theta)
                 if self._highpass is None:
                     self._highpass = GpuHighpass(self.projector)
                 self._highpass.set_plate(self._plate(frame), self.settings.filter_sigma_px, PLATE_EPS)
@@ -163,7 +163,10 @@ class ShotTracker:
 
     def references(self, theta: np.ndarray) -> dict[int, Reference]:
         """The current plate's texture at every level for controls theta (after _show)."""
-        self.projector.update(theta)
+        if uses_gpu(self.settings, len(self.free)):
+            self.projector.update_on_gpu(theta)  # the solve deforms there too: no CPU deformation per frame
+        else:
+            self.projector.update(theta)
         out = {}
         for size in self.settings.levels:
             s = self.projector.sample(self._level(size).texels, gradient=False)
