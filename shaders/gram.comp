@@ -9,6 +9,7 @@
 layout(local_size_x = 256) in;
 
 #include "mesh_common.glsl"
+#include "pose.glsl"
 
 #define CHUNK 16u
 #define LANES 16u                 // threads per texel while building rows
@@ -28,10 +29,7 @@ uniform uint n_texels;
 uniform uint n_params;
 uniform uint n_refs;
 uniform int col_kind[MAX_COLS];   // >= 0: slot in BlendDx; < 0: rigid column -(kind + 1)
-uniform mat3 rigid_q[MAX_RIGID];  // dX_rest/dtheta = rigid_q * (X_rest - pivot) + rigid_v
-uniform vec3 rigid_v[MAX_RIGID];
-uniform mat3 rot;                 // world from rest: X = rot * (X_rest - pivot) + origin
-uniform vec3 origin;
+// the rigid motion and the rigid columns' dX_rest/dtheta come from the pose (pose.glsl)
 uniform vec3 inv_sa[MAX_REFS];
 uniform vec3 inv_sb[MAX_REFS];
 uniform vec3 shift[MAX_REFS];
@@ -59,7 +57,8 @@ void main() {
 
     uint t = tid / LANES, lane = tid % LANES;
     uint n_chunks = (n_texels + CHUNK - 1u) / CHUNK;
-    mat3 rot_t = transpose(rot);
+    mat3 rot_t = transpose(pose_mat3(POSE_ROT));
+    vec3 origin = pose_vec3(POSE_ORIGIN);
     for (uint chunk = gl_WorkGroupID.x; chunk < n_chunks; chunk += gl_NumWorkGroups.x) {
         uint i = chunk * CHUNK + t;
         bool live = i < n_texels;
@@ -104,7 +103,7 @@ void main() {
                 dx = vec3(blend_dx[s], blend_dx[s + 1u], blend_dx[s + 2u]);
             } else {
                 int r = -kind - 1;
-                dx = rigid_q[r] * s_local[t] + rigid_v[r];
+                dx = pose_mat3(POSE_RIGID_Q + 9u * uint(r)) * s_local[t] + pose_vec3(POSE_RIGID_V + 3u * uint(r));
             }
             vec3 j = vec3(dot(s_grad[t][0], dx), dot(s_grad[t][1], dx), dot(s_grad[t][2], dx));
             for (uint q = 0u; q < MAX_REFS; ++q) {

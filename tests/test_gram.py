@@ -193,6 +193,16 @@ def test_gpu_normal_equations_on_the_ict_rig_with_59_controls(ict_path, gl_ctx):
         assert b.cost == pytest.approx(a.cost, rel=1e-4) and b.n_valid == a.n_valid > 1000
         assert np.max(np.abs(b.jtr - a.jtr)) < 1e-3 * np.max(np.abs(a.jtr))
         assert np.max(np.abs(b.jtj - a.jtj)) < 1e-3 * np.max(np.abs(a.jtj))
+        # LM's steps on the GPU (lm.comp) against the host's LM: the same path through 59 controls
+        res = {}
+        for on_gpu in (False, True):
+            settings = SolveSettings(solver="gpu", gpu_lm=on_gpu, temporal_weight=0.05)
+            ls = LevelSolver(rig, proj, data, [ref, replace(ref, weight=0.5)], settings, prior=theta)
+            res[on_gpu] = ls.solve(theta, cols)
+        host, gpu = res[False], res[True]
+        assert gpu.nfev == host.nfev and gpu.cost == pytest.approx(host.cost, rel=1e-5) and gpu.cost < host.initial_cost
+        np.testing.assert_allclose(gpu.theta, host.theta, atol=1e-4)
+        assert sorted(gpu.active) == sorted(host.active)
         data.release()
     finally:
         proj.release()
@@ -298,3 +308,37 @@ def test_interleaved_reductions_of_two_levels_keep_their_own_constants(shot):
             got = reducer.reduce(**kw)[0]
             scale = np.sqrt(np.outer(np.diag(want), np.diag(want))) + 1e-30
             assert np.max(np.abs(got - want) / scale) < 1e-4, data.size
+
+
+@pytest.mark.parametrize("case", ["default", "one trial", "converged start", "two references, defaults pull"])
+def test_lm_on_the_gpu_steps_as_the_host_lm(shot, case):
+    """lm.comp runs a level's LM loop (Nielsen's damping, projected bounds, MINPACK's stops, the prior and
+    defaults pulls) as `_lm_normal` does on the host: same evaluations, cost, controls and held bounds."""
+    tr, refs = _level_problem(shot, "gpu")
+    rig = shot.rig
+    theta = shot.truth[shot.frames[0]].copy()
+    theta[~rig.is_rigid()] = np.clip(theta[~rig.is_rigid()] - 0.08, rig.lower[~rig.is_rigid()], None)
+    kw: dict = {}
+    references = [refs[SIZE]]
+    if case == "one trial":
+        kw = dict(max_nfev=1)
+    elif case == "converged start":
+        kw = dict(ftol=0.5, xtol=0.5)
+    elif case == "two references, defaults pull":
+        kw = dict(default_weight=0.2)
+        references = [refs[SIZE], replace(refs[SIZE], weight=0.5)]
+    res = {}
+    for on_gpu in (False, True):
+        solver = LevelSolver(rig, tr.projector, tr._level(SIZE), references,
+                             _settings(solver="gpu", gpu_lm=on_gpu, **kw), prior=theta)
+        res[on_gpu] = solver.solve(theta, np.arange(rig.n_params))
+    host, gpu = res[False], res[True]
+    assert gpu.nfev == host.nfev
+    assert gpu.cost == pytest.approx(host.cost, rel=1e-5)
+    assert gpu.valid_fraction == pytest.approx(host.valid_fraction, abs=1e-6)
+    np.testing.assert_allclose(gpu.theta, host.theta, atol=2e-5 * np.max(rig.upper - rig.lower))
+    assert sorted(gpu.active) == sorted(host.active)
+    if case == "default":
+        assert host.nfev > 3 and host.cost < 0.9 * host.initial_cost and host.active  # a real solve, at bounds
+    if case == "one trial":
+        assert host.nfev == 2

@@ -15,6 +15,7 @@ from functools import cache
 import moderngl
 import numpy as np
 
+from . import pose
 from .context import activate
 from .programs import compute, mark_uniforms, uniforms_hold
 from .projector import Projector, ProjectorError, TexelSet
@@ -22,7 +23,7 @@ from .projector import Projector, ProjectorError, TexelSet
 MAX_COLS = 72  # P + 6, as compiled into gram.comp
 MAX_PARAMS = MAX_COLS - 6
 MAX_REFS = 2
-MAX_RIGID = 8
+MAX_RIGID = pose.MAX_RIGID
 CHUNK = 16  # texels per workgroup step
 EXTRA_COLS = 6  # e_r, e_g, e_b, d, hidden, count
 N_STATS = 13  # texstats.comp: w^2, then (a, a^2, b, b^2) per channel
@@ -124,31 +125,56 @@ class GramReducer:
             if "hidden_cost" in g:
                 g["hidden_cost"].value = float(hidden_cost)
             mark_uniforms(g, "solve", key)
-        if nr:
-            q = np.zeros((MAX_RIGID, 3, 3), np.float32)
-            v = np.zeros((MAX_RIGID, 3), np.float32)
-            q[:nr], v[:nr] = rigid_q, rigid_v
-            _write_array(g, "rigid_q", q.transpose(0, 2, 1), np.float32)  # GLSL matrices are column-major
-            _write_array(g, "rigid_v", v, np.float32)
-        g["rot"].write(np.asarray(rot, np.float32).T.tobytes())
-        g["origin"].write(np.asarray(origin, np.float32).tobytes())
         pr = self.projector
+        pivot = pr.rig.pivot
+        pr.pose.write(pose.motion(rot, np.asarray(origin) - pivot, pivot), offset=4 * pose.ROT)
+        pr.pose.write(pose.rigid_columns(rigid_q, rigid_v), offset=4 * pose.RIGID_Q)
         pr._bind_mesh()
+        self.run()
+        flat = np.frombuffer(self._total.read(), dtype=np.float32).astype(np.float64)
+        return self.unpack(flat, c)
+
+    def bind(self) -> None:
+        """Bind this reducer's buffers (gram.comp's and gram_sum.comp's bindings, 3 to 8)."""
+        assert self._partials is not None and self._total is not None
         self.texels.buffer.bind_to_storage_buffer(3)
         self.texels.out.bind_to_storage_buffer(4)
         self._dx.bind_to_storage_buffer(5)
         self._refs.bind_to_storage_buffer(6)
         self._partials.bind_to_storage_buffer(7)
+        self._total.bind_to_storage_buffer(8)
+
+    def run(self, indirect: moderngl.Buffer | None = None, gram_offset: int = 0, sum_offset: int = 0) -> None:
+        """gram.comp then gram_sum.comp with the uniforms reduce() set (lm.comp's loop runs them `indirect`)."""
+        self.bind()
         self.ctx.memory_barrier()
-        g.run(group_x=self.groups)
+        g, s = self._gram, self._sum
+        if indirect is None:
+            g.run(group_x=self.groups)
+        else:
+            g.run_indirect(indirect, gram_offset)
         self.ctx.memory_barrier()
-        values = MAX_REFS * n_entries(c)
-        s = self._sum
+        values = MAX_REFS * n_entries(self._cols)
         s["n_values"].value = values
         s["n_groups"].value = self.groups
-        self._total.bind_to_storage_buffer(8)
-        s.run(group_x=-(-values // 64))
-        flat = np.frombuffer(self._total.read(), dtype=np.float32).astype(np.float64)
+        if indirect is None:
+            s.run(group_x=self.sum_groups)
+        else:
+            s.run_indirect(indirect, sum_offset)
+
+    @property
+    def sum_groups(self) -> int:
+        """gram_sum.comp's workgroups for the current column count."""
+        return -(-MAX_REFS * n_entries(self._cols) // 64)
+
+    @property
+    def total(self) -> moderngl.Buffer:
+        """The reduced Gram matrices, packed upper triangles, MAX_REFS of them (float32)."""
+        assert self._total is not None
+        return self._total
+
+    def unpack(self, flat: np.ndarray, c: int) -> np.ndarray:
+        """(n_refs, c, c) symmetric Gram matrices from the packed upper triangles."""
         iu, il = _triangle(c)
         upper = flat.reshape(MAX_REFS, -1)[: self.n_refs]
         out = np.empty((self.n_refs, c, c))

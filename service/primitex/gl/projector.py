@@ -16,6 +16,7 @@ import numpy as np
 
 from ..camera import Camera, CameraError
 from ..rig.model import Rig
+from . import pose
 from .context import activate, get_context
 from .programs import compute, mark_uniforms, program, uniforms_hold
 
@@ -173,6 +174,7 @@ class Projector:
         self._uv_prog = program(self.ctx, "uvspace.vert", "uvspace.frag")
         self._texel_prog = compute(self.ctx, "texels.comp")
         self._pos = self.ctx.buffer(reserve=rig.vertices.size * 4, dynamic=True)
+        self.pose = self.ctx.buffer(reserve=4 * pose.n_floats(len(rig.target_names)))  # pose.glsl
         self._uvs = self.ctx.buffer(rig.uvs.astype(np.float32).tobytes())
         self._idx = self.ctx.buffer(rig.faces.astype(np.uint32).tobytes())
         self._vao_depth = self.ctx.vertex_array(self._depth_prog, [])
@@ -294,34 +296,45 @@ class Projector:
             deltas = np.ascontiguousarray(rig.deltas, dtype=np.float32)
             self._deform = (self.ctx.buffer(np.ascontiguousarray(rig.vertices, dtype=np.float32).tobytes()),
                             self.ctx.buffer(deltas.tobytes() if deltas.size else b"\0" * 16),
-                            self.ctx.buffer(reserve=max(len(rig.target_names), 1) * 4),
                             compute(self.ctx, "deform.comp"))
             centre = 0.5 * (rig.vertices.min(0) + rig.vertices.max(0))
             reach = np.linalg.norm(deltas, axis=2).max(axis=1) if deltas.size else np.zeros(0)
             self._bound = (centre, float(np.linalg.norm(rig.vertices - centre, axis=1).max()), reach)
-        rest, deltas_buf, weights_buf, prog = self._deform
         w = self.rig.target_weights(theta).astype(np.float32)
         if w.size:
-            weights_buf.write(w.tobytes())
+            self.pose.write(w.tobytes(), offset=4 * pose.WEIGHTS)
         r, t = self.rig.rigid_transform(theta)
-        if not uniforms_hold(prog, "rig", self._view_key[0]):
-            prog["n_vertices"].value = len(self.rig.vertices)
-            prog["n_targets"].value = len(w)
-            if "pivot" in prog:
-                prog["pivot"].value = tuple(float(x) for x in self.rig.pivot)
-            mark_uniforms(prog, "rig", self._view_key[0])
-        prog["rot"].write(r.astype(np.float32).T.tobytes())
-        if "trans" in prog:
-            prog["trans"].write(t.astype(np.float32).tobytes())
-        self._pos.bind_to_storage_buffer(0)
-        rest.bind_to_storage_buffer(9)
-        deltas_buf.bind_to_storage_buffer(10)
-        weights_buf.bind_to_storage_buffer(11)
-        prog.run(group_x=-(-len(self.rig.vertices) // 64))
-        self.ctx.memory_barrier()
+        self.pose.write(pose.motion(r, t, self.rig.pivot), offset=4 * pose.ROT)
+        self._bind_mesh()
+        self.deform_pass()
         self._vertices, self._gpu_theta = None, theta.copy()
         self._dirty_shadow = True
         self._uploaded = True
+
+    def deform_pass(self, indirect: moderngl.Buffer | None = None, offset: int = 0) -> None:
+        """deform.comp over the mesh with the pose buffer as it stands (bound by update_on_gpu; lm.comp's loop
+        runs it `indirect`, with the workgroup count it writes)."""
+        assert self._deform is not None
+        prog = self._deform[2]
+        if not uniforms_hold(prog, "rig", self._view_key[0]):
+            prog["n_vertices"].value = len(self.rig.vertices)
+            prog["n_targets"].value = len(self.rig.target_names)
+            if "pivot" in prog:
+                prog["pivot"].value = tuple(float(x) for x in self.rig.pivot)
+            mark_uniforms(prog, "rig", self._view_key[0])
+        rest, deltas = self._deform[:2]
+        rest.bind_to_storage_buffer(9)
+        deltas.bind_to_storage_buffer(10)
+        if indirect is None:
+            prog.run(group_x=self.deform_groups)
+        else:
+            prog.run_indirect(indirect, offset)
+        self.ctx.memory_barrier()
+
+    @property
+    def deform_groups(self) -> int:
+        """deform.comp's workgroups for this rig."""
+        return -(-len(self.rig.vertices) // 64)
 
     @property
     def vertices(self) -> np.ndarray:
@@ -336,6 +349,7 @@ class Projector:
         self._pos.bind_to_storage_buffer(0)
         self._uvs.bind_to_storage_buffer(1)
         self._idx.bind_to_storage_buffer(2)
+        self.pose.bind_to_storage_buffer(12)
 
     def _depth_range(self, cam: Camera) -> tuple[float, float]:
         if self._vertices is None and self._gpu_theta is not None:
@@ -362,15 +376,32 @@ class Projector:
         cam = self.camera
         assert cam is not None and self._shadow is not None
         near, far = self._depth_range(cam)
-        clip = cam.gl_projection(near, far) @ cam.camera_from_world
+        self.pose.write(self.shadow_clip(near, far), offset=4 * pose.CLIP)
+        self.shadow_pass()
+
+    def shadow_clip(self, near: float, far: float) -> bytes:
+        """The shadow pass's clip_from_world (column-major float32) for the current camera and depth range."""
+        cam = self.camera
+        assert cam is not None
+        return (cam.gl_projection(near, far) @ cam.camera_from_world).T.astype("f4").tobytes()
+
+    def shadow_pass(self, indirect: moderngl.Buffer | None = None, offset: int = 0) -> None:
+        """Render the shadow map with the pose buffer's clip matrix as it stands (lm.comp's loop draws it
+        `indirect`, with the vertex count it writes)."""
+        cam = self.camera
+        assert cam is not None and self._shadow is not None
         p = self._depth_prog
-        p["clip_from_world"].write(clip.T.astype("f4").tobytes())
-        p["camera_from_world"].write(cam.camera_from_world.T.astype("f4").tobytes())
+        if not uniforms_hold(p, "view", self._view_key):
+            p["camera_from_world"].write(cam.camera_from_world.T.astype("f4").tobytes())
+            mark_uniforms(p, "view", self._view_key)
         fbo = self._shadow[2]
         fbo.use()
         fbo.clear(FAR_AWAY, FAR_AWAY, FAR_AWAY, FAR_AWAY, depth=1.0)
         self.ctx.enable_only(moderngl.DEPTH_TEST)
-        self._vao_depth.render(moderngl.TRIANGLES, vertices=self._n_vertices)
+        if indirect is None:
+            self._vao_depth.render(moderngl.TRIANGLES, vertices=self._n_vertices)
+        else:
+            self._vao_depth.render_indirect(indirect, moderngl.TRIANGLES, count=1, first=offset // 16)
         self._dirty_shadow = False
 
     def _level(self, size: int) -> _Level:
@@ -520,6 +551,15 @@ class Projector:
         `read` False the samples stay on the GPU (in texels.out, for gram.comp) and the host copy is stale.
         """
         self._prepare()
+        self.texel_pass(texels, gradient)
+        if texels.n and read:
+            texels.out.read_into(texels.host)
+        return texels.host
+
+    def texel_pass(self, texels: TexelSet, gradient: bool = True, indirect: moderngl.Buffer | None = None,
+                   offset: int = 0) -> None:
+        """texels.comp over a texel list into texels.out, with the mesh and shadow map as they stand (sample()
+        brings them up to date first; lm.comp's loop runs it `indirect`)."""
         s = self.settings
         p = self._texel_prog
         self._bind_view(p)
@@ -532,11 +572,16 @@ class Projector:
             mark_uniforms(p, "texels", key)
         texels.buffer.bind_to_storage_buffer(3)
         texels.out.bind_to_storage_buffer(4)
-        if texels.n:
+        if indirect is not None:
+            self.ctx.memory_barrier()
+            p.run_indirect(indirect, offset)
+        elif texels.n:
             p.run(group_x=(texels.n + 63) // 64)
-            if read:
-                texels.out.read_into(texels.host)
-        return texels.host
+
+    @property
+    def n_draw_vertices(self) -> int:
+        """Vertices of one draw of the mesh (3 per triangle, pulled from the SSBOs)."""
+        return self._n_vertices
 
     def shadow_depth(self) -> np.ndarray:
         """The current shadow map (H, W) of linear depths (FAR_AWAY where no surface), row 0 = top.
@@ -555,6 +600,8 @@ class Projector:
             lv.release()
         self._levels.clear()
         own_plate = self._plate if self._plate_fmt != "external" else None
-        for o in [self._pos, self._uvs, self._idx, own_plate, *(self._shadow or ()), *(self._deform or ())[:3]]:
+        owned = [self._pos, self.pose, self._uvs, self._idx, own_plate, *(self._shadow or ()),
+                 *(self._deform or ())[:2]]
+        for o in owned:
             if o is not None:
                 o.release()

@@ -130,6 +130,13 @@ class Rig:
         return {n: float(v) for n, v in zip(self.param_names, theta, strict=True)}
 
     # ---- deformation ----------------------------------------------------------------------------
+    @property
+    def target_mix(self) -> np.ndarray:
+        """(targets, controls): target weights = target_mix @ theta (read-only)."""
+        m = self._mix.view()
+        m.flags.writeable = False
+        return m
+
     def target_weights(self, theta: np.ndarray) -> np.ndarray:
         return self._mix @ np.asarray(theta, dtype=np.float64)
 

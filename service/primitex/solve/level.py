@@ -36,6 +36,9 @@ from scipy.optimize import least_squares
 
 from ..gl.context import renderer_name
 from ..gl.gram import MAX_PARAMS, GramReducer
+from ..gl.lm import MAX_THETA as GPU_LM_MAX_THETA
+from ..gl.lm import GpuLevelLM, LevelProblem
+from ..gl.programs import ShaderError
 from ..gl.projector import Projector, TexelSet
 from ..rig.model import Rig
 from .metric import (
@@ -103,6 +106,9 @@ class SolveSettings:
     # our LM; "scipy": numpy reductions + scipy's MINPACK LM (the reference); "auto": gpu on a hardware GPU,
     # cpu on llvmpipe. fd Jacobians and relevance regions reduce with numpy; trf bounds use scipy.
     solver: str = "auto"
+    # gpu path: LM's steps solved on the GPU too (gl/lm.py: the level's loop queued at once, one read-back per
+    # level); False: our LM on the host, one read-back per step (the two agree: tests/test_gram.py)
+    gpu_lm: bool = True
 
     def __post_init__(self) -> None:
         for name, allowed in (("bounds", BOUNDS), ("jacobian", ("analytic", "fd")), ("solver", SOLVERS),
@@ -178,6 +184,7 @@ class LevelData:
             keep = np.sort(rng.choice(keep, size=max_texels, replace=False))
         self.size = size
         self._gram: GramReducer | None = None  # the GPU reduction, made on first use
+        self._lm: GpuLevelLM | None = None  # the GPU's LM loop, made on first use
         self.gram_layouts: dict[bytes, tuple[np.ndarray, list[str]]] = {}  # gram_columns' layouts per column set
         self.texels: TexelSet = projector.texel_set(size, index[keep])
         self.weights = w_all[keep]
@@ -223,6 +230,12 @@ class LevelData:
     def n(self) -> int:
         return self.texels.n
 
+    def gpu_lm(self, projector: Projector) -> GpuLevelLM:
+        """This level's LM loop on the GPU (made on first use)."""
+        if self._lm is None:
+            self._lm = GpuLevelLM(projector)
+        return self._lm
+
     def gram_reducer(self, projector: Projector) -> GramReducer:
         """This level's GPU reduction (made on first use; the blendshape columns are uploaded once)."""
         if self._gram is None:
@@ -237,6 +250,9 @@ class LevelData:
         if self._gram is not None:
             self._gram.release()
             self._gram = None
+        if self._lm is not None:
+            self._lm.release()
+            self._lm = None
         self.texels.release()
 
 
@@ -301,6 +317,23 @@ def gram_columns(rig: Rig, data: LevelData, theta: np.ndarray, cols: np.ndarray)
     The column layout (blendshape slots, rigid entries) depends only on `cols` and is kept per level; each
     step fills in the rigid motion's derivatives at theta.
     """
+    kinds, entries = gram_layout(rig, data, cols)
+    r, t = rig.rigid_transform(theta)
+    qs = np.zeros((len(entries), 3, 3))
+    vs = np.zeros((len(entries), 3))
+    for i, kind in enumerate(entries):
+        axis = "xyz".index(kind[-1])
+        if kind.startswith("translate"):
+            vs[i] = r[axis]  # R^T e_axis
+        else:
+            qs[i] = r.T @ rig.rotation_derivative(theta, axis)
+    return {"col_kind": kinds, "rigid_q": qs.reshape(-1, 3, 3), "rigid_v": vs.reshape(-1, 3), "rot": r,
+            "origin": rig.pivot + t}
+
+
+def gram_layout(rig: Rig, data: LevelData, cols: np.ndarray) -> tuple[np.ndarray, list[str]]:
+    """gram.comp's column kinds for the controls `cols` (blendshape slot, or -(r+1) for rigid entry r) and the
+    rigid entries' kinds in order; kept per level and column set."""
     key = np.asarray(cols, dtype=np.int64).tobytes()
     layout = data.gram_layouts.get(key)
     if layout is None:
@@ -315,18 +348,7 @@ def gram_columns(rig: Rig, data: LevelData, theta: np.ndarray, cols: np.ndarray)
                 kinds.append(-len(entries))
         layout = (np.array(kinds, dtype=np.int32), entries)
         data.gram_layouts[key] = layout
-    kinds, entries = layout
-    r, t = rig.rigid_transform(theta)
-    qs = np.zeros((len(entries), 3, 3))
-    vs = np.zeros((len(entries), 3))
-    for i, kind in enumerate(entries):
-        axis = "xyz".index(kind[-1])
-        if kind.startswith("translate"):
-            vs[i] = r[axis]  # R^T e_axis
-        else:
-            qs[i] = r.T @ rig.rotation_derivative(theta, axis)
-    return {"col_kind": kinds, "rigid_q": qs.reshape(-1, 3, 3), "rigid_v": vs.reshape(-1, 3), "rot": r,
-            "origin": rig.pivot + t}
+    return layout
 
 
 def _solve_damped(jtj: np.ndarray, jtr: np.ndarray, damping: np.ndarray, step: np.ndarray) -> np.ndarray:
@@ -367,6 +389,7 @@ class GpuSolverError(RuntimeError):
 # Set when the GPU reduction failed its first-use check in this process: "auto" then stays on numpy.
 _gpu_unusable: list[str] = []
 _gpu_checked: list[bool] = []  # the first-use check ran
+_gpu_lm_failed: list[str] = []  # lm.comp failed to build or run in this process: LM steps on the host
 
 
 def _disagreement(gpu: NormalEquations, ref: NormalEquations, tol: float = 1e-3) -> str:
@@ -582,6 +605,14 @@ class LevelSolver:
         if start_fraction < min_valid or first.n_valid < min_texels:
             return LevelResult(theta, first.cost, first.cost, self.nfev, start_fraction, skipped=True)
         if s.bounds == "projected" and uses_own_lm(s):
+            if self._lm_on_gpu_usable(free):
+                try:
+                    theta, cost, active = self._lm_on_gpu(theta, free, s.max_nfev, first)
+                    n_valid, n_seen = self.last_counts
+                    return LevelResult(theta, cost, initial_cost, self.nfev, n_valid / max(n_seen, 1), active)
+                except ShaderError as exc:  # a driver that cannot run lm.comp: the host's LM
+                    log.warning("LM on the GPU is unusable here (%s); stepping on the host", exc)
+                    _gpu_lm_failed.append(str(exc))
             theta, cost, active = self._lm_normal(theta, free, s.max_nfev, first, project=True)
             n_valid, n_seen = self.last_counts
             return LevelResult(theta, cost, initial_cost, self.nfev, n_valid / max(n_seen, 1), active)
@@ -608,6 +639,43 @@ class LevelSolver:
             cost = self.normal_equations(theta, free, jacobian=False).cost
         n_valid, n_seen = self.last_counts
         return LevelResult(theta, cost, initial_cost, self.nfev, n_valid / max(n_seen, 1), active)
+
+    def _lm_on_gpu_usable(self, free: np.ndarray) -> bool:
+        """Whether this solve's LM steps run on the GPU (gl/lm.py): the gpu path with its reduction in use."""
+        return (self.settings.gpu_lm and not _gpu_lm_failed and self._refs_on_gpu is not None
+                and uses_gpu(self.settings, len(free)) and self.rig.n_params <= GPU_LM_MAX_THETA)
+
+    def _lm_on_gpu(self, theta: np.ndarray, cols: np.ndarray, max_nfev: int, prime: NormalEquations
+                   ) -> tuple[np.ndarray, float, list[int]]:
+        """`_lm_normal` with project=True, every step on the GPU: the host queues the level's loop and reads
+        the result back once."""
+        s, rig, data = self.settings, self.rig, self.data
+        scale = self.span[cols]
+        base = theta.copy()
+        lo = (rig.lower[cols] - base[cols]) / scale
+        hi = (rig.upper[cols] - base[cols]) / scale
+        ne = _in_x_units(prime, scale)
+        diag = np.diag(ne.jtj).copy()
+        d2 = np.maximum(diag, 1e-12 * max(float(diag.max(initial=0.0)), 1e-300))
+        assert self._n_seen is not None and self._refs_on_gpu is not None
+        problem = LevelProblem(
+            base=base, cols=np.asarray(cols, dtype=np.int64), scale=scale, lo=lo, hi=hi, jtj=ne.jtj, jtr=ne.jtr,
+            cost=ne.cost, d2=d2, prior=None if self.prior is None else self.prior[cols],
+            defaults=rig.defaults()[cols], prior_weight=s.temporal_weight, default_weight=s.default_weight,
+            ref_weights=[r.weight for r in self.references], n_seen=list(self._n_seen),
+            rigid_entries=gram_layout(rig, data, cols)[1], max_nfev=max_nfev, ftol=s.ftol, xtol=s.xtol,
+            project=True)
+        out = data.gpu_lm(self.projector).solve(problem, self._refs_on_gpu)
+        self.nfev += out.trials
+        if out.trials:
+            self.last_counts = out.last_counts
+        x = out.x
+        result = base.copy()
+        result[cols] = base[cols] + x * scale
+        self.projector.update_on_gpu(result)  # the mesh where the solve ended (the loop left its last trial)
+        eps = 1e-12
+        at_bound = (x <= lo + eps) | (x >= hi - eps)
+        return result, out.cost, [int(c) for c in np.asarray(cols)[out.held & at_bound]]
 
     def _lm(self, theta: np.ndarray, cols: np.ndarray, bounded: bool, max_nfev: int,
             prime: NormalEquations | None = None) -> tuple[np.ndarray, float]:

@@ -1,0 +1,194 @@
+"""A level's Levenberg-Marquardt steps on the GPU (lm.comp): the host queues the whole loop, reads back once.
+
+After the level's first evaluation (made on the host's side of the gpu path: sigmas, the first-use check),
+each step is deform.comp -> shadow pass -> texels.comp -> gram.comp -> gram_sum.comp -> lm.comp, and lm.comp
+writes the next step's pose and the passes' indirect workgroup counts (zero once LM has stopped). So a
+level costs the host a few dozen GL calls and one read-back instead of a read-back, Python LM bookkeeping
+and uniform writes per step. The algorithm is solve/level.py's `_lm_normal`, in double precision.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import moderngl
+import numpy as np
+
+from ..rig.model import RIGID_KINDS
+from .context import activate
+from .gram import MAX_PARAMS, GramReducer
+from .programs import ShaderError, compute, mark_uniforms, uniforms_hold
+from .projector import Projector, ProjectorError
+
+MAX_THETA = 256  # lm.comp's MAX_THETA
+# state layout in doubles: lm.comp's S_* constants
+S_COST, S_MU, S_NU, S_NFEV, S_DONE, S_FTOL, S_XTOL, S_W_PRIOR, S_W_DEFAULT = range(9)
+S_REF_W, S_N_SEEN, S_LAST_VALID, S_LAST_SEEN, S_WHY, S_TRIAL_COST = 9, 11, 13, 14, 15, 16
+S_X = 32
+_VECTORS = ("x", "h", "lo", "hi", "scale", "d2", "jtr", "held", "prior", "default", "tjtr")
+_AT = {name: S_X + i * MAX_PARAMS for i, name in enumerate(_VECTORS)}
+S_BASE = S_X + len(_VECTORS) * MAX_PARAMS
+S_JTJ = S_BASE + MAX_THETA
+S_TJTJ = S_JTJ + MAX_PARAMS * MAX_PARAMS
+S_A = S_TJTJ + MAX_PARAMS * MAX_PARAMS
+N_STATE = S_A + MAX_PARAMS * MAX_PARAMS
+N_ARGS = 17  # draw command (5 uints), then deform, texels, gram, gram_sum workgroups (3 each)
+ARG_DRAW, ARG_DEFORM, ARG_TEXELS, ARG_GRAM, ARG_SUM = 0, 5, 8, 11, 14
+WHY = {0: "running", 1: "evaluation budget", 2: "xtol", 3: "ftol", 4: "every control held at a bound",
+       5: "no damping makes the system solvable"}
+
+
+@dataclass
+class LevelProblem:
+    """What lm.comp needs besides the reducer's uniforms: the LM start (x units) and the constants."""
+
+    base: np.ndarray  # all controls at the level's start
+    cols: np.ndarray  # the free controls
+    scale: np.ndarray  # per free control: theta = base + x * scale
+    lo: np.ndarray  # bounds in x units
+    hi: np.ndarray
+    jtj: np.ndarray  # the start's normal equations in x units
+    jtr: np.ndarray
+    cost: float
+    d2: np.ndarray  # Marquardt's scaled diagonal at the start
+    prior: np.ndarray | None  # per free control, theta units
+    defaults: np.ndarray
+    prior_weight: float
+    default_weight: float
+    ref_weights: list[float]
+    n_seen: list[int]
+    rigid_entries: list[str]  # the gram layout's rigid columns, in order (rotate_x, translate_y, ...)
+    max_nfev: int
+    ftol: float
+    xtol: float
+    project: bool
+
+
+@dataclass
+class LevelOutcome:
+    x: np.ndarray
+    cost: float
+    held: np.ndarray  # bool per free control: held at a bound by the last step
+    trials: int  # evaluations after the start
+    last_counts: tuple[int, int]  # valid / seen texels of the last evaluation (when trials > 0)
+    why: str
+
+
+class GpuLevelLM:
+    """The GPU's LM loop over one projector, one level's texel set and its reducer."""
+
+    def __init__(self, projector: Projector):
+        rig = projector.rig
+        if rig.n_params > MAX_THETA:
+            raise ProjectorError(f"the GPU's LM takes rigs of up to {MAX_THETA} controls, this one has {rig.n_params}")
+        self.projector, self.ctx = projector, projector.ctx
+        activate(self.ctx)
+        self._prog = compute(self.ctx, "lm.comp")  # ShaderError where the driver cannot build it
+        self._state = self.ctx.buffer(reserve=8 * N_STATE)
+        mix = np.ascontiguousarray(rig.target_mix, dtype=np.float32)
+        self._mix = self.ctx.buffer(mix.tobytes() if mix.size else b"\0" * 16)
+        self._args = self.ctx.buffer(reserve=4 * 2 * N_ARGS)
+        self._rigid_theta = [rig.rigid_index().get(k, -1) for k in RIGID_KINDS]
+        self._token = object()
+
+    def solve(self, problem: LevelProblem, reducer: GramReducer, gradient_step: bool = True) -> LevelOutcome:
+        """Run LM from the problem's start; the reducer must hold this solve's references and uniforms (its
+        reduce() ran for the start) and the projector this frame's plate and view. A driver failure raises
+        ShaderError."""
+        try:
+            return self._solve(problem, reducer, gradient_step)
+        except moderngl.Error as exc:
+            raise ShaderError(f"the GPU's LM loop failed: {exc}") from None
+
+    def _solve(self, problem: LevelProblem, reducer: GramReducer, gradient_step: bool) -> LevelOutcome:
+        pr, p = self.projector, len(problem.cols)
+        if not 1 <= p <= MAX_PARAMS:
+            raise ProjectorError(f"the GPU's LM takes 1 to {MAX_PARAMS} free controls, got {p}")
+        activate(self.ctx)
+        self._state.write(self._pack(problem).tobytes())
+        texels = reducer.texels
+        on = np.zeros(N_ARGS, np.uint32)
+        on[ARG_DRAW: ARG_DRAW + 2] = (pr.n_draw_vertices, 1)
+        for at, groups in ((ARG_DEFORM, pr.deform_groups), (ARG_TEXELS, -(-texels.n // 64)),
+                           (ARG_GRAM, reducer.groups), (ARG_SUM, reducer.sum_groups)):
+            on[at: at + 3] = (groups, 1, 1)
+        self._args.write(np.concatenate([np.zeros(N_ARGS, np.uint32), on]).tobytes())
+        self._uniforms(problem, reducer.n_refs)
+        self._bind()
+        self._step(0)
+        for _ in range(problem.max_nfev):
+            pr.deform_pass(self._args, 4 * ARG_DEFORM)
+            pr.shadow_pass(self._args)
+            pr.texel_pass(texels, gradient_step, self._args, 4 * ARG_TEXELS)
+            reducer.run(self._args, 4 * ARG_GRAM, 4 * ARG_SUM)
+            self._bind()
+            self._step(1)
+        st = np.frombuffer(self._state.read(size=8 * S_JTJ), dtype=np.float64)
+        vec = {name: st[at: at + p] for name, at in _AT.items()}
+        trials = int(round(st[S_NFEV]))
+        return LevelOutcome(vec["x"].copy(), float(st[S_COST]), vec["held"] > 0.5, trials,
+                            (int(round(st[S_LAST_VALID])), int(round(st[S_LAST_SEEN]))),
+                            WHY.get(int(round(st[S_WHY])), "unknown"))
+
+    def _pack(self, pb: LevelProblem) -> np.ndarray:
+        p = len(pb.cols)
+        st = np.zeros(N_STATE)
+        st[S_COST], st[S_MU], st[S_NU] = pb.cost, 1e-3, 2.0
+        st[S_FTOL], st[S_XTOL] = pb.ftol, pb.xtol
+        st[S_W_PRIOR] = pb.prior_weight if pb.prior is not None else 0.0
+        st[S_W_DEFAULT] = pb.default_weight
+        for q, (w, n) in enumerate(zip(pb.ref_weights, pb.n_seen, strict=True)):
+            st[S_REF_W + q], st[S_N_SEEN + q] = w, n
+        values = {"lo": pb.lo, "hi": pb.hi, "scale": pb.scale, "d2": pb.d2, "jtr": pb.jtr,
+                  "prior": pb.prior if pb.prior is not None else np.zeros(p), "default": pb.defaults}
+        for name, v in values.items():
+            st[_AT[name]: _AT[name] + p] = v
+        st[S_BASE: S_BASE + len(pb.base)] = pb.base
+        st[S_JTJ: S_JTJ + p * p] = np.asarray(pb.jtj, dtype=np.float64).ravel()
+        return st
+
+    def _uniforms(self, pb: LevelProblem, n_refs: int) -> None:
+        prog, rig = self._prog, self.projector.rig
+        kinds = [RIGID_KINDS.index(k) for k in pb.rigid_entries]
+        key = (id(self._token), pb.cols.tobytes(), tuple(kinds), n_refs, pb.max_nfev, pb.project)
+        if uniforms_hold(prog, "solve", key):
+            return
+        prog["n_params"].value = len(pb.cols)
+        prog["n_theta"].value = rig.n_params
+        prog["n_targets"].value = len(rig.target_names)
+        prog["n_refs"].value = n_refs
+        prog["max_nfev"].value = pb.max_nfev
+        prog["project"].value = int(pb.project)
+        _write_ints(prog, "cols", np.pad(pb.cols, (0, MAX_PARAMS - len(pb.cols))))
+        _write_ints(prog, "rigid_theta", np.array(self._rigid_theta))
+        _write_ints(prog, "rigid_kind", np.pad(np.array(kinds, dtype=np.int64), (0, 8 - len(kinds))))
+        prog["n_rigid"].value = len(kinds)
+        prog["pivot"].value = tuple(float(v) for v in rig.pivot)
+        mark_uniforms(prog, "solve", key)
+
+    def _bind(self) -> None:
+        self.projector.pose.bind_to_storage_buffer(12)
+        self._state.bind_to_storage_buffer(13)
+        self._mix.bind_to_storage_buffer(14)
+        self._args.bind_to_storage_buffer(15)
+
+    def _step(self, mode: int) -> None:
+        self.ctx.memory_barrier()
+        self._prog["mode"].value = mode
+        self._prog.run(group_x=1)
+        self.ctx.memory_barrier()
+
+    def release(self) -> None:
+        """Free the GPU buffers."""
+        activate(self.ctx)
+        for b in (self._state, self._mix, self._args):
+            b.release()
+
+
+def _write_ints(prog: moderngl.ComputeShader, name: str, values: np.ndarray) -> None:
+    """A whole int uniform array (compilers may keep fewer elements than declared: write those)."""
+    if name not in prog:
+        return
+    u = prog[name]
+    flat = np.ascontiguousarray(values, dtype=np.int32).reshape(-1)
+    u.write(flat[: max(u.array_length, 1)].tobytes())
