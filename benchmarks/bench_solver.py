@@ -5,12 +5,19 @@ synthetic 1280x720 shot with a camera 3% off, it measures
 
 * seconds per LM step (one evaluation of cost + normal equations) at each level 256..2048, split into
   the texel pass (texels.comp) and the reduction (GPU Gram pass, or readback + numpy);
+* for the gpu path, seconds per step of the LM loop queued on the GPU (gl/lm.py: deform, shadow pass,
+  texels, gram, gram_sum, lm.comp, no read-back), and each of those passes waited for on its own;
 * seconds per frame and accuracy (control RMSE, mean error on the plate in pixels: the solved mesh through
   the tracker's camera against the truth) of tracking the shot with default settings from the key an artist
   sets through that camera (`key_camera.json`). The once-per-shot set-up of the levels is timed apart.
+  With --host-split, a second run of each path wraps every moderngl call with a timer: what is left of the
+  wall time is the host's own work (Python, numpy) per frame, which no GPU speeds up.
+
+Paths: scipy, cpu, gpu (LM's steps on the GPU), gpu-host (the gpu path's sums with LM's steps on the host).
 
     python benchmarks/bench_solver.py [--controls 12 25 50] [--paths scipy cpu gpu] [--frames 6]
-                                      [--track-paths ...] [--steps 5] [--repeats 1] [--json out.json]
+                                      [--track-paths ...] [--steps 5] [--repeats 1] [--host-split]
+                                      [--json out.json]
 
 Every path runs on the same shot in the same process; the first variant of a run pays the warm-up, so a
 throwaway warm-up solve comes first.
@@ -38,11 +45,27 @@ from primitex.synth.head import make_head
 from primitex.synth.shot import Shot, make_shot
 
 LEVELS = (256, 512, 1024, 2048)
+PATHS = ("scipy", "cpu", "gpu", "gpu-host")
+
+
+MAX_TEXELS: list[int] = []  # --max-texels: a smaller texel budget (to isolate the host side)
+
+
+def settings_for(path: str, **kw: Any) -> SolveSettings:
+    """Default settings on one of PATHS (with --max-texels' budget, if given)."""
+    if MAX_TEXELS:
+        kw.setdefault("max_texels", MAX_TEXELS[0])
+    if path not in PATHS:
+        raise SystemExit(f"unknown path {path!r} (use {', '.join(PATHS)})")
+    if path == "gpu-host":
+        return SolveSettings(solver="gpu", gpu_lm=False, **kw)
+    return SolveSettings(solver=path, **kw)
 
 
 def step_times(shot: Shot, path: str, steps: int) -> dict[str, dict[str, float]]:
-    """Mean seconds per LM step at each level, and the share of the texel pass, for one solver path."""
-    settings = SolveSettings(solver=path)
+    """Mean seconds per LM step at each level, and the share of the texel pass, for one solver path; for the
+    gpu path also the step of the LM loop queued on the GPU and its passes' times."""
+    settings = settings_for(path)
     tracker = ShotTracker(shot.rig, shot.camera, PlateSequence(shot.plate_pattern, shot.frames), settings)
     f0, f1 = shot.frames[:2]
     tracker._show(f0, shot.truth[f0])
@@ -71,17 +94,84 @@ def step_times(shot: Shot, path: str, steps: int) -> dict[str, dict[str, float]]
         texel_pass = (time.perf_counter() - t0) / steps
         out[str(size)] = {"step_s": per_step, "texel_pass_s": texel_pass, "reduce_s": max(per_step - texel_pass, 0),
                           "texels": data.n}
+        if path == "gpu":
+            out[str(size)].update(gpu_loop_times(shot, tracker, data, refs[size], thetas[0], steps))
     tracker.projector.release()
     return out
 
 
-def track(shot: Shot, path: str, frames: list[int]) -> dict[str, Any]:
+def gpu_loop_times(shot: Shot, tracker: ShotTracker, data: Any, ref: Any, theta: np.ndarray, steps: int
+                   ) -> dict[str, Any]:
+    """One level solve with exactly `steps` LM steps on the GPU (ftol = xtol = 0), queued as in tracking, less
+    its first (host) evaluation; then again with every pass waited for, per pass."""
+    refs = [ref, replace(ref, weight=0.5)]
+    settings = settings_for("gpu", max_nfev=steps, ftol=0.0, xtol=0.0)
+    cols = np.arange(shot.rig.n_params)
+    ctx = tracker.projector.ctx
+
+    def timed(fn: Any) -> float:
+        ctx.finish()
+        t0 = time.perf_counter()
+        fn()
+        ctx.finish()
+        return time.perf_counter() - t0
+
+    first = LevelSolver(shot.rig, tracker.projector, data, refs, settings, theta)
+    first_s = timed(lambda: first.normal_equations(theta, cols))
+    solver = LevelSolver(shot.rig, tracker.projector, data, refs, settings, theta)
+    solve_s = timed(lambda: solver.solve(theta, cols))
+    passes: dict[str, float] = {}
+    solver = LevelSolver(shot.rig, tracker.projector, data, refs, settings, theta)
+    solver.pass_timings = passes
+    solver.solve(theta, cols)
+    return {"loop_step_s": max(solve_s - first_s, 0.0) / steps,
+            "loop_pass_s": {k: v / steps for k, v in passes.items()}}
+
+
+class GlCallTimer:
+    """Adds up the seconds spent inside moderngl's object methods (every public one wrapped while active)."""
+
+    CLASSES = ("Buffer", "ComputeShader", "VertexArray", "Framebuffer", "Texture", "Context", "Renderbuffer")
+
+    def __init__(self) -> None:
+        self.seconds = 0.0
+        self._saved: list[tuple[type, str, Any]] = []
+
+    def __enter__(self) -> GlCallTimer:
+        import moderngl
+
+        for cname in self.CLASSES:
+            cls = getattr(moderngl, cname)
+            for name, attr in list(vars(cls).items()):
+                if name.startswith("_") or not callable(attr) or isinstance(attr, (type, property)):
+                    continue
+                self._saved.append((cls, name, attr))
+                setattr(cls, name, self._wrap(attr))
+        return self
+
+    def _wrap(self, fn: Any) -> Any:
+        def timed(*a: Any, **k: Any) -> Any:
+            t0 = time.perf_counter()
+            try:
+                return fn(*a, **k)
+            finally:
+                self.seconds += time.perf_counter() - t0
+
+        return timed
+
+    def __exit__(self, *exc: object) -> None:
+        for cls, name, attr in self._saved:
+            setattr(cls, name, attr)
+        self._saved.clear()
+
+
+def track(shot: Shot, path: str, frames: list[int], host_split: bool = False) -> dict[str, Any]:
     """Track `frames` with default settings on one solver path, from the key set through the tracker's camera.
 
     Each level's texel set and rig columns are made once per shot, before the clock starts (timed apart as
     `setup_s`): per frame is what a shot of any length costs per frame.
     """
-    settings = SolveSettings(solver=path)
+    settings = settings_for(path)
     tracker = ShotTracker(shot.rig, shot.camera, PlateSequence(shot.plate_pattern, frames), settings)
     key = shot.key_camera if shot.key_camera is not None else shot.truth[frames[0]]
     t0 = time.perf_counter()
@@ -92,11 +182,21 @@ def track(shot: Shot, path: str, frames: list[int]) -> dict[str, Any]:
     t0 = time.perf_counter()
     res = tracker.track(frames, {frames[0]: key})
     elapsed = time.perf_counter() - t0
+    host: dict[str, float] = {}
+    if host_split:  # again, every GL call timed: the rest is the host's own work
+        for f in frames:
+            tracker._plate(f)  # decoded already: the split is of the solve, not of reading plates
+        with GlCallTimer() as gl:
+            t0 = time.perf_counter()
+            tracker.track(frames, {frames[0]: key})
+            wall = time.perf_counter() - t0
+        n = len(frames) - 1
+        host = {"host_s_per_frame": (wall - gl.seconds) / n, "in_gl_calls_s_per_frame": gl.seconds / n}
     tracker.projector.release()
     acc = accuracy(shot.rig, res.frames, shot.truth, shot.camera_true, skip={frames[0]}, camera_tracked=shot.camera)
     evals = [sum(s.get("iterations", {}).values()) for f, s in res.stats.items() if f != frames[0]]
     return {"s_per_frame": elapsed / (len(frames) - 1), "setup_s": setup, "control_rmse": acc["control_rmse"],
-            "plate_px_mean": acc["plate_error_px_mean"], "evaluations_per_frame": float(np.mean(evals))}
+            "plate_px_mean": acc["plate_error_px_mean"], "evaluations_per_frame": float(np.mean(evals)), **host}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -107,9 +207,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames", type=int, default=6, help="frames tracked per path (the first is the key)")
     ap.add_argument("--steps", type=int, default=5, help="LM steps timed per level")
     ap.add_argument("--repeats", type=int, default=1, help="tracking runs per path (the median is reported)")
+    ap.add_argument("--host-split", action="store_true",
+                    help="also split each tracking run's time into the host's own work and time inside GL calls")
+    ap.add_argument("--max-texels", type=int, help="texels per level instead of the default (e.g. 512: the GL work "
+                    "shrinks, so --host-split shows the host side with less noise)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
+    if args.max_texels:
+        MAX_TEXELS[:] = [args.max_texels]
     results: dict[str, Any] = {"renderer": renderer_name(), "levels": list(LEVELS)}
     print(f"GL renderer: {results['renderer']}", flush=True)
     with tempfile.TemporaryDirectory() as tmp:
@@ -123,13 +229,19 @@ def main(argv: list[str] | None = None) -> int:
             track(shot, "cpu", shot.frames[:2])  # warm-up: GL programs, caches
             row: dict[str, Any] = {"step": {}, "track": {}}
             for path in args.paths:
+                settings_for(path)  # names the path
                 st = step_times(shot, path, args.steps)
                 row["step"][path] = st
                 cells = "  ".join(f"{s}: {v['step_s'] * 1e3:7.1f} ms ({v['texel_pass_s'] * 1e3:5.1f} texels)"
                                   for s, v in st.items())
                 print(f"[{n} controls] {path:5s} per LM step  {cells}", flush=True)
+                if path == "gpu":
+                    cells = "  ".join(f"{s}: {v['loop_step_s'] * 1e3:7.2f} ms (" + " ".join(
+                        f"{k} {t * 1e3:.2f}" for k, t in v["loop_pass_s"].items()) + ")" for s, v in st.items())
+                    print(f"[{n} controls] gpu   per step of the loop on the GPU  {cells}", flush=True)
             for path in args.track_paths or args.paths:
-                runs = [track(shot, path, shot.frames[: args.frames]) for _ in range(args.repeats)]
+                runs = [track(shot, path, shot.frames[: args.frames], args.host_split and r == 0)
+                        for r in range(args.repeats)]
                 times = sorted(r["s_per_frame"] for r in runs)
                 tr = dict(runs[0], s_per_frame=float(np.median(times)), s_per_frame_runs=times)
                 row["track"][path] = tr
@@ -140,6 +252,9 @@ def main(argv: list[str] | None = None) -> int:
                       f"rmse {tr['control_rmse']:.4f}  on the plate {tr['plate_px_mean']:.3f} px  "
                       f"{tr['evaluations_per_frame']:.1f} evaluations/frame  (set-up once per shot "
                       f"{tr['setup_s']:.2f} s)", flush=True)
+                if "host_s_per_frame" in tr:
+                    print(f"[{n} controls] {path:5s} host's own work {tr['host_s_per_frame'] * 1e3:.1f} ms/frame, "
+                          f"inside GL calls {tr['in_gl_calls_s_per_frame'] * 1e3:.1f} ms/frame", flush=True)
             results[str(n)] = row
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))

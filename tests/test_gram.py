@@ -342,3 +342,35 @@ def test_lm_on_the_gpu_steps_as_the_host_lm(shot, case):
         assert host.nfev > 3 and host.cost < 0.9 * host.initial_cost and host.active  # a real solve, at bounds
     if case == "one trial":
         assert host.nfev == 2
+
+
+def test_lm_on_the_gpu_that_disagrees_with_the_host_is_caught_on_first_use(shot, monkeypatch, caplog):
+    """A driver that miscompiles lm.comp: the first GPU loop of the process is checked against the host's LM,
+    the host's answer is kept (with a warning) and later solves step on the host."""
+    import primitex.solve.level as level
+    from primitex.gl.lm import GpuLevelLM
+
+    monkeypatch.setattr(level, "_gpu_lm_failed", [])
+    monkeypatch.setattr(level, "_gpu_lm_checked", [])
+    honest = GpuLevelLM.solve
+
+    def wrong(self, problem, reducer, **kw):
+        out = honest(self, problem, reducer, **kw)
+        out.x = out.x + 0.05
+        return out
+
+    monkeypatch.setattr(GpuLevelLM, "solve", wrong)
+    tr, refs = _level_problem(shot, "gpu")
+    theta = shot.truth[shot.frames[0]] + 0.03
+    free = np.arange(shot.rig.n_params)
+    host = LevelSolver(shot.rig, tr.projector, tr._level(SIZE), [refs[SIZE]], _settings(solver="gpu", gpu_lm=False),
+                       prior=theta).solve(theta, free)
+    checked = LevelSolver(shot.rig, tr.projector, tr._level(SIZE), [refs[SIZE]], _settings(solver="gpu"), prior=theta)
+    with caplog.at_level("WARNING", logger="primitex.solve"):
+        got = checked.solve(theta, free)
+    assert "disagrees" in caplog.text
+    np.testing.assert_allclose(got.theta, host.theta, atol=1e-9)
+    assert got.nfev == host.nfev
+    later = LevelSolver(shot.rig, tr.projector, tr._level(SIZE), [refs[SIZE]], _settings(solver="gpu"), prior=theta)
+    np.testing.assert_allclose(later.solve(theta, free).theta, host.theta, atol=1e-9)  # the (wrong) GPU loop unused
+    assert level._gpu_lm_failed

@@ -9,6 +9,7 @@ and uniform writes per step. The algorithm is solve/level.py's `_lm_normal`, in 
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import moderngl
@@ -91,16 +92,19 @@ class GpuLevelLM:
         self._rigid_theta = [rig.rigid_index().get(k, -1) for k in RIGID_KINDS]
         self._token = object()
 
-    def solve(self, problem: LevelProblem, reducer: GramReducer, gradient_step: bool = True) -> LevelOutcome:
+    def solve(self, problem: LevelProblem, reducer: GramReducer, gradient_step: bool = True,
+              timings: dict[str, float] | None = None) -> LevelOutcome:
         """Run LM from the problem's start; the reducer must hold this solve's references and uniforms (its
         reduce() ran for the start) and the projector this frame's plate and view. A driver failure raises
-        ShaderError."""
+        ShaderError. With `timings` (benchmarks), every pass is waited for and its seconds added there under
+        its name: the loop then runs unpipelined, so its total is an upper bound of the queued loop's."""
         try:
-            return self._solve(problem, reducer, gradient_step)
+            return self._solve(problem, reducer, gradient_step, timings)
         except moderngl.Error as exc:
             raise ShaderError(f"the GPU's LM loop failed: {exc}") from None
 
-    def _solve(self, problem: LevelProblem, reducer: GramReducer, gradient_step: bool) -> LevelOutcome:
+    def _solve(self, problem: LevelProblem, reducer: GramReducer, gradient_step: bool,
+               timings: dict[str, float] | None) -> LevelOutcome:
         pr, p = self.projector, len(problem.cols)
         if not 1 <= p <= MAX_PARAMS:
             raise ProjectorError(f"the GPU's LM takes 1 to {MAX_PARAMS} free controls, got {p}")
@@ -115,14 +119,21 @@ class GpuLevelLM:
         self._args.write(np.concatenate([np.zeros(N_ARGS, np.uint32), on]).tobytes())
         self._uniforms(problem, reducer.n_refs)
         self._bind()
-        self._step(0)
+        timed = _Timer(self.ctx, timings)
+        with timed("lm"):
+            self._step(0)
         for _ in range(problem.max_nfev):
-            pr.deform_pass(self._args, 4 * ARG_DEFORM)
-            pr.shadow_pass(self._args)
-            pr.texel_pass(texels, gradient_step, self._args, 4 * ARG_TEXELS)
-            reducer.run(self._args, 4 * ARG_GRAM, 4 * ARG_SUM)
-            self._bind()
-            self._step(1)
+            with timed("deform"):
+                pr.deform_pass(self._args, 4 * ARG_DEFORM)
+            with timed("shadow"):
+                pr.shadow_pass(self._args)
+            with timed("texels"):
+                pr.texel_pass(texels, gradient_step, self._args, 4 * ARG_TEXELS)
+            with timed("gram"):
+                reducer.run(self._args, 4 * ARG_GRAM, 4 * ARG_SUM)
+            with timed("lm"):
+                self._bind()
+                self._step(1)
         st = np.frombuffer(self._state.read(size=8 * S_JTJ), dtype=np.float64)
         vec = {name: st[at: at + p] for name, at in _AT.items()}
         trials = int(round(st[S_NFEV]))
@@ -183,6 +194,27 @@ class GpuLevelLM:
         activate(self.ctx)
         for b in (self._state, self._mix, self._args):
             b.release()
+
+
+class _Timer:
+    """`with timer(name):` adds the seconds of a pass, waited for, to timings[name] (no-op without timings)."""
+
+    def __init__(self, ctx: moderngl.Context, timings: dict[str, float] | None):
+        self.ctx, self.timings = ctx, timings
+        self._name, self._t0 = "", 0.0
+
+    def __call__(self, name: str) -> _Timer:
+        self._name = name
+        return self
+
+    def __enter__(self) -> None:
+        if self.timings is not None:
+            self._t0 = time.perf_counter()
+
+    def __exit__(self, *exc: object) -> None:
+        if self.timings is not None:
+            self.ctx.finish()
+            self.timings[self._name] = self.timings.get(self._name, 0.0) + time.perf_counter() - self._t0
 
 
 def _write_ints(prog: moderngl.ComputeShader, name: str, values: np.ndarray) -> None:

@@ -390,6 +390,7 @@ class GpuSolverError(RuntimeError):
 _gpu_unusable: list[str] = []
 _gpu_checked: list[bool] = []  # the first-use check ran
 _gpu_lm_failed: list[str] = []  # lm.comp failed to build or run in this process: LM steps on the host
+_gpu_lm_checked: list[bool] = []  # the first-use check of lm.comp against the host's LM ran
 
 
 def _disagreement(gpu: NormalEquations, ref: NormalEquations, tol: float = 1e-3) -> str:
@@ -451,6 +452,7 @@ class LevelSolver:
         self._refs_on_gpu: GramReducer | None = None
         self._n_seen: list[int] | None = None
         self._shift: list[np.ndarray] = []
+        self.pass_timings: dict[str, float] | None = None  # set (benchmarks): seconds per pass of the GPU's LM loop
 
     # ---- evaluation -------------------------------------------------------------------------------
     def sample(self, theta: np.ndarray, gradient: bool) -> np.ndarray:
@@ -665,17 +667,31 @@ class LevelSolver:
             ref_weights=[r.weight for r in self.references], n_seen=list(self._n_seen),
             rigid_entries=gram_layout(rig, data, cols)[1], max_nfev=max_nfev, ftol=s.ftol, xtol=s.xtol,
             project=True)
-        out = data.gpu_lm(self.projector).solve(problem, self._refs_on_gpu)
+        out = data.gpu_lm(self.projector).solve(problem, self._refs_on_gpu, timings=self.pass_timings)
+        nfev0 = self.nfev
         self.nfev += out.trials
         if out.trials:
             self.last_counts = out.last_counts
         x = out.x
         result = base.copy()
         result[cols] = base[cols] + x * scale
-        self.projector.update_on_gpu(result)  # the mesh where the solve ended (the loop left its last trial)
         eps = 1e-12
         at_bound = (x <= lo + eps) | (x >= hi - eps)
-        return result, out.cost, [int(c) for c in np.asarray(cols)[out.held & at_bound]]
+        active = [int(c) for c in np.asarray(cols)[out.held & at_bound]]
+        if not _gpu_lm_checked:
+            # once per process: the host's LM from the same start must agree (a driver that miscompiles
+            # lm.comp is caught, and the host's LM takes over for the rest of the process)
+            _gpu_lm_checked.append(True)
+            self.nfev = nfev0
+            theta_h, cost_h, active_h = self._lm_normal(base, cols, max_nfev, prime, project=True)
+            off = float(np.max(np.abs(theta_h - result) / self.span))
+            if off > 1e-3 or not abs(cost_h - out.cost) <= 1e-3 * max(abs(cost_h), 1e-12):
+                log.warning("LM on the GPU disagrees with the host's on %s (controls off by %.1e of their range, "
+                            "cost %.6g against %.6g); stepping on the host", renderer_name(), off, out.cost, cost_h)
+                _gpu_lm_failed.append("disagreed with the host's LM")
+                return theta_h, cost_h, active_h
+        self.projector.update_on_gpu(result)  # the mesh where the solve ended (the loop left its last trial)
+        return result, out.cost, active
 
     def _lm(self, theta: np.ndarray, cols: np.ndarray, bounded: bool, max_nfev: int,
             prime: NormalEquations | None = None) -> tuple[np.ndarray, float]:
