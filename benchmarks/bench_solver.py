@@ -202,7 +202,8 @@ def track(shot: Shot, path: str, frames: list[int], host_split: bool = False) ->
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--controls", type=int, nargs="+", default=[12, 25, 50])
-    ap.add_argument("--paths", nargs="+", default=["scipy", "cpu", "gpu"], help="paths timed per LM step")
+    ap.add_argument("--paths", nargs="*", default=["scipy", "cpu", "gpu"],
+                    help="paths timed per LM step (none: tracking only)")
     ap.add_argument("--track-paths", nargs="+", help="paths that track the shot (default: --paths)")
     ap.add_argument("--frames", type=int, default=6, help="frames tracked per path (the first is the key)")
     ap.add_argument("--steps", type=int, default=5, help="LM steps timed per level")
