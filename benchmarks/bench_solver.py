@@ -204,7 +204,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--controls", type=int, nargs="+", default=[12, 25, 50])
     ap.add_argument("--paths", nargs="*", default=["scipy", "cpu", "gpu"],
                     help="paths timed per LM step (none: tracking only)")
-    ap.add_argument("--track-paths", nargs="+", help="paths that track the shot (default: --paths)")
+    ap.add_argument("--track-paths", nargs="*", help="paths that track the shot (default: --paths; none: no tracking)")
     ap.add_argument("--frames", type=int, default=6, help="frames tracked per path (the first is the key)")
     ap.add_argument("--steps", type=int, default=5, help="LM steps timed per level")
     ap.add_argument("--repeats", type=int, default=1, help="tracking runs per path (the median is reported)")
@@ -240,7 +240,7 @@ def main(argv: list[str] | None = None) -> int:
                     cells = "  ".join(f"{s}: {v['loop_step_s'] * 1e3:7.2f} ms (" + " ".join(
                         f"{k} {t * 1e3:.2f}" for k, t in v["loop_pass_s"].items()) + ")" for s, v in st.items())
                     print(f"[{n} controls] gpu   per step of the loop on the GPU  {cells}", flush=True)
-            for path in args.track_paths or args.paths:
+            for path in args.paths if args.track_paths is None else args.track_paths:
                 runs = [track(shot, path, shot.frames[: args.frames], args.host_split and r == 0)
                         for r in range(args.repeats)]
                 times = sorted(r["s_per_frame"] for r in runs)
