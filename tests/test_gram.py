@@ -374,3 +374,37 @@ def test_lm_on_the_gpu_that_disagrees_with_the_host_is_caught_on_first_use(shot,
     later = LevelSolver(shot.rig, tr.projector, tr._level(SIZE), [refs[SIZE]], _settings(solver="gpu"), prior=theta)
     np.testing.assert_allclose(later.solve(theta, free).theta, host.theta, atol=1e-9)  # the (wrong) GPU loop unused
     assert level._gpu_lm_failed
+
+
+def test_reference_slots_are_uploaded_again_only_when_their_sources_change(shot):
+    """set_references skips a slot whose sources are the objects it holds already (the key frame's texture
+    over a segment): after a change of one slot, or of the number of references, the sums are a fresh
+    reducer's."""
+    from primitex.gl.gram import GramReducer
+
+    tr, refs = _level_problem(shot, "gpu")
+    rig = shot.rig
+    data = tr._level(SIZE)
+    theta = shot.truth[shot.frames[0]] + 0.02
+    tr.projector.update(theta)
+    cols = np.arange(rig.n_params)
+    a, b = refs[SIZE], replace(refs[SIZE], rgb=refs[SIZE].rgb[::-1].copy())
+    c = replace(refs[SIZE], rgb=refs[SIZE].rgb * 1.1)
+    w = data.weights
+
+    def sums(reducer, references):
+        tr.projector.sample(data.texels, gradient=True, read=False)
+        n = len(references)
+        return reducer.reduce(**gram_columns(rig, data, theta, cols), inv_sa=np.ones((n, 3)), inv_sb=np.ones((n, 3)),
+                              shift=np.zeros((n, 3)), hidden_cost=1.0)
+
+    kept = data.gram_reducer(tr.projector)
+    for references in ([a, b], [c, b], [c, b], [b], [a, b]):
+        kept.set_references([r.rgb for r in references], [np.where(r.valid, w, 0.0) for r in references],
+                            sources=[(r.rgb, r.valid, w) for r in references])
+        fresh = GramReducer(tr.projector, data.texels, data.dx_full[:, :, data.blend_idx])
+        fresh.set_references([r.rgb for r in references], [np.where(r.valid, w, 0.0) for r in references])
+        try:
+            np.testing.assert_array_equal(sums(kept, references), sums(fresh, references))
+        finally:
+            fresh.release()

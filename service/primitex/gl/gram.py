@@ -58,22 +58,39 @@ class GramReducer:
         self.n_refs = 0
         self._token = next(_owners)  # names this reducer's uniforms in the shared gram.comp
         self._refs_version = 0
+        self._sources: list[tuple[object, ...] | None] = [None] * MAX_REFS  # what each reference slot holds
         self.groups = max(1, min(-(-n // CHUNK), max_groups))
         self._partials: moderngl.Buffer | None = None
         self._total: moderngl.Buffer | None = None
         self._cols = 0
 
-    def set_references(self, rgb: Sequence[np.ndarray], weight: Sequence[np.ndarray]) -> None:
-        """The references' colours (N, 3) and per-texel weights (N,) (0 where a reference does not see it)."""
+    def set_references(self, rgb: Sequence[np.ndarray], weight: Sequence[np.ndarray],
+                       sources: Sequence[tuple[object, ...]] | None = None) -> None:
+        """The references' colours (N, 3) and per-texel weights (N,) (0 where a reference does not see it).
+
+        `sources` names, per reference, the objects its colours and weights are made from (the key frame's
+        texture stays the same over a segment): a slot whose sources are the very objects it was last
+        written from is not packed and uploaded again. The reducer keeps them, so they stay those objects.
+        """
         if not 1 <= len(rgb) <= MAX_REFS or len(rgb) != len(weight):
             raise ProjectorError(f"1 to {MAX_REFS} references, each with colours and weights, got {len(rgb)}")
         n = self.texels.n
-        packed = np.zeros((MAX_REFS, n, 4), dtype=np.float32)
-        for q, (c, w) in enumerate(zip(rgb, weight, strict=True)):
-            packed[q, :, :3] = c
-            packed[q, :, 3] = w
         activate(self.ctx)
-        self._refs.write(packed.tobytes())
+        for q, (c, w) in enumerate(zip(rgb, weight, strict=True)):
+            src = None if sources is None else tuple(sources[q])
+            last = self._sources[q]
+            if src is not None and last is not None and len(src) == len(last) and all(
+                    a is b for a, b in zip(src, last, strict=True)):
+                continue
+            packed = np.empty((n, 4), dtype=np.float32)
+            packed[:, :3] = c
+            packed[:, 3] = w
+            self._refs.write(packed, offset=q * n * 16)
+            self._sources[q] = src
+        for q in range(len(rgb), MAX_REFS):
+            if self._sources[q] != ():
+                self._refs.write(np.zeros((n, 4), np.float32), offset=q * n * 16)
+                self._sources[q] = ()
         self.n_refs = len(rgb)
         self._refs_version += 1
 

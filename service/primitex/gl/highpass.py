@@ -17,7 +17,7 @@ import numpy as np
 
 from .context import activate
 from .programs import ShaderError, compute
-from .projector import Projector, ProjectorError
+from .projector import Projector, ProjectorError, all_finite
 
 MAX_RADIUS = 32  # as compiled into highpass_blur.comp (weights[65])
 GROUP = 8
@@ -60,7 +60,7 @@ class GpuHighpass:
             raise ProjectorError("set the camera (and the mesh) before filtering a plate on the GPU")
         if img.ndim != 3 or img.shape[2] < 3 or (img.shape[1], img.shape[0]) != cam.resolution:
             raise ProjectorError(f"plate must be {cam.height}x{cam.width}x3, got shape {img.shape}")
-        if not np.all(np.isfinite(img[:, :, :3])):
+        if not all_finite(img[:, :, :3]):
             raise ProjectorError("the plate holds NaN or infinite values")
         step = max(1, min(4, int(sigma_px // 2)))
         weights = gaussian_weights(sigma_px / step)
@@ -83,7 +83,7 @@ class GpuHighpass:
         activate(self.ctx)
         self._textures(cam.resolution, step)
         assert self._raw is not None and self._out is not None and self._coarse is not None
-        self._raw.write(np.ascontiguousarray(img[:, :, :3]).tobytes())
+        self._raw.write(np.ascontiguousarray(img[:, :, :3]))  # no copy when the plate is RGB float32 already
         w, h = cam.resolution
         cw, ch = self._coarse[0].size
         self._raw.use(0)

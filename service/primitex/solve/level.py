@@ -529,7 +529,8 @@ class LevelSolver:
         reducer = data.gram_reducer(self.projector)
         if self._refs_on_gpu is not reducer:
             reducer.set_references([r.rgb for r in self.references],
-                                   [np.where(r.valid, data.weights, 0.0) for r in self.references])
+                                   [np.where(r.valid, data.weights, 0.0) for r in self.references],
+                                   sources=[(r.rgb, r.valid, data.weights) for r in self.references])
             self._refs_on_gpu = reducer
         if first:  # the sigmas and the residual offset, from sums made on the GPU (no read-back of samples)
             stats = [sigmas_from_stats(st) for st in reducer.texture_stats()]
