@@ -118,6 +118,7 @@ class GpuLevelLM:
             on[at: at + 3] = (groups, 1, 1)
         self._args.write(np.concatenate([np.zeros(N_ARGS, np.uint32), on]).tobytes())
         self._uniforms(problem, reducer.n_refs)
+        pr._bind_mesh()  # positions, UVs, indices and the pose, for every pass of the loop
         self._bind()
         timed = _Timer(self.ctx, timings)
         with timed("lm"):
