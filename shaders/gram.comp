@@ -30,10 +30,12 @@ uniform uint n_params;
 uniform uint n_refs;
 uniform int col_kind[MAX_COLS];   // >= 0: slot in BlendDx; < 0: rigid column -(kind + 1)
 // the rigid motion and the rigid columns' dX_rest/dtheta come from the pose (pose.glsl)
-uniform vec3 inv_sa[MAX_REFS];
-uniform vec3 inv_sb[MAX_REFS];
-uniform vec3 shift[MAX_REFS];
+// per reference: 1 / sigma_A, 1 / sigma_B and the residual offset (the host writes them, or sigmas.comp does
+// from texstats.comp's sums)
+layout(std430, binding = 16) readonly buffer Scales { float scales[]; };     // [ref][inv_sa, inv_sb, shift]
 uniform float hidden_cost;
+
+vec3 scale_vec(uint q, uint k) { uint o = 9u * q + 3u * k; return vec3(scales[o], scales[o + 1u], scales[o + 2u]); }
 
 shared float rows[MAX_REFS][3u * CHUNK][MAX_COLS];
 shared vec3 s_grad[CHUNK][3];     // dI_c/dX_rest
@@ -55,6 +57,12 @@ void main() {
         for (uint q = 0u; q < MAX_REFS; ++q) acc[q][m] = 0.0;
     }
 
+    vec3 inv_sa[MAX_REFS], inv_sb[MAX_REFS], shift[MAX_REFS];
+    for (uint q = 0u; q < MAX_REFS; ++q) {
+        inv_sa[q] = scale_vec(q, 0u);
+        inv_sb[q] = scale_vec(q, 1u);
+        shift[q] = scale_vec(q, 2u);
+    }
     uint t = tid / LANES, lane = tid % LANES;
     uint n_chunks = (n_texels + CHUNK - 1u) / CHUNK;
     mat3 rot_t = transpose(pose_mat3(POSE_ROT));

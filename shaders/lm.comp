@@ -4,12 +4,13 @@
 //
 // mode 1 first takes the evaluation just made (gram_sum.comp's Gram matrices, binding 8): its normal
 // equations (the centring of solve.metric.from_gram, plus the pull towards the prior and the defaults),
-// then accepts or rejects the step as Nielsen's damping update says. Every mode then proposes the next
-// step: controls at a bound whose gradient points out are held, the damped system is solved by Cholesky
-// for the others (more damping while it is not positive definite) and the step clipped to the box; the
-// trial's pose goes to the pose buffer for deform.comp and gram.comp. When LM stops (the evaluation
-// budget, xtol, ftol) the passes' indirect workgroup counts are set to zero, so the rest of the queued
-// loop does nothing and the host reads the state once at the end.
+// then accepts or rejects the step as Nielsen's damping update says. Mode 2 takes the level's first
+// evaluation the same way as its start (and skips the level when too few texels are valid). Every mode
+// then proposes the next step: controls at a bound whose gradient points out are held, the damped system
+// is solved by Cholesky for the others (more damping while it is not positive definite) and the step
+// clipped to the box; the trial's pose goes to the pose buffer for deform.comp and gram.comp. When LM
+// stops (the evaluation budget, xtol, ftol, a skipped level) the passes' indirect workgroup counts are set
+// to zero, so the rest of the queued loop does nothing and the host reads the state once at the end.
 //
 // All the LM arithmetic is in double precision; the Gram sums arrive in float.
 layout(local_size_x = 64) in;
@@ -38,6 +39,12 @@ layout(local_size_x = 64) in;
 #define S_LAST_SEEN 14u
 #define S_WHY 15u          // why LM stopped: 1 budget, 2 xtol, 3 ftol, 4 all held, 5 no damping helps
 #define S_TRIAL_COST 16u
+#define S_MIN_VALID 17u    // mode 2: the level is skipped below this fraction of valid texels...
+#define S_MIN_TEXELS 18u   // ... or this many
+#define S_INITIAL_COST 19u
+#define S_START_VALID 20u  // counts of the start's evaluation
+#define S_START_SEEN 21u
+#define S_SKIPPED 22u
 #define S_X 32u
 #define S_H (S_X + MAX_P)
 #define S_LO (S_H + MAX_P)
@@ -59,7 +66,8 @@ layout(std430, binding = 13) coherent buffer State { double st[]; };
 layout(std430, binding = 14) readonly buffer Mix { float mix_m[]; };    // [target][control]
 layout(std430, binding = 15) buffer Args { uint args[]; };             // [0, 17) used, [17, 34) when on
 
-uniform uint mode;            // 0: propose only (the level's first step), 1: update, then propose
+uniform uint mode;            // 0: propose only (the host made the start's equations), 1: update, then
+                              // propose, 2: the start's equations from the Gram sums, then propose
 uniform uint n_params;        // P, free controls
 uniform uint n_theta;         // all controls
 uniform uint n_targets;
@@ -217,6 +225,53 @@ void update() {
     if (tid == 0u) {
         st[S_NFEV] = nfev;
         if (stop) st[S_DONE] = 1.0;
+    }
+    sync_state();
+}
+
+// the largest value of one per thread over the workgroup
+double workgroup_max(double v) {
+    uint tid = gl_LocalInvocationID.x;
+    s_sum[tid] = v;
+    memoryBarrierShared();
+    barrier();
+    for (uint w = 32u; w > 0u; w >>= 1u) {
+        if (tid < w) s_sum[tid] = max(s_sum[tid], s_sum[tid + w]);
+        memoryBarrierShared();
+        barrier();
+    }
+    double out_v = s_sum[0];
+    barrier();
+    return out_v;
+}
+
+// mode 2: the level's start (x = h = 0) from the evaluation just made: cost, equations, Marquardt's diagonal
+// with its floor, the damping, and the skip test of too few valid texels
+void start() {
+    uint tid = gl_LocalInvocationID.x, P = n_params;
+    trial_equations();
+    double top = 0.0;
+    for (uint e = tid; e < P * P; e += 64u) st[S_JTJ + e] = st[S_TJTJ + e];
+    for (uint i = tid; i < P; i += 64u) {
+        st[S_JTR + i] = st[S_TJTR + i];
+        top = max(top, st[S_TJTJ + i * P + i]);
+    }
+    double floor_d = 1e-12lf * max(workgroup_max(top), 1e-300lf);
+    for (uint i = tid; i < P; i += 64u) st[S_D2 + i] = max(st[S_TJTJ + i * P + i], floor_d);
+    if (tid == 0u) {
+        double cost = st[S_TRIAL_COST], valid = st[S_LAST_VALID], seen = st[S_LAST_SEEN];
+        st[S_COST] = cost;
+        st[S_INITIAL_COST] = cost;
+        st[S_START_VALID] = valid;
+        st[S_START_SEEN] = seen;
+        st[S_MU] = 1e-3lf;
+        st[S_NU] = 2.0lf;
+        st[S_NFEV] = 0.0lf;
+        if (valid / max(seen, 1.0lf) < st[S_MIN_VALID] || valid < st[S_MIN_TEXELS]) {
+            st[S_DONE] = 1.0lf;
+            st[S_SKIPPED] = 1.0lf;
+            st[S_WHY] = 6.0lf;
+        }
     }
     sync_state();
 }
@@ -381,6 +436,7 @@ void write_pose() {
 
 void main() {
     uint tid = gl_LocalInvocationID.x;
+    if (st[S_DONE] == 0.0 && mode == 2u) start();
     if (st[S_DONE] == 0.0 && mode == 1u) update();
     if (st[S_DONE] == 0.0) propose();
     bool on = st[S_DONE] == 0.0;

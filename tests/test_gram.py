@@ -408,3 +408,64 @@ def test_reference_slots_are_uploaded_again_only_when_their_sources_change(shot)
             np.testing.assert_array_equal(sums(kept, references), sums(fresh, references))
         finally:
             fresh.release()
+
+
+@pytest.mark.parametrize("case", ["default", "two references, defaults pull", "too few valid texels"])
+def test_a_level_queued_whole_on_the_gpu_solves_as_the_host(shot, monkeypatch, case):
+    """Once the first-use checks have passed, a level goes to the GPU whole: sigmas.comp makes the first
+    evaluation's sigmas, lm.comp its normal equations and the skip test. Same result as the host's
+    evaluations and LM, initial cost and valid fraction included."""
+    import primitex.solve.level as level
+
+    monkeypatch.setattr(level, "_gpu_checked", [True])
+    monkeypatch.setattr(level, "_gpu_lm_checked", [True])
+    monkeypatch.setattr(level, "_gpu_lm_failed", [])
+    queued = []
+    honest = LevelSolver._solve_on_gpu
+    monkeypatch.setattr(LevelSolver, "_solve_on_gpu", lambda self, *a: queued.append(1) or honest(self, *a))
+    tr, refs = _level_problem(shot, "gpu")
+    rig = shot.rig
+    theta = shot.truth[shot.frames[0]].copy()
+    theta[~rig.is_rigid()] = np.clip(theta[~rig.is_rigid()] - 0.08, rig.lower[~rig.is_rigid()], None)
+    references, kw, min_valid = [refs[SIZE]], {}, 0.05
+    if case == "two references, defaults pull":
+        references, kw = [refs[SIZE], replace(refs[SIZE], weight=0.5)], dict(default_weight=0.2)
+    if case == "too few valid texels":
+        min_valid = 1.01
+    res = {}
+    for on_gpu in (False, True):
+        solver = LevelSolver(rig, tr.projector, tr._level(SIZE), references,
+                             _settings(solver="gpu", gpu_lm=on_gpu, **kw), prior=theta)
+        res[on_gpu] = solver.solve(theta, np.arange(rig.n_params), min_valid=min_valid, min_texels=64)
+    host, gpu = res[False], res[True]
+    assert queued == [1]
+    assert (gpu.nfev, gpu.skipped) == (host.nfev, host.skipped)
+    assert gpu.initial_cost == pytest.approx(host.initial_cost, rel=1e-5)
+    assert gpu.cost == pytest.approx(host.cost, rel=1e-5)
+    assert gpu.valid_fraction == pytest.approx(host.valid_fraction, abs=1e-6)
+    np.testing.assert_allclose(gpu.theta, host.theta, atol=2e-5 * np.max(rig.upper - rig.lower))
+    assert sorted(gpu.active) == sorted(host.active)
+    assert host.skipped == (case == "too few valid texels")
+    if not host.skipped:
+        assert host.nfev > 3 and host.cost < 0.9 * host.initial_cost
+
+
+def test_sigmas_made_on_the_gpu_are_numpys(shot):
+    """sigmas.comp turns texstats.comp's sums into the scales gram.comp reads, as sigmas_from_stats does."""
+    from primitex.solve.metric import sigmas_from_stats
+
+    tr, refs = _level_problem(shot, "gpu")
+    data = tr._level(SIZE)
+    references = [refs[SIZE], replace(refs[SIZE], rgb=refs[SIZE].rgb * 0.7 + 0.05)]
+    tr.projector.update(shot.truth[shot.frames[0]] + 0.03)
+    tr.projector.sample(data.texels, gradient=False, read=False)
+    reducer = data.gram_reducer(tr.projector)
+    reducer.set_references([r.rgb for r in references], [np.where(r.valid, data.weights, 0.0) for r in references])
+    want = [sigmas_from_stats(st) for st in reducer.texture_stats()]
+    reducer.sigmas_on_gpu()
+    got = np.frombuffer(reducer._scales.read(), dtype=np.float32).reshape(2, 3, 3)
+    for q, (sig, shift) in enumerate(want):
+        np.testing.assert_allclose(got[q, 0], 1 / sig[0], rtol=1e-5)
+        np.testing.assert_allclose(got[q, 1], 1 / sig[1], rtol=1e-5)
+        np.testing.assert_allclose(got[q, 2], shift, rtol=1e-4, atol=1e-6)
+    assert not np.allclose(got[0], got[1])

@@ -55,6 +55,9 @@ class GramReducer:
         # [slot][texel][xyz]: consecutive texels of one control are adjacent
         self._dx = self.ctx.buffer(np.ascontiguousarray(dx.transpose(2, 0, 1)).tobytes() if dx.size else b"\0" * 16)
         self._refs = self.ctx.buffer(reserve=max(MAX_REFS * n * 16, 16))
+        self._scales = self.ctx.buffer(reserve=MAX_REFS * 9 * 4)  # gram.comp's binding 16
+        self._scales_written: bytes | None = None
+        self._sigmas: moderngl.ComputeShader | None = None
         self.n_refs = 0
         self._token = next(_owners)  # names this reducer's uniforms in the shared gram.comp
         self._refs_version = 0
@@ -114,46 +117,62 @@ class GramReducer:
         is rigid_q[r] @ (X_rest - pivot) + rigid_v[r]; rot/origin: X = rot @ (X_rest - pivot) + origin;
         inv_sa, inv_sb, shift (n_refs, 3): the metric's per-channel scales and the offset subtracted from d.
         """
+        c = self.configure(col_kind, len(rigid_v), hidden_cost)
+        self.write_scales(inv_sa, inv_sb, shift)
+        self.write_pose(rigid_q, rigid_v, rot, origin)
+        self.run()
+        flat = np.frombuffer(self.total.read(), dtype=np.float32).astype(np.float64)
+        return self.unpack(flat, c)
+
+    def configure(self, col_kind: np.ndarray, n_rigid: int, hidden_cost: float) -> int:
+        """gram.comp's constants for a solve over columns `col_kind` (see reduce); returns the column count."""
         kinds = np.asarray(col_kind, dtype=np.int32)
         p = len(kinds)
         if not 1 <= p <= MAX_PARAMS:
             raise ProjectorError(f"the GPU reduction takes 1 to {MAX_PARAMS} controls, got {p}")
         if self.n_refs == 0:
             raise ProjectorError("set_references() must come before reduce()")
+        if n_rigid > MAX_RIGID:
+            raise ProjectorError(f"at most {MAX_RIGID} rigid controls, got {n_rigid}")
         c = p + EXTRA_COLS
-        nr = len(rigid_v)
-        if nr > MAX_RIGID:
-            raise ProjectorError(f"at most {MAX_RIGID} rigid controls, got {nr}")
         activate(self.ctx)
         self._buffers(c)
-        assert self._partials is not None and self._total is not None
         g = self._gram
-        scales = [np.asarray(a, np.float32) for a in (inv_sa, inv_sb, shift)]
-        key = (self._token, self._refs_version, kinds.tobytes(), *(a.tobytes() for a in scales), float(hidden_cost))
+        key = (self._token, self._refs_version, kinds.tobytes(), float(hidden_cost))
         if not uniforms_hold(g, "solve", key):  # constant over a level's solve: written once
             g["n_texels"].value = self.texels.n
             g["n_params"].value = p
             g["n_refs"].value = self.n_refs
             _write_array(g, "col_kind", np.pad(kinds, (0, MAX_COLS - p)), np.int32)
-            for name, arr in zip(("inv_sa", "inv_sb", "shift"), scales, strict=True):
-                full = np.zeros((MAX_REFS, 3), np.float32)
-                full[: len(arr)] = arr
-                _write_array(g, name, full, np.float32)
             if "hidden_cost" in g:
                 g["hidden_cost"].value = float(hidden_cost)
             mark_uniforms(g, "solve", key)
+        return c
+
+    def write_scales(self, inv_sa: np.ndarray, inv_sb: np.ndarray, shift: np.ndarray) -> None:
+        """The metric's per-channel scales and residual offsets (n_refs, 3) each, for gram.comp (uploaded only
+        when they change)."""
+        block = np.zeros((MAX_REFS, 3, 3), np.float32)
+        for k, arr in enumerate((inv_sa, inv_sb, shift)):
+            a = np.asarray(arr, np.float32).reshape(-1, 3)
+            block[: len(a), k] = a
+        data = block.tobytes()
+        if data != self._scales_written:
+            self._scales.write(data)
+            self._scales_written = data
+
+    def write_pose(self, rigid_q: np.ndarray, rigid_v: np.ndarray, rot: np.ndarray, origin: np.ndarray) -> None:
+        """The rigid motion and the rigid columns' derivatives into the projector's pose buffer."""
         pr = self.projector
         pivot = pr.rig.pivot
         pr.pose.write(pose.motion(rot, np.asarray(origin) - pivot, pivot), offset=4 * pose.ROT)
         pr.pose.write(pose.rigid_columns(rigid_q, rigid_v), offset=4 * pose.RIGID_Q)
-        pr._bind_mesh()
-        self.run()
-        flat = np.frombuffer(self._total.read(), dtype=np.float32).astype(np.float64)
-        return self.unpack(flat, c)
 
     def bind(self) -> None:
-        """Bind this reducer's buffers (gram.comp's and gram_sum.comp's bindings, 3 to 8)."""
+        """Bind this reducer's buffers (gram.comp's and gram_sum.comp's bindings, 3 to 8 and 16) and the mesh."""
         assert self._partials is not None and self._total is not None
+        self.projector._bind_mesh()
+        self._scales.bind_to_storage_buffer(16)
         self.texels.buffer.bind_to_storage_buffer(3)
         self.texels.out.bind_to_storage_buffer(4)
         self._dx.bind_to_storage_buffer(5)
@@ -202,6 +221,26 @@ class GramReducer:
     def texture_stats(self) -> np.ndarray:
         """(n_refs, 13) float64 sums over the texels both frames see, weights squared: w^2, then per channel
         w^2 a, w^2 a^2, w^2 b, w^2 b^2 (texstats.comp) from the texel set's current samples."""
+        total = self._texture_stats_pass()
+        flat = np.frombuffer(total.read(), dtype=np.float32).astype(np.float64)
+        return flat.reshape(MAX_REFS, N_STATS)[: self.n_refs]
+
+    def sigmas_on_gpu(self) -> None:
+        """texture_stats() and solve.metric.sigmas_from_stats on the GPU (sigmas.comp), into the scales that
+        gram.comp reads: the first evaluation of a level queued whole needs no read-back for them."""
+        total = self._texture_stats_pass()
+        prog = self._sigmas
+        if prog is None:
+            prog = self._sigmas = compute(self.ctx, "sigmas.comp")
+        prog["n_refs"].value = self.n_refs
+        total.bind_to_storage_buffer(8)
+        self._scales.bind_to_storage_buffer(16)
+        self.ctx.memory_barrier()
+        prog.run(group_x=1)
+        self.ctx.memory_barrier()
+        self._scales_written = None  # what the host wrote last is no longer there
+
+    def _texture_stats_pass(self) -> moderngl.Buffer:
         if self.n_refs == 0:
             raise ProjectorError("set_references() must come before texture_stats()")
         activate(self.ctx)
@@ -224,13 +263,13 @@ class GramReducer:
         s["n_groups"].value = groups
         total.bind_to_storage_buffer(8)
         s.run(group_x=-(-values // 64))
-        flat = np.frombuffer(total.read(), dtype=np.float32).astype(np.float64)
-        return flat.reshape(MAX_REFS, N_STATS)[: self.n_refs]
+        self.ctx.memory_barrier()
+        return total
 
     def release(self) -> None:
         """Free the GPU buffers."""
         activate(self.ctx)
-        for b in (self._dx, self._refs, self._partials, self._total, *(self._stats or ())):
+        for b in (self._dx, self._refs, self._scales, self._partials, self._total, *(self._stats or ())):
             if b is not None:
                 b.release()
 

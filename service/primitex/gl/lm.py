@@ -25,6 +25,7 @@ MAX_THETA = 256  # lm.comp's MAX_THETA
 # state layout in doubles: lm.comp's S_* constants
 S_COST, S_MU, S_NU, S_NFEV, S_DONE, S_FTOL, S_XTOL, S_W_PRIOR, S_W_DEFAULT = range(9)
 S_REF_W, S_N_SEEN, S_LAST_VALID, S_LAST_SEEN, S_WHY, S_TRIAL_COST = 9, 11, 13, 14, 15, 16
+S_MIN_VALID, S_MIN_TEXELS, S_INITIAL_COST, S_START_VALID, S_START_SEEN, S_SKIPPED = 17, 18, 19, 20, 21, 22
 S_X = 32
 _VECTORS = ("x", "h", "lo", "hi", "scale", "d2", "jtr", "held", "prior", "default", "tjtr")
 _AT = {name: S_X + i * MAX_PARAMS for i, name in enumerate(_VECTORS)}
@@ -36,7 +37,7 @@ N_STATE = S_A + MAX_PARAMS * MAX_PARAMS
 N_ARGS = 17  # draw command (5 uints), then deform, texels, gram, gram_sum workgroups (3 each)
 ARG_DRAW, ARG_DEFORM, ARG_TEXELS, ARG_GRAM, ARG_SUM = 0, 5, 8, 11, 14
 WHY = {0: "running", 1: "evaluation budget", 2: "xtol", 3: "ftol", 4: "every control held at a bound",
-       5: "no damping makes the system solvable"}
+       5: "no damping makes the system solvable", 6: "too few valid texels at the start"}
 
 
 @dataclass
@@ -48,10 +49,12 @@ class LevelProblem:
     scale: np.ndarray  # per free control: theta = base + x * scale
     lo: np.ndarray  # bounds in x units
     hi: np.ndarray
-    jtj: np.ndarray  # the start's normal equations in x units
-    jtr: np.ndarray
+    # the start's normal equations in x units and Marquardt's diagonal; None: lm.comp makes them from the
+    # level's first evaluation (start_on_gpu)
+    jtj: np.ndarray | None
+    jtr: np.ndarray | None
     cost: float
-    d2: np.ndarray  # Marquardt's scaled diagonal at the start
+    d2: np.ndarray | None
     prior: np.ndarray | None  # per free control, theta units
     defaults: np.ndarray
     prior_weight: float
@@ -63,6 +66,12 @@ class LevelProblem:
     ftol: float
     xtol: float
     project: bool
+    min_valid: float = 0.0  # start_on_gpu: skip the level below this fraction of valid texels or this many
+    min_texels: int = 0
+
+    @property
+    def start_on_gpu(self) -> bool:
+        return self.jtj is None
 
 
 @dataclass
@@ -73,6 +82,9 @@ class LevelOutcome:
     trials: int  # evaluations after the start
     last_counts: tuple[int, int]  # valid / seen texels of the last evaluation (when trials > 0)
     why: str
+    initial_cost: float = 0.0  # start_on_gpu: the start's cost and counts, and whether the level was skipped
+    start_counts: tuple[int, int] = (0, 0)
+    skipped: bool = False
 
 
 class GpuLevelLM:
@@ -94,8 +106,9 @@ class GpuLevelLM:
 
     def solve(self, problem: LevelProblem, reducer: GramReducer, gradient_step: bool = True,
               timings: dict[str, float] | None = None) -> LevelOutcome:
-        """Run LM from the problem's start; the reducer must hold this solve's references and uniforms (its
-        reduce() ran for the start) and the projector this frame's plate and view. A driver failure raises
+        """Run LM from the problem's start; the reducer must hold this solve's references and constants and
+        have reduced the start's evaluation (read back for the problem's equations, or left on the GPU when
+        they are None), and the projector this frame's plate and view. A driver failure raises
         ShaderError. With `timings` (benchmarks), every pass is waited for and its seconds added there under
         its name: the loop then runs unpipelined, so its total is an upper bound of the queued loop's."""
         try:
@@ -122,7 +135,7 @@ class GpuLevelLM:
         self._bind()
         timed = _Timer(self.ctx, timings)
         with timed("lm"):
-            self._step(0)
+            self._step(2 if problem.start_on_gpu else 0)
         for _ in range(problem.max_nfev):
             with timed("deform"):
                 pr.deform_pass(self._args, 4 * ARG_DEFORM)
@@ -138,9 +151,13 @@ class GpuLevelLM:
         st = np.frombuffer(self._state.read(size=8 * S_JTJ), dtype=np.float64)
         vec = {name: st[at: at + p] for name, at in _AT.items()}
         trials = int(round(st[S_NFEV]))
-        return LevelOutcome(vec["x"].copy(), float(st[S_COST]), vec["held"] > 0.5, trials,
-                            (int(round(st[S_LAST_VALID])), int(round(st[S_LAST_SEEN]))),
-                            WHY.get(int(round(st[S_WHY])), "unknown"))
+
+        def counts(at: int) -> tuple[int, int]:
+            return int(round(st[at])), int(round(st[at + 1]))
+
+        return LevelOutcome(vec["x"].copy(), float(st[S_COST]), vec["held"] > 0.5, trials, counts(S_LAST_VALID),
+                            WHY.get(int(round(st[S_WHY])), "unknown"), float(st[S_INITIAL_COST]),
+                            counts(S_START_VALID), bool(st[S_SKIPPED] > 0.5))
 
     def _pack(self, pb: LevelProblem) -> np.ndarray:
         p = len(pb.cols)
@@ -151,12 +168,15 @@ class GpuLevelLM:
         st[S_W_DEFAULT] = pb.default_weight
         for q, (w, n) in enumerate(zip(pb.ref_weights, pb.n_seen, strict=True)):
             st[S_REF_W + q], st[S_N_SEEN + q] = w, n
+        st[S_MIN_VALID], st[S_MIN_TEXELS] = pb.min_valid, pb.min_texels
         values = {"lo": pb.lo, "hi": pb.hi, "scale": pb.scale, "d2": pb.d2, "jtr": pb.jtr,
                   "prior": pb.prior if pb.prior is not None else np.zeros(p), "default": pb.defaults}
         for name, v in values.items():
-            st[_AT[name]: _AT[name] + p] = v
+            if v is not None:
+                st[_AT[name]: _AT[name] + p] = v
         st[S_BASE: S_BASE + len(pb.base)] = pb.base
-        st[S_JTJ: S_JTJ + p * p] = np.asarray(pb.jtj, dtype=np.float64).ravel()
+        if pb.jtj is not None:
+            st[S_JTJ: S_JTJ + p * p] = np.asarray(pb.jtj, dtype=np.float64).ravel()
         return st
 
     def _uniforms(self, pb: LevelProblem, n_refs: int) -> None:

@@ -527,11 +527,7 @@ class LevelSolver:
         self.projector.update_on_gpu(theta)
         samples = self.projector.sample(data.texels, gradient=jacobian, read=check)
         reducer = data.gram_reducer(self.projector)
-        if self._refs_on_gpu is not reducer:
-            reducer.set_references([r.rgb for r in self.references],
-                                   [np.where(r.valid, data.weights, 0.0) for r in self.references],
-                                   sources=[(r.rgb, r.valid, data.weights) for r in self.references])
-            self._refs_on_gpu = reducer
+        self._set_references(reducer)
         if first:  # the sigmas and the residual offset, from sums made on the GPU (no read-back of samples)
             stats = [sigmas_from_stats(st) for st in reducer.texture_stats()]
             self.sigma = [sig for sig, _ in stats]
@@ -541,8 +537,7 @@ class LevelSolver:
                               inv_sb=np.array([1 / g[1] for g in self.sigma]), shift=np.array(self._shift),
                               hidden_cost=s.hidden_cost)
         total = NormalEquations.zeros(len(cols))
-        if self._n_seen is None:  # the texels each reference sees: fixed for the level's solve
-            self._n_seen = [int((r.valid & (data.weights > 0)).sum()) for r in self.references]
+        assert self._n_seen is not None
         for q, ref in enumerate(self.references):
             ne = from_gram(gram[q], len(cols), ref.weight, self._n_seen[q])
             if not jacobian:
@@ -601,6 +596,12 @@ class LevelSolver:
         lo, hi = self.rig.lower, self.rig.upper
         theta = np.clip(np.asarray(theta0, dtype=np.float64), lo, hi)
         free = np.asarray(free, dtype=np.int64)
+        if self._level_on_gpu_usable(free):
+            try:
+                return self._solve_on_gpu(theta, free, min_valid, min_texels)
+            except ShaderError as exc:  # a driver that cannot run the queued level: the host's evaluations
+                log.warning("the level queued on the GPU is unusable here (%s); stepping on the host", exc)
+                _gpu_lm_failed.append(str(exc))
         # the first evaluation (with its Jacobian) checks the valid set and seeds LM's first step
         first = self.normal_equations(theta, free, jacobian=True)
         initial_cost = first.cost
@@ -642,6 +643,72 @@ class LevelSolver:
             cost = self.normal_equations(theta, free, jacobian=False).cost
         n_valid, n_seen = self.last_counts
         return LevelResult(theta, cost, initial_cost, self.nfev, n_valid / max(n_seen, 1), active)
+
+    def _level_on_gpu_usable(self, free: np.ndarray) -> bool:
+        """Whether the whole level, its first evaluation included, is queued on the GPU (`_solve_on_gpu`): LM
+        on the GPU with projected bounds, once this process's first-use checks of the reduction and of
+        lm.comp have passed (the first level of a process goes the checked way)."""
+        s = self.settings
+        return (s.gpu_lm and s.bounds == "projected" and uses_own_lm(s) and bool(_gpu_checked)
+                and bool(_gpu_lm_checked) and not _gpu_lm_failed and not _gpu_unusable
+                and uses_gpu(s, len(free)) and self.rig.n_params <= GPU_LM_MAX_THETA)
+
+    def _solve_on_gpu(self, theta: np.ndarray, free: np.ndarray, min_valid: float, min_texels: int
+                      ) -> LevelResult:
+        """`solve` with everything on the GPU: the first evaluation's sigmas (sigmas.comp), its normal
+        equations and the skip test (lm.comp's start) as well as LM's steps. The host uploads the references
+        and the constants, queues the level and reads its result once."""
+        s, rig, data, pr = self.settings, self.rig, self.data, self.projector
+        pr.update_on_gpu(theta)
+        pr.sample(data.texels, gradient=True, read=False)
+        reducer = data.gram_reducer(pr)
+        self._set_references(reducer)
+        cols = free
+        cols_kw = gram_columns(rig, data, theta, cols)
+        reducer.configure(cols_kw["col_kind"], len(cols_kw["rigid_v"]), s.hidden_cost)
+        reducer.write_pose(cols_kw["rigid_q"], cols_kw["rigid_v"], cols_kw["rot"], cols_kw["origin"])
+        reducer.sigmas_on_gpu()
+        reducer.run()
+        self.nfev += 1
+        scale = self.span[cols]
+        assert self._n_seen is not None
+        problem = LevelProblem(
+            base=theta.copy(), cols=cols, scale=scale, lo=(rig.lower[cols] - theta[cols]) / scale,
+            hi=(rig.upper[cols] - theta[cols]) / scale, jtj=None, jtr=None, cost=0.0, d2=None,
+            prior=None if self.prior is None else self.prior[cols], defaults=rig.defaults()[cols],
+            prior_weight=s.temporal_weight, default_weight=s.default_weight,
+            ref_weights=[r.weight for r in self.references], n_seen=list(self._n_seen),
+            rigid_entries=gram_layout(rig, data, cols)[1], max_nfev=s.max_nfev, ftol=s.ftol, xtol=s.xtol,
+            project=True, min_valid=min_valid, min_texels=min_texels)
+        out = data.gpu_lm(pr).solve(problem, reducer, timings=self.pass_timings)
+        start_valid, start_seen = out.start_counts
+        if out.skipped:
+            self.last_counts = out.start_counts
+            return LevelResult(theta, out.initial_cost, out.initial_cost, self.nfev,
+                               start_valid / max(start_seen, 1), skipped=True)
+        self.nfev += out.trials
+        self.last_counts = out.last_counts if out.trials else out.start_counts
+        x = out.x
+        result = theta.copy()
+        result[cols] = theta[cols] + x * scale
+        eps = 1e-12
+        at_bound = (x <= problem.lo + eps) | (x >= problem.hi - eps)
+        pr.update_on_gpu(result)  # the mesh where the solve ended (the loop left its last trial)
+        n_valid, n_seen = self.last_counts
+        return LevelResult(result, out.cost, out.initial_cost, self.nfev, n_valid / max(n_seen, 1),
+                           [int(c) for c in cols[out.held & at_bound]])
+
+    def _set_references(self, reducer: GramReducer) -> None:
+        """This solve's references in the reducer (slots whose sources did not change stay as they are) and
+        the texels each one sees."""
+        data = self.data
+        if self._refs_on_gpu is not reducer:
+            reducer.set_references([r.rgb for r in self.references],
+                                   [np.where(r.valid, data.weights, 0.0) for r in self.references],
+                                   sources=[(r.rgb, r.valid, data.weights) for r in self.references])
+            self._refs_on_gpu = reducer
+        if self._n_seen is None:  # the texels each reference sees: fixed for the level's solve
+            self._n_seen = [int((r.valid & (data.weights > 0)).sum()) for r in self.references]
 
     def _lm_on_gpu_usable(self, free: np.ndarray) -> bool:
         """Whether this solve's LM steps run on the GPU (gl/lm.py): the gpu path with its reduction in use."""
