@@ -1,10 +1,11 @@
-"""A level's Levenberg-Marquardt steps on the GPU (lm.comp): the host queues the whole loop, reads back once.
+"""A level's Levenberg-Marquardt solve on the GPU (lm.comp): the host queues the whole level, reads back once.
 
-After the level's first evaluation (made on the host's side of the gpu path: sigmas, the first-use check),
-each step is deform.comp -> shadow pass -> texels.comp -> gram.comp -> gram_sum.comp -> lm.comp, and lm.comp
-writes the next step's pose and the passes' indirect workgroup counts (zero once LM has stopped). So a
-level costs the host a few dozen GL calls and one read-back instead of a read-back, Python LM bookkeeping
-and uniform writes per step. The algorithm is solve/level.py's `_lm_normal`, in double precision.
+Each step is deform.comp -> shadow pass -> texels.comp -> gram.comp -> gram_sum.comp -> lm.comp, and lm.comp
+writes the next step's pose and the passes' indirect workgroup counts (zero once LM has stopped). The
+level's first evaluation is either the host's (its equations come in the LevelProblem: the checked first
+level of a process) or queued too (sigmas.comp, then lm.comp's start makes the equations and the skip test).
+So a level costs the host a few dozen GL calls and one read-back instead of a read-back, Python LM
+bookkeeping and uniform writes per step. The algorithm is solve/level.py's `_lm_normal`, in double precision.
 """
 
 from __future__ import annotations

@@ -19,7 +19,8 @@ cpu on llvmpipe, where numpy's BLAS beats the software rasteriser's compute shad
 
 Our LM keeps the controls inside their ranges at every step ("projected" bounds) and asks an evaluation
 for its Jacobian sums only when it goes on from that step (`Evaluation.complete`), so rejected and final
-steps cost one texel pass and the residuals, not the Jacobian.
+steps cost one texel pass and the residuals, not the Jacobian. On the gpu path the LM itself runs on the
+GPU too (gl/lm.py, `SolveSettings.gpu_lm`): the host queues a whole level and reads its result once.
 """
 
 from __future__ import annotations
