@@ -31,6 +31,20 @@ import numpy as np  # noqa: E402
 if "OpenGL.EGL" in sys.modules and "OpenGL.GL" not in sys.modules:
     raise ImportError("primitex.synth.render must be imported before OpenGL.EGL: PyOpenGL 3.1.0 (pinned by "
                       "pyrender) cannot load OpenGL.GL after OpenGL.EGL; import OpenGL.GL or this module first")
+import OpenGL  # noqa: E402
+
+
+def _pyopengl_on_python_312() -> None:
+    """PyOpenGL 3.1.0 (pinned by pyrender) looks for ctypes' byref() type in builtins, where Python 3.12 no
+    longer has it (it is _ctypes.CArgObject), so every GL call with an output argument fails ("No array-type
+    handler for type _ctypes.type"; PyOpenGL fixed it in 3.1.7). Register its own handler under the name."""
+    if sys.version_info < (3, 12) or not hasattr(OpenGL, "FormatHandler"):
+        return
+    OpenGL.FormatHandler("ctypesparameter", "OpenGL.arrays.ctypesparameters.CtypesParameterHandler",
+                         ["_ctypes.CArgObject"], isOutput=True)
+
+
+_pyopengl_on_python_312()
 import pyrender  # noqa: E402
 from OpenGL import GL  # noqa: E402
 from pyrender.renderer import Renderer as _PyRenderer  # noqa: E402
