@@ -21,7 +21,7 @@ layout(local_size_x = 64) in;
 #define MAX_P 66u          // free controls (gram.py MAX_PARAMS)
 #define MAX_THETA 256u     // all the rig's controls
 #define MAX_REFS 2u
-#define N_ARGS 17u         // indirect arguments: draw (5), deform, texels, gram, gram_sum (3 each)
+#define N_ARGS 23u         // indirect arguments: draw (5), deform, texels, gram, gram_sum, raster, resolve (3 each)
 
 // state layout in doubles (gl/lm.py has the same numbers)
 #define S_COST 0u
@@ -64,7 +64,7 @@ layout(local_size_x = 64) in;
 layout(std430, binding = 8) readonly buffer Total { float total[]; };   // [ref][packed upper triangle]
 layout(std430, binding = 13) coherent buffer State { double st[]; };
 layout(std430, binding = 14) readonly buffer Mix { float mix_m[]; };    // [target][control]
-layout(std430, binding = 15) buffer Args { uint args[]; };             // [0, 17) used, [17, 34) when on
+layout(std430, binding = 15) buffer Args { uint args[]; };             // [0, 23) used, [23, 46) when on
 
 uniform uint mode;            // 0: propose only (the host made the start's equations), 1: update, then
                               // propose, 2: the start's equations from the Gram sums, then propose

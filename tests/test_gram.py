@@ -469,3 +469,36 @@ def test_sigmas_made_on_the_gpu_are_numpys(shot):
         np.testing.assert_allclose(got[q, 1], 1 / sig[1], rtol=1e-5)
         np.testing.assert_allclose(got[q, 2], shift, rtol=1e-4, atol=1e-6)
     assert not np.allclose(got[0], got[1])
+
+
+def test_lm_on_the_gpu_with_the_compute_shadow_pass(shot, monkeypatch):
+    """The queued level with the shadow map made by compute shaders (as on datacenter GPUs: the raster and
+    resolve passes run indirect, zeroed when LM stops) steps as the host's LM does with the same shadow pass,
+    and lands within a hair of the graphics pipeline's shadow map."""
+    import primitex.solve.level as level
+    from primitex.gl.projector import ProjectorSettings
+
+    monkeypatch.setattr(level, "_gpu_checked", [True])
+    monkeypatch.setattr(level, "_gpu_lm_checked", [True])
+    monkeypatch.setattr(level, "_gpu_lm_failed", [])
+    rig = shot.rig
+    f0, f1 = shot.frames[:2]
+    theta = shot.truth[f0] + np.where(rig.is_rigid(), 0.2, 0.04)
+    res = {}
+    for shadow, on_gpu in (("compute", False), ("compute", True), ("raster", True)):
+        settings = _settings(solver="gpu", gpu_lm=on_gpu)
+        tr = ShotTracker(rig, shot.camera_true, PlateSequence(shot.plate_pattern, shot.frames), settings,
+                         projector_settings=ProjectorSettings(shadow_pass=shadow))
+        try:
+            assert tr.projector.shadow_on_compute == (shadow == "compute")
+            tr._show(f0, shot.truth[f0])
+            refs = tr.references(shot.truth[f0])
+            tr._show(f1, shot.truth[f0])
+            solver = LevelSolver(rig, tr.projector, tr._level(SIZE), [refs[SIZE]], settings, prior=theta)
+            res[(shadow, on_gpu)] = solver.solve(theta, np.arange(rig.n_params))
+        finally:
+            tr.projector.release()
+    host, gpu, raster = res[("compute", False)], res[("compute", True)], res[("raster", True)]
+    assert gpu.nfev == host.nfev > 3 and gpu.cost == pytest.approx(host.cost, rel=1e-5)
+    np.testing.assert_allclose(gpu.theta, host.theta, atol=2e-5 * np.max(rig.upper - rig.lower))
+    np.testing.assert_allclose(raster.theta, gpu.theta, atol=2e-3 * np.max(rig.upper - rig.lower))

@@ -264,3 +264,48 @@ def test_projectors_sharing_a_context_keep_their_own_views(gl_ctx):
     finally:
         a.release()
         b.release()
+
+
+@pytest.mark.parametrize("rig_name", ["nosed cylinder", "procedural head"])
+def test_the_compute_shadow_pass_is_the_raster_one(gl_ctx, rig_name):
+    """shadow_raster.comp + shadow_resolve.comp (for datacenter GPUs) give the graphics pipeline's shadow map:
+    the same covered pixels but for ties on edges, the same depths to the depth buffer's precision, and so
+    the same visibility of the texels."""
+    from primitex.camera import Camera, look_at
+    from primitex.synth.head import make_head
+
+    if rig_name == "nosed cylinder":
+        rig, cam, theta = nosed_cylinder(), oblique_camera(35.0), None
+    else:
+        rig = make_head(n_expressions=6, resolution=64)
+        cam = Camera(640, 480, 700.0, 700.0, 320.0, 240.0, look_at(np.array([0.12, 0.03, 0.42]), np.zeros(3)))
+        theta = rig.defaults() + np.where(rig.is_rigid(), 0.0, 0.3)
+    plate = smooth_plate(cam.width, cam.height)
+    out = {}
+    for mode in ("raster", "compute"):
+        p = Projector(rig, gl_ctx, ProjectorSettings(plate_format="f32", shadow_pass=mode))
+        try:
+            p.set_plate(plate, cam)
+            p.update_on_gpu(rig.defaults() if theta is None else theta)
+            assert p.shadow_on_compute == (mode == "compute")
+            depth = p.shadow_depth()
+            samples = p.sample(p.texel_set(128), gradient=False).copy()
+            p._dirty_shadow = True  # a second pass starts from the reset bits
+            again = p.shadow_depth()
+            out[mode] = depth, samples, again
+        finally:
+            p.release()
+    (d_r, s_r, _), (d_c, s_c, again) = out["raster"], out["compute"]
+    face_r, face_c = d_r < 1e29, d_c < 1e29
+    assert face_r.sum() > 5000
+    assert (face_r != face_c).sum() <= 1e-3 * face_r.sum()
+    both = face_r & face_c
+    np.testing.assert_allclose(d_c[both], d_r[both], rtol=1e-4)
+    np.testing.assert_array_equal(again, d_c)
+    valid_r, valid_c = s_r[:, 3] > 0.5, s_c[:, 3] > 0.5
+    assert valid_r.sum() > 1000 and (valid_r != valid_c).sum() <= 2e-3 * valid_r.sum()
+
+
+def test_a_bad_shadow_pass_setting_is_named():
+    with pytest.raises(ValueError, match="shadow_pass must be one of auto, raster, compute, got 'fragment'"):
+        ProjectorSettings(shadow_pass="fragment")

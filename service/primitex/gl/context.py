@@ -85,3 +85,12 @@ def activate(ctx: moderngl.Context) -> moderngl.Context:
     """
     ctx.__enter__()
     return ctx
+
+
+SOFTWARE_RENDERERS = ("llvmpipe", "softpipe", "swrast", "lavapipe")
+
+
+def software_renderer(ctx: moderngl.Context | None = None) -> bool:
+    """Whether the context's renderer is one of Mesa's software rasterisers (not a hardware GPU)."""
+    name = renderer_name(ctx).lower()
+    return any(sw in name for sw in SOFTWARE_RENDERERS)

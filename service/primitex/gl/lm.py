@@ -35,8 +35,9 @@ S_JTJ = S_BASE + MAX_THETA
 S_TJTJ = S_JTJ + MAX_PARAMS * MAX_PARAMS
 S_A = S_TJTJ + MAX_PARAMS * MAX_PARAMS
 N_STATE = S_A + MAX_PARAMS * MAX_PARAMS
-N_ARGS = 17  # draw command (5 uints), then deform, texels, gram, gram_sum workgroups (3 each)
-ARG_DRAW, ARG_DEFORM, ARG_TEXELS, ARG_GRAM, ARG_SUM = 0, 5, 8, 11, 14
+# draw command (5 uints), then deform, texels, gram, gram_sum, shadow raster, shadow resolve workgroups (3 each)
+N_ARGS = 23
+ARG_DRAW, ARG_DEFORM, ARG_TEXELS, ARG_GRAM, ARG_SUM, ARG_RASTER, ARG_RESOLVE = 0, 5, 8, 11, 14, 17, 20
 WHY = {0: "running", 1: "evaluation budget", 2: "xtol", 3: "ftol", 4: "every control held at a bound",
        5: "no damping makes the system solvable", 6: "too few valid texels at the start"}
 
@@ -128,8 +129,10 @@ class GpuLevelLM:
         on = np.zeros(N_ARGS, np.uint32)
         on[ARG_DRAW: ARG_DRAW + 2] = (pr.n_draw_vertices, 1)
         for at, groups in ((ARG_DEFORM, pr.deform_groups), (ARG_TEXELS, -(-texels.n // 64)),
-                           (ARG_GRAM, reducer.groups), (ARG_SUM, reducer.sum_groups)):
+                           (ARG_GRAM, reducer.groups), (ARG_SUM, reducer.sum_groups), (ARG_RASTER, pr.raster_groups)):
             on[at: at + 3] = (groups, 1, 1)
+        on[ARG_RESOLVE: ARG_RESOLVE + 3] = (*pr.resolve_groups, 1)
+        shadow_on_compute = pr.shadow_on_compute
         self._args.write(np.concatenate([np.zeros(N_ARGS, np.uint32), on]).tobytes())
         self._uniforms(problem, reducer.n_refs)
         pr._bind_mesh()  # positions, UVs, indices and the pose, for every pass of the loop
@@ -141,7 +144,10 @@ class GpuLevelLM:
             with timed("deform"):
                 pr.deform_pass(self._args, 4 * ARG_DEFORM)
             with timed("shadow"):
-                pr.shadow_pass(self._args)
+                if shadow_on_compute:
+                    pr.compute_shadow_pass(self._args, 4 * ARG_RASTER, 4 * ARG_RESOLVE)
+                else:
+                    pr.raster_shadow_pass(self._args)
             with timed("texels"):
                 pr.texel_pass(texels, gradient_step, self._args, 4 * ARG_TEXELS)
             with timed("gram"):

@@ -17,7 +17,7 @@ import numpy as np
 from ..camera import Camera, CameraError
 from ..rig.model import Rig
 from . import pose
-from .context import activate, get_context
+from .context import activate, get_context, software_renderer
 from .programs import compute, mark_uniforms, program, uniforms_hold
 
 MIN_SIZE, MAX_SIZE = 64, 4096
@@ -74,6 +74,18 @@ class ProjectorSettings:
     # decoded to linear by the sampler before filtering: llvmpipe filters 8-bit textures ~3x faster than
     # float ones), "f16" or "f32" (exact).
     plate_format: str = "f32"
+    # How the shadow map is made: "raster" (the graphics pipeline: a depth-tested draw), "compute"
+    # (shadow_raster.comp: a thread per triangle and an atomic minimum per pixel; datacenter GPUs run
+    # little of the graphics pipeline) or "auto" (compute on a hardware GPU, raster on Mesa's software
+    # rasteriser, where it is faster: docs/performance.md)
+    shadow_pass: str = "auto"
+
+    def __post_init__(self) -> None:
+        if self.shadow_pass not in SHADOW_PASSES:
+            raise ValueError(f"shadow_pass must be one of {', '.join(SHADOW_PASSES)}, got {self.shadow_pass!r}")
+
+
+SHADOW_PASSES = ("auto", "raster", "compute")
 
 
 @dataclass
@@ -171,6 +183,7 @@ class Projector:
         self._plate_fmt = ""
         self._plate_scale = 1.0
         self._shadow: tuple[moderngl.Texture, moderngl.Renderbuffer, moderngl.Framebuffer] | None = None
+        self._nearest: moderngl.Texture | None = None  # the compute shadow pass's depth bits (R32UI)
         self._vertices: np.ndarray | None = rig.vertices.copy()
         self._gpu_theta: np.ndarray | None = None  # set when the mesh was last deformed on the GPU
         self._deform: tuple | None = None  # rest positions, deltas, weights buffers and deform.comp
@@ -227,6 +240,9 @@ class Projector:
             tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
             rb = self.ctx.depth_renderbuffer(camera.resolution)
             self._shadow = (tex, rb, self.ctx.framebuffer(color_attachments=[tex], depth_attachment=rb))
+            if self._nearest is not None:
+                self._nearest.release()
+                self._nearest = None
 
     def set_plate(self, image: np.ndarray, camera: Camera | None = None) -> None:
         """Upload a plate (H, W, 3|4 float; row 0 = top) and build its mipmaps; optionally set the camera."""
@@ -381,9 +397,12 @@ class Projector:
     def _shadow_pass(self) -> None:
         cam = self.camera
         assert cam is not None and self._shadow is not None
+        if self.shadow_on_compute:
+            self.compute_shadow_pass()
+            return
         near, far = self._depth_range(cam)
         self.pose.write(self.shadow_clip(near, far), offset=4 * pose.CLIP)
-        self.shadow_pass()
+        self.raster_shadow_pass()
 
     def shadow_clip(self, near: float, far: float) -> bytes:
         """The shadow pass's clip_from_world (column-major float32) for the current camera and depth range."""
@@ -391,9 +410,9 @@ class Projector:
         assert cam is not None
         return (cam.gl_projection(near, far) @ cam.camera_from_world).T.astype("f4").tobytes()
 
-    def shadow_pass(self, indirect: moderngl.Buffer | None = None, offset: int = 0) -> None:
-        """Render the shadow map with the pose buffer's clip matrix as it stands (lm.comp's loop draws it
-        `indirect`, with the vertex count it writes)."""
+    def raster_shadow_pass(self, indirect: moderngl.Buffer | None = None, offset: int = 0) -> None:
+        """Render the shadow map through the graphics pipeline with the pose buffer's clip matrix as it stands
+        (lm.comp's loop draws it `indirect`, with the vertex count it writes)."""
         cam = self.camera
         assert cam is not None and self._shadow is not None
         p = self._depth_prog
@@ -407,8 +426,66 @@ class Projector:
         if indirect is None:
             self._vao_depth.render(moderngl.TRIANGLES, vertices=self._n_vertices)
         else:
-            self._vao_depth.render_indirect(indirect, moderngl.TRIANGLES, count=1, first=offset // 16)
+            self._vao_depth.render_indirect(indirect, moderngl.TRIANGLES, count=1, first=offset // 20)
         self._dirty_shadow = False
+
+    @property
+    def shadow_on_compute(self) -> bool:
+        """Whether the shadow map is rasterised by compute shaders (the settings' shadow_pass, resolved)."""
+        mode = self.settings.shadow_pass
+        if mode == "auto":
+            return not software_renderer(self.ctx)
+        return mode == "compute"
+
+    def compute_shadow_pass(self, indirect: moderngl.Buffer | None = None, raster_offset: int = 0,
+                            resolve_offset: int = 0) -> None:
+        """The shadow map by shadow_raster.comp and shadow_resolve.comp from the positions as they stand (lm.comp's
+        loop runs them `indirect`). It needs no depth range: depths are kept as floats."""
+        cam = self.camera
+        assert cam is not None and self._shadow is not None
+        w, h = cam.resolution
+        if self._nearest is None:
+            self._nearest = self.ctx.texture((w, h), 1, dtype="u4")
+            self._nearest.write(np.full((h, w), 0xFFFFFFFF, dtype=np.uint32))
+        raster, resolve = compute(self.ctx, "shadow_raster.comp"), compute(self.ctx, "shadow_resolve.comp")
+        if not uniforms_hold(raster, "view", self._view_key):
+            raster["n_triangles"].value = len(self.rig.faces)
+            raster["camera_from_world"].write(cam.camera_from_world.T.astype("f4").tobytes())
+            raster["intrinsics"].value = (cam.fx, cam.fy, cam.cx, cam.cy)
+            raster["plate_size"].value = (w, h)
+            raster["near"].value = 1e-4
+            mark_uniforms(raster, "view", self._view_key)
+        if not uniforms_hold(resolve, "view", self._view_key):
+            resolve["plate_size"].value = (w, h)
+            resolve["far_away"].value = FAR_AWAY
+            mark_uniforms(resolve, "view", self._view_key)
+        self._bind_mesh()
+        self._nearest.bind_to_image(0, read=True, write=True)
+        self._shadow[0].bind_to_image(1, read=False, write=True)
+        self.ctx.memory_barrier()
+        if indirect is None:
+            raster.run(group_x=self.raster_groups)
+        else:
+            raster.run_indirect(indirect, raster_offset)
+        self.ctx.memory_barrier()
+        if indirect is None:
+            resolve.run(*self.resolve_groups)
+        else:
+            resolve.run_indirect(indirect, resolve_offset)
+        self.ctx.memory_barrier()
+        self._dirty_shadow = False
+
+    @property
+    def raster_groups(self) -> int:
+        """shadow_raster.comp's workgroups (a thread per triangle)."""
+        return -(-len(self.rig.faces) // 64)
+
+    @property
+    def resolve_groups(self) -> tuple[int, int]:
+        """shadow_resolve.comp's workgroups (16 x 16 pixels each)."""
+        assert self.camera is not None
+        w, h = self.camera.resolution
+        return -(-w // 16), -(-h // 16)
 
     def _level(self, size: int) -> _Level:
         size = check_size(size)
@@ -606,7 +683,7 @@ class Projector:
             lv.release()
         self._levels.clear()
         own_plate = self._plate if self._plate_fmt != "external" else None
-        owned = [self._pos, self.pose, self._uvs, self._idx, own_plate, *(self._shadow or ()),
+        owned = [self._pos, self.pose, self._uvs, self._idx, own_plate, self._nearest, *(self._shadow or ()),
                  *(self._deform or ())[:2]]
         for o in owned:
             if o is not None:

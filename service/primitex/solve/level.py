@@ -35,7 +35,7 @@ import scipy.linalg.lapack
 import scipy.sparse
 from scipy.optimize import least_squares
 
-from ..gl.context import renderer_name
+from ..gl.context import renderer_name, software_renderer
 from ..gl.gram import MAX_PARAMS, GramReducer
 from ..gl.lm import MAX_THETA as GPU_LM_MAX_THETA
 from ..gl.lm import GpuLevelLM, LevelProblem
@@ -372,8 +372,7 @@ def _solve_damped(jtj: np.ndarray, jtr: np.ndarray, damping: np.ndarray, step: n
 
 def gpu_solver_available() -> bool:
     """True when the GL renderer is a hardware GPU (not Mesa's software rasterisers)."""
-    name = renderer_name().lower()
-    return not any(sw in name for sw in ("llvmpipe", "softpipe", "swrast", "lavapipe"))
+    return not software_renderer()
 
 
 def resolve_solver(settings: SolveSettings) -> str:
