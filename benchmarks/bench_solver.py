@@ -128,6 +128,29 @@ def gpu_loop_times(shot: Shot, tracker: ShotTracker, data: Any, ref: Any, theta:
             "loop_pass_s": {k: v / steps for k, v in passes.items()}}
 
 
+def shadow_pass_times(shot: Shot, repeats: int = 20) -> dict[str, float]:
+    """Seconds per shadow pass of the shot's mesh at plate resolution, through the graphics pipeline and by
+    compute shaders (ProjectorSettings.shadow_pass), each waited for."""
+    from primitex.gl.projector import Projector, ProjectorSettings
+
+    out = {}
+    cam = shot.camera.camera(shot.frames[0])
+    for mode in ("raster", "compute"):
+        pr = Projector(shot.rig, settings=ProjectorSettings(shadow_pass=mode))
+        pr.set_camera(cam)
+        pr.update_on_gpu(shot.truth[shot.frames[0]])
+        pr.shadow_texture()  # programs built, buffers made
+        pr.ctx.finish()
+        t0 = time.perf_counter()
+        for _ in range(repeats):
+            pr._dirty_shadow = True
+            pr.shadow_texture()
+        pr.ctx.finish()
+        out[mode] = (time.perf_counter() - t0) / repeats
+        pr.release()
+    return out
+
+
 class GlCallTimer:
     """Adds up the seconds spent inside moderngl's object methods (every public one wrapped while active)."""
 
@@ -237,6 +260,9 @@ def main(argv: list[str] | None = None) -> int:
                                   for s, v in st.items())
                 print(f"[{n} controls] {path:5s} per LM step  {cells}", flush=True)
                 if path == "gpu":
+                    row["shadow_pass_s"] = sh = shadow_pass_times(shot)
+                    print(f"[{n} controls] shadow pass at {shot.camera.camera(shot.frames[0]).resolution}: raster "
+                          f"{sh['raster'] * 1e3:.2f} ms, compute {sh['compute'] * 1e3:.2f} ms", flush=True)
                     cells = "  ".join(f"{s}: {v['loop_step_s'] * 1e3:7.2f} ms (" + " ".join(
                         f"{k} {t * 1e3:.2f}" for k, t in v["loop_pass_s"].items()) + ")" for s, v in st.items())
                     print(f"[{n} controls] gpu   per step of the loop on the GPU  {cells}", flush=True)
