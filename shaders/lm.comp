@@ -56,7 +56,9 @@ layout(local_size_x = 64) in;
 #define S_PRIOR (S_HELD + MAX_P)
 #define S_DEFAULT (S_PRIOR + MAX_P)
 #define S_TJTR (S_DEFAULT + MAX_P)
-#define S_BASE (S_TJTR + MAX_P)
+#define S_LOWER (S_TJTR + MAX_P)  // the free controls' ranges (theta units), for mode 3
+#define S_UPPER (S_LOWER + MAX_P)
+#define S_BASE (S_UPPER + MAX_P)
 #define S_JTJ (S_BASE + MAX_THETA)
 #define S_TJTJ (S_JTJ + MAX_P * MAX_P)
 #define S_A (S_TJTJ + MAX_P * MAX_P)
@@ -65,9 +67,12 @@ layout(std430, binding = 8) readonly buffer Total { float total[]; };   // [ref]
 layout(std430, binding = 13) coherent buffer State { double st[]; };
 layout(std430, binding = 14) readonly buffer Mix { float mix_m[]; };    // [target][control]
 layout(std430, binding = 15) buffer Args { uint args[]; };             // [0, 23) used, [23, 46) when on
+layout(std430, binding = 17) readonly buffer Previous { double prev[]; }; // mode 3: the level before's state
 
 uniform uint mode;            // 0: propose only (the host made the start's equations), 1: update, then
-                              // propose, 2: the start's equations from the Gram sums, then propose
+                              // propose, 2: the start's equations from the Gram sums, then propose,
+                              // 3: the start where the level before ended (its state at binding 17): the
+                              // base controls, the bounds in x units and the start's pose, nothing else
 uniform uint n_params;        // P, free controls
 uniform uint n_theta;         // all controls
 uniform uint n_targets;
@@ -434,8 +439,30 @@ void write_pose() {
     }
 }
 
+// mode 3: this level starts where the previous one (same free controls) ended
+void chain() {
+    uint tid = gl_LocalInvocationID.x, P = n_params;
+    for (uint c = tid; c < n_theta; c += 64u) st[S_BASE + c] = prev[S_BASE + c];
+    sync_state();
+    for (uint i = tid; i < P; i += 64u) {
+        uint c = uint(cols[i]);
+        double base = prev[S_BASE + c] + prev[S_X + i] * prev[S_SCALE + i];
+        st[S_BASE + c] = base;
+        st[S_LO + i] = (st[S_LOWER + i] - base) / st[S_SCALE + i];
+        st[S_HI + i] = (st[S_UPPER + i] - base) / st[S_SCALE + i];
+        st[S_X + i] = 0.0;
+        st[S_H + i] = 0.0;
+    }
+    sync_state();
+    write_pose();
+}
+
 void main() {
     uint tid = gl_LocalInvocationID.x;
+    if (mode == 3u) {
+        chain();
+        return;
+    }
     if (st[S_DONE] == 0.0 && mode == 2u) start();
     if (st[S_DONE] == 0.0 && mode == 1u) update();
     if (st[S_DONE] == 0.0) propose();

@@ -502,3 +502,44 @@ def test_lm_on_the_gpu_with_the_compute_shadow_pass(shot, monkeypatch):
     assert gpu.nfev == host.nfev > 3 and gpu.cost == pytest.approx(host.cost, rel=1e-5)
     np.testing.assert_allclose(gpu.theta, host.theta, atol=2e-5 * np.max(rig.upper - rig.lower))
     np.testing.assert_allclose(raster.theta, gpu.theta, atol=2e-3 * np.max(rig.upper - rig.lower))
+
+
+@pytest.mark.parametrize("min_valid", [0.05, 1.01])
+def test_a_frame_queued_whole_solves_as_level_by_level(shot, monkeypatch, min_valid):
+    """solve_levels_on_gpu chains a frame's levels on the GPU (each starts where the one before ends, made by
+    lm.comp) and waits once: the same results as the host's level-by-level solve, skipped levels included."""
+    import primitex.solve.level as level
+
+    monkeypatch.setattr(level, "_gpu_checked", [True])
+    monkeypatch.setattr(level, "_gpu_lm_checked", [True])
+    monkeypatch.setattr(level, "_gpu_lm_failed", [])
+    tr, refs = _level_problem(shot, "gpu")
+    rig = shot.rig
+    theta = shot.truth[shot.frames[0]] + np.where(rig.is_rigid(), 0.3, 0.05)
+    free = np.arange(rig.n_params)
+    out = {}
+    for on_gpu in (False, True):
+        settings = _settings(solver="gpu", gpu_lm=on_gpu)
+        solvers = [LevelSolver(rig, tr.projector, tr._level(size), [refs[size], replace(refs[size], weight=0.7)],
+                               settings, prior=theta) for size in settings.levels]
+        if on_gpu:
+            assert all(sv.level_queueable(free) for sv in solvers)
+            out[on_gpu] = level.solve_levels_on_gpu(solvers, theta, free, min_valid, 64)
+        else:
+            results, th = [], theta
+            for sv in solvers:
+                r = sv.solve(th, free, min_valid, 64)
+                th = th if r.skipped else r.theta
+                results.append(r)
+            out[on_gpu] = results
+    for host, gpu in zip(out[False], out[True], strict=True):
+        assert (gpu.nfev, gpu.skipped) == (host.nfev, host.skipped)
+        # a chained level's raster shadow pass keeps the frame's first depth range, not its own start's: a few
+        # texels at the depth buffer's precision may change sides (each moves the cost by about 5e-5)
+        assert gpu.initial_cost == pytest.approx(host.initial_cost, rel=3e-4)
+        assert gpu.cost == pytest.approx(host.cost, rel=3e-4)
+        np.testing.assert_allclose(gpu.theta, host.theta, atol=2e-5 * np.max(rig.upper - rig.lower))
+        assert sorted(gpu.active) == sorted(host.active)
+    assert all(r.skipped for r in out[False]) == (min_valid > 1)
+    if min_valid < 1:
+        assert all(r.cost < 0.99 * r.initial_cost and r.nfev > 3 for r in out[False])  # real solves

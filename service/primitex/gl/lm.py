@@ -28,7 +28,7 @@ S_COST, S_MU, S_NU, S_NFEV, S_DONE, S_FTOL, S_XTOL, S_W_PRIOR, S_W_DEFAULT = ran
 S_REF_W, S_N_SEEN, S_LAST_VALID, S_LAST_SEEN, S_WHY, S_TRIAL_COST = 9, 11, 13, 14, 15, 16
 S_MIN_VALID, S_MIN_TEXELS, S_INITIAL_COST, S_START_VALID, S_START_SEEN, S_SKIPPED = 17, 18, 19, 20, 21, 22
 S_X = 32
-_VECTORS = ("x", "h", "lo", "hi", "scale", "d2", "jtr", "held", "prior", "default", "tjtr")
+_VECTORS = ("x", "h", "lo", "hi", "scale", "d2", "jtr", "held", "prior", "default", "tjtr", "lower", "upper")
 _AT = {name: S_X + i * MAX_PARAMS for i, name in enumerate(_VECTORS)}
 S_BASE = S_X + len(_VECTORS) * MAX_PARAMS
 S_JTJ = S_BASE + MAX_THETA
@@ -49,8 +49,8 @@ class LevelProblem:
     base: np.ndarray  # all controls at the level's start
     cols: np.ndarray  # the free controls
     scale: np.ndarray  # per free control: theta = base + x * scale
-    lo: np.ndarray  # bounds in x units
-    hi: np.ndarray
+    lo: np.ndarray | None  # bounds in x units (None: a chained level makes them on the GPU)
+    hi: np.ndarray | None
     # the start's normal equations in x units and Marquardt's diagonal; None: lm.comp makes them from the
     # level's first evaluation (start_on_gpu)
     jtj: np.ndarray | None
@@ -70,6 +70,8 @@ class LevelProblem:
     project: bool
     min_valid: float = 0.0  # start_on_gpu: skip the level below this fraction of valid texels or this many
     min_texels: int = 0
+    lower: np.ndarray | None = None  # the free controls' ranges (theta units): a chained level's bounds
+    upper: np.ndarray | None = None
 
     @property
     def start_on_gpu(self) -> bool:
@@ -87,6 +89,16 @@ class LevelOutcome:
     initial_cost: float = 0.0  # start_on_gpu: the start's cost and counts, and whether the level was skipped
     start_counts: tuple[int, int] = (0, 0)
     skipped: bool = False
+    base: np.ndarray | None = None  # all controls at the level's start (made on the GPU when chained)
+    lo: np.ndarray | None = None  # the bounds in x units that LM kept
+    hi: np.ndarray | None = None
+
+    def theta(self, cols: np.ndarray, scale: np.ndarray) -> np.ndarray:
+        """The controls where the level ended."""
+        assert self.base is not None
+        out = self.base.copy()
+        out[cols] = self.base[cols] + self.x * scale
+        return out
 
 
 class GpuLevelLM:
@@ -114,12 +126,22 @@ class GpuLevelLM:
         ShaderError. With `timings` (benchmarks), every pass is waited for and its seconds added there under
         its name: the loop then runs unpipelined, so its total is an upper bound of the queued loop's."""
         try:
-            return self._solve(problem, reducer, gradient_step, timings)
+            self._queue(problem, reducer, gradient_step, timings, None)
+            return self.read(problem)
         except moderngl.Error as exc:
             raise ShaderError(f"the GPU's LM loop failed: {exc}") from None
 
-    def _solve(self, problem: LevelProblem, reducer: GramReducer, gradient_step: bool,
-               timings: dict[str, float] | None) -> LevelOutcome:
+    def queue(self, problem: LevelProblem, reducer: GramReducer, chain_from: GpuLevelLM | None = None) -> None:
+        """Queue the level without waiting for it (read() gets the outcome). With `chain_from`, the level
+        queued before it on the same projector: this one starts where that one ends, its first evaluation
+        made here (problem.base, lo and hi are then made on the GPU). Without, as solve()."""
+        try:
+            self._queue(problem, reducer, True, None, chain_from)
+        except moderngl.Error as exc:
+            raise ShaderError(f"the GPU's LM loop failed: {exc}") from None
+
+    def _queue(self, problem: LevelProblem, reducer: GramReducer, gradient_step: bool,
+               timings: dict[str, float] | None, chain_from: GpuLevelLM | None) -> None:
         pr, p = self.projector, len(problem.cols)
         if not 1 <= p <= MAX_PARAMS:
             raise ProjectorError(f"the GPU's LM takes 1 to {MAX_PARAMS} free controls, got {p}")
@@ -138,6 +160,20 @@ class GpuLevelLM:
         pr._bind_mesh()  # positions, UVs, indices and the pose, for every pass of the loop
         self._bind()
         timed = _Timer(self.ctx, timings)
+        if chain_from is not None:  # the start's pose where the level before ends, then its evaluation
+            if not problem.start_on_gpu or problem.lower is None or problem.upper is None:
+                raise ProjectorError("a chained level makes its start on the GPU: no equations, but the ranges")
+            chain_from._state.bind_to_storage_buffer(17)
+            self._step(3)
+            pr.deform_pass()
+            if shadow_on_compute:
+                pr.compute_shadow_pass()
+            else:
+                pr.raster_shadow_pass()  # with the depth range of the frame's first level
+            pr.texel_pass(texels, gradient_step)
+            reducer.sigmas_on_gpu()
+            reducer.run()
+            self._bind()
         with timed("lm"):
             self._step(2 if problem.start_on_gpu else 0)
         for _ in range(problem.max_nfev):
@@ -155,16 +191,24 @@ class GpuLevelLM:
             with timed("lm"):
                 self._bind()
                 self._step(1)
-        st = np.frombuffer(self._state.read(size=8 * S_JTJ), dtype=np.float64)
-        vec = {name: st[at: at + p] for name, at in _AT.items()}
+
+    def read(self, problem: LevelProblem) -> LevelOutcome:
+        """The outcome of the level queued last on this loop (waits for the GPU)."""
+        p = len(problem.cols)
+        try:
+            st = np.frombuffer(self._state.read(size=8 * S_JTJ), dtype=np.float64)
+        except moderngl.Error as exc:
+            raise ShaderError(f"the GPU's LM loop failed: {exc}") from None
+        vec = {name: st[at: at + p].copy() for name, at in _AT.items()}
         trials = int(round(st[S_NFEV]))
 
         def counts(at: int) -> tuple[int, int]:
             return int(round(st[at])), int(round(st[at + 1]))
 
-        return LevelOutcome(vec["x"].copy(), float(st[S_COST]), vec["held"] > 0.5, trials, counts(S_LAST_VALID),
+        return LevelOutcome(vec["x"], float(st[S_COST]), vec["held"] > 0.5, trials, counts(S_LAST_VALID),
                             WHY.get(int(round(st[S_WHY])), "unknown"), float(st[S_INITIAL_COST]),
-                            counts(S_START_VALID), bool(st[S_SKIPPED] > 0.5))
+                            counts(S_START_VALID), bool(st[S_SKIPPED] > 0.5),
+                            st[S_BASE: S_BASE + self.projector.rig.n_params].copy(), vec["lo"], vec["hi"])
 
     def _pack(self, pb: LevelProblem) -> np.ndarray:
         p = len(pb.cols)
@@ -177,7 +221,8 @@ class GpuLevelLM:
             st[S_REF_W + q], st[S_N_SEEN + q] = w, n
         st[S_MIN_VALID], st[S_MIN_TEXELS] = pb.min_valid, pb.min_texels
         values = {"lo": pb.lo, "hi": pb.hi, "scale": pb.scale, "d2": pb.d2, "jtr": pb.jtr,
-                  "prior": pb.prior if pb.prior is not None else np.zeros(p), "default": pb.defaults}
+                  "prior": pb.prior if pb.prior is not None else np.zeros(p), "default": pb.defaults,
+                  "lower": pb.lower, "upper": pb.upper}
         for name, v in values.items():
             if v is not None:
                 st[_AT[name]: _AT[name] + p] = v

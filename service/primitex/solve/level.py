@@ -433,6 +433,31 @@ def uses_own_lm(settings: SolveSettings) -> bool:
     return resolve_solver(settings) in ("gpu", "cpu") and settings.bounds != "trf"
 
 
+def solve_levels_on_gpu(solvers: list[LevelSolver], theta: np.ndarray, free: np.ndarray, min_valid: float = 0.0,
+                        min_texels: int = 0) -> list[LevelResult]:
+    """A frame's levels, coarse to fine, queued on the GPU at once: each starts where the one before ends
+    (lm.comp's chain), so the host waits for the GPU once a frame instead of once a level. Every solver must
+    say `level_queueable(free)`, and all share one projector."""
+    theta = np.clip(np.asarray(theta, dtype=np.float64), solvers[0].rig.lower, solvers[0].rig.upper)
+    free = np.asarray(free, dtype=np.int64)
+    queued: list[tuple[GpuLevelLM, LevelProblem]] = []
+    try:
+        for i, solver in enumerate(solvers):
+            chain = queued[-1][0] if queued else None
+            queued.append(solver._queue_on_gpu(theta if i == 0 else None, free, min_valid, min_texels, chain))
+        return [solver._finish_on_gpu(lm, problem, last=i == len(solvers) - 1)
+                for i, (solver, (lm, problem)) in enumerate(zip(solvers, queued, strict=True))]
+    except ShaderError as exc:  # a driver that cannot run the chained levels: level by level, as before
+        log.warning("the frame queued on the GPU is unusable here (%s); solving level by level", exc)
+        _gpu_lm_failed.append(str(exc))
+        out = []
+        for solver in solvers:
+            res = solver.solve(theta, free, min_valid, min_texels)
+            theta = res.theta if not res.skipped else theta
+            out.append(res)
+        return out
+
+
 class LevelSolver:
     """Solves one level: minimise the metric against the references over the free controls."""
 
@@ -644,6 +669,10 @@ class LevelSolver:
         n_valid, n_seen = self.last_counts
         return LevelResult(theta, cost, initial_cost, self.nfev, n_valid / max(n_seen, 1), active)
 
+    def level_queueable(self, free: np.ndarray) -> bool:
+        """Whether this level can be queued on the GPU whole (solve_levels_on_gpu)."""
+        return self._level_on_gpu_usable(free)
+
     def _level_on_gpu_usable(self, free: np.ndarray) -> bool:
         """Whether the whole level, its first evaluation included, is queued on the GPU (`_solve_on_gpu`): LM
         on the GPU with projected bounds, once this process's first-use checks of the reduction and of
@@ -658,42 +687,67 @@ class LevelSolver:
         """`solve` with everything on the GPU: the first evaluation's sigmas (sigmas.comp), its normal
         equations and the skip test (lm.comp's start) as well as LM's steps. The host uploads the references
         and the constants, queues the level and reads its result once."""
+        lm, problem = self._queue_on_gpu(theta, free, min_valid, min_texels)
+        return self._finish_on_gpu(lm, problem, last=True)
+
+    def _queue_on_gpu(self, theta: np.ndarray | None, free: np.ndarray, min_valid: float, min_texels: int,
+                      chain_from: GpuLevelLM | None = None) -> tuple[GpuLevelLM, LevelProblem]:
+        """Queue this level on the GPU from theta, or (theta None) from where the level queued before it on
+        the same projector ends (`chain_from`); nothing is read back."""
         s, rig, data, pr = self.settings, self.rig, self.data, self.projector
-        pr.update_on_gpu(theta)
-        pr.sample(data.texels, gradient=True, read=False)
+        cols = free
         reducer = data.gram_reducer(pr)
         self._set_references(reducer)
-        cols = free
-        cols_kw = gram_columns(rig, data, theta, cols)
-        reducer.configure(cols_kw["col_kind"], len(cols_kw["rigid_v"]), s.hidden_cost)
-        reducer.write_pose(cols_kw["rigid_q"], cols_kw["rigid_v"], cols_kw["rot"], cols_kw["origin"])
-        reducer.sigmas_on_gpu()
-        reducer.run()
-        self.nfev += 1
+        kinds, entries = gram_layout(rig, data, cols)
+        if theta is not None:
+            pr.update_on_gpu(theta)
+            pr.sample(data.texels, gradient=True, read=False)
+            cols_kw = gram_columns(rig, data, theta, cols)
+            reducer.configure(kinds, len(entries), s.hidden_cost)
+            reducer.write_pose(cols_kw["rigid_q"], cols_kw["rigid_v"], cols_kw["rot"], cols_kw["origin"])
+            reducer.sigmas_on_gpu()
+            reducer.run()
+        else:
+            reducer.configure(kinds, len(entries), s.hidden_cost)
         scale = self.span[cols]
         assert self._n_seen is not None
+        base = theta.copy() if theta is not None else rig.defaults()
         problem = LevelProblem(
-            base=theta.copy(), cols=cols, scale=scale, lo=(rig.lower[cols] - theta[cols]) / scale,
-            hi=(rig.upper[cols] - theta[cols]) / scale, jtj=None, jtr=None, cost=0.0, d2=None,
-            prior=None if self.prior is None else self.prior[cols], defaults=rig.defaults()[cols],
+            base=base, cols=cols, scale=scale,
+            lo=None if theta is None else (rig.lower[cols] - theta[cols]) / scale,
+            hi=None if theta is None else (rig.upper[cols] - theta[cols]) / scale, jtj=None, jtr=None, cost=0.0,
+            d2=None, prior=None if self.prior is None else self.prior[cols], defaults=rig.defaults()[cols],
             prior_weight=s.temporal_weight, default_weight=s.default_weight,
-            ref_weights=[r.weight for r in self.references], n_seen=list(self._n_seen),
-            rigid_entries=gram_layout(rig, data, cols)[1], max_nfev=s.max_nfev, ftol=s.ftol, xtol=s.xtol,
-            project=True, min_valid=min_valid, min_texels=min_texels)
-        out = data.gpu_lm(pr).solve(problem, reducer, timings=self.pass_timings)
+            ref_weights=[r.weight for r in self.references], n_seen=list(self._n_seen), rigid_entries=entries,
+            max_nfev=s.max_nfev, ftol=s.ftol, xtol=s.xtol, project=True, min_valid=min_valid,
+            min_texels=min_texels, lower=rig.lower[cols], upper=rig.upper[cols])
+        lm = data.gpu_lm(pr)
+        if chain_from is None and theta is not None:
+            lm.queue(problem, reducer)
+        else:
+            lm.queue(problem, reducer, chain_from=chain_from)
+        return lm, problem
+
+    def _finish_on_gpu(self, lm: GpuLevelLM, problem: LevelProblem, last: bool) -> LevelResult:
+        """The LevelResult of a level queued by `_queue_on_gpu` (waits for it). `last`: the frame's last level
+        read, so the projector's mesh is put where it ended."""
+        out = lm.read(problem)
+        cols, scale = problem.cols, problem.scale
+        self.nfev += 1
         start_valid, start_seen = out.start_counts
+        theta = out.theta(cols, np.zeros(len(cols)))  # the level's start
         if out.skipped:
             self.last_counts = out.start_counts
             return LevelResult(theta, out.initial_cost, out.initial_cost, self.nfev,
                                start_valid / max(start_seen, 1), skipped=True)
         self.nfev += out.trials
         self.last_counts = out.last_counts if out.trials else out.start_counts
-        x = out.x
-        result = theta.copy()
-        result[cols] = theta[cols] + x * scale
+        result = out.theta(cols, scale)
         eps = 1e-12
-        at_bound = (x <= problem.lo + eps) | (x >= problem.hi - eps)
-        pr.update_on_gpu(result)  # the mesh where the solve ended (the loop left its last trial)
+        assert out.lo is not None and out.hi is not None
+        at_bound = (out.x <= out.lo + eps) | (out.x >= out.hi - eps)
+        if last:
+            self.projector.update_on_gpu(result)  # the mesh where the solve ended (the loop left its last trial)
         n_valid, n_seen = self.last_counts
         return LevelResult(result, out.cost, out.initial_cost, self.nfev, n_valid / max(n_seen, 1),
                            [int(c) for c in cols[out.held & at_bound]])

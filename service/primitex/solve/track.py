@@ -24,7 +24,7 @@ from ..gl.programs import ShaderError
 from ..gl.projector import Projector, ProjectorSettings
 from ..plates import PlateSequence
 from ..rig.model import Rig
-from .level import LevelData, LevelSolver, SolveSettings, uses_gpu
+from .level import LevelData, LevelResult, LevelSolver, SolveSettings, solve_levels_on_gpu, uses_gpu
 from .metric import Reference
 from .prefilter import EPS as PLATE_EPS
 from .prefilter import log_highpass
@@ -182,12 +182,21 @@ class ShotTracker:
         theta = init.copy()
         stats: dict[str, Any] = {"cost": {}, "initial_cost": {}, "iterations": {}, "valid_fraction": {},
                                  "warnings": []}
+        solvers = []
         for size in s.levels:
             refs = [previous[size]]
             if anchor is not None and anchor is not previous and s.anchor_weight > 0:
                 refs.append(replace(anchor[size], weight=s.anchor_weight))
-            solver = LevelSolver(self.rig, self.projector, self._level(size), refs, s, prior)
-            res = solver.solve(theta, self.free, min_valid=MIN_VALID_FRACTION, min_texels=MIN_VALID_TEXELS)
+            solvers.append(LevelSolver(self.rig, self.projector, self._level(size), refs, s, prior))
+        queued: list[LevelResult] | None = None
+        if all(solver.level_queueable(self.free) for solver in solvers):
+            # the whole frame on the GPU: one wait for it instead of one a level
+            queued = solve_levels_on_gpu(solvers, theta, self.free, MIN_VALID_FRACTION, MIN_VALID_TEXELS)
+        for level_index, (size, solver) in enumerate(zip(s.levels, solvers, strict=True)):
+            if queued is not None:
+                res = queued[level_index]
+            else:
+                res = solver.solve(theta, self.free, min_valid=MIN_VALID_FRACTION, min_texels=MIN_VALID_TEXELS)
             if res.skipped:
                 stats["warnings"].append(
                     f"level {size}: too few texels valid in both frames ({res.valid_fraction:.1%} of those the "
