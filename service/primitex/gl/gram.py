@@ -9,8 +9,8 @@ back (P+6)^2 floats per reference instead of the texels x controls Jacobian.
 from __future__ import annotations
 
 import itertools
-from collections.abc import Sequence
-from functools import cache
+from collections.abc import Callable, Sequence
+from functools import cache, partial
 
 import moderngl
 import numpy as np
@@ -197,6 +197,13 @@ class GramReducer:
             s.run(group_x=self.sum_groups)
         else:
             s.run_indirect(indirect, sum_offset)
+
+    def loop_calls(self, indirect: moderngl.Buffer, gram_offset: int, sum_offset: int) -> list[Callable[[], None]]:
+        """The bare dispatches of run(indirect, ...) for a loop that has just run it in full (bindings and
+        uniforms left as run() made them)."""
+        barrier = self.ctx.memory_barrier
+        return [partial(self._gram.run_indirect, indirect, gram_offset), barrier,
+                partial(self._sum.run_indirect, indirect, sum_offset), barrier]
 
     @property
     def sum_groups(self) -> int:

@@ -11,7 +11,9 @@ bookkeeping and uniform writes per step. The algorithm is solve/level.py's `_lm_
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
 
 import moderngl
 import numpy as np
@@ -160,6 +162,7 @@ class GpuLevelLM:
         pr._bind_mesh()  # positions, UVs, indices and the pose, for every pass of the loop
         self._bind()
         timed = _Timer(self.ctx, timings)
+        calls: list[Callable[[], None]] = []
         if chain_from is not None:  # the start's pose where the level before ends, then its evaluation
             if not problem.start_on_gpu or problem.lower is None or problem.upper is None:
                 raise ProjectorError("a chained level makes its start on the GPU: no equations, but the ranges")
@@ -176,7 +179,11 @@ class GpuLevelLM:
             self._bind()
         with timed("lm"):
             self._step(2 if problem.start_on_gpu else 0)
-        for _ in range(problem.max_nfev):
+        for step in range(problem.max_nfev):
+            if step and timings is None:  # after one full step every binding and uniform stands: bare calls
+                for call in calls:
+                    call()
+                continue
             with timed("deform"):
                 pr.deform_pass(self._args, 4 * ARG_DEFORM)
             with timed("shadow"):
@@ -191,6 +198,11 @@ class GpuLevelLM:
             with timed("lm"):
                 self._bind()
                 self._step(1)
+            if step == 0:
+                calls = (pr.loop_calls(self._args, 4 * ARG_DEFORM, 4 * ARG_DRAW, 4 * ARG_RASTER, 4 * ARG_RESOLVE,
+                                       texels, 4 * ARG_TEXELS)
+                         + reducer.loop_calls(self._args, 4 * ARG_GRAM, 4 * ARG_SUM)
+                         + [partial(self._prog.run, 1), self.ctx.memory_barrier])
 
     def read(self, problem: LevelProblem) -> LevelOutcome:
         """The outcome of the level queued last on this loop (waits for the GPU)."""

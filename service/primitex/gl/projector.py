@@ -9,7 +9,9 @@ Output is float32 RGBA (alpha = validity) in the glTF UV layout: row 0 of the ar
 from __future__ import annotations
 
 import itertools
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import partial
 
 import moderngl
 import numpy as np
@@ -474,6 +476,27 @@ class Projector:
             resolve.run_indirect(indirect, resolve_offset)
         self.ctx.memory_barrier()
         self._dirty_shadow = False
+
+    def loop_calls(self, indirect: moderngl.Buffer, deform_offset: int, draw_offset: int, raster_offset: int,
+                   resolve_offset: int, texels: TexelSet, texels_offset: int) -> list[Callable[[], None]]:
+        """The bare dispatches of one solver step's deform, shadow and texel passes, `indirect`, for a loop
+        that has just run each of them in full (deform_pass, the shadow pass, texel_pass): bindings, uniforms
+        and the framebuffer are left as those made them, so a step needs only these calls."""
+        barrier = self.ctx.memory_barrier
+        assert self._deform is not None and self._shadow is not None
+        deform = self._deform[2]
+        calls: list[Callable[[], None]] = [partial(deform.run_indirect, indirect, deform_offset), barrier]
+        if self.shadow_on_compute:
+            raster, resolve = compute(self.ctx, "shadow_raster.comp"), compute(self.ctx, "shadow_resolve.comp")
+            calls += [partial(raster.run_indirect, indirect, raster_offset), barrier,
+                      partial(resolve.run_indirect, indirect, resolve_offset), barrier]
+        else:
+            fbo = self._shadow[2]
+            calls += [partial(fbo.clear, FAR_AWAY, FAR_AWAY, FAR_AWAY, FAR_AWAY, depth=1.0),
+                      partial(self._vao_depth.render_indirect, indirect, moderngl.TRIANGLES, 1, draw_offset // 20),
+                      barrier]
+        calls += [partial(self._texel_prog.run_indirect, indirect, texels_offset), barrier]
+        return calls
 
     @property
     def raster_groups(self) -> int:
