@@ -116,6 +116,8 @@ def gpu_loop_times(shot: Shot, tracker: ShotTracker, data: Any, ref: Any, theta:
         ctx.finish()
         return time.perf_counter() - t0
 
+    # untimed: the process's first-use checks of the reduction and of lm.comp (one host solve besides)
+    LevelSolver(shot.rig, tracker.projector, data, refs, settings, theta).solve(theta, cols)
     first = LevelSolver(shot.rig, tracker.projector, data, refs, settings, theta)
     first_s = timed(lambda: first.normal_equations(theta, cols))
     solver = LevelSolver(shot.rig, tracker.projector, data, refs, settings, theta)

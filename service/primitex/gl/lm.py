@@ -133,12 +133,14 @@ class GpuLevelLM:
         except moderngl.Error as exc:
             raise ShaderError(f"the GPU's LM loop failed: {exc}") from None
 
-    def queue(self, problem: LevelProblem, reducer: GramReducer, chain_from: GpuLevelLM | None = None) -> None:
+    def queue(self, problem: LevelProblem, reducer: GramReducer, chain_from: GpuLevelLM | None = None,
+              timings: dict[str, float] | None = None) -> None:
         """Queue the level without waiting for it (read() gets the outcome). With `chain_from`, the level
         queued before it on the same projector: this one starts where that one ends, its first evaluation
-        made here (problem.base, lo and hi are then made on the GPU). Without, as solve()."""
+        made here (problem.base, lo and hi are then made on the GPU). Without, as solve(); `timings` as
+        there."""
         try:
-            self._queue(problem, reducer, True, None, chain_from)
+            self._queue(problem, reducer, True, timings, chain_from)
         except moderngl.Error as exc:
             raise ShaderError(f"the GPU's LM loop failed: {exc}") from None
 

@@ -722,10 +722,7 @@ class LevelSolver:
             max_nfev=s.max_nfev, ftol=s.ftol, xtol=s.xtol, project=True, min_valid=min_valid,
             min_texels=min_texels, lower=rig.lower[cols], upper=rig.upper[cols])
         lm = data.gpu_lm(pr)
-        if chain_from is None and theta is not None:
-            lm.queue(problem, reducer)
-        else:
-            lm.queue(problem, reducer, chain_from=chain_from)
+        lm.queue(problem, reducer, chain_from=chain_from, timings=self.pass_timings)
         return lm, problem
 
     def _finish_on_gpu(self, lm: GpuLevelLM, problem: LevelProblem, last: bool) -> LevelResult:
