@@ -543,3 +543,26 @@ def test_a_frame_queued_whole_solves_as_level_by_level(shot, monkeypatch, min_va
     assert all(r.skipped for r in out[False]) == (min_valid > 1)
     if min_valid < 1:
         assert all(r.cost < 0.99 * r.initial_cost and r.nfev > 3 for r in out[False])  # real solves
+
+
+def test_pass_timings_of_the_gpu_loop_leave_its_answer_alone(shot, monkeypatch):
+    """With pass_timings set (benchmarks), every pass of the queued level is waited for and timed under its
+    name; the level's answer is the untimed one's."""
+    import primitex.solve.level as level
+
+    monkeypatch.setattr(level, "_gpu_checked", [True])
+    monkeypatch.setattr(level, "_gpu_lm_checked", [True])
+    monkeypatch.setattr(level, "_gpu_lm_failed", [])
+    tr, refs = _level_problem(shot, "gpu")
+    theta = shot.truth[shot.frames[0]] + 0.03
+    free = np.arange(shot.rig.n_params)
+    res = []
+    timings: dict[str, float] = {}
+    for timed in (False, True):
+        solver = LevelSolver(shot.rig, tr.projector, tr._level(SIZE), [refs[SIZE]], _settings(solver="gpu"), theta)
+        if timed:
+            solver.pass_timings = timings
+        res.append(solver.solve(theta, free))
+    np.testing.assert_array_equal(res[0].theta, res[1].theta)
+    assert res[0].nfev == res[1].nfev > 2
+    assert set(timings) == {"lm", "deform", "shadow", "texels", "gram"} and min(timings.values()) > 0
