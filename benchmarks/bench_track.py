@@ -27,7 +27,7 @@ from typing import Any
 
 from primitex.plates import PlateSequence
 from primitex.solve.evaluate import accuracy
-from primitex.solve.level import SolveSettings
+from primitex.solve.settings import SolveSettings
 from primitex.solve.track import ShotTracker
 from primitex.synth.shot import Shot, make_shot
 

@@ -8,8 +8,8 @@ import pytest
 from primitex.gl.highpass import GpuHighpass, gaussian_weights
 from primitex.gl.projector import Projector, ProjectorError
 from primitex.plates import PlateSequence
-from primitex.solve.level import SolveSettings
 from primitex.solve.prefilter import EPS, log_highpass
+from primitex.solve.settings import SolveSettings
 from primitex.solve.track import ShotTracker
 
 

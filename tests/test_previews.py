@@ -10,8 +10,8 @@ import OpenImageIO as oiio
 import pytest
 
 from primitex.plates import PlateSequence
-from primitex.solve.level import SolveSettings
 from primitex.solve.previews import GAP, write_previews
+from primitex.solve.settings import SolveSettings
 from primitex.solve.track import ShotTracker
 
 LEVELS = (64, 128)

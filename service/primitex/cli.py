@@ -27,7 +27,7 @@ if TYPE_CHECKING:
     from .camera import CameraFile
     from .plates import PlateSequence
     from .rig.model import Rig
-    from .solve.level import SolveSettings
+    from .solve.settings import SolveSettings
     from .solve.track import TrackResult
 
 DEFAULT_DEMO_DIR = "primitex-demo"
@@ -364,7 +364,7 @@ def run_track(req: TrackRequest, stdout: TextIO | None = None, stderr: TextIO | 
     from .plates import PlateSequence, format_frames
     from .rig import load_rig
     from .solve.jobs import mask_function
-    from .solve.level import SolveSettings
+    from .solve.settings import SolveSettings
     from .solve.track import TrackError, TrackResult
 
     out_s = stdout or sys.stdout
@@ -428,7 +428,7 @@ def run_track(req: TrackRequest, stdout: TextIO | None = None, stderr: TextIO | 
             raise CLIError(f"--jacobian {req.jacobian!r}: use analytic or fd")
         settings = replace(settings, jacobian=req.jacobian)
     if req.solver is not None:
-        from .solve.level import SOLVERS
+        from .solve.settings import SOLVERS
 
         if req.solver not in SOLVERS:
             raise CLIError(f"--solver {req.solver!r}: use {', '.join(SOLVERS)}")
@@ -634,7 +634,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     levels = parse_levels(args.levels) if args.levels else ((256, 512) if args.quick else None)
     if n_frames < 2:
         raise CLIError(f"--frames {n_frames}: the demo needs at least 2 frames (a key and one to solve)")
-    from .solve.level import SolveSettings
+    from .solve.settings import SolveSettings
 
     levels = levels or SolveSettings().levels
     albedo = 512 if args.quick else 2048

@@ -14,8 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from .level import SolveSettings
 from .segments import Segment, solve_segment
+from .settings import SolveSettings
 from .track import ShotTracker, TrackError
 
 ParamsDict = dict[str, float]

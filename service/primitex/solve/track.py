@@ -24,10 +24,11 @@ from ..gl.programs import ShaderError
 from ..gl.projector import Projector, ProjectorSettings
 from ..plates import PlateSequence
 from ..rig.model import Rig
-from .level import LevelData, LevelResult, LevelSolver, SolveSettings, solve_levels_on_gpu, uses_gpu
+from .level import LevelData, LevelResult, LevelSolver, solve_levels_on_gpu, uses_gpu
 from .metric import Reference
 from .prefilter import EPS as PLATE_EPS
 from .prefilter import log_highpass
+from .settings import SolveSettings
 
 log = logging.getLogger("primitex.solve")
 

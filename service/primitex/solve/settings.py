@@ -1,0 +1,80 @@
+"""The per-frame solve's settings (`SolveSettings`): its knobs and defaults, checked on construction.
+
+The defaults are the benchmarks' best (docs/accuracy.md, docs/performance.md); solve/level.py solves with
+them and the CLI, the service and the benchmarks make them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+BOUNDS = ("projected", "active-set", "clamp", "trf", "none")
+SOLVERS = ("auto", "gpu", "cpu", "scipy")
+
+
+@dataclass(frozen=True)
+class SolveSettings:
+    """Knobs of the per-frame solve (defaults are the benchmark's best; see docs/accuracy.md)."""
+
+    levels: tuple[int, ...] = (256, 512, 1024, 2048)
+    # texels per level used by the solve (a fixed random subset above this); one number for every level or
+    # one per level, coarse to fine
+    max_texels: int | tuple[int, ...] = 32768
+    max_nfev: int = 6  # LM evaluations per level (later active-set rounds get half)
+    hidden_cost: float = 1.0  # valid-set shrinkage penalty (normalised units); 0 = the paper's metric
+    temporal_weight: float = 0.01  # pull towards the previous frame's controls (benchmark: RMSE 0.0189 -> 0.0170)
+    default_weight: float = 0.0  # pull towards the rig defaults
+    # start each frame at prev + predict * (prev - the one before): constant velocity (benchmark, 12 frames,
+    # true camera: 0.240 px -> 0.133 px mean vertex error, 28 -> 25 evaluations per frame)
+    predict: float = 1.0
+    # weight of the key frame's texture as a second reference (drift); 1.0 with keys set through the camera: head
+    # RMSE 0.0213 -> 0.0182, ICT 0.469 -> 0.447 px on the plate against 0.5 (docs/accuracy.md)
+    anchor_weight: float = 1.0
+    # "projected" (our LM keeps controls in range at every step: those at a bound that the gradient pushes out
+    # are held there, the others stepped and the step clipped to the box; the scipy solver does "active-set"
+    # instead), "active-set" (lm, then controls past their range fixed at it and the rest solved again),
+    # "clamp" (lm, then clamped), "trf" (scipy trf with bounds), "none"
+    bounds: str = "projected"
+    jacobian: str = "analytic"  # or "fd": finite differences, one GPU pass per control (reference)
+    fd_step: float = 1e-3  # finite-difference step as a fraction of each control's range
+    # per-control relevance regions (the paper's future work 1): a control's Jacobian is kept only on the
+    # texels it moves by more than relevance_min_m over its range, and texels no free control moves
+    # are left out of the solve (they carry only noise)
+    relevance: bool = False
+    relevance_min_m: float = 1e-4
+    plate_filter: str = "log-highpass"  # or "none" (the paper: plates as they are)
+    # robust weights (opt-in): each level's texels weighted by 1/sqrt(1 + r^2/c^2), r their residual where the
+    # level's solve starts (normalised units), so texels no motion explains (shading that changes on a moving
+    # lip, occluders) pull less. 0 = off. It helps the lit ICT face (24 frames: RMSE 0.0533 -> 0.0338 at 0.5)
+    # and hurts the procedural head (0.0197 -> 0.0260 at 1.0), whose lips carry mouthPucker's signal in
+    # exactly such texels: docs/accuracy.md. The numpy paths only (the gpu path falls back to cpu).
+    robust_c: float = 0.0
+    filter_sigma_px: float = 8.0
+    ftol: float = 1e-3
+    xtol: float = 1e-3
+    seed: int = 0
+    # "gpu": J^T J, J^T r, cost reduced on the GPU + our LM on the normal equations; "cpu": numpy reductions +
+    # our LM; "scipy": numpy reductions + scipy's MINPACK LM (the reference); "auto": gpu on a hardware GPU,
+    # cpu on llvmpipe. fd Jacobians and relevance regions reduce with numpy; trf bounds use scipy.
+    solver: str = "auto"
+    # gpu path: LM's steps solved on the GPU too (gl/lm.py: the level's loop queued at once, one read-back per
+    # level); False: our LM on the host, one read-back per step (the two agree: tests/test_gram.py)
+    gpu_lm: bool = True
+
+    def __post_init__(self) -> None:
+        for name, allowed in (("bounds", BOUNDS), ("jacobian", ("analytic", "fd")), ("solver", SOLVERS),
+                              ("plate_filter", ("log-highpass", "none"))):
+            value = getattr(self, name)
+            if value not in allowed:
+                raise ValueError(f"{name} must be one of {', '.join(allowed)}, got {value!r}")
+        if not self.robust_c >= 0:
+            raise ValueError(f"robust_c must be 0 (off) or positive, got {self.robust_c!r}")
+
+    def texel_budget(self, size: int) -> int:
+        """max_texels for the level of texture size `size`."""
+        if isinstance(self.max_texels, int):
+            return self.max_texels
+        budgets = tuple(int(b) for b in self.max_texels)
+        if len(budgets) != len(self.levels):
+            raise ValueError(f"max_texels has {len(budgets)} values for {len(self.levels)} levels")
+        return budgets[self.levels.index(size)]
