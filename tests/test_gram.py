@@ -504,10 +504,11 @@ def test_lm_on_the_gpu_with_the_compute_shadow_pass(shot, monkeypatch):
     np.testing.assert_allclose(raster.theta, gpu.theta, atol=2e-3 * np.max(rig.upper - rig.lower))
 
 
-@pytest.mark.parametrize("min_valid", [0.05, 1.01])
-def test_a_frame_queued_whole_solves_as_level_by_level(shot, monkeypatch, min_valid):
+@pytest.mark.parametrize("min_valid, locked", [(0.05, False), (1.01, False), (0.05, True)])
+def test_a_frame_queued_whole_solves_as_level_by_level(shot, monkeypatch, min_valid, locked):
     """solve_levels_on_gpu chains a frame's levels on the GPU (each starts where the one before ends, made by
-    lm.comp) and waits once: the same results as the host's level-by-level solve, skipped levels included."""
+    lm.comp) and waits once: the same results as the host's level-by-level solve, skipped levels and locked
+    controls (kept where they start) included."""
     import primitex.solve.level as level
 
     monkeypatch.setattr(level, "_gpu_checked", [True])
@@ -517,6 +518,8 @@ def test_a_frame_queued_whole_solves_as_level_by_level(shot, monkeypatch, min_va
     rig = shot.rig
     theta = shot.truth[shot.frames[0]] + np.where(rig.is_rigid(), 0.3, 0.05)
     free = np.arange(rig.n_params)
+    if locked:  # a blendshape and a rigid control held where they start
+        free = np.delete(free, [1, int(np.flatnonzero(rig.is_rigid())[2])])
     out = {}
     for on_gpu in (False, True):
         settings = _settings(solver="gpu", gpu_lm=on_gpu)
@@ -541,6 +544,9 @@ def test_a_frame_queued_whole_solves_as_level_by_level(shot, monkeypatch, min_va
         np.testing.assert_allclose(gpu.theta, host.theta, atol=2e-5 * np.max(rig.upper - rig.lower))
         assert sorted(gpu.active) == sorted(host.active)
     assert all(r.skipped for r in out[False]) == (min_valid > 1)
+    held = np.setdiff1d(np.arange(rig.n_params), free)
+    for r in out[True]:
+        np.testing.assert_array_equal(r.theta[held], np.clip(theta, rig.lower, rig.upper)[held])
     if min_valid < 1:
         assert all(r.cost < 0.99 * r.initial_cost and r.nfev > 3 for r in out[False])  # real solves
 
