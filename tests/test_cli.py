@@ -385,3 +385,28 @@ def test_track_solver_paths_agree(shot, tracked, tmp_path) -> None:
         # different steps)
         assert np.abs(a - b)[~rig.is_rigid()].max() < 0.1
         assert np.sqrt(np.mean((a - truth)[~rig.is_rigid()] ** 2)) < 0.1
+
+
+def test_track_names_a_plate_with_nan_pixels(shot, tmp_path) -> None:
+    """A plate that holds NaN pixels (a broken render) stops the track with one line naming its file."""
+    import shutil
+
+    import OpenImageIO as oiio
+
+    plates = tmp_path / "plates"
+    shutil.copytree(Path(shot.plate_pattern).parent, plates)
+    bad = plates / Path(shot.plate_pattern).name.replace("####", str(shot.frames[2]))
+    inp = oiio.ImageInput.open(str(bad))
+    pixels = inp.read_image(format="float")
+    spec = inp.spec()
+    inp.close()
+    pixels[10:12, 20, 0] = np.nan
+    out = oiio.ImageOutput.create(str(bad))
+    out.open(str(bad), spec)
+    out.write_image(pixels)
+    out.close()
+    argv = track_argv(shot, tmp_path / "result.json", "--no-progress")
+    argv[argv.index("--plates") + 1] = str(plates / Path(shot.plate_pattern).name)
+    rc, _, se = run(argv)
+    assert rc == 2
+    assert bad.name in se and "2 pixel(s) hold NaN" in se and "Traceback" not in se, se

@@ -534,9 +534,16 @@ class PlateSequence:
         return _apply_colorspace(data, self.colorspace, alpha, associated)
 
     def read_rgb(self, frame: int) -> np.ndarray:
-        """One frame as float32 (H, W, 3): gray replicated, alpha and extra channels dropped."""
-        data, names, alpha, associated = _read(self.path(frame))
-        return _rgb(_apply_colorspace(data, self.colorspace, alpha, associated), names, alpha)
+        """One frame as float32 (H, W, 3): gray replicated, alpha and extra channels dropped. A plate with NaN
+        or infinite pixels raises PlateError naming the file (checked here, on the reading thread, so the
+        solve need not check again)."""
+        path = self.path(frame)
+        data, names, alpha, associated = _read(path)
+        rgb = _rgb(_apply_colorspace(data, self.colorspace, alpha, associated), names, alpha)
+        if rgb.size and not (np.isfinite(rgb.min()) and np.isfinite(rgb.max())):  # NaN propagates through both
+            bad = int((~np.isfinite(rgb)).any(axis=-1).sum())
+            raise PlateError(f"{path}: {bad} pixel(s) hold NaN or infinite values")
+        return rgb
 
 
 # ----------------------------------------------------------------------------------------------------------------

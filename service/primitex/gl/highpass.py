@@ -50,17 +50,18 @@ class GpuHighpass:
         self._coarse: tuple[moderngl.Texture, moderngl.Texture] | None = None
         self._step = 0
 
-    def set_plate(self, image: np.ndarray, sigma_px: float, eps: float) -> None:
+    def set_plate(self, image: np.ndarray, sigma_px: float, eps: float, checked: bool = False) -> None:
         """Upload the raw plate (H, W, 3) and make the projector sample its log high-pass over the face mask
         (the shadow map of the current mesh and camera: set them first); `eps` floors the plate before the log
-        (solve.prefilter.EPS). A driver that cannot run the passes raises ShaderError."""
+        (solve.prefilter.EPS). `checked`: the caller has made sure the plate is finite (PlateSequence.read_rgb
+        does). A driver that cannot run the passes raises ShaderError."""
         img = np.asarray(image, dtype=np.float32)
         cam = self.projector.camera
         if cam is None:
             raise ProjectorError("set the camera (and the mesh) before filtering a plate on the GPU")
         if img.ndim != 3 or img.shape[2] < 3 or (img.shape[1], img.shape[0]) != cam.resolution:
             raise ProjectorError(f"plate must be {cam.height}x{cam.width}x3, got shape {img.shape}")
-        if not all_finite(img[:, :, :3]):
+        if not checked and not all_finite(img[:, :, :3]):
             raise ProjectorError("the plate holds NaN or infinite values")
         step = max(1, min(4, int(sigma_px // 2)))
         weights = gaussian_weights(sigma_px / step)

@@ -141,7 +141,8 @@ class ShotTracker:
                 self.projector.update_on_gpu(theta)
                 if self._highpass is None:
                     self._highpass = GpuHighpass(self.projector)
-                self._highpass.set_plate(self._plate(frame), self.settings.filter_sigma_px, PLATE_EPS)
+                # plates come from PlateSequence.read_rgb, which checked them finite on the reading thread
+                self._highpass.set_plate(self._plate(frame), self.settings.filter_sigma_px, PLATE_EPS, checked=True)
                 return
             except ShaderError as exc:  # a driver that cannot run it: numpy's filter
                 log.warning("the GPU plate filter is unusable on this machine (%s); filtering with numpy", exc)
