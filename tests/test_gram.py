@@ -572,3 +572,36 @@ def test_pass_timings_of_the_gpu_loop_leave_its_answer_alone(shot, monkeypatch):
     np.testing.assert_array_equal(res[0].theta, res[1].theta)
     assert res[0].nfev == res[1].nfev > 2
     assert set(timings) == {"lm", "deform", "shadow", "texels", "gram"} and min(timings.values()) > 0
+
+
+def test_lm_loops_of_two_rigs_keep_their_own_constants(shot, monkeypatch):
+    """lm.comp is shared by every loop, each keyed by a token that is never reused: a loop made after another
+    one was freed (another rig: a pivot elsewhere, the same controls) solves with its own rig's constants."""
+    import gc
+
+    import primitex.solve.level as level
+
+    monkeypatch.setattr(level, "_gpu_checked", [True])
+    monkeypatch.setattr(level, "_gpu_lm_checked", [True])
+    monkeypatch.setattr(level, "_gpu_lm_failed", [])
+    f0, f1 = shot.frames[:2]
+    free = np.arange(shot.rig.n_params)
+    moved = replace(shot.rig, pivot=shot.rig.pivot + np.array([0.03, -0.02, 0.01]))
+    for rig in (shot.rig, moved):
+        tr = ShotTracker(rig, shot.camera_true, PlateSequence(shot.plate_pattern, shot.frames), _settings(solver="gpu"))
+        try:
+            theta = shot.truth[f0] + np.where(rig.is_rigid(), 0.5, 0.03)
+            tr._show(f0, shot.truth[f0])
+            refs = tr.references(shot.truth[f0])
+            tr._show(f1, shot.truth[f0])
+            res = [LevelSolver(rig, tr.projector, tr._level(SIZE), [refs[SIZE]],
+                               _settings(solver="gpu", gpu_lm=on_gpu), prior=theta).solve(theta, free)
+                   for on_gpu in (False, True)]
+            np.testing.assert_allclose(res[1].theta, res[0].theta, atol=2e-5 * np.max(rig.upper - rig.lower))
+            assert res[1].cost == pytest.approx(res[0].cost, rel=1e-5)
+        finally:
+            for data in tr._levels.values():
+                data.release()
+            tr.projector.release()
+            del tr
+            gc.collect()

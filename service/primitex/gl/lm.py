@@ -10,6 +10,7 @@ bookkeeping and uniform writes per step. The algorithm is solve/level.py's `_lm_
 
 from __future__ import annotations
 
+import itertools
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -25,6 +26,7 @@ from .programs import ShaderError, compute, mark_uniforms, uniforms_hold
 from .projector import Projector, ProjectorError
 
 MAX_THETA = 256  # lm.comp's MAX_THETA
+_owners = itertools.count(1)
 # state layout in doubles: lm.comp's S_* constants
 S_COST, S_MU, S_NU, S_NFEV, S_DONE, S_FTOL, S_XTOL, S_W_PRIOR, S_W_DEFAULT = range(9)
 S_REF_W, S_N_SEEN, S_LAST_VALID, S_LAST_SEEN, S_WHY, S_TRIAL_COST = 9, 11, 13, 14, 15, 16
@@ -118,7 +120,7 @@ class GpuLevelLM:
         self._mix = self.ctx.buffer(mix.tobytes() if mix.size else b"\0" * 16)
         self._args = self.ctx.buffer(reserve=4 * 2 * N_ARGS)
         self._rigid_theta = [rig.rigid_index().get(k, -1) for k in RIGID_KINDS]
-        self._token = object()
+        self._token = next(_owners)  # names this loop's uniforms in the shared lm.comp (never reused)
 
     def solve(self, problem: LevelProblem, reducer: GramReducer, gradient_step: bool = True,
               timings: dict[str, float] | None = None) -> LevelOutcome:
@@ -248,7 +250,7 @@ class GpuLevelLM:
     def _uniforms(self, pb: LevelProblem, n_refs: int) -> None:
         prog, rig = self._prog, self.projector.rig
         kinds = [RIGID_KINDS.index(k) for k in pb.rigid_entries]
-        key = (id(self._token), pb.cols.tobytes(), tuple(kinds), n_refs, pb.max_nfev, pb.project)
+        key = (self._token, pb.cols.tobytes(), tuple(kinds), n_refs, pb.max_nfev, pb.project)
         if uniforms_hold(prog, "solve", key):
             return
         prog["n_params"].value = len(pb.cols)
