@@ -15,9 +15,10 @@ from functools import lru_cache
 import moderngl
 import numpy as np
 
+from ..plates import all_finite
 from .context import activate
 from .programs import ShaderError, compute
-from .projector import Projector, ProjectorError, all_finite
+from .projector import Projector, ProjectorError
 
 MAX_RADIUS = 32  # as compiled into highpass_blur.comp (weights[65])
 GROUP = 8

@@ -17,6 +17,7 @@ import moderngl
 import numpy as np
 
 from ..camera import Camera, CameraError
+from ..plates import all_finite
 from ..rig.model import Rig
 from . import pose
 from .context import activate, get_context, software_renderer
@@ -125,12 +126,6 @@ class TexelSet:
 
 
 SAMPLE_FIELDS = 16  # per texel: rgb, valid, dI/dX for r, g, b (3 x 3), pixel x, y, depth
-
-
-def all_finite(a: np.ndarray) -> bool:
-    """No NaN or infinity in `a` (its min and max are finite: NaN propagates through both; twice as fast as
-    np.isfinite over a plate)."""
-    return a.size == 0 or bool(np.isfinite(a.min()) and np.isfinite(a.max()))
 
 
 def check_size(size: int) -> int:

@@ -57,6 +57,7 @@ from .metric import (
 from .settings import SolveSettings
 
 log = logging.getLogger("primitex.solve")
+AT_BOUND = 1e-12  # how close to a bound counts as at it (LM's scaled units)
 
 
 @dataclass
@@ -297,6 +298,12 @@ def _solve_damped(jtj: np.ndarray, jtr: np.ndarray, damping: np.ndarray, step: n
     if info != 0:
         raise np.linalg.LinAlgError(f"the damped normal equations are not positive definite (dposv info {info})")
     return h
+
+
+def _held_at_bound(cols: np.ndarray, x: np.ndarray, lo: np.ndarray, hi: np.ndarray, held: np.ndarray) -> list[int]:
+    """The controls LM's last step held that end at a bound (x within 1e-12 of lo or hi, scaled units)."""
+    at_bound = (x <= lo + AT_BOUND) | (x >= hi - AT_BOUND)
+    return [int(c) for c in np.asarray(cols)[held & at_bound]]
 
 
 def gpu_solver_available() -> bool:
@@ -550,7 +557,7 @@ class LevelSolver:
         lo, hi = self.rig.lower, self.rig.upper
         theta = np.clip(np.asarray(theta0, dtype=np.float64), lo, hi)
         free = np.asarray(free, dtype=np.int64)
-        if self._level_on_gpu_usable(free):
+        if self.level_queueable(free):
             try:
                 return self._solve_on_gpu(theta, free, min_valid, min_texels)
             except ShaderError as exc:  # a driver that cannot run the queued level: the host's evaluations
@@ -599,11 +606,8 @@ class LevelSolver:
         return LevelResult(theta, cost, initial_cost, self.nfev, n_valid / max(n_seen, 1), active)
 
     def level_queueable(self, free: np.ndarray) -> bool:
-        """Whether this level can be queued on the GPU whole (solve_levels_on_gpu)."""
-        return self._level_on_gpu_usable(free)
-
-    def _level_on_gpu_usable(self, free: np.ndarray) -> bool:
-        """Whether the whole level, its first evaluation included, is queued on the GPU (`_solve_on_gpu`): LM
+        """Whether the whole level, its first evaluation included, is queued on the GPU (`_solve_on_gpu`,
+        solve_levels_on_gpu): LM
         on the GPU with projected bounds, once this process's first-use checks of the reduction and of
         lm.comp have passed (the first level of a process goes the checked way)."""
         s = self.settings
@@ -628,28 +632,19 @@ class LevelSolver:
         reducer = data.gram_reducer(pr)
         self._set_references(reducer)
         kinds, entries = gram_layout(rig, data, cols)
-        if theta is not None:
+        reducer.configure(kinds, len(entries), s.hidden_cost)
+        if theta is not None:  # the start's pose from the host, and its evaluation (a chained level's: lm.py)
             pr.update_on_gpu(theta)
             pr.sample(data.texels, gradient=True, read=False)
             cols_kw = gram_columns(rig, data, theta, cols)
-            reducer.configure(kinds, len(entries), s.hidden_cost)
             reducer.write_pose(cols_kw["rigid_q"], cols_kw["rigid_v"], cols_kw["rot"], cols_kw["origin"])
             reducer.sigmas_on_gpu()
             reducer.run()
-        else:
-            reducer.configure(kinds, len(entries), s.hidden_cost)
-        scale = self.span[cols]
-        assert self._n_seen is not None
-        base = theta.copy() if theta is not None else rig.defaults()
-        problem = LevelProblem(
-            base=base, cols=cols, scale=scale,
-            lo=None if theta is None else (rig.lower[cols] - theta[cols]) / scale,
-            hi=None if theta is None else (rig.upper[cols] - theta[cols]) / scale, jtj=None, jtr=None, cost=0.0,
-            d2=None, prior=None if self.prior is None else self.prior[cols], defaults=rig.defaults()[cols],
-            prior_weight=s.temporal_weight, default_weight=s.default_weight,
-            ref_weights=[r.weight for r in self.references], n_seen=list(self._n_seen), rigid_entries=entries,
-            max_nfev=s.max_nfev, ftol=s.ftol, xtol=s.xtol, project=True, min_valid=min_valid,
-            min_texels=min_texels, lower=rig.lower[cols], upper=rig.upper[cols])
+        problem = self._problem(rig.defaults() if theta is None else theta, cols, s.max_nfev, jtj=None, jtr=None,
+                                cost=0.0, d2=None, min_valid=min_valid, min_texels=min_texels,
+                                lower=rig.lower[cols], upper=rig.upper[cols])
+        if theta is None:  # made on the GPU where the level before ends
+            problem.lo = problem.hi = None
         lm = data.gpu_lm(pr)
         lm.queue(problem, reducer, chain_from=chain_from, timings=self.pass_timings)
         return lm, problem
@@ -661,22 +656,19 @@ class LevelSolver:
         cols, scale = problem.cols, problem.scale
         self.nfev += 1
         start_valid, start_seen = out.start_counts
-        theta = out.theta(cols, np.zeros(len(cols)))  # the level's start
+        assert out.base is not None and out.lo is not None and out.hi is not None
         if out.skipped:
             self.last_counts = out.start_counts
-            return LevelResult(theta, out.initial_cost, out.initial_cost, self.nfev,
+            return LevelResult(out.base, out.initial_cost, out.initial_cost, self.nfev,
                                start_valid / max(start_seen, 1), skipped=True)
         self.nfev += out.trials
         self.last_counts = out.last_counts if out.trials else out.start_counts
         result = out.theta(cols, scale)
-        eps = 1e-12
-        assert out.lo is not None and out.hi is not None
-        at_bound = (out.x <= out.lo + eps) | (out.x >= out.hi - eps)
         if last:
             self.projector.update_on_gpu(result)  # the mesh where the solve ended (the loop left its last trial)
         n_valid, n_seen = self.last_counts
         return LevelResult(result, out.cost, out.initial_cost, self.nfev, n_valid / max(n_seen, 1),
-                           [int(c) for c in cols[out.held & at_bound]])
+                           _held_at_bound(cols, out.x, out.lo, out.hi, out.held))
 
     def _set_references(self, reducer: GramReducer) -> None:
         """This solve's references in the reducer (slots whose sources did not change stay as they are) and
@@ -690,6 +682,20 @@ class LevelSolver:
         if self._n_seen is None:  # the texels each reference sees: fixed for the level's solve
             self._n_seen = [int((r.valid & (data.weights > 0)).sum()) for r in self.references]
 
+    def _problem(self, base: np.ndarray, cols: np.ndarray, max_nfev: int, **start: object) -> LevelProblem:
+        """lm.comp's problem from `base` over `cols`: this solve's constants, and the start given in `start`
+        (the host's equations, or none to make them on the GPU, with its skip test)."""
+        s, rig = self.settings, self.rig
+        scale = self.span[cols]
+        assert self._n_seen is not None
+        return LevelProblem(
+            base=base, cols=cols, scale=scale, lo=(rig.lower[cols] - base[cols]) / scale,
+            hi=(rig.upper[cols] - base[cols]) / scale, prior=None if self.prior is None else self.prior[cols],
+            defaults=rig.defaults()[cols], prior_weight=s.temporal_weight, default_weight=s.default_weight,
+            ref_weights=[r.weight for r in self.references], n_seen=list(self._n_seen),
+            rigid_entries=gram_layout(rig, self.data, cols)[1], max_nfev=max_nfev, ftol=s.ftol, xtol=s.xtol,
+            project=True, **start)
+
     def _lm_on_gpu_usable(self, free: np.ndarray) -> bool:
         """Whether this solve's LM steps run on the GPU (gl/lm.py): the gpu path with its reduction in use."""
         return (self.settings.gpu_lm and not _gpu_lm_failed and self._refs_on_gpu is not None
@@ -699,33 +705,22 @@ class LevelSolver:
                    ) -> tuple[np.ndarray, float, list[int]]:
         """`_lm_normal` with project=True, every step on the GPU: the host queues the level's loop and reads
         the result back once."""
-        s, rig, data = self.settings, self.rig, self.data
-        scale = self.span[cols]
+        data = self.data
         base = theta.copy()
-        lo = (rig.lower[cols] - base[cols]) / scale
-        hi = (rig.upper[cols] - base[cols]) / scale
-        ne = _in_x_units(prime, scale)
+        ne = _in_x_units(prime, self.span[cols])
         diag = np.diag(ne.jtj).copy()
         d2 = np.maximum(diag, 1e-12 * max(float(diag.max(initial=0.0)), 1e-300))
-        assert self._n_seen is not None and self._refs_on_gpu is not None
-        problem = LevelProblem(
-            base=base, cols=np.asarray(cols, dtype=np.int64), scale=scale, lo=lo, hi=hi, jtj=ne.jtj, jtr=ne.jtr,
-            cost=ne.cost, d2=d2, prior=None if self.prior is None else self.prior[cols],
-            defaults=rig.defaults()[cols], prior_weight=s.temporal_weight, default_weight=s.default_weight,
-            ref_weights=[r.weight for r in self.references], n_seen=list(self._n_seen),
-            rigid_entries=gram_layout(rig, data, cols)[1], max_nfev=max_nfev, ftol=s.ftol, xtol=s.xtol,
-            project=True)
+        assert self._refs_on_gpu is not None
+        problem = self._problem(base, np.asarray(cols, dtype=np.int64), max_nfev, jtj=ne.jtj, jtr=ne.jtr,
+                                cost=ne.cost, d2=d2)
         out = data.gpu_lm(self.projector).solve(problem, self._refs_on_gpu, timings=self.pass_timings)
         nfev0 = self.nfev
         self.nfev += out.trials
         if out.trials:
             self.last_counts = out.last_counts
-        x = out.x
-        result = base.copy()
-        result[cols] = base[cols] + x * scale
-        eps = 1e-12
-        at_bound = (x <= lo + eps) | (x >= hi - eps)
-        active = [int(c) for c in np.asarray(cols)[out.held & at_bound]]
+        result = out.theta(problem.cols, problem.scale)
+        assert problem.lo is not None and problem.hi is not None
+        active = _held_at_bound(problem.cols, out.x, problem.lo, problem.hi, out.held)
         if not _gpu_lm_checked:
             # once per process: the host's LM from the same start must agree (a driver that miscompiles
             # lm.comp is caught, and the host's LM takes over for the rest of the process)
@@ -815,7 +810,7 @@ class LevelSolver:
         d2 = np.maximum(diag, floor)
         mu, nu = 1e-3, 2.0  # damping relative to the scaled diagonal
         held = np.zeros(len(cols), dtype=bool)
-        eps = 1e-12  # how close to a bound counts as at it (scaled units)
+        eps = AT_BOUND
         while nfev < max_nfev:
             if project:  # at a bound with the descent direction (-J^T r) pointing out: held this step
                 held = ((x <= lo + eps) & (ne.jtr > 0)) | ((x >= hi - eps) & (ne.jtr < 0))
@@ -852,5 +847,4 @@ class LevelSolver:
                 nu = 2.0
             else:
                 mu, nu = mu * nu, nu * 2
-        at_bound = (x <= lo + eps) | (x >= hi - eps)
-        return theta_of(x), float(cost), [int(c) for c in cols[held & at_bound]]
+        return theta_of(x), float(cost), _held_at_bound(cols, x, lo, hi, held)
