@@ -430,3 +430,49 @@ def test_robust_weights_keep_an_occluder_from_dragging_the_solve(shot):
         blend = ~shot.rig.is_rigid()
         errors[c] = float(np.sqrt(np.mean((out.theta - shot.truth[f])[blend] ** 2)))
     assert errors[0.5] < errors[0.0], errors
+
+
+def test_shading_basis_removes_smooth_shading_and_its_jacobian_sums_are_exact():
+    """The "log-shading" metric: a difference spanned by the shading basis costs nothing, and J^T J, J^T r
+    match the explicitly projected Jacobian (two references, texel weights, hidden texels)."""
+    from primitex.solve.metric import accumulate_factored, residual_sums, shading_basis, texture_sigmas
+
+    rng = np.random.default_rng(4)
+    n, p = 800, 5
+    normals = rng.normal(size=(n, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    basis = shading_basis(normals)
+    a = rng.normal(size=(n, 3))
+    shading = basis @ rng.normal(size=(9, 3))  # any smooth (band <= 2) log-shading change, per channel
+    valid = np.ones(n, bool)
+    w = rng.uniform(0.5, 1.0, n)
+    refs = [Reference(a, valid), Reference(a + 0.01 * rng.normal(size=(n, 3)), rng.random(n) > 0.1, 0.7)]
+    sig = [texture_sigmas(r.rgb, a + shading, r.valid & valid, w, basis) for r in refs]
+    ne, _ = residual_sums(refs[:1], a + shading, valid, w, [np.ones((2, 3))], 1.0, p, basis)
+    assert ne.cost == pytest.approx(0.0, abs=1e-18)
+    plain, _ = residual_sums(refs[:1], a + shading, valid, w, [np.ones((2, 3))], 1.0, p)
+    assert plain.cost > 0.1  # centring alone does not remove it
+    b = a + shading + 0.05 * rng.normal(size=(n, 3))
+    bvalid = rng.random(n) > 0.05
+    grad = rng.normal(size=(n, 3, 3)).astype(np.float32)
+    dx = rng.normal(size=(n, 3, p)).astype(np.float32)
+    got = accumulate_factored(refs, b, bvalid, w, sig, grad, dx, 1.0, basis)
+    jac = np.einsum("ncd,ndp->ncp", grad.astype(np.float64), dx.astype(np.float64))
+    jtj, jtr, cost = np.zeros((p, p)), np.zeros(p), 0.0
+    for ref, sg in zip(refs, sig, strict=True):  # brute force: project with a dense weighted least squares
+        seen = ref.valid & (w > 0)
+        both = seen & bvalid
+        s2 = ref.weight / (3.0 * seen.sum())
+        wv = np.where(both, w, 0.0)
+        proj = basis @ np.linalg.pinv((wv[:, None] * basis)) * wv[None, :]  # weighted projector (N, N)
+        for c in range(3):
+            d = ref.rgb[:, c] / sg[0, c] - b[:, c] / sg[1, c]
+            r = np.sqrt(s2) * wv * (d - proj @ d)
+            jc = -np.sqrt(s2) * wv[:, None] * (jac[:, c, :] - proj @ jac[:, c, :]) / sg[1, c]
+            jtj += jc.T @ jc
+            jtr += jc.T @ r
+            cost += r @ r
+        cost += 3.0 * s2 * np.sum(w[seen & ~bvalid] ** 2)
+    assert got.cost == pytest.approx(cost, rel=1e-9)
+    np.testing.assert_allclose(got.jtr, jtr, rtol=2e-4, atol=1e-6 * np.abs(jtr).max())
+    np.testing.assert_allclose(got.jtj, jtj, rtol=2e-4, atol=1e-5 * np.abs(jtj).max())

@@ -51,6 +51,7 @@ from .metric import (
     factored_jacobian_sums,
     from_gram,
     residual_sums,
+    shading_basis,
     sigmas_from_stats,
     texture_sigmas,
 )
@@ -114,6 +115,8 @@ class LevelData:
             rng = np.random.default_rng(seed + size)
             keep = np.sort(rng.choice(keep, size=max_texels, replace=False))
         self.size = size
+        self.rig = rig
+        self._basis: np.ndarray | None = None  # made on first use (shading_basis)
         self._gram: GramReducer | None = None  # the GPU reduction, made on first use
         self._lm: GpuLevelLM | None = None  # the GPU's LM loop, made on first use
         self.gram_layouts: dict[bytes, tuple[np.ndarray, list[str]]] = {}  # gram_columns' layouts per column set
@@ -160,6 +163,16 @@ class LevelData:
     @property
     def n(self) -> int:
         return self.texels.n
+
+    def shading_basis(self) -> np.ndarray:
+        """The shading basis (N, 9) of this level's texels: spherical harmonics of the rest pose's normals
+        (metric.shading_basis; the plate filter "log-shading" projects it out of every texture difference)."""
+        if self._basis is None:
+            rest = self.rig.deform(np.where(self.rig.is_rigid(), 0.0, self.rig.defaults()))
+            normals = self._interp @ self.rig.vertex_normals(rest)
+            normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+            self._basis = shading_basis(normals)
+        return self._basis
 
     def gpu_lm(self, projector: Projector) -> GpuLevelLM:
         """This level's LM loop on the GPU (made on first use)."""
@@ -347,7 +360,7 @@ def uses_gpu(settings: SolveSettings, n_cols: int) -> bool:
     fd Jacobians and relevance regions need the per-texel Jacobian on the host, so they reduce with numpy.
     """
     if (resolve_solver(settings) != "gpu" or settings.jacobian != "analytic" or settings.relevance
-            or settings.robust_c > 0):
+            or settings.robust_c > 0 or settings.plate_filter == "log-shading" or settings.weak_weight > 0):
         return False
     if _gpu_unusable and settings.solver == "auto":
         return False
@@ -398,11 +411,14 @@ class LevelSolver:
     """Solves one level: minimise the metric against the references over the free controls."""
 
     def __init__(self, rig: Rig, projector: Projector, data: LevelData, references: list[Reference],
-                 settings: SolveSettings, prior: np.ndarray | None = None):
+                 settings: SolveSettings, prior: np.ndarray | None = None, hold: np.ndarray | None = None):
         self.rig, self.projector, self.data = rig, projector, data
         self.references = references
         self.settings = settings
         self.prior = prior
+        # where the directions the plate hardly constrains are held (the segment's key); None: the prior
+        self.hold = hold
+        self._weak: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # (cols, R in theta units, target)
         self.span = np.maximum(rig.upper - rig.lower, 1e-9)
         self.weights = data.weights  # the texel weights of the cost: the mask's, times the robust weights if on
         self.sigma: list[np.ndarray] = []
@@ -413,6 +429,7 @@ class LevelSolver:
         self._refs_on_gpu: GramReducer | None = None
         self._n_seen: list[int] | None = None
         self._shift: list[np.ndarray] = []
+        self.weak_directions = 0  # how many directions hold_weak_directions held at this level
         self.pass_timings: dict[str, float] | None = None  # set (benchmarks): seconds per pass of the GPU's LM loop
 
     # ---- evaluation -------------------------------------------------------------------------------
@@ -440,9 +457,10 @@ class LevelSolver:
         samples = self.sample(theta, gradient=analytic)
         rgb = samples[:, :3].astype(np.float64)
         valid = samples[:, 3] > 0.5
+        basis = self.data.shading_basis() if s.plate_filter == "log-shading" else None
         if not self.sigma:
-            self.sigma = [texture_sigmas(ref.rgb, rgb, ref.valid & valid & (self.data.weights > 0), self.data.weights)
-                          for ref in self.references]
+            self.sigma = [texture_sigmas(ref.rgb, rgb, ref.valid & valid & (self.data.weights > 0), self.data.weights,
+                                         basis) for ref in self.references]
             if s.robust_c > 0:  # fixed for the level's solve, as the sigmas are
                 self.weights = self.data.weights * robust_weights(self.references, rgb, valid, self.data.weights,
                                                                   self.sigma, s.robust_c)
@@ -450,7 +468,7 @@ class LevelSolver:
         self._regularise(reg, theta, cols)
         if analytic:
             total, sums = residual_sums(self.references, rgb, valid, self.weights, self.sigma, s.hidden_cost,
-                                        len(cols))
+                                        len(cols), basis)
             self.last_counts = (total.n_valid, total.n_seen)
             total.cost += reg.cost
             theta, generation = theta.copy(), self.nfev
@@ -462,7 +480,7 @@ class LevelSolver:
                 ne.jtr += reg.jtr
 
             return Evaluation(total, finish, lambda: self.nfev == generation)
-        total = accumulate_refs(self.references, rgb, valid, self.weights, self.sigma, None, s.hidden_cost)
+        total = accumulate_refs(self.references, rgb, valid, self.weights, self.sigma, None, s.hidden_cost, basis)
         total.jtj, total.jtr = np.zeros((len(cols), len(cols))), np.zeros(len(cols))
         total.add(reg)
         self.last_counts = (total.n_valid, total.n_seen)
@@ -473,7 +491,7 @@ class LevelSolver:
         def finish_fd(ne: NormalEquations) -> None:  # 2 passes per control, paid only where LM needs them
             jac = self._fd_jacobian(theta, cols)
             self.projector.update(theta)
-            full = accumulate_refs(self.references, rgb, valid, self.weights, self.sigma, jac, s.hidden_cost)
+            full = accumulate_refs(self.references, rgb, valid, self.weights, self.sigma, jac, s.hidden_cost, basis)
             ne.jtj = full.jtj + reg.jtj
             ne.jtr = full.jtr + reg.jtr
 
@@ -544,6 +562,52 @@ class LevelSolver:
             ne.jtj[np.diag_indices(len(cols))] += weight * inv2
             ne.jtr += weight * d * inv2
             ne.cost += float(weight * np.sum(d * d * inv2))
+        if self._weak is not None and np.array_equal(self._weak[0], cols):
+            _, r, target = self._weak
+            d = theta[cols] - target
+            ne.jtj += r
+            ne.jtr += r @ d
+            ne.cost += float(d @ r @ d)
+
+    def hold_weak_directions(self, ne: NormalEquations, theta: np.ndarray, cols: np.ndarray) -> None:
+        """Find the directions of the expression controls that the plate hardly constrains at this level and
+        hold them where they are expected to be (paper's future work 2; DESIGN.md, "Weak controls").
+
+        From the first evaluation's J^T J in range-scaled units, over the free expression controls: its
+        eigen-directions whose information is below `weak_ratio` times the median control's get a prior of
+        `weak_weight` times that median towards `hold` (the segment's key) or else the previous frame. A
+        control the data cannot see alone stays put, and so does a pair that cancels (jawLeft + jawRight
+        moves nothing: that sum is a weak direction while their difference is not). `ne` (theta's own
+        evaluation) gets the prior's terms too. Rigid controls are always seen, and are left out."""
+        s = self.settings
+        target_src = self.hold if self.hold is not None else self.prior
+        self._weak = None
+        if s.weak_weight <= 0 or target_src is None or ne.jtj.shape != (len(cols), len(cols)):
+            return
+        blend = np.flatnonzero(~self.rig.is_rigid()[cols])
+        if blend.size == 0:
+            return
+        scale = self.span[cols][blend]
+        h = ne.jtj[np.ix_(blend, blend)] * np.outer(scale, scale)
+        ref = float(np.median(np.diag(h)))
+        if not np.isfinite(ref) or ref <= 0:
+            return
+        evals, evecs = np.linalg.eigh(0.5 * (h + h.T))
+        weak = evals < s.weak_ratio * ref
+        if not weak.any():
+            return
+        v = evecs[:, weak]
+        r_x = s.weak_weight * ref * (v @ v.T)  # in scaled units
+        r = np.zeros((len(cols), len(cols)))
+        r[np.ix_(blend, blend)] = r_x / np.outer(scale, scale)
+        target = np.asarray(theta, dtype=np.float64)[cols].copy()
+        target[blend] = np.asarray(target_src, dtype=np.float64)[cols][blend]
+        self._weak = (np.asarray(cols).copy(), r, target)
+        d = np.asarray(theta, dtype=np.float64)[cols] - target
+        ne.jtj += r
+        ne.jtr += r @ d
+        ne.cost += float(d @ r @ d)
+        self.weak_directions = int(weak.sum())
 
     # ---- LM ------------------------------------------------------------------------------------------
     def solve(self, theta0: np.ndarray, free: np.ndarray, min_valid: float = 0.0, min_texels: int = 0
@@ -569,6 +633,7 @@ class LevelSolver:
         start_fraction = first.n_valid / max(first.n_seen, 1)
         if start_fraction < min_valid or first.n_valid < min_texels:
             return LevelResult(theta, first.cost, first.cost, self.nfev, start_fraction, skipped=True)
+        self.hold_weak_directions(first, theta, free)
         if s.bounds == "projected" and uses_own_lm(s):
             if self._lm_on_gpu_usable(free):
                 try:

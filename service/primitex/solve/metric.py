@@ -57,14 +57,52 @@ class NormalEquations:
         self.n_seen += other.n_seen
 
 
-def texture_sigmas(a: np.ndarray, b: np.ndarray, both: np.ndarray, weight: np.ndarray | None = None) -> np.ndarray:
+def texture_sigmas(a: np.ndarray, b: np.ndarray, both: np.ndarray, weight: np.ndarray | None = None,
+                   basis: np.ndarray | None = None) -> np.ndarray:
     """Per-channel standard deviations (2, 3) of A and of B over the common valid set (weighted by the
-    squared texel weights when given, as the centring is; 0/1 weights give the plain deviations)."""
+    squared texel weights when given, as the centring is; 0/1 weights give the plain deviations).
+
+    With a shading `basis` (N, K) the deviations are those left once each texture's projection onto the
+    basis is removed (what the metric compares)."""
     if both.sum() < 2:
         return np.ones((2, a.shape[1]))
+    if basis is not None:
+        w2 = np.where(both, 1.0 if weight is None else weight, 0.0) ** 2
+        psi = whitened_basis(basis, w2)
+        if psi is not None:
+            wsum = w2.sum()
+            out = []
+            for x in (a, b):
+                res = x - psi @ (psi.T @ (w2[:, None] * x))
+                out.append(np.sqrt(np.maximum((w2 @ (res * res)) / wsum, 0.0)))
+            return np.maximum(np.stack(out), 1e-6)
     w2 = None if weight is None else weight[both] ** 2
     s = np.stack([_weighted_std(a[both], w2), _weighted_std(b[both], w2)])
     return np.maximum(s, 1e-6)
+
+
+def whitened_basis(basis: np.ndarray, w2: np.ndarray) -> np.ndarray | None:
+    """The basis (N, K) made orthonormal under the weights w2 (Psi^T diag(w2) Psi = I), by a Cholesky factor
+    of its weighted Gram matrix; directions the weighted texels cannot tell apart are dropped. None when no
+    texel has weight."""
+    g = basis.T @ (w2[:, None] * basis)
+    scale = float(np.max(np.diag(g), initial=0.0))
+    if scale <= 0:
+        return None
+    evals, evecs = np.linalg.eigh(g / scale)
+    keep = evals > 1e-9
+    return basis @ (evecs[:, keep] / np.sqrt(evals[keep] * scale))
+
+
+def shading_basis(normals: np.ndarray) -> np.ndarray:
+    """Real spherical harmonics up to band 2 (9 columns, unnormalised) of unit normals (N, 3).
+
+    Lambertian shading under any distant light is within a few percent of this span (Ramamoorthi and
+    Hanrahan 2001), and the span is the same for every rotation of the normals, so a basis made from the
+    rest pose holds for any head turn: projecting it out removes shading change without using the pose.
+    """
+    x, y, z = (normals[:, i].astype(np.float64) for i in range(3))
+    return np.stack([np.ones_like(x), x, y, z, x * y, y * z, x * z, x * x - y * y, 3.0 * z * z - 1.0], 1)
 
 
 def _weighted_std(x: np.ndarray, w2: np.ndarray | None) -> np.ndarray:
@@ -129,6 +167,7 @@ class _RefResidual:
     wv: np.ndarray  # texel weights on the common valid set, 0 elsewhere
     s2: float  # the reference's weight / (3 N_seen)
     sb: np.ndarray  # sigmas of B (3,)
+    psi: np.ndarray | None = None  # the shading basis whitened on this reference's weights (N, K), or None
 
 
 class ResidualSums:
@@ -139,24 +178,38 @@ class ResidualSums:
 
     def weights(self) -> tuple[np.ndarray, np.ndarray, list, list]:
         """Per texel and channel the Jacobian weights Omega and the weighted residual R (both summed over the
-        references), and per reference the centring weights and correction factors."""
+        references), and the projection's terms: per reference and basis function the weights u (N,) whose
+        sums u . j are removed from J^T J, with their correction factors (3,).
+
+        J^T J of one reference is s2 / sb^2 (j^T W2 j - (Psi^T W2 j)^T (Psi^T W2 j)) per channel: with the
+        constant alone (centring) Psi = 1 / sqrt(sum w2)."""
         omega = np.zeros((self.n, 3))
         big_r = np.zeros((self.n, 3))
-        w2s, corr = [], []
+        us, corr = [], []
         for part in self.parts:
             w2 = part.wv * part.wv
-            wsum = w2.sum()
             inv_sb = 1.0 / part.sb
             omega += (part.s2 * w2)[:, None] * (inv_sb * inv_sb)[None, :]
             big_r += (np.sqrt(part.s2) * part.wv)[:, None] * part.r * inv_sb[None, :]
-            w2s.append(w2 / wsum)
-            corr.append(part.s2 * wsum * inv_sb * inv_sb)  # (3,)
-        return omega, big_r, w2s, corr
+            c = part.s2 * inv_sb * inv_sb  # (3,)
+            if part.psi is None:
+                us.append(w2 / np.sqrt(w2.sum()))
+                corr.append(c)
+            else:
+                for k in range(part.psi.shape[1]):
+                    us.append(w2 * part.psi[:, k])
+                    corr.append(c)
+        return omega, big_r, us, corr
 
 
 def _residual_sums(refs: list[Reference], rgb: np.ndarray, valid: np.ndarray, weight: np.ndarray,
-                   sigmas: list[np.ndarray], hidden_cost: float, out: NormalEquations) -> ResidualSums:
-    """Cost and counts into `out`, and each reference's residuals for the Jacobian sums."""
+                   sigmas: list[np.ndarray], hidden_cost: float, out: NormalEquations,
+                   basis: np.ndarray | None = None) -> ResidualSums:
+    """Cost and counts into `out`, and each reference's residuals for the Jacobian sums.
+
+    Each reference's difference is centred (its weighted mean removed) or, with a shading `basis` (N, K),
+    has its weighted projection onto the basis removed (smooth shading change between the frames costs
+    nothing)."""
     parts = []
     for ref, sigma in zip(refs, sigmas, strict=True):
         seen = ref.valid & (weight > 0)
@@ -171,16 +224,21 @@ def _residual_sums(refs: list[Reference], rgb: np.ndarray, valid: np.ndarray, we
         wv = np.where(both, weight, 0.0)
         w2 = wv * wv
         d = ref.rgb * (1.0 / sa) - rgb * (1.0 / sb)
-        d -= (w2 @ d) / w2.sum()
+        psi = None if basis is None else whitened_basis(basis, w2)
+        if psi is None:
+            d -= (w2 @ d) / w2.sum()
+        else:
+            d -= psi @ (psi.T @ (w2[:, None] * d))
         r = (np.sqrt(s2) * wv)[:, None] * d  # zero outside V
         hidden_w = weight[seen & ~valid]
         out.cost += float(np.dot(r.ravel(), r.ravel()) + 3.0 * s2 * hidden_cost ** 2 * np.dot(hidden_w, hidden_w))
-        parts.append(_RefResidual(r, wv, s2, sb))
+        parts.append(_RefResidual(r, wv, s2, sb, psi))
     return ResidualSums(len(rgb), parts)
 
 
 def accumulate_refs(refs: list[Reference], rgb: np.ndarray, valid: np.ndarray, weight: np.ndarray,
-                    sigmas: list[np.ndarray], jac: np.ndarray | None, hidden_cost: float) -> NormalEquations:
+                    sigmas: list[np.ndarray], jac: np.ndarray | None, hidden_cost: float,
+                    basis: np.ndarray | None = None) -> NormalEquations:
     """The sum of `accumulate` over several references, with one pass over the Jacobian for all of them.
 
     J^T J = sum_ic Omega_ic j_ic j_ic^T - sum_qc W_qc / sb_qc^2 m_qc m_qc^T with Omega_ic = sum_q s_q^2
@@ -189,7 +247,7 @@ def accumulate_refs(refs: list[Reference], rgb: np.ndarray, valid: np.ndarray, w
     """
     p = 0 if jac is None else jac.shape[2]
     out = NormalEquations.zeros(p)
-    omega, big_r, w2s, corr = _residual_sums(refs, rgb, valid, weight, sigmas, hidden_cost, out).weights()
+    omega, big_r, w2s, corr = _residual_sums(refs, rgb, valid, weight, sigmas, hidden_cost, out, basis).weights()
     if jac is None or not w2s:
         return out
     # one GEMM gives J^T J and J^T r: [sqrt(Omega) j | R / sqrt(Omega)]^T [sqrt(Omega) j | ...]
@@ -202,25 +260,25 @@ def accumulate_refs(refs: list[Reference], rgb: np.ndarray, valid: np.ndarray, w
 
 
 def accumulate_factored(refs: list[Reference], rgb: np.ndarray, valid: np.ndarray, weight: np.ndarray,
-                        sigmas: list[np.ndarray], grad: np.ndarray, dx: np.ndarray, hidden_cost: float
-                        ) -> NormalEquations:
+                        sigmas: list[np.ndarray], grad: np.ndarray, dx: np.ndarray, hidden_cost: float,
+                        basis: np.ndarray | None = None) -> NormalEquations:
     """`accumulate_refs` for a Jacobian that factors per texel as j_i = grad_i (3x3) @ dx_i (3xP).
 
     The weights go onto the 3x3 factor (sqrt(Omega) grad, 9 numbers a texel) before one batched product,
     and the means come from one GEMM over dx: the (N, 3, P) Jacobian is never formed unweighted.
     """
     out = NormalEquations.zeros(dx.shape[2])
-    sums = _residual_sums(refs, rgb, valid, weight, sigmas, hidden_cost, out)
+    sums = _residual_sums(refs, rgb, valid, weight, sigmas, hidden_cost, out, basis)
     return factored_jacobian_sums(out, sums, grad, dx)
 
 
 def residual_sums(refs: list[Reference], rgb: np.ndarray, valid: np.ndarray, weight: np.ndarray,
-                  sigmas: list[np.ndarray], hidden_cost: float, n_params: int
+                  sigmas: list[np.ndarray], hidden_cost: float, n_params: int, basis: np.ndarray | None = None
                   ) -> tuple[NormalEquations, ResidualSums]:
     """The cost and counts of `accumulate_refs` alone (J^T J, J^T r zero), and what `factored_jacobian_sums`
     needs to add them later: LM's rejected and last trial steps never pay for their Jacobian."""
     out = NormalEquations.zeros(n_params)
-    return out, _residual_sums(refs, rgb, valid, weight, sigmas, hidden_cost, out)
+    return out, _residual_sums(refs, rgb, valid, weight, sigmas, hidden_cost, out, basis)
 
 
 def factored_jacobian_sums(out: NormalEquations, sums: ResidualSums, grad: np.ndarray, dx: np.ndarray

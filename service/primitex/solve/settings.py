@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 BOUNDS = ("projected", "active-set", "clamp", "trf", "none")
 SOLVERS = ("auto", "gpu", "cpu", "scipy")
+PLATE_FILTERS = ("log-shading", "log-highpass", "none")
 
 
 @dataclass(frozen=True)
@@ -24,6 +25,13 @@ class SolveSettings:
     hidden_cost: float = 1.0  # valid-set shrinkage penalty (normalised units); 0 = the paper's metric
     temporal_weight: float = 0.01  # pull towards the previous frame's controls (benchmark: RMSE 0.0189 -> 0.0170)
     default_weight: float = 0.0  # pull towards the rig defaults
+    # weak directions (solve/level.py, hold_weak_directions): the expression directions whose information at a
+    # level is below weak_ratio x the median control's are pulled to the key with weak_weight x that median.
+    # 0 = off.
+    weak_weight: float = 0.0
+    # solve the head's rigid controls alone at the coarsest level before every level solves all controls
+    pose_first: bool = False
+    weak_ratio: float = 0.05
     # start each frame at prev + predict * (prev - the one before): constant velocity (benchmark, 12 frames,
     # true camera: 0.240 px -> 0.133 px mean vertex error, 28 -> 25 evaluations per frame)
     predict: float = 1.0
@@ -63,7 +71,7 @@ class SolveSettings:
 
     def __post_init__(self) -> None:
         for name, allowed in (("bounds", BOUNDS), ("jacobian", ("analytic", "fd")), ("solver", SOLVERS),
-                              ("plate_filter", ("log-highpass", "none"))):
+                              ("plate_filter", PLATE_FILTERS)):
             value = getattr(self, name)
             if value not in allowed:
                 raise ValueError(f"{name} must be one of {', '.join(allowed)}, got {value!r}")

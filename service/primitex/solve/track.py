@@ -124,8 +124,10 @@ class ShotTracker:
             self.projector.update(theta)
             face = self.projector.shadow_depth() < 1e29
             return log_highpass(plate, s.filter_sigma_px, face)
+        if s.plate_filter == "log-shading":  # the pose plays no part: shading is removed in texture space
+            return np.log(np.maximum(plate, PLATE_EPS))
         if s.plate_filter != "none":
-            raise TrackError(f"unknown plate filter {s.plate_filter!r} (use 'log-highpass' or 'none')")
+            raise TrackError(f"unknown plate filter {s.plate_filter!r} (use 'log-shading', 'log-highpass' or 'none')")
         return plate
 
     def _show(self, frame: int, theta: np.ndarray) -> None:
@@ -177,8 +179,10 @@ class ShotTracker:
 
     # ---- one frame ------------------------------------------------------------------------------------
     def solve_frame(self, frame: int, init: np.ndarray, previous: dict[int, Reference],
-                    anchor: dict[int, Reference] | None, prior: np.ndarray | None) -> FrameOutcome:
-        """Solve `frame` (its plate must be shown) from `init`, coarse to fine."""
+                    anchor: dict[int, Reference] | None, prior: np.ndarray | None,
+                    hold: np.ndarray | None = None) -> FrameOutcome:
+        """Solve `frame` (its plate must be shown) from `init`, coarse to fine; `hold`: where the directions
+        the plate hardly constrains are kept (the key's controls)."""
         t0 = time.perf_counter()
         s = self.settings
         theta = init.copy()
@@ -189,7 +193,17 @@ class ShotTracker:
             refs = [previous[size]]
             if anchor is not None and anchor is not previous and s.anchor_weight > 0:
                 refs.append(replace(anchor[size], weight=s.anchor_weight))
-            solvers.append(LevelSolver(self.rig, self.projector, self._level(size), refs, s, prior))
+            solvers.append(LevelSolver(self.rig, self.projector, self._level(size), refs, s, prior, hold))
+        rigid_free = np.array([i for i in self.free if self.rig.params[i].rigid is not None], dtype=np.int64)
+        if s.pose_first and rigid_free.size and len(rigid_free) < len(self.free):
+            # the head's pose alone at the coarsest level first: six controls the whole face sees
+            size = s.levels[0]
+            refs = [previous[size]]
+            pose = LevelSolver(self.rig, self.projector, self._level(size), refs, s, prior, hold)
+            res = pose.solve(theta, rigid_free, min_valid=MIN_VALID_FRACTION, min_texels=MIN_VALID_TEXELS)
+            if not res.skipped:
+                theta = res.theta
+                stats["pose_first"] = {"cost": res.cost, "initial_cost": res.initial_cost, "iterations": res.nfev}
         queued: list[LevelResult] | None = None
         if all(solver.level_queueable(self.free) for solver in solvers):
             # the whole frame on the GPU: one wait for it instead of one a level
@@ -213,6 +227,8 @@ class ShotTracker:
             stats["valid_fraction"][key] = res.valid_fraction
             if res.active:
                 stats.setdefault("at_bounds", {})[key] = [self.rig.param_names[i] for i in res.active]
+            if solver.weak_directions:
+                stats.setdefault("weak_directions", {})[key] = solver.weak_directions
         stats["time_s"] = time.perf_counter() - t0
         return FrameOutcome(theta, stats)
 
@@ -259,7 +275,7 @@ class ShotTracker:
                 guess = prev_theta + self.settings.predict * (prev_theta - older)
                 init = np.clip(guess, self.rig.lower, self.rig.upper)
                 init[list(self.locked)] = prev_theta[list(self.locked)]
-            o = self.solve_frame(f, init, previous, anchor, prev_theta)
+            o = self.solve_frame(f, init, previous, anchor, prev_theta, key_theta)
             o.stats["from_key"] = key_frame
             previous = self.references(o.theta)
             older, prev_theta, prev_frame = prev_theta, o.theta, f

@@ -63,16 +63,24 @@ class Light:
     intensity: float = 1.8  # directional radiance; diffuse term is albedo * intensity * cos / pi
     ambient: float = 0.2  # ambient radiance: adds albedo * ambient
     color: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    # a second white directional light (a side or moving light); intensity 0 = none
+    fill_direction: tuple[float, float, float] = (1.0, 0.0, -0.3)
+    fill_intensity: float = 0.0
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-ready dict of the light."""
-        return {"direction": list(map(float, self.direction)), "intensity": float(self.intensity),
-                "ambient": float(self.ambient), "color": list(map(float, self.color))}
+        out = {"direction": list(map(float, self.direction)), "intensity": float(self.intensity),
+               "ambient": float(self.ambient), "color": list(map(float, self.color))}
+        if self.fill_intensity > 0:
+            out["fill_direction"] = list(map(float, self.fill_direction))
+            out["fill_intensity"] = float(self.fill_intensity)
+        return out
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Light:
         """The light from `to_dict`'s output."""
-        return cls(tuple(d["direction"]), float(d["intensity"]), float(d["ambient"]), tuple(d.get("color", (1, 1, 1))))
+        return cls(tuple(d["direction"]), float(d["intensity"]), float(d["ambient"]), tuple(d.get("color", (1, 1, 1))),
+                   tuple(d.get("fill_direction", (1.0, 0.0, -0.3))), float(d.get("fill_intensity", 0.0)))
 
 
 class PlateRenderer:
@@ -118,6 +126,8 @@ class PlateRenderer:
         self._cam_node = self._scene.add(self._cam, pose=np.eye(4))
         self._light = pyrender.DirectionalLight(color=np.ones(3), intensity=1.0)
         self._light_node = self._scene.add(self._light, pose=np.eye(4))
+        self._fill = pyrender.DirectionalLight(color=np.ones(3), intensity=0.0)
+        self._fill_node = self._scene.add(self._fill, pose=np.eye(4))
         saved = os.environ.get("EGL_DEVICE_ID")
         if self.device is not None:
             os.environ["EGL_DEVICE_ID"] = str(self.device)
@@ -253,19 +263,24 @@ class PlateRenderer:
         self._scene.set_pose(self._cam_node, np.asarray(camera.world_from_camera, dtype=np.float64))
 
     def _set_light(self, light: Light) -> None:
-        d = np.asarray(light.direction, dtype=np.float64)
-        d = d / np.linalg.norm(d)
-        # pyrender's directional light shines down its node's -Z axis
-        z = -d
-        up = np.array([0.0, 1.0, 0.0]) if abs(z[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
-        x = np.cross(up, z)
-        x /= np.linalg.norm(x)
-        pose = np.eye(4)
-        pose[:3, 0], pose[:3, 1], pose[:3, 2] = x, np.cross(z, x), z
-        self._scene.set_pose(self._light_node, pose)
+        self._scene.set_pose(self._light_node, _light_pose(light.direction))
+        self._scene.set_pose(self._fill_node, _light_pose(light.fill_direction))
+        self._fill.intensity = float(max(light.fill_intensity, 0.0))
         self._light.intensity = float(light.intensity)
         self._light.color = np.asarray(light.color, dtype=np.float64)
         self._scene.ambient_light = np.full(3, float(light.ambient)) * np.asarray(light.color)
+
+
+def _light_pose(direction: tuple[float, float, float]) -> np.ndarray:
+    """The node pose of a directional light travelling along `direction` (pyrender shines down the node's -Z)."""
+    d = np.asarray(direction, dtype=np.float64)
+    z = -d / np.linalg.norm(d)
+    up = np.array([0.0, 1.0, 0.0]) if abs(z[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    x = np.cross(up, z)
+    x /= np.linalg.norm(x)
+    pose = np.eye(4)
+    pose[:3, 0], pose[:3, 1], pose[:3, 2] = x, np.cross(z, x), z
+    return pose
 
 
 # ---- pyrender adjustments ---------------------------------------------------------------------------

@@ -38,6 +38,7 @@ from primitex.synth.albedo import skin_albedo
 from primitex.synth.head import RIGID_CONTROLS, make_head
 
 FPS = 24.0
+LIGHTINGS = ("drift", "world-key", "side-moving")
 PLATE_PATTERN = "plates/plate.####.{ext}"
 Progress = Callable[[int, int], None]
 
@@ -96,12 +97,23 @@ def make_shot(out_dir: str | Path, rig: Rig | str | Path | None = None, n_frames
               focal_error: float = 0.03, position_error_m: float = 0.005, rotation_error_deg: float = 0.5,
               light_drift: float = 0.2, noise_sigma: float = 0.01, seed: int = 0, plate_ext: str = "exr",
               albedo_size: int = 2048, progress: bool | Progress | None = None,
-              flat: bool = False, plate_dtype: str | None = None) -> Shot:
+              flat: bool = False, plate_dtype: str | None = None, head_speed_deg: float | None = None,
+              lighting: str = "drift", plate_bits: int | None = None, jaw_open: float | None = None) -> Shot:
     """Render a synthetic shot into `out_dir` (see the module docstring for the files) and return it.
 
     `progress`: a callable (frames done, total), or True for a tqdm bar. `flat`: unlit plates (the albedo
     as seen, no lighting). `plate_dtype`: e.g. "half" for half-float EXR plates (default float32).
+
+    Natural shots (the tracking benchmark): `head_speed_deg` turns the head at up to that many degrees a
+    frame in yaw (with pitch, roll and a few millimetres of translation; 0 keeps it still) instead of the
+    gentle default sway; `lighting` is "drift" (a key light whose intensity and direction drift),
+    "world-key" (one key light fixed in the world: the shading moves over a turning face) or "side-moving"
+    (a side light fixed in the world plus a second light that travels around the face); `plate_bits` 8
+    quantises the plates as an 8-bit sRGB file would; `jaw_open` makes a `jawOpen` control (when the rig
+    has one) open to that value during the shot.
     """
+    if lighting not in LIGHTINGS:
+        raise ValueError(f"lighting must be one of {', '.join(LIGHTINGS)}, got {lighting!r}")
     t_start = time.perf_counter()
     if n_frames < 1:
         raise ValueError(f"n_frames must be at least 1, got {n_frames}")
@@ -120,8 +132,8 @@ def make_shot(out_dir: str | Path, rig: Rig | str | Path | None = None, n_frames
     cam_true = _shot_camera(rig_obj, resolution, rng)
     true_file = CameraFile(camera_to_dict(cam_true, (36.0, 36.0 * resolution[1] / resolution[0])))
     cam_file, calib = _perturb_camera(true_file, focal_error, position_error_m, rotation_error_deg, rng)
-    moving, truth = _motion(rig_obj, n_frames, n_moving, rigid_motion, rng)
-    lights = _lights(cam_true, n_frames, light_drift, rng)
+    moving, truth = _motion(rig_obj, n_frames, n_moving, rigid_motion, rng, head_speed_deg, jaw_open)
+    lights = _lights(cam_true, n_frames, light_drift, rng, lighting)
 
     camera_path, camera_true_path = root / "camera.json", root / "camera_true.json"
     cam_file.save(camera_path)
@@ -161,6 +173,8 @@ def make_shot(out_dir: str | Path, rig: Rig | str | Path | None = None, n_frames
                 t0 = time.perf_counter()
                 img = renderer.render(truth[i], cam_true, light=lights[i], flat=flat, noise=noise_sigma,
                                       rng=noise_rng)
+                if plate_bits:
+                    img = quantise_srgb(img, plate_bits)
                 t_render += time.perf_counter() - t0
                 pending.append(pool.submit(write_image, plates[f], img, plate_dtype))
                 while len(pending) > 2 or (pending and pending[0].done()):
@@ -183,7 +197,8 @@ def make_shot(out_dir: str | Path, rig: Rig | str | Path | None = None, n_frames
         "settings": {"n_moving": n_moving, "focal_error": focal_error, "position_error_m": position_error_m,
                      "rotation_error_deg": rotation_error_deg, "light_drift": light_drift,
                      "noise_sigma": noise_sigma, "seed": seed, "albedo_size": albedo_size, "flat": bool(flat),
-                     "plate_dtype": plate_dtype or "float32"},
+                     "plate_dtype": plate_dtype or "float32", "head_speed_deg": head_speed_deg,
+                     "lighting": lighting, "plate_bits": plate_bits, "jaw_open": jaw_open},
         "timing_s": {"total": time.perf_counter() - t_start, "render": t_render},
     }
     manifest_path = root / "shot.json"
@@ -338,9 +353,47 @@ def _perturb_camera(true_file: CameraFile, focal_error: float, position_error_m:
     return CameraFile(d), calib
 
 
-def _motion(rig: Rig, n_frames: int, n_moving: int, rigid_motion: bool,
-            rng: np.random.Generator) -> tuple[list[str], np.ndarray]:
-    """Smooth control curves (T, P): n_moving expression controls as sums of low-frequency sinusoids."""
+def quantise_srgb(img: np.ndarray, bits: int = 8) -> np.ndarray:
+    """A linear image as an integer sRGB file of `bits` bits would give it back (quantised, clipped to 0..1)."""
+    levels = float(2 ** int(bits) - 1)
+    x = np.clip(np.asarray(img, dtype=np.float64), 0.0, 1.0)
+    srgb = np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+    q = np.round(srgb * levels) / levels
+    lin = np.where(q <= 0.04045, q / 12.92, np.power((q + 0.055) / 1.055, 2.4))
+    return lin.astype(np.float32)
+
+
+def _head_turn(rig: Rig, theta: np.ndarray, n_frames: int, speed_deg: float, rng: np.random.Generator) -> None:
+    """Rigid controls of a head turning at up to `speed_deg` a frame in yaw (in place): a sinusoidal turn
+    of 15-20 degrees whose fastest point is near the first frame, pitch and roll at a third and a sixth of
+    the yaw's speed, and 2-5 mm of translation."""
+    k = np.arange(n_frames, dtype=np.float64)
+    idx = rig.rigid_index()
+    if speed_deg <= 0:
+        return
+    amp = float(rng.uniform(15.0, 20.0))
+    omega = np.radians(speed_deg) / np.radians(amp)  # rad a frame: peak speed amp * omega
+    phase = float(rng.uniform(-0.3, 0.3))
+    sign = float(rng.choice([-1.0, 1.0]))
+    parts = {"rotate_y": (amp, omega, phase, sign),
+             "rotate_x": (amp / 3.0, omega, phase + rng.uniform(0.5, 1.5), float(rng.choice([-1.0, 1.0]))),
+             "rotate_z": (amp / 6.0, omega * 0.7, phase + rng.uniform(0.5, 2.5), float(rng.choice([-1.0, 1.0])))}
+    for kind, (a, w, ph, sg) in parts.items():
+        if kind in idx:
+            p = rig.params[idx[kind]]
+            theta[:, idx[kind]] = np.clip(p.default + sg * a * np.sin(w * k + ph), p.min, p.max)
+    for kind in ("translate_x", "translate_y", "translate_z"):
+        if kind in idx:
+            p = rig.params[idx[kind]]
+            a = rng.uniform(0.002, 0.005)
+            w = omega * rng.uniform(0.5, 1.0)
+            theta[:, idx[kind]] = np.clip(p.default + a * np.sin(w * k + rng.uniform(0, 2 * np.pi)), p.min, p.max)
+
+
+def _motion(rig: Rig, n_frames: int, n_moving: int, rigid_motion: bool, rng: np.random.Generator,
+            head_speed_deg: float | None = None, jaw_open: float | None = None) -> tuple[list[str], np.ndarray]:
+    """Smooth control curves (T, P): n_moving expression controls as sums of low-frequency sinusoids; the
+    head sways gently, or turns at `head_speed_deg` (see `_head_turn`); `jawOpen` opens to `jaw_open`."""
     t = np.arange(n_frames) / FPS
     theta = np.tile(rig.defaults(), (n_frames, 1))
     expr = [j for j, p in enumerate(rig.params) if p.rigid is None]
@@ -355,7 +408,17 @@ def _motion(rig: Rig, n_frames: int, n_moving: int, rigid_motion: bool,
         ph1, ph2 = rng.uniform(0, 2 * np.pi, 2)
         g = (np.sin(2 * np.pi * f1 * t + ph1) + w2 * np.sin(2 * np.pi * f2 * t + ph2)) / (1 + w2)
         theta[:, j] = np.clip(lo + span * (centre + amp * g), p.min, p.max)
-    if rigid_motion:
+    if jaw_open is not None and "jawOpen" in rig.param_names:
+        j = rig.param_names.index("jawOpen")
+        if j not in pick:
+            pick = sorted(pick + [j])
+        p = rig.params[j]
+        f1, ph = rng.uniform(0.4, 0.8), rng.uniform(0, 2 * np.pi)
+        opening = 0.5 * (1.0 - np.cos(2 * np.pi * f1 * t + ph))  # 0..1
+        theta[:, j] = np.clip(p.min + float(jaw_open) * p.span * opening, p.min, p.max)
+    if rigid_motion and head_speed_deg is not None:
+        _head_turn(rig, theta, n_frames, float(head_speed_deg), rng)
+    elif rigid_motion:
         amp_deg = {"rotate_x": (1.0, 3.0), "rotate_y": (2.0, 5.0), "rotate_z": (0.5, 2.0)}
         for kind, j in rig.rigid_index().items():
             p = rig.params[j]
@@ -370,9 +433,15 @@ def _motion(rig: Rig, n_frames: int, n_moving: int, rigid_motion: bool,
     return names, theta
 
 
-def _lights(cam: Camera, n_frames: int, drift: float, rng: np.random.Generator) -> list[Any]:
-    """Per-frame lights: intensity (and ambient) drifting by `drift` over the shot, direction turning a few degrees."""
+def _lights(cam: Camera, n_frames: int, drift: float, rng: np.random.Generator, lighting: str = "drift"
+            ) -> list[Any]:
+    """Per-frame lights: intensity (and ambient) drifting by `drift` over the shot, direction turning a few
+    degrees ("drift"); or one key light fixed in the world ("world-key"); or a side light fixed in the world
+    with a second light travelling 60-90 degrees around the face over the shot ("side-moving")."""
     from primitex.synth.render import Light
+
+    if lighting != "drift":
+        return _world_lights(cam, n_frames, rng, lighting)
 
     fwd = -np.asarray(cam.world_from_camera)[:3, 2]  # camera viewing direction
     right = np.asarray(cam.world_from_camera)[:3, 0]
@@ -388,6 +457,27 @@ def _lights(cam: Camera, n_frames: int, drift: float, rng: np.random.Generator) 
         gain = 1.0 + sign * drift * s[k]
         d = _axis_angle(axis, turn * s[k]) @ d0
         out.append(Light(tuple(d.tolist()), 1.8 * gain, 0.2 * gain))
+    return out
+
+
+def _world_lights(cam: Camera, n_frames: int, rng: np.random.Generator, lighting: str) -> list[Any]:
+    """The "world-key" and "side-moving" set-ups of `_lights`."""
+    from primitex.synth.render import Light
+
+    m = np.asarray(cam.world_from_camera)
+    fwd, right, up = -m[:3, 2], m[:3, 0], m[:3, 1]
+    side = float(rng.choice([-1.0, 1.0]))
+    if lighting == "world-key":
+        d = _unit(fwd + side * rng.uniform(0.3, 0.6) * right - rng.uniform(0.3, 0.6) * up)
+        return [Light(tuple(d.tolist()), 1.8, 0.2) for _ in range(n_frames)]
+    key = _unit(fwd + side * rng.uniform(1.2, 2.0) * right - rng.uniform(0.1, 0.4) * up)  # from the side
+    sweep = np.radians(rng.uniform(60.0, 90.0))
+    start = _unit(fwd - side * 0.8 * right - 0.3 * up)
+    s = np.linspace(0.0, 1.0, n_frames) if n_frames > 1 else np.zeros(1)
+    out = []
+    for k in range(n_frames):
+        d = _axis_angle(up, side * sweep * s[k]) @ start  # travels around the face, towards the side light
+        out.append(Light(tuple(key.tolist()), 1.4, 0.15, fill_direction=tuple(d.tolist()), fill_intensity=0.9))
     return out
 
 
