@@ -168,7 +168,8 @@ def main() -> int:
                         print(f"{lighting:11s} {speed:4.1f} deg/f seed {seed} {name:14s} RMSE {r['control_rmse']:.4f} "
                               f"plate {r['plate_px']:.3f} px (floor {floor:.3f}, excess {r['excess_px']:+.3f}) "
                               f"zero-truth max {r['zero_max']:.3f} {r['zero_max_control']:14s} "
-                              f"{r['s_per_frame']:.2f} s/f (shot {made:.0f} s)", flush=True)
+                              f"{r['s_per_frame']:.2f} s/f (shot {made:.0f} s); worst: "
+                              + ", ".join(f"{n} {v:.3f}" for n, v in r["worst_controls"]), flush=True)
     finally:
         if root_ctx:
             root_ctx.cleanup()

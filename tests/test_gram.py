@@ -27,8 +27,14 @@ def shot(tmp_path_factory, gl_ctx):
                      noise_sigma=0.005, light_drift=0.1, seed=11)
 
 
+# the metric the GPU's reductions and LM implement: the plate's log high-pass and diagonal priors (the
+# "log-shading" basis and the weak-direction prior are numpy's alone: solve/level.py, uses_gpu)
+GPU_METRIC = {"plate_filter": "log-highpass", "weak_weight": 0.0}
+
+
 def _settings(**kw) -> SolveSettings:
-    return replace(SolveSettings(levels=(64, SIZE), max_texels=6000, max_nfev=12, ftol=1e-4, xtol=1e-4), **kw)
+    return replace(SolveSettings(levels=(64, SIZE), max_texels=6000, max_nfev=12, ftol=1e-4, xtol=1e-4, **GPU_METRIC),
+                   **kw)
 
 
 def test_gram_algebra_equals_accumulate_with_weights_hidden_texels_and_any_shift():
@@ -128,7 +134,7 @@ def test_solver_paths_reach_the_same_controls(shot):
 
 
 def test_paths_that_need_the_host_jacobian_fall_back_to_numpy():
-    s = SolveSettings(solver="gpu")
+    s = SolveSettings(solver="gpu", **GPU_METRIC)
     assert uses_gpu(s, 20) and uses_own_lm(s)
     assert not uses_gpu(replace(s, jacobian="fd"), 20)
     assert not uses_gpu(replace(s, relevance=True), 20)
@@ -187,7 +193,8 @@ def test_gpu_normal_equations_on_the_ict_rig_with_59_controls(ict_path, gl_ctx):
         cols = np.arange(rig.n_params)
         ne = {}
         for solver in ("scipy", "gpu"):
-            ls = LevelSolver(rig, proj, data, [ref, replace(ref, weight=0.5)], SolveSettings(solver=solver))
+            ls = LevelSolver(rig, proj, data, [ref, replace(ref, weight=0.5)],
+                             SolveSettings(solver=solver, **GPU_METRIC))
             ne[solver] = ls.normal_equations(theta, cols)
         a, b = ne["scipy"], ne["gpu"]
         assert b.cost == pytest.approx(a.cost, rel=1e-4) and b.n_valid == a.n_valid > 1000
@@ -196,7 +203,7 @@ def test_gpu_normal_equations_on_the_ict_rig_with_59_controls(ict_path, gl_ctx):
         # LM's steps on the GPU (lm.comp) against the host's LM: the same path through 59 controls
         res = {}
         for on_gpu in (False, True):
-            settings = SolveSettings(solver="gpu", gpu_lm=on_gpu, temporal_weight=0.05)
+            settings = SolveSettings(solver="gpu", gpu_lm=on_gpu, temporal_weight=0.05, **GPU_METRIC)
             ls = LevelSolver(rig, proj, data, [ref, replace(ref, weight=0.5)], settings, prior=theta)
             res[on_gpu] = ls.solve(theta, cols)
         host, gpu = res[False], res[True]

@@ -464,7 +464,7 @@ def test_shading_basis_removes_smooth_shading_and_its_jacobian_sums_are_exact():
         both = seen & bvalid
         s2 = ref.weight / (3.0 * seen.sum())
         wv = np.where(both, w, 0.0)
-        proj = basis @ np.linalg.pinv((wv[:, None] * basis)) * wv[None, :]  # weighted projector (N, N)
+        proj = basis @ np.linalg.pinv(wv[:, None] * basis) * wv[None, :]  # weighted projector (N, N)
         for c in range(3):
             d = ref.rgb[:, c] / sg[0, c] - b[:, c] / sg[1, c]
             r = np.sqrt(s2) * wv * (d - proj @ d)

@@ -578,7 +578,8 @@ class LevelSolver:
         `weak_weight` times that median towards `hold` (the segment's key) or else the previous frame. A
         control the data cannot see alone stays put, and so does a pair that cancels (jawLeft + jawRight
         moves nothing: that sum is a weak direction while their difference is not). `ne` (theta's own
-        evaluation) gets the prior's terms too. Rigid controls are always seen, and are left out."""
+        evaluation) gets the prior's terms too. Rigid controls are always seen, and are left out. The information
+        is the plate's alone (the temporal and default pulls taken out of J^T J)."""
         s = self.settings
         target_src = self.hold if self.hold is not None else self.prior
         self._weak = None
@@ -589,6 +590,8 @@ class LevelSolver:
             return
         scale = self.span[cols][blend]
         h = ne.jtj[np.ix_(blend, blend)] * np.outer(scale, scale)
+        # the plate's own information: the temporal and default pulls add (their weights) to the scaled diagonal
+        h[np.diag_indices(len(blend))] -= (s.temporal_weight if self.prior is not None else 0.0) + s.default_weight
         ref = float(np.median(np.diag(h)))
         if not np.isfinite(ref) or ref <= 0:
             return

@@ -31,7 +31,7 @@ class SolveSettings:
     weak_weight: float = 0.0
     # solve the head's rigid controls alone at the coarsest level before every level solves all controls
     pose_first: bool = False
-    weak_ratio: float = 0.05
+    weak_ratio: float = 0.01
     # start each frame at prev + predict * (prev - the one before): constant velocity (benchmark, 12 frames,
     # true camera: 0.240 px -> 0.133 px mean vertex error, 28 -> 25 evaluations per frame)
     predict: float = 1.0
