@@ -108,27 +108,37 @@ if ((need_venv)); then
 fi
 
 # --- The project ---------------------------------------------------------------------------------------------
-# pip runs again only when what it installs from changed: the stamp records a hash of the pyproject.toml files
-# (dependencies, extras, entry points) and of this script (the pip command), one line per mode installed. The
-# installs are editable, so a change to the sources needs none. The test mode's install includes the demo's.
+# pip runs again only when what it installs from changed: the stamp holds, for each mode installed, a hash of
+# the files that mode installs from (its pyproject.toml files: dependencies, extras, entry points) and of this
+# script (the pip command). The installs are editable, so a change to the sources needs none. The demo mode
+# hashes no client/ file, so a copy without client/ (the container images) can be set up too.
 stamp=.venv/.primitex-setup
-hash="$("$py" -c 'import hashlib, sys
+digest() {
+    "$py" -c 'import hashlib, sys
 h = hashlib.sha256()
 for name in sys.argv[1:]:
     h.update(open(name, "rb").read())
-print(h.hexdigest())' pyproject.toml client/pyproject.toml setup.sh)"
-if [[ -f $stamp ]] && grep -qxF "$mode $hash" "$stamp"; then
-    :
+print(h.hexdigest())' "$@"
+}
+demo_hash="$(digest pyproject.toml setup.sh)"
+if [[ $mode == test ]]; then
+    want="test $(digest pyproject.toml client/pyproject.toml setup.sh)"
+else
+    want="demo $demo_hash"
+fi
+if [[ -f $stamp ]] && grep -qxF "$want" "$stamp"; then
+    :  # installed from these very files already
 else
     export PIP_DISABLE_PIP_VERSION_CHECK=1
     if [[ $mode == test ]]; then
         echo "setup: .venv/bin/pip install -e '.[test]' -e ./client"
         .venv/bin/pip install -e '.[test]' -e ./client
-        printf 'demo %s\ntest %s\n' "$hash" "$hash" >"$stamp"
+        # the test install includes the demo's: a demo set-up after it has nothing to do
+        printf '%s\ndemo %s\n' "$want" "$demo_hash" >"$stamp"
     else
         echo "setup: .venv/bin/pip install -e ."
         .venv/bin/pip install -e .
-        echo "demo $hash" >"$stamp"
+        echo "$want" >"$stamp"
     fi
     did_something=1
 fi

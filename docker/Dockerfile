@@ -19,7 +19,7 @@ RUN useradd --system --uid 10001 --user-group --create-home --home-dir /home/pri
     && chown primitex:primitex /data
 
 WORKDIR /opt/primitex
-COPY pyproject.toml README.md ./
+COPY pyproject.toml README.md setup.sh ./
 COPY service/ service/
 COPY shaders/ shaders/
 
@@ -28,7 +28,7 @@ COPY shaders/ shaders/
 ARG PRIMITEX_EXTRAS=ray
 ENV PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1
-RUN python3 -m venv .venv && .venv/bin/pip install -e . \
+RUN ./setup.sh \
     && if [ -n "$PRIMITEX_EXTRAS" ]; then .venv/bin/pip install -e ".[$PRIMITEX_EXTRAS]"; fi
 
 ENV PATH=/opt/primitex/.venv/bin:$PATH \

@@ -57,8 +57,7 @@ def readme_apt_packages() -> list[str]:
 
 def readme_install_command() -> str:
     """The README's install command (Quick start), the one the images run."""
-    m = re.search(r"^(python3 -m venv \.venv && \.venv/bin/pip install -e \.) && \.venv/bin/primitex demo$", README,
-                  re.M)
+    m = re.search(r"^(\./setup\.sh) && \.venv/bin/primitex demo$", README, re.M)
     assert m, "README.md's quick start install command changed: update the Dockerfiles and this test"
     return m.group(1)
 
@@ -92,7 +91,7 @@ def test_install_steps_are_the_readmes(dockerfile: Path):
     assert 'CMD ["primitex", "serve", "--host", "0.0.0.0", "--port", "8000", "--data-dir", "/data"]' in text
     # what the README's install needs is in the build context (the Dockerfile's own .dockerignore)
     ignore = (dockerfile.parent / f"{dockerfile.name}.dockerignore").read_text().split()
-    for needed in ("pyproject.toml", "README.md", "service/", "shaders/"):
+    for needed in ("pyproject.toml", "README.md", "setup.sh", "service/", "shaders/"):
         assert f"!{needed}" in ignore
         assert (ROOT / needed).exists()
 

@@ -146,11 +146,21 @@ def test_setup_goes_on_without_the_optional_packages(tmp_path: Path):
 def test_setup_installs_again_only_when_a_pyproject_changes(tmp_path: Path):
     repo = stub_repo(tmp_path)
     env = fake_tools(tmp_path, uid=1000)
-    assert run_setup(repo, "--test", **env).returncode == 0
+
+    def setup(*args: str) -> str:
+        res = run_setup(repo, *args, **env)
+        assert res.returncode == 0, res.stdout + res.stderr
+        return res.stdout
+
+    setup("--test")
     # the test install includes the demo's: a demo set-up after it is up to date
-    res = run_setup(repo, **env)
-    assert res.returncode == 0 and "setup: up to date (demo)" in res.stdout, res.stdout + res.stderr
+    assert "setup: up to date (demo)" in setup()
+    # client/ is installed only by the test mode: a change there re-installs that one
     with (repo / "client" / "pyproject.toml").open("a") as f:
         f.write("# a change\n")
-    assert run_setup(repo, **env).returncode == 0
-    assert log(tmp_path / "pip.log") == ["pip install -e .[test] -e ./client", "pip install -e ."]
+    assert "setup: up to date (demo)" in setup()
+    setup("--test")
+    with (repo / "pyproject.toml").open("a") as f:
+        f.write("# a change\n")
+    setup()
+    assert log(tmp_path / "pip.log") == ["pip install -e .[test] -e ./client"] * 2 + ["pip install -e ."]
