@@ -378,17 +378,21 @@ def test_each_frame_starts_at_the_constant_velocity_prediction(shot, monkeypatch
                                atol=1e-12)
 
 
-def test_finite_difference_jacobian_reaches_the_analytic_solution(shot):
+@pytest.mark.parametrize(("plate_filter", "tol"), [("log-highpass", (0.005, 0.02, 0.06)),
+                                                   ("log-shading", (0.01, 0.03, 0.09))])
+def test_finite_difference_jacobian_reaches_the_analytic_solution(shot, plate_filter, tol):
     """The reference path: same frame, same start, both Jacobians; the solutions agree closely."""
     f = shot.frames[2]
     out = {}
     for kind in ("analytic", "fd"):
-        tr, refs = _frame_problem(shot, f, levels=(128,), jacobian=kind)
+        tr, refs = _frame_problem(shot, f, levels=(128,), jacobian=kind, plate_filter=plate_filter, weak_weight=0.0)
         out[kind] = tr.solve_frame(f, shot.truth[shot.frames[0]], refs, None, None)
     blend = ~shot.rig.is_rigid()
     gap = np.abs(out["fd"].theta - out["analytic"].theta)[blend]
-    # at 128^2 a weakly seen control (an eyelid) may settle a few hundredths apart; the rest agree closely
-    assert np.median(gap) < 0.005 and np.sqrt(np.mean(gap**2)) < 0.02 and gap.max() < 0.06
+    # at 128^2 a weakly seen control (an eyelid) may settle a few hundredths apart; the rest agree closely. In the
+    # log domain ("log-shading") the dark texels' noise is larger against float32 differences (measured: median
+    # 0.0072, max 0.072 at this level)
+    assert np.median(gap) < tol[0] and np.sqrt(np.mean(gap**2)) < tol[1] and gap.max() < tol[2]
     assert out["fd"].stats["cost"]["128"] <= 1.05 * out["analytic"].stats["cost"]["128"] + 1e-9
 
 

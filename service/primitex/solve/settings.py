@@ -25,10 +25,12 @@ class SolveSettings:
     hidden_cost: float = 1.0  # valid-set shrinkage penalty (normalised units); 0 = the paper's metric
     temporal_weight: float = 0.01  # pull towards the previous frame's controls (benchmark: RMSE 0.0189 -> 0.0170)
     default_weight: float = 0.0  # pull towards the rig defaults
-    # weak directions (solve/level.py, hold_weak_directions): the expression directions whose information at a
-    # level is below weak_ratio x the median control's are pulled to the key with weak_weight x that median.
-    # 0 = off.
-    weak_weight: float = 0.0
+    # weak directions (solve/level.py, hold_weak_directions): the expression directions whose information from
+    # the plate at a level is below weak_ratio x the median control's are pulled to the key with weak_weight x
+    # that median (controls the plate cannot see, and opposing pairs' sums). 0 = off. Natural shot, side +
+    # moving light, 3 deg/frame: the largest zero-truth control 0.148 -> 0.097, RMSE 0.0365 -> 0.0339
+    # (docs/accuracy.md). The numpy paths only (the gpu path falls back to cpu).
+    weak_weight: float = 1.0
     # solve the head's rigid controls alone at the coarsest level before every level solves all controls
     pose_first: bool = False
     weak_ratio: float = 0.01
@@ -50,7 +52,14 @@ class SolveSettings:
     # are left out of the solve (they carry only noise)
     relevance: bool = False
     relevance_min_m: float = 1e-4
-    plate_filter: str = "log-highpass"  # or "none" (the paper: plates as they are)
+    # "log-shading": plates in log, and each texture difference has its projection onto a shading basis
+    # (spherical harmonics of the rest pose's normals, per level) removed: no part depends on the pose, so the
+    # metric's minimum stays at the truth as the head turns under a light fixed in the world (natural shots,
+    # side light + moving light, 3 deg/frame: RMSE 0.218 -> 0.037, 2.43 -> 0.06 px over the floor; docs/accuracy.md).
+    # "log-highpass": the plate's log minus its local mean over the face, masked by the mesh at the frame's
+    # starting pose (the mask follows the pose estimate: wrong as soon as the head moves); numpy and GPU paths.
+    # "none": the paper, plates as they are.
+    plate_filter: str = "log-shading"
     # robust weights (opt-in): each level's texels weighted by 1/sqrt(1 + r^2/c^2), r their residual where the
     # level's solve starts (normalised units), so texels no motion explains (shading that changes on a moving
     # lip, occluders) pull less. 0 = off. It helps the lit ICT face (24 frames: RMSE 0.0533 -> 0.0338 at 0.5)
