@@ -137,3 +137,45 @@ def test_session_route_errors(env):
         _detail(c.post(f"/v1/sessions/{sid}/solves", json={"lock": ["ghost"]}), 400, "ghost")
         _detail(c.post(f"/v1/sessions/{sid}/solves", json={"frames": 1001}), 422, "frames")
         _detail(c.post(f"/v1/sessions/{sid}/solves", json={"resolve": True, "extra": 1}), 422, "extra")
+
+
+def test_plate_swapped_for_a_symlink_outside_the_root_fails_the_solve(env):
+    """Plates referenced under --allow-root, then one frame swapped for a symlink to a file outside: every open
+    is checked again, so the solve fails naming that frame instead of reading the outside file."""
+    import shutil
+    from pathlib import Path
+
+    from primitex.plates import PlateSequence
+    from service_helpers import wait_idle
+
+    srv, shot, root, outside = env
+    folder = root / "swap"
+    folder.mkdir()
+    src = PlateSequence(shot.plate_pattern, shot.frame_range)
+    for p in src.paths():
+        shutil.copy(p, folder / p.name)
+    pattern = str(folder / Path(shot.plate_pattern).name)
+    victim_frame = shot.frames[1]
+    with srv.client() as c:
+        r = c.post("/v1/sessions", json={"name": "swap", "rig_path": str(shot.rig_path),
+                                         "camera_path": str(shot.camera_path)})
+        assert r.status_code == 201, r.text
+        sid = r.json()["id"]
+        assert c.post(f"/v1/sessions/{sid}/plates", json={"pattern": pattern, "frames": shot.frame_range}
+                      ).status_code == 200
+        assert c.put(f"/v1/sessions/{sid}/keys/{shot.first_frame}",
+                     json=shot.truth_dict(shot.first_frame)).status_code == 200
+        victim = PlateSequence(pattern, shot.frame_range).path(victim_frame)
+        stolen = outside / "stolen.exr"
+        shutil.copy(victim, stolen)
+        victim.unlink()
+        os.symlink(stolen, victim)
+        r = c.post(f"/v1/sessions/{sid}/solves", json={"levels": [64]})
+        assert r.status_code == 202, r.text
+        events = wait_idle(c, sid)
+        finished = [e for e in events if e["type"] == "solve.finished"]
+        assert len(finished) == 1 and finished[0]["data"]["state"] == "failed", finished
+        error = finished[0]["data"]["error"]
+        assert f"frame {victim_frame}" in error and "outside the allowed roots" in error, error
+        assert not [e for e in events if e["type"] == "frame" and e["data"]["frame"] >= victim_frame]
+        assert c.get(f"/v1/sessions/{sid}").json()["state"] == "failed"

@@ -15,6 +15,8 @@ from typing import Any
 
 import numpy as np
 
+from . import confine
+
 
 class CameraError(ValueError):
     """A camera file or camera that cannot be used; the message says which field is wrong."""
@@ -126,9 +128,11 @@ class CameraFile:
     def load(cls, path: str | Path) -> CameraFile:
         path = Path(path)
         try:
-            data = json.loads(path.read_text())
+            data = json.loads(confine.read_text(path))
         except FileNotFoundError:
             raise CameraError(f"camera file not found: {path}") from None
+        except confine.OutsideRoots as e:
+            raise CameraError(f"camera file {path}: {e}") from None
         except json.JSONDecodeError as e:
             raise CameraError(f"{path}: not valid JSON ({e})") from None
         return cls.from_dict(data, source=str(path))

@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from . import confine
 from .plates import read_image
 from .rig.model import Rig
 
@@ -35,6 +36,7 @@ class TextureMask:
     regions: list[dict[str, Any]] = field(default_factory=list)
     source: str = "<mask>"
     _images: dict[str, np.ndarray] = field(default_factory=dict, repr=False)
+    roots: confine.Roots | None = field(default=None, repr=False)  # mask images are read confined under these
 
     @classmethod
     def load(cls, path: str | Path, rig: Rig | None = None) -> TextureMask:
@@ -43,12 +45,16 @@ class TextureMask:
         if not path.exists():
             raise MaskError(f"mask file not found: {path}")
         if path.suffix.lower() != ".json":
-            return cls(1.0, [{"image": str(path), "weight": 1.0}], str(path))
+            return cls(1.0, [{"image": str(path), "weight": 1.0}], str(path), roots=confine.active_roots())
         try:
-            data = json.loads(path.read_text())
+            data = json.loads(confine.read_text(path))
         except json.JSONDecodeError as e:
             raise MaskError(f"{path}: not valid JSON ({e})") from None
-        return cls.from_dict(data, base=path.parent, source=str(path), rig=rig)
+        except confine.OutsideRoots as e:
+            raise MaskError(f"mask {path}: {e}") from None
+        mask = cls.from_dict(data, base=path.parent, source=str(path), rig=rig)
+        mask.roots = confine.active_roots()
+        return mask
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], base: Path | None = None, source: str = "<mask>",
@@ -115,7 +121,7 @@ class TextureMask:
     def _image(self, path: str, size: int) -> np.ndarray:
         key = f"{path}@{size}"
         if key not in self._images:
-            img = read_image(path)[:, :, 0].astype(np.float64)
+            img = read_image(path, roots=self.roots)[:, :, 0].astype(np.float64)
             h, w = img.shape
             ys = np.clip(((np.arange(size) + 0.5) / size * h).astype(int), 0, h - 1)
             xs = np.clip(((np.arange(size) + 0.5) / size * w).astype(int), 0, w - 1)

@@ -12,6 +12,7 @@ in which case they are converted to linear Rec.709 with OCIO (``ImageBufAlgo.col
 
 from __future__ import annotations
 
+import contextlib
 import difflib
 import functools
 import operator
@@ -24,6 +25,8 @@ from pathlib import Path
 
 import numpy as np
 import OpenImageIO as oiio
+
+from . import confine
 
 __all__ = [
     "PlateError",
@@ -269,14 +272,23 @@ def convert_colorspace(
 # Reading
 
 
-def _open(path: Path) -> oiio.ImageInput:
-    """Open a file's header for reading, asking for alpha as stored (no premultiplication on read)."""
+@contextlib.contextmanager
+def _open(path: Path, roots: confine.Roots | None = None) -> Iterator[oiio.ImageInput]:
+    """A file opened for reading (alpha as stored, no premultiplication), confined under `roots` when given: OIIO
+    reads the descriptor checked by `confine.opened`, not the path again."""
     config = oiio.ImageSpec()
     config.attribute("oiio:UnassociatedAlpha", 1)
-    inp = oiio.ImageInput.open(str(path), config)
-    if inp is None:
-        raise PlateError(oiio.geterror() or f"OpenImageIO cannot open {path}")
-    return inp
+    try:
+        with confine.opened(path, roots) as name:
+            inp = oiio.ImageInput.open(name, config)
+            if inp is None:
+                raise PlateError(oiio.geterror() or f"OpenImageIO cannot open {path}")
+            try:
+                yield inp
+            finally:
+                inp.close()
+    except confine.OutsideRoots as exc:
+        raise PlateError(str(exc)) from None
 
 
 def _display_size(spec: oiio.ImageSpec) -> tuple[int, int]:
@@ -288,27 +300,24 @@ def _display_size(spec: oiio.ImageSpec) -> tuple[int, int]:
     return w, h
 
 
-def _probe(path: Path) -> tuple[int, int]:
+def _probe(path: Path, roots: confine.Roots | None = None) -> tuple[int, int]:
     """Open only the header of a file and return its display (width, height)."""
-    inp = _open(path)
-    try:
+    with _open(path, roots) as inp:
         spec = inp.spec()
         if spec.deep:
             raise PlateError("deep images are not supported as plates")
         return _display_size(spec)
-    finally:
-        inp.close()
 
 
-def _read(path: Path) -> tuple[np.ndarray, tuple[str, ...], int, bool]:
+def _read(path: Path, roots: confine.Roots | None = None) -> tuple[np.ndarray, tuple[str, ...], int, bool]:
     """Read subimage 0 as float32 (H, W, C), top row first; also channel names, alpha index, alpha associated."""
     if not path.is_file():
         raise PlateError(f"plate not found: {path}" if not path.exists() else f"not a file: {path}")
-    try:
-        inp = _open(path)
-    except PlateError as exc:
-        raise PlateError(f"cannot read {path}: {exc}") from None
-    try:
+    with contextlib.ExitStack() as stack:
+        try:
+            inp = stack.enter_context(_open(path, roots))
+        except PlateError as exc:
+            raise PlateError(f"cannot read {path}: {exc}") from None
         spec = inp.spec()
         if spec.deep or spec.depth > 1:
             raise PlateError(f"cannot read {path}: deep and volume images are not supported")
@@ -338,8 +347,6 @@ def _read(path: Path) -> tuple[np.ndarray, tuple[str, ...], int, bool]:
                 raise PlateError(f"cannot reorient {path}: {out.geterror()}")
             w, h = out.spec().width, out.spec().height
             data = np.asarray(out.get_pixels(oiio.FLOAT), dtype=np.float32).reshape(h, w, spec.nchannels)
-    finally:
-        inp.close()
     return np.ascontiguousarray(data, dtype=np.float32), names, alpha, associated
 
 
@@ -363,9 +370,10 @@ def _rgb(data: np.ndarray, names: Sequence[str], alpha: int) -> np.ndarray:
     return np.ascontiguousarray(data[:, :, idx], dtype=np.float32)
 
 
-def read_image(path: str | Path, colorspace: str | None = None) -> np.ndarray:
-    """Read any OIIO image as float32 (H, W, C), row 0 at the top, values as stored unless a colourspace is named."""
-    data, _, alpha, associated = _read(Path(path))
+def read_image(path: str | Path, colorspace: str | None = None, roots: confine.Roots | None = None) -> np.ndarray:
+    """Read any OIIO image as float32 (H, W, C), row 0 at the top, values as stored unless a colourspace is named
+    (confined under `roots` when given)."""
+    data, _, alpha, associated = _read(Path(path), roots)
     return _apply_colorspace(data, colorspace, alpha, associated)
 
 
@@ -381,9 +389,15 @@ class PlateSequence:
         pattern: str | Path,
         frames: Iterable[int] | str | None = None,
         colorspace: str | None = None,
+        roots: Sequence[str | os.PathLike] | None = None,
     ) -> None:
-        """Bind a pattern to frames (discovered on disk when None) and an optional plate colourspace."""
+        """Bind a pattern to frames (discovered on disk when None) and an optional plate colourspace.
+
+        With `roots` (default: those of an enclosing `confine.confined` block), every plate read is confined
+        under them (`primitex.confine`): a frame swapped for a symlink that leads outside is refused by name.
+        """
         self.pattern = Path(os.path.expanduser(str(pattern)))
+        self.roots = confine.as_roots(roots) if roots is not None else confine.active_roots()
         self.colorspace = resolve_colorspace(colorspace) if colorspace is not None else None
         name = self.pattern.name
         tokens = _PATTERN_TOKEN.findall(name)
@@ -475,7 +489,7 @@ class PlateSequence:
             try:
                 if not p.is_file():
                     return "not a file"
-                return _probe(p)
+                return _probe(p, self.roots)
             except PlateError as exc:
                 return str(exc)
 
@@ -529,14 +543,14 @@ class PlateSequence:
             if not first.is_file():
                 raise PlateError(f"plate not found: {first}")
             try:
-                self._resolution = _probe(first)
+                self._resolution = _probe(first, self.roots)
             except PlateError as exc:
                 raise PlateError(f"cannot read {first}: {exc}") from None
         return self._resolution
 
     def read(self, frame: int) -> np.ndarray:
         """One frame as float32 (H, W, C), channels as stored, converted to linear if a colourspace was named."""
-        data, _, alpha, associated = _read(self.path(frame))
+        data, _, alpha, associated = _read(self.path(frame), self.roots)
         return _apply_colorspace(data, self.colorspace, alpha, associated)
 
     def read_rgb(self, frame: int) -> np.ndarray:
@@ -544,7 +558,10 @@ class PlateSequence:
         or infinite pixels raises PlateError naming the file (checked here, on the reading thread, so the
         solve need not check again)."""
         path = self.path(frame)
-        data, names, alpha, associated = _read(path)
+        try:
+            data, names, alpha, associated = _read(path, self.roots)
+        except PlateError as exc:
+            raise PlateError(f"plate of frame {frame}: {exc}") from None
         rgb = _rgb(_apply_colorspace(data, self.colorspace, alpha, associated), names, alpha)
         if not all_finite(rgb):
             bad = int((~np.isfinite(rgb)).any(axis=-1).sum())

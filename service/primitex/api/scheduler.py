@@ -159,6 +159,8 @@ class Scheduler:
         kept_total = 0
         run = _Run(sid, int(solve["id"]), pending)
         preview_dir = str(self.store.session_dir(sid) / "previews")
+        # the worker opens every input confined under today's roots (also when resuming an older solve)
+        spec = {**solve["spec"], "roots": self.sessions.read_roots(sid)}
         for item in solve["plan"]:
             seg, basis = item["segment"], item["basis"]
             # a re-solve keeps only what it solved itself before an interruption
@@ -170,7 +172,7 @@ class Scheduler:
             if len(kept) == len(seg["frames"]):
                 continue
             tid = f"{sid}:{solve['id']}:{seg['index']}"
-            pending.append(SegmentTask(tid, solve["spec"], seg, item["keys"], {str(f): p for f, p in known.items()},
+            pending.append(SegmentTask(tid, spec, seg, item["keys"], {str(f): p for f, p in known.items()},
                                        preview_dir))
             run.bases[tid] = basis
         solve.update(state="queued", kept=kept_total, solved=kept_total, error=None, finished=None)

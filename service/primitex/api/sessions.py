@@ -16,6 +16,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, BinaryIO
 
+from .. import confine
 from ..rig.model import Rig
 from .files import UploadTooLarge, commit_temp, copy_stream_atomic, fsync_dir, remove_tree, sha256_file, sha256_text
 from .security import ApiError, Roots, check_rig_refs
@@ -49,6 +50,11 @@ def check_settings(settings: Any, what: str = "settings") -> dict[str, Any]:
     except (ValueError, TypeError) as exc:
         raise ApiError(400, f"{what}: {exc}") from None
     return dict(settings)
+
+
+def _status_of(exc: BaseException) -> int:
+    """403 when a read was refused for leaving the allowed roots (directly or as the cause), else 400."""
+    return 403 if isinstance(exc, confine.OutsideRoots) or isinstance(exc.__cause__, confine.OutsideRoots) else 400
 
 
 def safe_file_name(name: str | None, what: str) -> str:
@@ -121,6 +127,10 @@ class Sessions:
         with self._rig_lock:
             return self._doc_locks.setdefault(sid, threading.RLock())
 
+    def read_roots(self, sid: str) -> list[str]:
+        """The folders a session's inputs may be opened from: the allowed roots and the session's own folder."""
+        return [*(str(r) for r in self.roots.roots), str(self.store.session_dir(sid).resolve())]
+
     # ---- lookup ---------------------------------------------------------------------------------------
     def get_row(self, ref: str) -> dict[str, Any]:
         """The session row for an id or a name; 404 when there is none."""
@@ -135,9 +145,14 @@ class Sessions:
             rig = self._rigs.get(sid)
         if rig is None:
             from ..rig import load_rig
+            from ..rig.model import RigError
 
             doc = doc or self.get_row(sid)["doc"]
-            rig = load_rig(doc["rig"]["path"])
+            try:
+                with confine.confined(self.read_roots(sid)):
+                    rig = load_rig(doc["rig"]["path"])
+            except (RigError, ValueError, OSError, KeyError) as exc:
+                raise ApiError(_status_of(exc), f"the session's rig cannot be loaded: {exc}") from None
             with self._rig_lock:
                 self._rigs[sid] = rig
         return rig
@@ -213,7 +228,7 @@ class Sessions:
                     return existing, False
                 rig_path = staging / "rig" / rig_name
                 check_rig_refs(rig_path, staging / "rig")
-                params, resolution = self._validate_inputs(rig_path, staging / "camera" / cam_name)
+                params, resolution = self._validate_inputs(rig_path, staging / "camera" / cam_name, [staging])
                 sid = self._new_id()
                 final = self.store.session_dir(sid)
                 os.replace(staging, final)
@@ -245,7 +260,7 @@ class Sessions:
             existing = self._existing(name, fingerprint)
             if existing is not None:
                 return existing, False
-            params, resolution = self._validate_inputs(rig, cam)
+            params, resolution = self._validate_inputs(rig, cam, self.roots.roots)
             sid = self._new_id()
             self.store.session_dir(sid).mkdir(parents=True, exist_ok=True)
             doc = {"rig": {"source": "reference", "path": str(rig), "params": params},
@@ -271,19 +286,20 @@ class Sessions:
                            "settings); pick another name or delete that session")
         return row
 
-    def _validate_inputs(self, rig_path: Path, cam_path: Path) -> tuple[list[str], list[int]]:
+    def _validate_inputs(self, rig_path: Path, cam_path: Path, roots: Sequence[Path]) -> tuple[list[str], list[int]]:
         from ..camera import CameraError, CameraFile
         from ..rig import load_rig
         from ..rig.model import RigError
 
-        try:
-            rig = load_rig(rig_path)
-        except (RigError, ValueError, OSError, KeyError) as exc:
-            raise ApiError(400, f"rig {rig_path.name}: {exc}") from None
-        try:
-            cams = CameraFile.load(cam_path)
-        except (CameraError, ValueError, OSError, KeyError) as exc:
-            raise ApiError(400, f"camera {cam_path.name}: {exc}") from None
+        with confine.confined(roots):
+            try:
+                rig = load_rig(rig_path)
+            except (RigError, ValueError, OSError, KeyError) as exc:
+                raise ApiError(_status_of(exc), f"rig {rig_path.name}: {exc}") from None
+            try:
+                cams = CameraFile.load(cam_path)
+            except (CameraError, ValueError, OSError, KeyError) as exc:
+                raise ApiError(_status_of(exc), f"camera {cam_path.name}: {exc}") from None
         cam = cams.camera(None)
         return list(rig.param_names), [int(cam.width), int(cam.height)]
 
@@ -378,7 +394,7 @@ class Sessions:
         if not folder.is_dir():
             raise ApiError(400, f"pattern folder {str(pat.parent)!r} is not a folder")
         try:
-            seq = PlateSequence(folder / pat.name, frames, colorspace)
+            seq = PlateSequence(folder / pat.name, frames, colorspace, roots=self.roots.roots)
         except PlateError as exc:
             raise ApiError(400, f"pattern: {exc}") from None
         if seq.literal:

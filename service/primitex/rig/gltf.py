@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from .. import confine
 from .model import Param, Rig, RigError
 from .validate import check_target_count, validate_rig
 
@@ -53,7 +54,7 @@ class _Document:
         self.path = path
         self.src = str(path)
         try:
-            data = path.read_bytes()
+            data = confine.read_bytes(path)
         except OSError as exc:
             raise RigError(f"{path}: cannot read the glTF file ({exc.strerror or exc})") from exc
         self.glb_bin: bytes | None = None
@@ -129,9 +130,10 @@ class _Document:
         else:
             file = self.path.parent / urllib.parse.unquote(uri)
             try:
-                data = file.read_bytes()
+                data = confine.read_bytes(file)
             except OSError as exc:
-                raise RigError(f"{self.src}: buffer {i}: cannot read external file {file} ({exc.strerror})") from exc
+                raise RigError(f"{self.src}: buffer {i}: cannot read external file {file} ({exc.strerror or exc})"
+                               ) from exc
         if len(data) < b.get("byteLength", 0):
             raise RigError(f"{self.src}: buffer {i} holds {len(data)} bytes, byteLength says {b['byteLength']}")
         self._buffers[i] = data

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import confine
 from .model import Param, Rig, RigError
 from .validate import check_target_count, validate_rig
 
@@ -27,7 +28,7 @@ PathLike = str | os.PathLike
 
 def _read_text(path: Path, what: str) -> str:
     try:
-        return path.read_text(encoding="utf-8", errors="replace")
+        return confine.read_text(path, errors="replace")
     except OSError as exc:
         raise RigError(f"{path}: cannot read {what} ({exc.strerror or exc})") from exc
 

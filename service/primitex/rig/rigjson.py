@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from .. import confine
 from .gltf import read_gltf, save_gltf
 from .model import RIGID_KINDS, Param, Rig, RigError
 from .obj import load_obj_set, save_obj_set
@@ -98,7 +99,7 @@ def load_rig_json(path: PathLike) -> Rig:
     path = Path(path)
     src = str(path)
     try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
+        doc = json.loads(confine.read_text(path))
     except OSError as exc:
         raise RigError(f"{src}: cannot read the rig JSON ({exc.strerror or exc})") from exc
     except json.JSONDecodeError as exc:

@@ -48,12 +48,14 @@ class ShotSpec:
     mask: str | None = None
     lock: tuple[str, ...] = ()
     settings: tuple[tuple[str, Any], ...] = field(default_factory=tuple)  # SolveSettings overrides
+    roots: tuple[str, ...] = ()  # every file is opened confined under these (primitex.confine); () = unconfined
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON data."""
         d = asdict(self)
         d["frames"] = list(self.frames)
         d["lock"] = list(self.lock)
+        d["roots"] = list(self.roots)
         d["settings"] = {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.settings}
         return d
 
@@ -64,7 +66,8 @@ class ShotSpec:
         settings_from_dict(settings)
         return cls(str(d["rig"]), str(d["camera"]), str(d["plates"]), tuple(int(f) for f in d["frames"]),
                    d.get("colorspace"), d.get("mask"), tuple(d.get("lock") or ()),
-                   tuple(sorted((k, tuple(v) if isinstance(v, list) else v) for k, v in settings.items())))
+                   tuple(sorted((k, tuple(v) if isinstance(v, list) else v) for k, v in settings.items())),
+                   tuple(str(r) for r in d.get("roots") or ()))
 
     def solve_settings(self) -> SolveSettings:
         """The SolveSettings this spec names."""
@@ -120,15 +123,19 @@ class SegmentWorker:
 
 
 def _make_tracker(spec: ShotSpec) -> ShotTracker:
+    """The tracker of a spec; with `spec.roots`, the rig (and its meshes and targets), camera, mask and every
+    plate are opened confined under them, here and on every later read."""
+    from .. import confine
     from ..camera import CameraFile
     from ..plates import PlateSequence
     from ..rig import load_rig
 
-    rig = load_rig(spec.rig)
-    cameras = CameraFile.load(spec.camera)
-    plates = PlateSequence(spec.plates, list(spec.frames), spec.colorspace)
     holder: dict[str, ShotTracker] = {}
-    mask = mask_function(Path(spec.mask), rig, lambda: holder["t"]) if spec.mask else None
+    with confine.confined(spec.roots or None):
+        rig = load_rig(spec.rig)
+        cameras = CameraFile.load(spec.camera)
+        plates = PlateSequence(spec.plates, list(spec.frames), spec.colorspace)
+        mask = mask_function(Path(spec.mask), rig, lambda: holder["t"]) if spec.mask else None
     tracker = ShotTracker(rig, cameras, plates, spec.solve_settings(), mask=mask, locked=tuple(spec.lock))
     holder["t"] = tracker
     return tracker
