@@ -225,6 +225,48 @@ def test_kill9_during_solve_then_restart(tmp_path, shots):
         srv.stop()
 
 
+def test_second_server_on_the_same_data_dir_exits_naming_the_holder(tmp_path, shots):
+    """A second `primitex serve` on a data dir in use exits non-zero with one line naming the first one's pid, and
+    leaves the first server's solve alone (no solve.interrupted, one solve.finished, one event per frame)."""
+    import subprocess
+    import sys
+
+    from service_helpers import free_port
+
+    root, shot, _ = shots
+    data = tmp_path / "data"
+    srv = Server(data, "--workers", "1", "--allow-root", str(root))
+    try:
+        srv.start()
+        with srv.client() as c:
+            sid = make_session(c, shot, "locked")
+            assert c.post(f"/v1/sessions/{sid}/solves", json={"levels": LEVELS}).status_code == 202
+            with c.stream("GET", f"/v1/sessions/{sid}/events.jsonl", params={"follow": "true"}, timeout=60) as r:
+                for line in r.iter_lines():  # the solve is under way (its first frame is in)
+                    if line.strip() and json.loads(line)["type"] == "frame":
+                        break
+            second = subprocess.run([sys.executable, "-m", "primitex", "serve", "--port", str(free_port()),
+                                     "--data-dir", str(data), "--workers", "1", "--log-level", "warning"],
+                                    capture_output=True, text=True, timeout=120)
+            assert second.returncode != 0
+            lines = second.stderr.strip().splitlines()
+            assert len(lines) == 1 and f"pid {srv.proc.pid}" in lines[0] and str(data) in lines[0], second.stderr
+            events = wait_idle(c, sid)
+            types = [e["type"] for e in events]
+            assert "solve.interrupted" not in types and types.count("solve.finished") == 1, types
+            frames = collections.Counter(e["data"]["frame"] for e in events if e["type"] == "frame")
+            assert sorted(frames) == shot.frames[1:] and set(frames.values()) == {1}
+            assert c.get(f"/v1/sessions/{sid}/solves").json()["solves"][0]["state"] == "done"
+        assert (data / "primitex.lock").read_text().strip() == str(srv.proc.pid)
+        not_a_dir = tmp_path / "file"
+        not_a_dir.write_text("x")
+        bad = subprocess.run([sys.executable, "-m", "primitex", "serve", "--data-dir", str(not_a_dir)],
+                             capture_output=True, text=True, timeout=120)
+        assert bad.returncode == 2 and bad.stderr.strip().count("\n") == 0 and "not a folder" in bad.stderr, bad.stderr
+    finally:
+        srv.stop()
+
+
 def test_token(tmp_path):
     srv = Server(tmp_path / "data", "--workers", "1", token="s3cret")
     try:

@@ -826,6 +826,17 @@ def cmd_serve(args: argparse.Namespace) -> int:
             from .api.backends import ray as _ray  # noqa: F401
         except ImportError as exc:
             raise CLIError(f"--backend ray is not available ({exc}); use --backend local") from None
+    from .api import lock
+
+    data_dir = Path(args.data_dir).expanduser()
+    if data_dir.exists() and not data_dir.is_dir():
+        raise CLIError(f"--data-dir {args.data_dir}: not a folder")
+    try:
+        lock.acquire(data_dir)  # one server per data dir: a second one exits here, touching nothing
+    except lock.DataDirLocked as exc:
+        raise CLIError(str(exc)) from None
+    except OSError as exc:
+        raise CLIError(f"--data-dir {args.data_dir}: cannot use it ({exc.strerror or exc})") from None
     opts = {"address": args.ray_address} if args.backend == "ray" and args.ray_address else {}
     config = ServiceConfig.from_env(data_dir=Path(args.data_dir), workers=args.workers, backend=args.backend,
                                     backend_opts=opts, token=args.token, allow_roots=list(args.allow_root),

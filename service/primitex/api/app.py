@@ -20,6 +20,7 @@ from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.responses import HTMLResponse, JSONResponse
 
 from .. import __version__
+from . import lock
 from .backends.base import Backend, make_backend
 from .config import ServiceConfig
 from .events import Hub
@@ -52,7 +53,8 @@ class Service:
 
 
 def build_service(config: ServiceConfig, backend: Backend | None = None) -> Service:
-    """Open the store and start the backend (the server process never creates a GL context)."""
+    """Lock the data dir, open the store and start the backend (the server process never creates a GL context)."""
+    lock.acquire(config.data_dir)  # before anything reads or re-queues the solves of another server
     store = Store(config.data_dir)
     hub = Hub()
     store.on_event = hub.publish
@@ -102,6 +104,7 @@ def create_app(config: ServiceConfig | None = None) -> FastAPI:
             service.scheduler.close()
             await asyncio.to_thread(service.backend.close)
             service.store.close()
+            lock.release(config.data_dir)
 
     app = FastAPI(title="Primitex", version=__version__, lifespan=lifespan, docs_url=None,
                   description="Markerless facial motion capture service: sessions, plates, keys, solves, events "
