@@ -267,6 +267,34 @@ def test_second_server_on_the_same_data_dir_exits_naming_the_holder(tmp_path, sh
         srv.stop()
 
 
+def test_delete_during_a_solve_leaves_nothing_behind(tmp_path, shots, monkeypatch):
+    """DELETE while a worker solves: 204, the worker stops, and nothing of the session is written afterwards (a
+    preview after every frame here, so the frame in flight at the DELETE would write one)."""
+    root, a, b = shots
+    monkeypatch.setenv("PRIMITEX_PREVIEW_EVERY_S", "0")
+    data = tmp_path / "data"
+    srv = Server(data, "--workers", "1", "--allow-root", str(root))
+    try:
+        srv.start()
+        with srv.client() as c:
+            sid = make_session(c, b, "doomed")
+            assert c.post(f"/v1/sessions/{sid}/solves", json={"levels": LEVELS}).status_code == 202
+            with c.stream("GET", f"/v1/sessions/{sid}/events.jsonl", params={"follow": "true"}, timeout=60) as r:
+                for line in r.iter_lines():  # a frame is solved: the worker is on the next one
+                    if line.strip() and json.loads(line)["type"] == "frame":
+                        break
+            assert c.delete(f"/v1/sessions/{sid}").status_code == 204
+            assert c.get(f"/v1/sessions/{sid}").status_code == 404
+            # one worker: a solve of another session starts only once the deleted one's task has ended
+            other = make_session(c, a, "after")
+            assert c.post(f"/v1/sessions/{other}/solves", json={"levels": LEVELS}).status_code == 202
+            wait_idle(c, other)
+            assert c.get(f"/v1/sessions/{other}").json()["state"] == "done"
+        assert not (data / "sessions" / sid).exists(), sorted(p.name for p in (data / "sessions" / sid).rglob("*"))
+    finally:
+        srv.stop()
+
+
 def test_token(tmp_path):
     srv = Server(tmp_path / "data", "--workers", "1", token="s3cret")
     try:

@@ -179,3 +179,43 @@ def test_plate_swapped_for_a_symlink_outside_the_root_fails_the_solve(env):
         assert f"frame {victim_frame}" in error and "outside the allowed roots" in error, error
         assert not [e for e in events if e["type"] == "frame" and e["data"]["frame"] >= victim_frame]
         assert c.get(f"/v1/sessions/{sid}").json()["state"] == "failed"
+
+
+def test_names_ids_settings_and_event_ids(env):
+    """Names of the form of an id, '.' and '..' are refused; every setting's type and range is checked on create
+    and on POST solves (400 naming it, nothing queued); event ids past SQLite's range are a 400, not a cut stream."""
+    srv, shot, root, outside = env
+    rig, cam = str(shot.rig_path), str(shot.camera_path)
+    camb = shot.camera_path.read_bytes()
+    glb = (shot.rig_path.parent / "head.glb").read_bytes()
+    with srv.client() as c:
+        sid = make_session(c, shot, "named")
+        for bad in (sid, "s_0123abcd", ".", ".."):
+            _detail(c.post("/v1/sessions", json={"name": bad, "rig_path": rig, "camera_path": cam}), 400, repr(bad))
+            _detail(c.post("/v1/sessions", data={"name": bad}, files=[("rig", ("head.glb", glb)),
+                                                                      ("camera", ("camera.json", camb))]),
+                    400, repr(bad))
+        assert c.get(f"/v1/sessions/{sid}").json()["name"] == "named"
+        assert c.post("/v1/sessions", json={"name": "S_0123ABCD", "rig_path": rig, "camera_path": cam}
+                      ).status_code == 201  # ids are lower case: this is a name
+        bad_settings = [({"max_nfev": "abc"}, "max_nfev"), ({"max_nfev": -5}, "max_nfev"),
+                        ({"max_nfev": 2.5}, "max_nfev"), ({"gpu_lm": 1}, "gpu_lm"), ({"levels": [100]}, "levels"),
+                        ({"levels": "64"}, "levels"), ({"ftol": 0}, "ftol"), ({"temporal_weight": -1}, "temporal"),
+                        ({"seed": True}, "seed"), ({"solver": 3}, "solver"), ({"max_texels": [1, 2]}, "max_texels"),
+                        ({"hidden_cost": 10 ** 400}, "hidden_cost")]
+        for settings, word in bad_settings:
+            _detail(c.post("/v1/sessions", json={"name": "set1", "rig_path": rig, "camera_path": cam,
+                                                 "settings": settings}), 400, "settings", word)
+            _detail(c.post("/v1/sessions", data={"name": "set2", "settings": json.dumps(settings)},
+                           files=[("rig", ("head.glb", glb)), ("camera", ("camera.json", camb))]), 400, word)
+            _detail(c.post(f"/v1/sessions/{sid}/solves", json={"levels": [64], "settings": settings}), 400, word)
+        assert c.get(f"/v1/sessions/{sid}/solves").json()["solves"] == []
+        names = {s["name"] for s in c.get("/v1/sessions").json()["sessions"]}
+        assert "set1" not in names and "set2" not in names
+        for params, headers in (({"after": 2 ** 63}, {}), ({"after": 10 ** 30}, {}),
+                                ({}, {"Last-Event-ID": str(2 ** 63)}), ({}, {"Last-Event-ID": "9" * 400})):
+            for route in ("events", "events.jsonl"):
+                d = _detail(c.get(f"/v1/sessions/{sid}/{route}", params=params, headers=headers), 400, "event id")
+                assert len(d) < 200
+        r = c.get(f"/v1/sessions/{sid}/events.jsonl", params={"after": 2 ** 63 - 1})
+        assert r.status_code == 200 and r.text == ""

@@ -123,14 +123,22 @@ def jsonl_line(ev: Event) -> bytes:
     return (json.dumps(ev.to_dict(), separators=(",", ":")) + "\n").encode("utf-8")
 
 
+MAX_EVENT_ID = (1 << 63) - 1  # SQLite's largest integer: no event id is ever beyond it
+
+
 def parse_last_event_id(header: str | None, after: int | None) -> int:
-    """Where a stream starts: the Last-Event-ID header, else ?after, else 0 (ValueError when malformed)."""
+    """Where a stream starts: the Last-Event-ID header, else ?after, else 0 (ValueError when malformed, negative
+    or past SQLite's integer range)."""
     if header is not None and header.strip():
-        n = int(header.strip())
-        if n < 0:
-            raise ValueError("negative")
-        return n
-    return int(after or 0)
+        text = header.strip()
+        if len(text) > 20:
+            raise ValueError("too long")
+        n = int(text)
+    else:
+        n = int(after or 0)
+    if not 0 <= n <= MAX_EVENT_ID:
+        raise ValueError("out of range")
+    return n
 
 
 def as_dicts(events: list[Event]) -> list[dict[str, Any]]:

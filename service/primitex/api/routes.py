@@ -20,7 +20,7 @@ from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
 from . import models as m
-from .events import follow, jsonl_line, parse_last_event_id, sse_item
+from .events import MAX_EVENT_ID, follow, jsonl_line, parse_last_event_id, sse_item
 from .files import UploadTooLarge, receive_to_temp
 from .results import MEDIA, SUFFIX, export_bytes, result_doc
 from .scheduler import public_solve
@@ -317,7 +317,11 @@ def stream_start(last_event_id: Annotated[str | None, Header(alias="Last-Event-I
     try:
         return parse_last_event_id(last_event_id, after)
     except ValueError:
-        raise ApiError(400, f"Last-Event-ID {last_event_id!r} is not an event id (a non-negative integer)") from None
+        if last_event_id is not None and last_event_id.strip():
+            shown = last_event_id if len(last_event_id) <= 40 else last_event_id[:37] + "..."
+            raise ApiError(400, f"Last-Event-ID {shown!r} is not an event id (an integer from 0 to "
+                           f"{MAX_EVENT_ID})") from None
+        raise ApiError(400, f"after={after} is not an event id (an integer from 0 to {MAX_EVENT_ID})") from None
 
 
 @router.get("/sessions/{sid}/events", response_class=EventSourceResponse, responses=ERRORS)

@@ -272,6 +272,9 @@ class Scheduler:
     def _finish(self, run: _Run) -> None:
         self._runs.pop((run.sid, run.solve_id), None)
         if run.deleted:
+            # its workers have stopped: remove whatever they wrote after the DELETE (a last preview)
+            if self.store.session_row(run.sid) is None:
+                self.sessions.delete_files(run.sid)
             return
         state = "failed" if run.error else ("cancelled" if run.cancel else "done")
         with self.store.transaction() as tx:

@@ -52,6 +52,21 @@ def check_settings(settings: Any, what: str = "settings") -> dict[str, Any]:
     return dict(settings)
 
 
+ID_FORM = re.compile(r"^s_[0-9a-f]{8}$")  # what _new_id makes
+
+
+def check_name(name: str) -> str:
+    """A new session's name; 400 for '.' and '..' (no URL can reach them) and for names of the form of an id
+    (`s_` and 8 hex digits), so a name never shadows or aliases another session's id."""
+    if name in (".", ".."):
+        raise ApiError(400, f"name {name!r} is not allowed: clients normalise it out of URLs, so the session could "
+                       "never be reached")
+    if ID_FORM.match(name):
+        raise ApiError(400, f"name {name!r} is not allowed: it has the form of a session id (s_ and 8 hex digits); "
+                       "pick another name")
+    return name
+
+
 def _status_of(exc: BaseException) -> int:
     """403 when a read was refused for leaving the allowed roots (directly or as the cause), else 400."""
     return 403 if isinstance(exc, confine.OutsideRoots) or isinstance(exc.__cause__, confine.OutsideRoots) else 400
@@ -198,6 +213,7 @@ class Sessions:
                       rig_files: Sequence[tuple[str | None, BinaryIO]], camera: tuple[str | None, BinaryIO],
                       settings_text: str | None) -> tuple[dict[str, Any], bool]:
         """Create a session from uploaded files; (row, created). Same name + same inputs returns the old one."""
+        check_name(name)
         settings = self._parse_settings_text(settings_text)
         rig_name = safe_file_name(rig[0], "rig")
         if Path(rig_name).suffix.lower() not in RIG_EXTS:
@@ -245,6 +261,7 @@ class Sessions:
     def create_reference(self, name: str, rig_path: str, camera_path: str, settings: dict[str, Any] | None
                          ) -> tuple[dict[str, Any], bool]:
         """Create a session from files under an allowed root (paths kept, contents checked and fingerprinted)."""
+        check_name(name)
         settings = check_settings(settings)
         rig = self.roots.check(rig_path, "rig_path")
         cam = self.roots.check(camera_path, "camera_path")
@@ -305,7 +322,7 @@ class Sessions:
 
     def _new_id(self) -> str:
         while True:
-            sid = f"s_{secrets.token_hex(4)}"
+            sid = f"s_{secrets.token_hex(4)}"  # of ID_FORM, which no name may have
             if self.store.session_row(sid) is None:
                 return sid
 

@@ -7,6 +7,7 @@ as {control: value} dicts. Results come back the same way, one frame at a time.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
@@ -24,16 +25,96 @@ OnFrame = Callable[[int, ParamsDict, dict[str, Any]], None]
 _SETTING_NAMES = {f.name for f in fields(SolveSettings)}
 
 
+_INT_MAX = (1 << 63) - 1
+_LEVEL_MIN, _LEVEL_MAX = 64, 4096  # gl.projector's texture sizes (not imported here: no GL in a settings check)
+# name -> (kind, low, high, what): the range every setting that comes as JSON (service, ShotSpec) must be in
+_RANGES: dict[str, tuple[str, float, float, str]] = {
+    "max_nfev": ("int", 1, 1000, "an integer from 1 to 1000"),
+    "seed": ("int", 0, _INT_MAX, "a non-negative integer"),
+    "hidden_cost": ("float", 0, math.inf, "a number >= 0"),
+    "temporal_weight": ("float", 0, math.inf, "a number >= 0"),
+    "default_weight": ("float", 0, math.inf, "a number >= 0"),
+    "anchor_weight": ("float", 0, math.inf, "a number >= 0"),
+    "relevance_min_m": ("float", 0, math.inf, "a number >= 0"),
+    "robust_c": ("float", 0, math.inf, "a number >= 0 (0 = off)"),
+    "predict": ("float", 0, 10, "a number from 0 to 10"),
+    "fd_step": ("float", 1e-9, 1, "a number above 0, at most 1"),
+    "filter_sigma_px": ("float", 1e-6, 1e4, "a number above 0 (pixels)"),
+    "ftol": ("float", 1e-12, 1, "a number above 0, at most 1"),
+    "xtol": ("float", 1e-12, 1, "a number above 0, at most 1"),
+}
+
+
+def _show(v: Any) -> str:
+    """A value for an error message, cut short (never echo a large input)."""
+    text = repr(v)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int | np.integer) and not isinstance(v, bool | np.bool_)
+
+
+def _is_number(v: Any) -> bool:
+    if _is_int(v):
+        return abs(int(v)) <= 1 << 1000  # still a float
+    return isinstance(v, float | np.floating) and math.isfinite(float(v))
+
+
+def _int_list(name: str, v: Any, low: int, high: int, what: str) -> tuple[int, ...]:
+    items = list(v) if isinstance(v, list | tuple) else None
+    if not items or len(items) > 8 or not all(_is_int(x) and low <= int(x) <= high for x in items):
+        raise TrackError(f"{name}: expected a list of 1 to 8 {what}, got {_show(v)}")
+    return tuple(int(x) for x in items)
+
+
+def check_setting(name: str, v: Any) -> Any:
+    """One setting's value checked for type and range (TrackError naming the setting), normalised."""
+    if name in _RANGES:
+        kind, low, high, what = _RANGES[name]
+        ok = _is_int(v) if kind == "int" else _is_number(v)
+        if not ok or not low <= v <= high:
+            raise TrackError(f"{name}: expected {what}, got {_show(v)}")
+        return int(v) if kind == "int" else float(v)
+    if name == "levels":
+        lv = _int_list(name, v, _LEVEL_MIN, _LEVEL_MAX, f"powers of two from {_LEVEL_MIN} to {_LEVEL_MAX}")
+        if any(x & (x - 1) for x in lv):
+            raise TrackError(f"levels: sizes must be powers of two from {_LEVEL_MIN} to {_LEVEL_MAX}, "
+                             f"got {_show(v)}")
+        if any(b <= a for a, b in zip(lv, lv[1:], strict=False)):
+            raise TrackError(f"levels: sizes must increase (coarse to fine), got {_show(v)}")
+        return lv
+    if name == "max_texels":
+        if _is_int(v):
+            if not 1 <= v <= _INT_MAX:
+                raise TrackError(f"max_texels: expected a positive integer, got {_show(v)}")
+            return int(v)
+        return _int_list(name, v, 1, _INT_MAX, "positive integers (one per level)")
+    if name in ("relevance", "gpu_lm"):
+        if not isinstance(v, bool):
+            raise TrackError(f"{name}: expected true or false, got {_show(v)}")
+        return v
+    if not isinstance(v, str):  # bounds, jacobian, solver, plate_filter: SolveSettings checks the choices
+        raise TrackError(f"{name}: expected a string, got {_show(v)}")
+    return v
+
+
 def settings_from_dict(d: Mapping[str, Any] | None) -> SolveSettings:
-    """SolveSettings with the named fields replaced; unknown names raise TrackError naming them."""
+    """SolveSettings with the named fields replaced; unknown names, and values of the wrong type or out of
+    range, raise TrackError naming the setting."""
     d = dict(d or {})
     unknown = sorted(set(d) - _SETTING_NAMES)
     if unknown:
         raise TrackError(f"unknown solve setting(s) {', '.join(unknown)}; known: {', '.join(sorted(_SETTING_NAMES))}")
-    for name in ("levels", "max_texels"):
-        if isinstance(d.get(name), list | tuple):
-            d[name] = tuple(int(x) for x in d[name])
-    return replace(SolveSettings(), **d)
+    d = {k: check_setting(k, v) for k, v in d.items()}
+    try:
+        out = replace(SolveSettings(), **d)
+    except ValueError as exc:
+        raise TrackError(str(exc)) from None
+    if isinstance(out.max_texels, tuple) and len(out.max_texels) != len(out.levels):
+        raise TrackError(f"max_texels: {len(out.max_texels)} values for {len(out.levels)} levels "
+                         f"({list(out.levels)}): give one number, or one per level")
+    return out
 
 
 @dataclass(frozen=True)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -65,6 +66,14 @@ class Backend(Protocol):
         ...
 
 
+def _preview_every_s() -> float:
+    """Seconds between a worker's previews: $PRIMITEX_PREVIEW_EVERY_S (0: after every frame), else PREVIEW_EVERY_S."""
+    try:
+        return max(0.0, float(os.environ.get("PRIMITEX_PREVIEW_EVERY_S", PREVIEW_EVERY_S)))
+    except ValueError:
+        return PREVIEW_EVERY_S
+
+
 def _preview_writer() -> Callable[..., Any] | None:
     """`primitex.solve.previews.write_previews` when that module exists (it is optional)."""
     try:
@@ -89,15 +98,20 @@ def run_segment_task(worker: SegmentWorker, task: SegmentTask, on_frame: Callabl
     writer = _preview_writer() if task.preview_dir else None
     last_preview = [0.0]
 
+    every = _preview_every_s()
+
     def frame_cb(frame: int, params: dict, stats: dict) -> None:
         on_frame(frame, params, stats)
-        if writer is None or time.monotonic() - last_preview[0] < PREVIEW_EVERY_S:
+        if writer is None or time.monotonic() - last_preview[0] < every:
+            return
+        if should_stop is not None and should_stop():  # cancelled, or its session deleted: write nothing more
             return
         last_preview[0] = time.monotonic()
         try:
             tracker = worker.tracker(spec)
             theta = np.asarray(tracker.rig.params_from_dict(params), dtype=np.float64)
             out_dir = Path(task.preview_dir or ".")
+            out_dir.mkdir(exist_ok=True)  # never re-creates a deleted session's folder (its parent)
             writer(tracker, int(frame), theta, out_dir)
             from ...export import write_text_atomic
 
