@@ -281,6 +281,10 @@ BAD_TRACK = {
                                ["cam.json", "focal_length_mm"]),
     "unknown --lock name": (lambda s, d: {"extra": ["--lock", "jawOpen,noSuchControl"]}, ["--lock", "noSuchControl"]),
     "bad --levels": (lambda s, d: {"extra": ["--levels", "64,100"]}, ["--levels", "power of two"]),
+    "empty --levels": (lambda s, d: {"extra": ["--levels", ""]}, ["--levels", "empty"]),
+    "key outside a control's range": (
+        lambda s, d: {"key": f"1001={_write(d / 'k.json', json.dumps({'jawOpen': 7}))}"},
+        ["k.json", "'jawOpen'", "outside its range"]),
     "bad --frames": (lambda s, d: {"frames": "1004-1001"}, ["--frames", "reversed"]),
     "missing rig": (lambda s, d: {"rig": d / "missing.glb"}, ["missing.glb", "does not exist"]),
     "unknown option": (lambda s, d: {"extra": ["--bogus"]}, ["--bogus"]),
@@ -333,6 +337,11 @@ def test_bad_project_input(shot, tmp_path) -> None:
     bad = _write(tmp_path / "p.json", json.dumps({"jawOpen": 0.2, "smileX": 1}))
     rc, _, se = run([*base, "--plate", shot.plates[1001], "--params", bad])
     assert rc == 2 and "smileX" in one_line_error(se)
+    bad = _write(tmp_path / "p.json", json.dumps({"jawOpen": 7.0}))
+    rc, _, se = run([*base, "--plate", shot.plates[1001], "--size", 64, "--params", bad])
+    line = one_line_error(se)
+    assert rc == 2 and "'jawOpen'" in line and "outside its range" in line
+    assert not (tmp_path / "t.exr").exists()
 
 
 # ---- demo ---------------------------------------------------------------------------------------------------

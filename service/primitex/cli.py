@@ -100,9 +100,15 @@ def read_params(path: str | os.PathLike, rig: Rig, what: str = "params") -> np.n
         if isinstance(v, bool) or not isinstance(v, int | float):
             raise CLIError(f"{what} {path}: control {k!r} must be a number, got {v!r}")
     try:
-        return rig.params_from_dict(doc)
+        theta = rig.params_from_dict(doc)
     except RigError as exc:
         raise CLIError(f"{what} {path}: {exc}") from None
+    by_name = {p.name: p for p in rig.params}
+    for k, v in doc.items():  # the service's rule for keys: a value outside the control's range is refused
+        p = by_name[k]
+        if not p.min <= float(v) <= p.max:
+            raise CLIError(f"{what} {path}: control {k!r} = {v} is outside its range [{p.min:g}, {p.max:g}]")
+    return theta
 
 
 def parse_key(spec: str) -> tuple[int, Path]:
@@ -121,6 +127,8 @@ def parse_levels(spec: str | Sequence[int]) -> tuple[int, ...]:
     """'256,512,1024' -> (256, 512, 1024): powers of two 64..4096, increasing (coarse to fine)."""
     from .gl.projector import ProjectorError, check_size
 
+    if isinstance(spec, str) and not spec.strip():
+        raise CLIError("--levels is empty (expected e.g. 256,512,1024,2048)")
     items = spec.split(",") if isinstance(spec, str) else list(spec)
     out = []
     for item in items:
@@ -577,7 +585,7 @@ def cmd_track(args: argparse.Namespace) -> int:
         keys[f] = p
     req = TrackRequest(
         rig=Path(args.rig), camera=Path(args.camera), plates=args.plates, frames=_frames(args.frames), keys=keys,
-        out=Path(args.out), levels=parse_levels(args.levels) if args.levels else None,
+        out=Path(args.out), levels=parse_levels(args.levels) if args.levels is not None else None,
         mask=Path(args.mask) if args.mask else None,
         lock=tuple(n.strip() for n in (args.lock or "").split(",") if n.strip()),
         jacobian=args.jacobian, solver=args.solver, robust=args.robust, colorspace=args.plate_colorspace,
@@ -631,7 +639,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     out = Path(args.out or DEFAULT_DEMO_DIR)
     n_frames = args.frames if args.frames is not None else (6 if args.quick else 24)
     size = parse_size(args.size) if args.size else ((640, 360) if args.quick else (1280, 720))
-    levels = parse_levels(args.levels) if args.levels else ((256, 512) if args.quick else None)
+    levels = parse_levels(args.levels) if args.levels is not None else ((256, 512) if args.quick else None)
     if n_frames < 2:
         raise CLIError(f"--frames {n_frames}: the demo needs at least 2 frames (a key and one to solve)")
     from .solve.settings import SolveSettings
