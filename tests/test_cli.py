@@ -328,6 +328,15 @@ def test_out_holding_something_else_is_refused(shot, tmp_path) -> None:
     assert out.read_text() == "my notes"
 
 
+def test_out_naming_a_folder_is_refused_by_its_name(shot, tmp_path) -> None:
+    folder = tmp_path / "results"
+    folder.mkdir()
+    rc, _, se = run(track_argv(shot, folder))
+    line = one_line_error(se)
+    assert rc == 2 and f"{folder} is a folder" in line and ".tmp" not in line
+    assert list(folder.iterdir()) == []
+
+
 def test_bad_project_input(shot, tmp_path) -> None:
     base = ["project", "--rig", shot.rig_path, "--camera", shot.camera_path, "--out", tmp_path / "t.exr"]
     rc, _, se = run([*base, "--plate", tmp_path / "plate.1001.exr", "--size", 64])

@@ -223,4 +223,23 @@ def test_bad_export_input_is_one_clear_line_and_exit_2(rigs, tmp_path) -> None:
     assert "--fps" in err(["export", res, "--format", "csv", "--fps", 0, "--out", tmp_path / "a.csv"])
     assert "--format" in err(["export", res, "--out", tmp_path / "a.txt"])
     assert "--format" in err(["export", res, "--format", "fbx", "--out", tmp_path / "a.fbx"])
+    corrupt = tmp_path / "corrupt.glb"
+    corrupt.write_bytes(b"glTF\x02\x00\x00\x00\xff\xfe\x80" * 8)
+    line = err(["export", corrupt, "--format", "csv", "--out", tmp_path / "a.csv"])
+    assert "corrupt.glb" in line and "not a result JSON" in line
+    (tmp_path / "a.csv").mkdir()
+    line = err(["export", res, "--format", "csv", "--out", tmp_path / "a.csv"])
+    assert "a.csv is a folder" in line and ".tmp" not in line and ".part" not in line
+    (tmp_path / "a.csv").rmdir()
     assert not list(tmp_path.glob("a.*"))
+    bom = tmp_path / "bom.json"
+    bom.write_bytes(b"\xef\xbb\xbf" + res.read_bytes())  # a byte-order mark, as some Windows editors write
+    rc, _, se = run(["export", bom, "--format", "csv", "--out", tmp_path / "bom.csv"])
+    assert rc == 0 and (tmp_path / "bom.csv").read_text() == _csv_of(res, tmp_path), se
+
+
+def _csv_of(result, tmp_path) -> str:
+    out = tmp_path / "plain.csv"
+    rc, _, se = run(["export", result, "--format", "csv", "--out", out])
+    assert rc == 0, se
+    return out.read_text()

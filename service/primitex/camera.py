@@ -133,6 +133,8 @@ class CameraFile:
             raise CameraError(f"camera file not found: {path}") from None
         except confine.OutsideRoots as e:
             raise CameraError(f"camera file {path}: {e}") from None
+        except UnicodeDecodeError:
+            raise CameraError(f"{path}: not a camera JSON (not UTF-8 text)") from None
         except json.JSONDecodeError as e:
             raise CameraError(f"{path}: not valid JSON ({e})") from None
         return cls.from_dict(data, source=str(path))

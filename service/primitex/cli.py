@@ -165,6 +165,12 @@ def _frames(spec: str) -> list[int]:
         raise CLIError(f"--frames: {exc}") from None
 
 
+def check_out(path: str | os.PathLike | None, what: str = "--out") -> None:
+    """CLIError when an output file names a folder (the write would fail naming its temporary file instead)."""
+    if path is not None and Path(path).is_dir():
+        raise CLIError(f"{what} {path} is a folder: give a file name inside it")
+
+
 def write_json_atomic(path: str | os.PathLike, doc: Any) -> Path:
     """Write JSON to a temporary file beside `path`, then rename it over `path`."""
     from .export import write_text_atomic
@@ -189,6 +195,8 @@ def _camera_frame(cameras: CameraFile, plate: Path, frame: int | None) -> int | 
 
 def cmd_project(args: argparse.Namespace) -> int:
     """`primitex project`: one plate into the rig's texture space, as a float RGBA EXR (+ preview)."""
+    check_out(args.out)
+    check_out(args.preview, "--preview")
     from .camera import CameraError, CameraFile
     from .gl.projector import Projector, ProjectorError, check_size
     from .plates import PlateSequence, write_image, write_preview
@@ -577,6 +585,7 @@ def _report_track(summary: TrackSummary, out_s: TextIO, err_s: TextIO) -> None:
 
 def cmd_track(args: argparse.Namespace) -> int:
     """`primitex track`: solve a shot from its keys; write the result JSON."""
+    check_out(args.out)
     keys: dict[int, Path] = {}
     for spec in args.key or []:
         f, p = parse_key(spec)
@@ -604,6 +613,7 @@ def cmd_export(args: argparse.Namespace) -> int:
     from .export import export, format_for, load_result
     from .rig import load_rig
 
+    check_out(args.out)
     result = load_result(args.result)
     fmt = format_for(args.out, args.format)
     rig = load_rig(args.rig) if args.rig else None

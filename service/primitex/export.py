@@ -131,11 +131,15 @@ def load_result(path: str | os.PathLike) -> Result:
     """Read and validate a result JSON file."""
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_bytes().decode("utf-8-sig")  # a byte-order mark (some Windows editors) is fine
     except FileNotFoundError:
         raise ExportError(f"result file not found: {path}") from None
+    except IsADirectoryError:
+        raise ExportError(f"result {path} is a folder, not a result JSON file") from None
     except OSError as exc:
         raise ExportError(f"cannot read {path}: {exc.strerror or exc}") from None
+    except UnicodeDecodeError:
+        raise ExportError(f"{path} is not a result JSON file (not UTF-8 text; a .glb or other binary file?)") from None
     try:
         doc = json.loads(text)
     except json.JSONDecodeError as exc:

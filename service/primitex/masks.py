@@ -52,6 +52,8 @@ class TextureMask:
             raise MaskError(f"{path}: not valid JSON ({e})") from None
         except confine.OutsideRoots as e:
             raise MaskError(f"mask {path}: {e}") from None
+        except UnicodeDecodeError:
+            raise MaskError(f"{path}: not a mask JSON (not UTF-8 text)") from None
         mask = cls.from_dict(data, base=path.parent, source=str(path), rig=rig)
         mask.roots = confine.active_roots()
         return mask

@@ -102,6 +102,8 @@ def load_rig_json(path: PathLike) -> Rig:
         doc = json.loads(confine.read_text(path))
     except OSError as exc:
         raise RigError(f"{src}: cannot read the rig JSON ({exc.strerror or exc})") from exc
+    except UnicodeDecodeError:
+        raise RigError(f"{src}: not a rig JSON (not UTF-8 text)") from None
     except json.JSONDecodeError as exc:
         raise RigError(f"{src}: not valid JSON: {exc.msg} at line {exc.lineno} column {exc.colno}") from exc
     if not isinstance(doc, dict):
