@@ -219,3 +219,32 @@ def test_names_ids_settings_and_event_ids(env):
                 assert len(d) < 200
         r = c.get(f"/v1/sessions/{sid}/events.jsonl", params={"after": 2 ** 63 - 1})
         assert r.status_code == 200 and r.text == ""
+
+
+def test_uploads_are_checked_as_the_solve_reads_them(env):
+    """A plate with NaN pixels is refused on upload (not at solve time); a corrupt rig's error names the uploaded
+    file, not the service's staging folder."""
+    import numpy as np
+
+    from primitex.plates import write_image
+
+    srv, shot, root, outside = env
+    camb = shot.camera_path.read_bytes()
+    with srv.client() as c:
+        r = c.post("/v1/sessions", data={"name": "corrupt"}, files=[("rig", ("corrupt.glb", b"glTF\x02" + b"\0" * 40)),
+                                                                   ("camera", ("camera.json", camb))])
+        d = _detail(r, 400, "corrupt.glb")
+        assert ".staging" not in d and "/sessions/" not in d, d
+        r = c.post("/v1/sessions", json={"name": "nan", "rig_path": str(shot.rig_path),
+                                         "camera_path": str(shot.camera_path)})
+        sid = r.json()["id"]
+        img = np.full((180, 320, 3), 0.5, np.float32)
+        img[10, 20] = np.nan
+        path = write_image(root / "nan.exr", img)
+        d = _detail(c.put(f"/v1/sessions/{sid}/plates/1001", content=path.read_bytes()), 400, "plate 1001", "NaN")
+        assert ".part" not in d, d
+        _detail(c.put(f"/v1/sessions/{sid}/plates/1001", content=b"not an image"), 400, "plate 1001")
+        assert c.get(f"/v1/sessions/{sid}").json()["plates"]["count"] == 0
+        img[10, 20] = 0.5
+        assert c.put(f"/v1/sessions/{sid}/plates/1001", content=write_image(root / "ok.exr", img).read_bytes()
+                     ).status_code == 200

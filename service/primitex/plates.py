@@ -31,6 +31,7 @@ from . import confine
 __all__ = [
     "PlateError",
     "PlateSequence",
+    "check_plate",
     "convert_colorspace",
     "format_frames",
     "linear_colorspace",
@@ -348,6 +349,18 @@ def _read(path: Path, roots: confine.Roots | None = None) -> tuple[np.ndarray, t
             w, h = out.spec().width, out.spec().height
             data = np.asarray(out.get_pixels(oiio.FLOAT), dtype=np.float32).reshape(h, w, spec.nchannels)
     return np.ascontiguousarray(data, dtype=np.float32), names, alpha, associated
+
+
+def check_plate(path: str | Path) -> tuple[int, int]:
+    """Read a whole plate as the solve will (colour channels, gray replicated) and return its (width, height);
+    PlateError when it cannot be read or holds NaN or infinite pixels (an upload is checked so, not the solve)."""
+    path = Path(path)
+    data, names, alpha, _ = _read(path)
+    rgb = _rgb(data, names, alpha)
+    if not all_finite(rgb):
+        bad = int((~np.isfinite(rgb)).any(axis=-1).sum())
+        raise PlateError(f"{bad} pixel(s) hold NaN or infinite values")
+    return int(rgb.shape[1]), int(rgb.shape[0])
 
 
 def _apply_colorspace(data: np.ndarray, colorspace: str | None, alpha: int, associated: bool) -> np.ndarray:

@@ -67,6 +67,11 @@ def check_name(name: str) -> str:
     return name
 
 
+def _no_tmp(exc: BaseException, tmp: Path) -> str:
+    """An error's text without the service's temporary file names (the caller names the upload)."""
+    return str(exc).replace(f"cannot read {tmp}: ", "").replace(str(tmp), "the upload").replace(tmp.name, "the upload")
+
+
 def _status_of(exc: BaseException) -> int:
     """403 when a read was refused for leaving the allowed roots (directly or as the cause), else 400."""
     return 403 if isinstance(exc, confine.OutsideRoots) or isinstance(exc.__cause__, confine.OutsideRoots) else 400
@@ -244,7 +249,8 @@ class Sessions:
                     return existing, False
                 rig_path = staging / "rig" / rig_name
                 check_rig_refs(rig_path, staging / "rig")
-                params, resolution = self._validate_inputs(rig_path, staging / "camera" / cam_name, [staging])
+                params, resolution = self._validate_inputs(rig_path, staging / "camera" / cam_name, [staging],
+                                                           staging)
                 sid = self._new_id()
                 final = self.store.session_dir(sid)
                 os.replace(staging, final)
@@ -303,20 +309,29 @@ class Sessions:
                            "settings); pick another name or delete that session")
         return row
 
-    def _validate_inputs(self, rig_path: Path, cam_path: Path, roots: Sequence[Path]) -> tuple[list[str], list[int]]:
+    def _validate_inputs(self, rig_path: Path, cam_path: Path, roots: Sequence[Path], staging: Path | None = None
+                         ) -> tuple[list[str], list[int]]:
         from ..camera import CameraError, CameraFile
         from ..rig import load_rig
         from ..rig.model import RigError
+
+        def text(exc: BaseException) -> str:  # an upload's errors name the uploaded files, not the staging folder
+            msg = str(exc)
+            if staging is not None:
+                for sub in ("rig", "camera"):
+                    msg = msg.replace(f"{staging / sub}{os.sep}", "")
+                msg = msg.replace(str(staging), "the upload")
+            return msg
 
         with confine.confined(roots):
             try:
                 rig = load_rig(rig_path)
             except (RigError, ValueError, OSError, KeyError) as exc:
-                raise ApiError(_status_of(exc), f"rig {rig_path.name}: {exc}") from None
+                raise ApiError(_status_of(exc), f"rig {rig_path.name}: {text(exc)}") from None
             try:
                 cams = CameraFile.load(cam_path)
             except (CameraError, ValueError, OSError, KeyError) as exc:
-                raise ApiError(_status_of(exc), f"camera {cam_path.name}: {exc}") from None
+                raise ApiError(_status_of(exc), f"camera {cam_path.name}: {text(exc)}") from None
         cam = cams.camera(None)
         return list(rig.param_names), [int(cam.width), int(cam.height)]
 
@@ -359,7 +374,7 @@ class Sessions:
 
     def put_plate(self, row: dict[str, Any], frame: int, ext: str, tmp: Path, sha: str) -> bool:
         """Commit one uploaded plate (a fsynced temp file); True when it changed. Checks format and resolution."""
-        from ..plates import PlateError, _probe  # noqa: PLC2701 - header-only probe
+        from ..plates import PlateError, check_plate
 
         sid, doc = row["id"], row["doc"]
         ext = ext.lower()
@@ -369,9 +384,13 @@ class Sessions:
         if plates is not None and plates.get("ext") not in (None, ext):
             raise ApiError(400, f"plate {frame}: extension .{ext} differs from the session's .{plates['ext']} plates")
         try:
-            w, h = _probe(tmp)
-        except (PlateError, OSError, RuntimeError, ValueError) as exc:
-            raise ApiError(400, f"plate {frame}: not an image OpenImageIO can read ({exc})") from None
+            w, h = check_plate(tmp)  # every pixel, as the solve reads it: a NaN is refused now, not at solve time
+        except PlateError as exc:
+            if "NaN or infinite" in str(exc):
+                raise ApiError(400, f"plate {frame}: {exc}") from None
+            raise ApiError(400, f"plate {frame}: not an image OpenImageIO can read ({_no_tmp(exc, tmp)})") from None
+        except (OSError, RuntimeError, ValueError) as exc:
+            raise ApiError(400, f"plate {frame}: not an image OpenImageIO can read ({_no_tmp(exc, tmp)})") from None
         res = [int(w), int(h)]
         want = (plates or {}).get("resolution") or doc["camera"]["resolution"]
         if res != list(want):
