@@ -248,3 +248,33 @@ def test_uploads_are_checked_as_the_solve_reads_them(env):
         img[10, 20] = 0.5
         assert c.put(f"/v1/sessions/{sid}/plates/1001", content=write_image(root / "ok.exr", img).read_bytes()
                      ).status_code == 200
+
+
+def test_json_bodies_are_limited_and_never_echoed(env):
+    """A JSON body over the JSON limit is a 413 before it is parsed (whatever its content type); a 422 quotes no
+    large input back."""
+    from primitex.api.security import JSON_LIMIT
+
+    srv, shot, root, outside = env
+    with srv.client() as c:
+        sid = make_session(c, shot, "bodies")
+        big = b'{"jawOpen": "' + b"x" * (JSON_LIMIT + 10) + b'"}'
+        for ctype in ("application/json", "text/plain"):
+            _detail(c.put(f"/v1/sessions/{sid}/keys/1001", content=big, headers={"content-type": ctype}), 413, "limit")
+        _detail(c.post("/v1/sessions", content=big, headers={"content-type": "application/json"}), 413, "limit")
+        _detail(c.post(f"/v1/sessions/{sid}/solves", content=big, headers={"content-type": "application/json"}),
+                413, "limit")
+
+        def chunks():
+            yield big[: JSON_LIMIT // 2]
+            yield big[JSON_LIMIT // 2:]
+
+        _detail(c.put(f"/v1/sessions/{sid}/keys/1001", content=chunks(), headers={"content-type": "application/json"}),
+                413, "limit")  # no Content-Length: counted as it comes
+        medium = {"jawOpen": "x" * 100_000}
+        r = c.put(f"/v1/sessions/{sid}/keys/1001", json=medium)
+        assert r.status_code == 422 and len(r.content) < 2000, len(r.content)
+        assert "jawOpen" in r.text and "not echoed" in r.text
+        r = c.post("/v1/sessions", json={"name": "n" * 50_000, "rig_path": "/x", "camera_path": "/y"})
+        assert r.status_code == 422 and len(r.content) < 2000, len(r.content)
+        assert c.put(f"/v1/sessions/{sid}/keys/1001", json={"jawOpen": 0.25}).status_code == 200

@@ -16,6 +16,7 @@ from typing import Any
 from urllib.parse import urlencode
 
 from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.responses import HTMLResponse, JSONResponse
 
@@ -27,7 +28,7 @@ from .events import Hub
 from .models import Health
 from .routes import router
 from .scheduler import Scheduler
-from .security import ApiError, Roots, TokenMiddleware
+from .security import ApiError, BodyLimitMiddleware, Roots, TokenMiddleware, short_error
 from .sessions import Sessions
 from .store import Store
 
@@ -115,6 +116,11 @@ def create_app(config: ServiceConfig | None = None) -> FastAPI:
     async def _api_error(_: Request, exc: ApiError) -> JSONResponse:
         return JSONResponse({"detail": exc.detail}, status_code=exc.status)
 
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(_: Request, exc: RequestValidationError) -> JSONResponse:
+        """FastAPI's 422 list, with large inputs left out (never echo a big body back, once or twice)."""
+        return JSONResponse({"detail": [short_error(e) for e in exc.errors()]}, status_code=422)
+
     @app.get("/health", response_model=Health, responses={503: {"description": "not ready"}})
     async def health(request: Request) -> Any:
         """200 once the service is ready (store open, workers started, interrupted solves re-queued)."""
@@ -138,6 +144,7 @@ def create_app(config: ServiceConfig | None = None) -> FastAPI:
 
     if hasattr(web, "install"):
         web.install(app)
-    if config.token:
+    app.add_middleware(BodyLimitMiddleware)
+    if config.token:  # added last, so it runs first: no body is read before the token is checked
         app.add_middleware(TokenMiddleware, token=config.token)
     return app

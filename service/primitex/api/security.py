@@ -5,6 +5,7 @@ from __future__ import annotations
 import hmac
 import json
 import os
+import re
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -31,6 +32,72 @@ class ApiError(Exception):
         super().__init__(detail)
         self.status = status
         self.detail = detail
+
+
+JSON_LIMIT = 1 << 20  # every body but the uploads' (plates, mask, multipart sessions) is small JSON
+_UPLOAD_PUT = re.compile(r"^/v1/sessions/[^/]+/(plates/[^/]+|mask)$")
+
+
+def _is_upload(scope: Scope) -> bool:
+    method, path = scope.get("method", ""), scope.get("path", "")
+    if method == "PUT" and _UPLOAD_PUT.match(path):
+        return True
+    if method == "POST" and path == "/v1/sessions":
+        ctype = dict(scope.get("headers", [])).get(b"content-type", b"").split(b";")[0].strip().lower()
+        return ctype == b"multipart/form-data"
+    return False
+
+
+class BodyLimitMiddleware:
+    """ASGI middleware: 413 for a request body over `limit` bytes on every route but the uploads, before the app
+    parses any of it (a JSON body is read here, at most limit + 1 bytes, and handed on whole)."""
+
+    def __init__(self, app: ASGIApp, limit: int = JSON_LIMIT) -> None:
+        self.app = app
+        self.limit = int(limit)
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or scope.get("method") in ("GET", "HEAD", "OPTIONS", "DELETE") or _is_upload(scope):
+            await self.app(scope, receive, send)
+            return
+        length = dict(scope.get("headers", [])).get(b"content-length")
+        if length is not None and length.strip().isdigit() and int(length) > self.limit:
+            await _reply(send, 413, f"request body of {int(length)} bytes is over the limit of {self.limit} bytes "
+                         "for JSON requests")
+            return
+        chunks: list[bytes] = []
+        size = 0
+        while True:
+            msg = await receive()
+            if msg["type"] == "http.disconnect":
+                return
+            chunk = msg.get("body", b"")
+            size += len(chunk)
+            if size > self.limit:
+                await _reply(send, 413, f"request body is over the limit of {self.limit} bytes for JSON requests")
+                return
+            chunks.append(chunk)
+            if not msg.get("more_body", False):
+                break
+        body = b"".join(chunks)
+        sent = False
+
+        async def replay() -> dict[str, Any]:
+            nonlocal sent
+            if not sent:
+                sent = True
+                return {"type": "http.request", "body": body, "more_body": False}
+            return await receive()
+
+        await self.app(scope, replay, send)
+
+
+async def _reply(send: Send, status: int, detail: str, extra: list[tuple[bytes, bytes]] | None = None) -> None:
+    body = json.dumps({"detail": detail}).encode("utf-8")
+    await send({"type": "http.response.start", "status": status,
+                "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
+                            *(extra or [])]})
+    await send({"type": "http.response.body", "body": body})
 
 
 class TokenMiddleware:
@@ -133,3 +200,26 @@ def check_rig_refs(rig: Path, inside: Roots | Path, what: str = "rig") -> None:
             ok = target.is_relative_to(inside.resolve())
         if not ok:
             raise ApiError(403, f"{what} {rig.name} refers to {ref!r}, which resolves outside the allowed folders")
+
+
+ECHO_LIMIT = 200  # characters of a request's input a 422 may quote back
+
+
+def short_error(err: dict[str, Any]) -> dict[str, Any]:
+    """One entry of a 422's list, JSON-able, its `input` (and `ctx`) cut to ECHO_LIMIT characters of JSON."""
+    from fastapi.encoders import jsonable_encoder
+
+    out = {k: v for k, v in err.items() if k != "url"}
+    for key in ("input", "ctx"):
+        if key not in out:
+            continue
+        try:
+            value = jsonable_encoder(out[key])
+            text = json.dumps(value)
+        except (TypeError, ValueError):
+            value, text = None, repr(out[key])
+        if len(text) > ECHO_LIMIT:
+            out[key] = f"({len(text)} characters, not echoed)"
+        else:
+            out[key] = value
+    return out
