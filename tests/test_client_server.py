@@ -291,6 +291,32 @@ def test_cli_exit_codes(server: Server, shot: Any, tmp_path: Path) -> None:
     assert p.returncode == 2 and "no-such-shot" in p.stderr
 
 
+def test_cli_checks_levels_and_keys_before_uploading(server: Server, shot: Any, tmp_path: Path) -> None:
+    """--levels 300 fails before the session is created; a key out of its range fails before any plate is sent,
+    and says "key 1001:" once; the result file honours the umask (as the primitex CLI's files do)."""
+    out = tmp_path / "r.json"
+    p = cli(*solve_args(server, shot, "early", out)[:-2], "--levels", "64,300", "--out", str(out))
+    assert p.returncode == 2 and p.stderr.count("\n") == 1 and "--levels" in p.stderr and "300" in p.stderr
+    with pc.Client(server.url) as c:
+        assert "early" not in {x.name for x in c.sessions()}
+    bad_key = tmp_path / "far.json"
+    bad_key.write_text(json.dumps({"jawOpen": 7.0}))
+    args = solve_args(server, shot, "early", out)
+    args[args.index("--key") + 1] = f"1001={bad_key}"
+    p = cli(*args)
+    assert p.returncode == 2 and p.stderr.count("\n") == 1 and "jawOpen" in p.stderr, p.stderr
+    assert p.stderr.count("key 1001") == 1, p.stderr
+    with pc.Client(server.url) as c:
+        assert c.session("early").info.plates["count"] == 0  # nothing uploaded
+    umask = os.umask(0o022)
+    try:
+        p = cli(*solve_args(server, shot, "early", out))
+    finally:
+        os.umask(umask)
+    assert p.returncode == 0, p.stderr
+    assert out.stat().st_mode & 0o777 == 0o644
+
+
 def test_cli_failed_solve_exit_code(server: Server, shot: Any, shared: Path, tmp_path: Path) -> None:
     """A referenced plate broken after the server checked it makes the worker fail: exit 4 with the reason."""
     ref = shared / "ref_shot"

@@ -131,7 +131,7 @@ def error_from_response(response: httpx.Response, context: str = "") -> APIError
         text = response.text.strip().splitlines()
         detail = text[0][:300] if text else response.reason_phrase or f"HTTP {status}"
     message = _detail_message(detail)
-    if context:
+    if context and not message.startswith(f"{context}:"):  # the server often names it already ("key 1001: ...")
         message = f"{context}: {message}"
     cls = _BY_STATUS.get(status) or (ServerError if status >= 500 else APIError)
     return cls(message, status=status, detail=detail, response=response)

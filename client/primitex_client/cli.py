@@ -84,6 +84,9 @@ def err(line: str) -> None:
 
 
 # ---- parsing ---------------------------------------------------------------------------------------------------
+MIN_LEVEL, MAX_LEVEL = 64, 4096  # the service's texture sizes (docs/api.md: levels)
+
+
 def parse_levels(values: Sequence[str] | None) -> list[int] | None:
     """`--levels 256,512` or `--levels 256 512` as a list of ints."""
     if not values:
@@ -95,11 +98,14 @@ def parse_levels(values: Sequence[str] | None) -> list[int] | None:
                 n = int(part)
             except ValueError:
                 raise UsageError(f"--levels: {part!r} is not an integer (e.g. --levels 256,512,1024)") from None
-            if n <= 0:
-                raise UsageError(f"--levels: {n} is not a positive texture size")
+            if not MIN_LEVEL <= n <= MAX_LEVEL or n & (n - 1):
+                raise UsageError(f"--levels: {n} is not a texture size (a power of two from {MIN_LEVEL} to "
+                                 f"{MAX_LEVEL})")
             out.append(n)
     if not out:
         raise UsageError("--levels: no level given")
+    if any(b <= a for a, b in zip(out, out[1:], strict=False)):
+        raise UsageError(f"--levels {','.join(map(str, out))}: sizes must increase (coarse to fine)")
     return out
 
 
@@ -250,8 +256,8 @@ def cmd_solve(args: argparse.Namespace) -> int:
                                  f"which needs plates {format_frames(missing)}: missing "
                                  f"{plate_path(args.plates, missing[0])}")
         plates_frames = sorted(set(span) | set(shot or ()) if args.reference else span)
+        _ensure_keys(s, keys)  # keys first: a bad one (unknown control, out of range) fails before any upload
         _ensure_plates(s, args, plates_frames)
-        _ensure_keys(s, keys)
         if not all_keys:
             raise InputError(f"session {s.name} has no key: give one with --key FRAME=KEY.json")
         run = s.solve(frames=span, levels=levels, resolve=args.resolve, lock=lock, settings=settings)
