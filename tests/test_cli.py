@@ -428,3 +428,18 @@ def test_track_names_a_plate_with_nan_pixels(shot, tmp_path) -> None:
     rc, _, se = run(argv)
     assert rc == 2
     assert bad.name in se and "2 pixel(s) hold NaN" in se and "Traceback" not in se, se
+
+
+def test_readme_lists_every_serve_option_and_gitignore_has_the_data_dir() -> None:
+    """README's `primitex serve` synopsis names every option the command takes; the default data dir is ignored."""
+    from primitex.cli import build_parser
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if a.__class__.__name__ == "_SubParsersAction")  # noqa: SLF001
+    serve = sub.choices["serve"]
+    options = {o for a in serve._actions for o in a.option_strings if o.startswith("--") and o != "--help"}  # noqa: SLF001
+    readme = (REPO / "README.md").read_text()
+    synopsis = readme[readme.index("primitex serve [--host"):]
+    synopsis = synopsis[:synopsis.index("```")]
+    assert not sorted(o for o in options if o not in synopsis), synopsis
+    assert "/primitex-data/" in (REPO / ".gitignore").read_text().splitlines()
