@@ -295,6 +295,29 @@ def test_delete_during_a_solve_leaves_nothing_behind(tmp_path, shots, monkeypatc
         srv.stop()
 
 
+def test_server_stop_leaks_no_semaphores(tmp_path):
+    """SIGTERM stops the server cleanly: its workers' queues are released, so multiprocessing's resource tracker
+    (which outlives the server by a moment) has no "leaked semaphore objects" to warn about."""
+    import signal
+
+    srv = Server(tmp_path / "data", "--workers", "1")
+    try:
+        srv.start()
+        srv.proc.send_signal(signal.SIGTERM)
+        assert srv.proc.wait(60) == 128 + signal.SIGTERM
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:  # the tracker and any worker gone: the log is complete
+            try:
+                os.killpg(srv.proc.pid, 0)
+            except ProcessLookupError:
+                break
+            time.sleep(0.2)
+        log = srv.log.read_text()
+        assert "leaked semaphore" not in log and "Traceback" not in log, log
+    finally:
+        srv.stop()
+
+
 def test_token(tmp_path):
     srv = Server(tmp_path / "data", "--workers", "1", token="s3cret")
     try:
