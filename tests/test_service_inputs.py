@@ -278,3 +278,26 @@ def test_json_bodies_are_limited_and_never_echoed(env):
         r = c.post("/v1/sessions", json={"name": "n" * 50_000, "rig_path": "/x", "camera_path": "/y"})
         assert r.status_code == 422 and len(r.content) < 2000, len(r.content)
         assert c.put(f"/v1/sessions/{sid}/keys/1001", json={"jawOpen": 0.25}).status_code == 200
+
+
+def test_schema_conformance_details(env):
+    """OPTIONS names every method of a path; POST /v1/sessions documents its 422; the SSE route's errors are
+    documented (and sent) as JSON; rig_path says it is absolute."""
+    srv, shot, root, outside = env
+    with srv.client() as c:
+        r = c.options("/v1/sessions")
+        assert r.status_code == 405
+        allowed = {m.strip() for m in r.headers["allow"].split(",")}
+        assert {"GET", "POST"} <= allowed, r.headers["allow"]
+        sid = make_session(c, shot, "schema")
+        r = c.request("OPTIONS", f"/v1/sessions/{sid}")
+        assert r.status_code == 405 and {"GET", "DELETE"} <= {m.strip() for m in r.headers["allow"].split(",")}
+        schema = c.get("/openapi.json").json()
+        assert "422" in schema["paths"]["/v1/sessions"]["post"]["responses"]
+        sse = schema["paths"]["/v1/sessions/{sid}/events"]["get"]["responses"]
+        assert "application/json" in sse["404"]["content"], sse["404"]
+        r = c.get("/v1/sessions/nope/events")
+        assert r.status_code == 404 and r.headers["content-type"].startswith("application/json")
+        ref = schema["paths"]["/v1/sessions"]["post"]["requestBody"]["content"]["application/json"]["schema"]
+        ref = ref["properties"]
+        assert "absolute" in ref["rig_path"]["description"] and "absolute" in ref["camera_path"]["description"]

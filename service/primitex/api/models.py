@@ -22,15 +22,18 @@ class SessionReference(Strict):
     """POST /v1/sessions as JSON: rig and camera referenced by path under an allowed root."""
 
     name: Name
-    rig_path: Annotated[str, Field(min_length=1, max_length=4096)]
-    camera_path: Annotated[str, Field(min_length=1, max_length=4096)]
+    rig_path: Annotated[str, Field(min_length=1, max_length=4096, description="absolute path of the rig file, under "
+                                   "an allowed root (--allow-root); a relative one is a 400")]
+    camera_path: Annotated[str, Field(min_length=1, max_length=4096, description="absolute path of the camera JSON, "
+                                      "under an allowed root (--allow-root); a relative one is a 400")]
     settings: dict[str, Any] | None = None
 
 
 class PlatesReference(Strict):
     """POST /v1/sessions/{sid}/plates: a plate pattern on shared storage and its frames."""
 
-    pattern: Annotated[str, Field(min_length=1, max_length=4096)]
+    pattern: Annotated[str, Field(min_length=1, max_length=4096, description="absolute plate pattern "
+                                  "(plate.####.exr) whose folder is under an allowed root")]
     frames: Annotated[str, Field(min_length=1, max_length=10000)]
     colorspace: Annotated[str, Field(min_length=1, max_length=200)] | None = None
 

@@ -30,6 +30,12 @@ from .sessions import MASK_EXTS, MAX_FRAME, PLATE_EXT
 router = APIRouter(prefix="/v1")
 Frame = Annotated[int, PathParam(ge=0, le=MAX_FRAME, description="frame number")]
 ERRORS: dict[int | str, dict[str, Any]] = {s: {"model": m.ErrorOut} for s in (400, 401, 403, 404, 409, 413)}
+# a route whose answer is not JSON (the SSE stream) still answers its errors in JSON: say so in the schema
+JSON_ERRORS: dict[int | str, dict[str, Any]] = {
+    s: {"description": "error", "content": {"application/json": {"schema": {"$ref": "#/components/schemas/ErrorOut"}}}}
+    for s in (400, 401, 403, 404, 409, 413)}
+VALIDATION_ERROR: dict[int | str, dict[str, Any]] = {422: {"description": "Validation Error", "content": {
+    "application/json": {"schema": {"$ref": "#/components/schemas/HTTPValidationError"}}}}}
 
 
 def svc(request: Request) -> Any:
@@ -65,7 +71,7 @@ _CREATE_BODY = {
 
 @router.post("/sessions", response_model=m.Session, status_code=201, openapi_extra=_CREATE_BODY,
              responses={200: {"model": m.Session, "description": "the existing session (same name and inputs)"},
-                        **ERRORS})
+                        **ERRORS, **VALIDATION_ERROR})
 async def create_session(request: Request) -> Any:
     """Create a session from uploaded files (multipart) or referenced paths (JSON); idempotent by name."""
     s = svc(request)
@@ -324,7 +330,7 @@ def stream_start(last_event_id: Annotated[str | None, Header(alias="Last-Event-I
         raise ApiError(400, f"after={after} is not an event id (an integer from 0 to {MAX_EVENT_ID})") from None
 
 
-@router.get("/sessions/{sid}/events", response_class=EventSourceResponse, responses=ERRORS)
+@router.get("/sessions/{sid}/events", response_class=EventSourceResponse, responses=JSON_ERRORS)
 async def events_sse(row: Row, request: Request, start: Annotated[int, Depends(stream_start)],
                      until: Annotated[Literal["idle"] | None, Query()] = None) -> Any:
     """The session's events as Server-Sent Events, from after Last-Event-ID; keeps streaming new ones."""
