@@ -731,6 +731,20 @@ def test_busy_session_waits_for_the_running_solve(client: pc.Client, fake: Fake,
     assert ei.value.status == 409
 
 
+def test_reattach_counts_the_frames_solved_before_it(client: pc.Client, fake: Fake, tmp_path: Path) -> None:
+    """A retry after a client was killed attaches to the solve that client started: its progress counts the
+    frames solved before it came (1/4 .. 4/4), not from 1 again, ending short."""
+    s = _ready(client, tmp_path)
+    sess = fake.session(s.id)
+    fake.start_solve(sess, [1001, 1002, 1003, 1004, 1005])  # the killed client's solve
+    for _ in range(3):  # started, then 1002 and 1003 solved
+        fake.step(sess)
+    run = s.solve(frames="1001-1005")
+    assert run.waited_on == [1]
+    progress = [(r.frame, run.done) for r in run]
+    assert progress == [(1002, 1), (1003, 2), (1004, 3), (1005, 4)] and run.total == 4 and run.done == 4
+
+
 def test_failed_and_cancelled_solves_raise(client: pc.Client, fake: Fake, tmp_path: Path) -> None:
     s = _ready(client, tmp_path)
     fake.fail_solve = True

@@ -444,6 +444,9 @@ class SolveRun(Iterator[FrameResult]):
                 self._watch, self._own, self._interrupted = other.id, False, False
                 if other.id not in self.waited_on:
                     self.waited_on.append(other.id)
+                    # read its frames from the start of the log (those solved before we came count too, e.g. a
+                    # retry after a client was killed): `seen` keeps each frame once
+                    self._after = 0
                 return
             self.solve = solve
             self._watch, self._own, self._interrupted = solve.id, True, False
