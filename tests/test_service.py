@@ -318,6 +318,58 @@ def test_server_stop_leaks_no_semaphores(tmp_path):
         srv.stop()
 
 
+def _worker_pids(server_pid: int) -> list[int]:
+    """The server's solve workers (spawned children running multiprocessing's spawn_main, not its tracker)."""
+    out = []
+    for task in Path(f"/proc/{server_pid}/task").iterdir():  # children of any of its threads
+        for pid in (task / "children").read_text().split():
+            try:
+                cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+            except OSError:
+                continue
+            if "spawn_main" in cmd and "resource_tracker" not in cmd:
+                out.append(int(pid))
+    return out
+
+
+def test_worker_killed_mid_frame_is_retried(tmp_path, shots):
+    """kill -9 of a solve worker (not the server) while it solves: its segment is sent again from the frames it
+    had committed, the solve finishes done, and every frame is streamed exactly once, ids contiguous."""
+    import signal
+
+    root, _, shot = shots
+    srv = Server(tmp_path / "data", "--workers", "1", "--allow-root", str(root))
+    try:
+        srv.start()
+        with srv.client() as c:
+            sid = make_session(c, shot, "workerkill")
+            assert c.post(f"/v1/sessions/{sid}/solves", json={"levels": LEVELS}).status_code == 202
+            frames_seen = 0
+            with c.stream("GET", f"/v1/sessions/{sid}/events.jsonl", params={"follow": "true"}, timeout=60) as r:
+                for line in r.iter_lines():  # two frames in: the worker is on the third
+                    if line.strip() and json.loads(line)["type"] == "frame":
+                        frames_seen += 1
+                        if frames_seen == 2:
+                            break
+            (victim,) = _worker_pids(srv.proc.pid)
+            os.kill(victim, signal.SIGKILL)
+            events = wait_idle(c, sid, timeout=300)
+            assert [e["id"] for e in events] == list(range(1, len(events) + 1))
+            frames = collections.Counter(e["data"]["frame"] for e in events if e["type"] == "frame")
+            assert sorted(frames) == shot.frames[1:] and set(frames.values()) == {1}, frames
+            finished = [e for e in events if e["type"] == "solve.finished"]
+            assert len(finished) == 1 and finished[0]["data"]["state"] == "done", finished
+            assert finished[0]["data"]["solved"] == len(shot.frames) - 1
+            solved = [e["data"]["solved"] for e in events if e["type"] == "frame"]
+            assert solved == list(range(1, len(shot.frames)))
+            res = c.get(f"/v1/sessions/{sid}/result").json()
+            assert sorted(map(int, res["frames"])) == shot.frames
+        assert victim not in _worker_pids(srv.proc.pid)  # a new worker took its place
+        assert "sent again (1 of" in srv.log.read_text()
+    finally:
+        srv.stop()
+
+
 def test_token(tmp_path):
     srv = Server(tmp_path / "data", "--workers", "1", token="s3cret")
     try:
@@ -565,3 +617,39 @@ def test_demo_session_is_created(tmp_path):
         service.store.close()
     time.sleep(0)
     assert Path(tmp_path / "d" / "demo-shot" / "shot.json").exists()
+
+
+def test_a_dead_workers_segment_goes_on_from_its_committed_frames(tmp_path, shots, monkeypatch):
+    """The scheduler's side of a killed worker: the segment is sent again with the frames it committed as known;
+    a frame the new worker sends again is not streamed twice; after MAX_RETRIES deaths the solve fails."""
+    from primitex.api.backends.base import WORKER_DIED
+    from primitex.api.scheduler import MAX_RETRIES
+
+    root, shot, _ = shots
+    stats = {"cost": {"64": 0.1}, "valid_fraction": {"64": 0.9}, "time_s": 0.01}
+    with inprocess_client(monkeypatch, tmp_path / "d", allow_roots=[root]) as c:
+        backend = c.app.state.service.backend
+        sid = make_session(c, shot, "retry")
+        assert c.post(f"/v1/sessions/{sid}/solves", json={"levels": [64]}).status_code == 202
+        task, on_frame, on_done = backend.tasks[-1]
+        key = next(iter(task.keys.values()))
+        todo = [int(f) for f in task.segment["frames"]]
+        for f in todo[:2]:
+            on_frame(task.id, f, dict(key), stats)
+        on_done(task.id, f"{WORKER_DIED} (exit code -9)")
+        assert len(backend.tasks) == 2
+        again = backend.tasks[-1][0]
+        assert again.id == task.id and {int(f) for f in again.known} >= set(todo[:2])
+        backend.finish(-1)  # sends every frame, the two committed ones included
+        events = c.get(f"/v1/sessions/{sid}/events.jsonl").text.splitlines()
+        events = [json.loads(x) for x in events]
+        frames = collections.Counter(e["data"]["frame"] for e in events if e["type"] == "frame")
+        assert sorted(frames) == todo and set(frames.values()) == {1}
+        assert events[-1]["type"] == "solve.finished" and events[-1]["data"]["state"] == "done"
+
+        assert c.post(f"/v1/sessions/{sid}/solves", json={"levels": [64], "resolve": True}).status_code == 202
+        for _ in range(MAX_RETRIES + 1):
+            task, _, on_done = backend.tasks[-1]
+            on_done(task.id, f"{WORKER_DIED} (exit code -9)")
+        solve = c.get(f"/v1/sessions/{sid}/solves").json()["solves"][0]
+        assert solve["state"] == "failed" and WORKER_DIED in solve["error"]

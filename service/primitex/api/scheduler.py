@@ -16,13 +16,14 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from ..plates import PlateError, format_frames, parse_frames
-from .backends.base import CANCELLED, Backend, SegmentTask
+from .backends.base import CANCELLED, WORKER_DIED, Backend, SegmentTask
 from .files import sha256_text
 from .security import ApiError
 from .sessions import Sessions, canonical, check_settings
 from .store import Store, iso_of, now_iso
 
 log = logging.getLogger("primitex.api.scheduler")
+MAX_RETRIES = 2  # a segment whose worker dies (kill -9, OOM) is sent again this often, from its committed frames
 PUBLIC_SOLVE = ("id", "session", "state", "frames", "total", "solved", "kept", "segments", "created", "started",
                 "finished", "error")
 
@@ -65,6 +66,9 @@ class _Run:
     cancel: bool = False
     deleted: bool = False
     started: bool = False
+    tasks: dict[str, SegmentTask] = field(default_factory=dict)  # task id -> the task as last submitted
+    retries: dict[str, int] = field(default_factory=dict)  # task id -> times sent again after its worker died
+    emitted: dict[int, dict[str, float]] = field(default_factory=dict)  # frames this run committed (and streamed)
 
 
 class Scheduler:
@@ -172,8 +176,9 @@ class Scheduler:
             if len(kept) == len(seg["frames"]):
                 continue
             tid = f"{sid}:{solve['id']}:{seg['index']}"
-            pending.append(SegmentTask(tid, spec, seg, item["keys"], {str(f): p for f, p in known.items()},
-                                       preview_dir))
+            task = SegmentTask(tid, spec, seg, item["keys"], {str(f): p for f, p in known.items()}, preview_dir)
+            pending.append(task)
+            run.tasks[tid] = task
             run.bases[tid] = basis
         solve.update(state="queued", kept=kept_total, solved=kept_total, error=None, finished=None)
         tx.put_solve(sid, solve)
@@ -234,6 +239,8 @@ class Scheduler:
             if run is None or run.deleted:
                 return
             basis = run.bases.get(task_id, "")
+            if frame in run.emitted:  # a retried segment solving again what its dead worker had sent: said already
+                return
             with self.store.transaction() as tx:
                 doc = tx.get_solve(run.sid, run.solve_id)
                 if doc is None:
@@ -246,6 +253,7 @@ class Scheduler:
                 tx.event(run.sid, "frame", {"solve": run.solve_id, "frame": frame, "params": params, "stats": stats,
                                             "solved": doc["solved"], "total": doc["total"]},
                          time=iso_of(solved_at) if isinstance(solved_at, float) else None)
+            run.emitted[frame] = dict(params)
 
     def _on_done(self, task_id: str, error: str | None) -> None:
         with self._lock:
@@ -255,6 +263,9 @@ class Scheduler:
             if task_id in run.in_flight:
                 run.in_flight.discard(task_id)
                 self._in_flight -= 1
+            if self._retry(run, task_id, error):
+                self._pump()
+                return
             if error is not None and error != CANCELLED and run.error is None:
                 run.error = error
                 self._stop(run)
@@ -263,6 +274,25 @@ class Scheduler:
                     self._queue.remove(run)
                 self._finish(run)
             self._pump()
+
+    def _retry(self, run: _Run, task_id: str, error: str | None) -> bool:
+        """Queue a segment again when its worker died (not when it failed or was stopped): the frames it had
+        committed go as `known`, so it goes on from there and no frame is lost or streamed twice."""
+        task = run.tasks.get(task_id)
+        if (error is None or not error.startswith(WORKER_DIED) or task is None or run.cancel or run.deleted
+                or run.error is not None or run.retries.get(task_id, 0) >= MAX_RETRIES):
+            return False
+        run.retries[task_id] = run.retries.get(task_id, 0) + 1
+        seg_frames = {int(f) for f in task.segment["frames"]}
+        known = {**task.known, **{str(f): p for f, p in run.emitted.items() if f in seg_frames}}
+        again = SegmentTask(task.id, task.spec, task.segment, task.keys, known, task.preview_dir)
+        run.tasks[task_id] = again
+        run.pending.appendleft(again)
+        if run not in self._queue:
+            self._queue.appendleft(run)
+        log.warning("solve %s of %s: %s; segment %s sent again (%d of %d), from %d solved frame(s)", run.solve_id,
+                    run.sid, error, task.segment.get("index"), run.retries[task_id], MAX_RETRIES, len(known))
+        return True
 
     def _stop(self, run: _Run) -> None:
         run.pending.clear()

@@ -23,6 +23,7 @@ log = logging.getLogger("primitex.api.backends")
 OnFrame = Callable[[str, int, dict, dict], None]  # (task_id, frame, params, stats)
 OnDone = Callable[[str, "str | None"], None]  # (task_id, error or None; "cancelled" after cancel)
 CANCELLED = "cancelled"
+WORKER_DIED = "the worker process died"  # how an on_done error starts when the task's worker was killed or crashed
 PREVIEW_EVERY_S = 3.0  # previews are written after a solved frame at most this often (per worker)
 
 

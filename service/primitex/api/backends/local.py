@@ -20,7 +20,7 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
-from .base import CANCELLED, OnDone, OnFrame, SegmentTask
+from .base import CANCELLED, WORKER_DIED, OnDone, OnFrame, SegmentTask
 
 log = logging.getLogger("primitex.api.backends.local")
 
@@ -239,8 +239,10 @@ class LocalBackend:
                     if w.task is not None:
                         dead.append((w.task, w.proc.exitcode))
                     self._workers[i] = self._spawn(w.wid)
+        if dead:
+            self._drain()  # the frames it sent before it died are committed before its task is given up
         for task_id, code in dead:
-            self._finish(task_id, f"the worker process died (exit code {code})")
+            self._finish(task_id, f"{WORKER_DIED} (exit code {code})")
         with self._lock:
             self._dispatch()
 
@@ -256,25 +258,38 @@ class LocalBackend:
                 msg = None
             except (OSError, EOFError, ValueError):
                 return
+            if msg is not None:
+                self._handle(msg)
             if time.monotonic() - last_check > 1.0:
                 last_check = time.monotonic()
                 self._check_workers()
-            if msg is None:
-                continue
-            kind = msg[0]
-            if kind == "frame":
-                _, task_id, frame, params, stats = msg
-                with self._lock:
-                    job = self._jobs.get(task_id)
-                if job is not None:
-                    try:
-                        job.on_frame(task_id, frame, params, stats)
-                    except Exception:  # noqa: BLE001
-                        log.exception("on_frame of %s failed", task_id)
-            elif kind == "done":
-                self._finish(msg[1], msg[2])
-            elif kind == "ready":
-                with self._lock:
-                    for w in self._workers:
-                        if w.wid == msg[1]:
-                            w.ready = True
+
+    def _drain(self) -> None:
+        """Handle every message already in the result queue (a dead worker's last frames come before its end)."""
+        while True:
+            try:
+                msg = self._results.get(timeout=0.05)
+            except queue.Empty:
+                return
+            except (OSError, EOFError, ValueError):
+                return
+            self._handle(msg)
+
+    def _handle(self, msg: tuple) -> None:
+        kind = msg[0]
+        if kind == "frame":
+            _, task_id, frame, params, stats = msg
+            with self._lock:
+                job = self._jobs.get(task_id)
+            if job is not None:
+                try:
+                    job.on_frame(task_id, frame, params, stats)
+                except Exception:  # noqa: BLE001
+                    log.exception("on_frame of %s failed", task_id)
+        elif kind == "done":
+            self._finish(msg[1], msg[2])
+        elif kind == "ready":
+            with self._lock:
+                for w in self._workers:
+                    if w.wid == msg[1]:
+                        w.ready = True
