@@ -653,3 +653,72 @@ def test_a_dead_workers_segment_goes_on_from_its_committed_frames(tmp_path, shot
             on_done(task.id, f"{WORKER_DIED} (exit code -9)")
         solve = c.get(f"/v1/sessions/{sid}/solves").json()["solves"][0]
         assert solve["state"] == "failed" and WORKER_DIED in solve["error"]
+
+
+def _tmpfs(path: Path, size: str) -> bool:
+    """Mount a small tmpfs at `path` (root only); False when this machine does not allow it."""
+    import shutil
+    import subprocess
+
+    path.mkdir(parents=True, exist_ok=True)
+    if os.geteuid() != 0 or shutil.which("mount") is None:
+        return False
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)], capture_output=True)
+    return r.returncode == 0
+
+
+def test_disk_full_uploads_are_507_and_nothing_is_lost(tmp_path, shots):
+    """The data dir on a small tmpfs, filled up: uploads (plates, a new session) are a 507 naming the problem,
+    no partial file is left, and once space returns the committed frames and the database are intact."""
+    import sqlite3
+    import subprocess
+
+    root, shot, _ = shots
+    mnt = tmp_path / "small"
+    if not _tmpfs(mnt, "24m"):
+        pytest.skip("cannot mount a tmpfs here (needs root)")
+    srv = Server(mnt / "data", "--workers", "1", "--allow-root", str(root))
+    srv.log = tmp_path / "server.log"
+    filler = mnt / "filler"
+    try:
+        srv.start()
+        with srv.client() as c:
+            sid = make_session(c, shot, "full")
+            assert c.post(f"/v1/sessions/{sid}/solves", json={"levels": [64]}).status_code == 202
+            wait_idle(c, sid)
+            before = c.get(f"/v1/sessions/{sid}/result").json()
+            up = _upload_session(c, shot, name="upfull")
+            plate = shot.plates[shot.frames[0]].read_bytes()
+            with open(filler, "wb") as fh:  # fill the file system to the last block
+                try:
+                    while True:
+                        fh.write(b"\0" * (1 << 16))
+                        fh.flush()
+                except OSError:
+                    pass
+            other = shot.plates[shot.frames[1]].read_bytes()  # other bytes than the stored plate: to be written
+            r = c.put(f"/v1/sessions/{up}/plates/{shot.frames[0]}", content=other)
+            assert r.status_code == 507 and "full" in r.json()["detail"], r.text
+            files = [("rig", ("rig.json", shot.rig_path.read_bytes())),
+                     ("rig_files", ("head.glb", (shot.rig_path.parent / "head.glb").read_bytes())),
+                     ("camera", ("camera.json", shot.camera_path.read_bytes()))]
+            r = c.post("/v1/sessions", data={"name": "nospace"}, files=files)
+            assert r.status_code == 507 and "full" in r.json()["detail"], r.text
+            leftovers = [p for p in (mnt / "data").rglob("*") if ".part" in p.name or ".staging" in p.name
+                         or ".old" in p.name]
+            assert not leftovers, leftovers
+            assert c.get(f"/v1/sessions/{sid}/result").json() == before  # reads still work
+            filler.unlink()  # space returns
+            assert c.get(f"/v1/sessions/{sid}/result").json() == before
+            plates = c.get(f"/v1/sessions/{up}/plates").json()
+            assert plates["sha256"][str(shot.frames[0])] == hashlib.sha256(plate).hexdigest()
+            assert (mnt / "data" / "sessions" / up / "plates" / f"plate.{shot.frames[0]}.exr").read_bytes() == plate
+            r = c.put(f"/v1/sessions/{up}/plates/{shot.frames[0]}", content=other)
+            assert r.status_code == 200, r.text
+            assert c.post("/v1/sessions", data={"name": "nospace"}, files=files).status_code == 201
+        with sqlite3.connect(mnt / "data" / "primitex.sqlite3") as db:
+            assert db.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+    finally:
+        srv.stop()
+        if subprocess.run(["umount", str(mnt)], capture_output=True).returncode != 0:
+            subprocess.run(["umount", "-l", str(mnt)], capture_output=True)  # busy: detach it lazily

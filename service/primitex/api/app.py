@@ -9,6 +9,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import os
+import sqlite3
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from dataclasses import dataclass
@@ -28,6 +29,7 @@ from . import lock
 from .backends.base import Backend, make_backend
 from .config import ServiceConfig
 from .events import Hub
+from .files import StorageFull, storage_full
 from .models import Health
 from .routes import router
 from .scheduler import Scheduler
@@ -129,6 +131,19 @@ def create_app(config: ServiceConfig | None = None) -> FastAPI:
                           for route in request.app.router.routes)}
         headers = {"Allow": ", ".join(sorted(methods))} if methods else dict(exc.headers or {})
         return JSONResponse({"detail": exc.detail}, status_code=405, headers=headers)
+
+    @app.exception_handler(StorageFull)
+    async def _full(_: Request, exc: StorageFull) -> JSONResponse:
+        """507 when the data folder is full: nothing half-written is kept, and the request can be sent again."""
+        return JSONResponse({"detail": exc.strerror or str(exc)}, status_code=507)
+
+    @app.exception_handler(sqlite3.OperationalError)
+    async def _db(_: Request, exc: sqlite3.OperationalError) -> JSONResponse:
+        """507 when SQLite cannot grow (disk full: the transaction was rolled back), else 503."""
+        if storage_full(exc):
+            return JSONResponse({"detail": "the server's data folder is full: nothing was changed"}, status_code=507)
+        log.error("database error: %s", exc)
+        return JSONResponse({"detail": f"the database is not available ({exc})"}, status_code=503)
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(_: Request, exc: RequestValidationError) -> JSONResponse:

@@ -6,6 +6,7 @@ power cut leaves either the old file or the new one, never half of one.
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import os
 import shutil
@@ -19,6 +20,20 @@ CHUNK = 1 << 20
 
 class UploadTooLarge(Exception):
     """An upload went over the size limit (the partial file is removed)."""
+
+
+class StorageFull(OSError):
+    """The data folder's file system is full (or over quota); whatever was being written is removed."""
+
+
+FULL_ERRNOS = (errno.ENOSPC, errno.EDQUOT)
+
+
+def storage_full(exc: BaseException) -> bool:
+    """Whether an error means the disk (or the quota) is full: ENOSPC/EDQUOT, or SQLite's 'disk is full'."""
+    if isinstance(exc, OSError) and exc.errno in FULL_ERRNOS:
+        return True
+    return exc.__class__.__name__ == "OperationalError" and "full" in str(exc).lower()
 
 
 def fsync_dir(folder: Path) -> None:
@@ -37,13 +52,18 @@ def _tmp_for(path: Path) -> Path:
 @contextmanager
 def _temp_writer(path: Path) -> Iterator[tuple[Path, BinaryIO]]:
     """A temporary file beside `path` to write in the block: fsynced when it ends, removed when it raises."""
-    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = _tmp_for(path)
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
         with open(tmp, "wb") as fh:
             yield tmp, fh
             fh.flush()
             os.fsync(fh.fileno())
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        if exc.errno in FULL_ERRNOS:
+            raise StorageFull(exc.errno, f"the server's data folder is full: {path.name} was not stored") from None
+        raise
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise

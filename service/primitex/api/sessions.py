@@ -402,16 +402,31 @@ class Sessions:
         if self.plate_unchanged(row, frame, ext, sha):
             tmp.unlink(missing_ok=True)
             return False
-        commit_temp(tmp, path)
         plates = dict(plates or {"source": "upload", "pattern": str(folder / f"plate.####.{ext}"), "frames": [],
                                  "ext": ext, "sha": {}, "colorspace": None})
         plates["frames"] = sorted(set(plates["frames"]) | {frame})
         plates["sha"] = {**plates.get("sha", {}), str(frame): sha}
         plates["resolution"] = res
         doc = {**doc, "plates": plates}
-        with self.store.transaction() as tx:
-            tx.update_session_doc(sid, doc)
-            tx.event(sid, "session.updated", {"what": "plates", "frame": frame})
+        # the file and its row change together: if the row cannot be written (a full disk), the old file comes back
+        backup = path.with_name(f".{path.name}.old{os.getpid()}") if path.exists() else None
+        if backup is not None:
+            os.link(path, backup)
+        try:
+            commit_temp(tmp, path)
+            with self.store.transaction() as tx:
+                tx.update_session_doc(sid, doc)
+                tx.event(sid, "session.updated", {"what": "plates", "frame": frame})
+        except BaseException:
+            if backup is not None:
+                os.replace(backup, path)
+                backup = None
+            else:
+                path.unlink(missing_ok=True)
+            raise
+        finally:
+            if backup is not None:
+                backup.unlink(missing_ok=True)
         return True
 
     def reference_plates(self, row: dict[str, Any], pattern: str, frames_spec: str, colorspace: str | None) -> None:
