@@ -5,7 +5,13 @@ referenced sessions of it, starts all N solves at once and follows every session
 the time from a frame's solve in the worker (the event's `time`) to its arrival at the client. Memory is
 the resident set of the server and its worker processes, sampled every 0.2 s.
 
-    .venv/bin/python benchmarks/bench_service.py [--sessions 8] [--frames 8] [--workers N] [--json FILE]
+Beside them, `--readers` more SSE readers (spread over the sessions) drop their connection after a random
+number of events and reconnect with `Last-Event-ID`, at most `--reconnects` times each (seeded): each must end
+with exactly its session's events, none missing or twice. A poller times `GET /v1/sessions/{sid}` while the
+solves run (p50/p99; the target is p99 under 200 ms).
+
+    .venv/bin/python benchmarks/bench_service.py [--sessions 8] [--frames 8] [--readers 20] [--reconnects 5]
+        [--workers N] [--seed 0] [--json FILE]
 """
 
 from __future__ import annotations
@@ -60,6 +66,9 @@ def main() -> int:
     ap.add_argument("--workers", type=int, help="solve workers (default: the server's default)")
     ap.add_argument("--levels", default="64,128")
     ap.add_argument("--resolution", default="320x180")
+    ap.add_argument("--readers", type=int, default=20, help="extra SSE readers that reconnect at random")
+    ap.add_argument("--reconnects", type=int, default=5, help="at most this many reconnects per reader")
+    ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", help="write the figures here")
     args = ap.parse_args()
     from primitex.synth.shot import make_shot
@@ -99,8 +108,56 @@ def main() -> int:
                             errors.append(f"{sid}: {exc}")
                         results[sid] = got
 
+                rng = np.random.default_rng(args.seed)
+                plans = [(sids[i % len(sids)], [int(x) for x in rng.integers(1, 12, size=args.reconnects)])
+                         for i in range(args.readers)]
+                readers: list[dict] = [{} for _ in plans]
+                get_ms: list[float] = []
+                solving = threading.Event()
+
+                def reconnecting(i: int, sid: str, drops: list[int]) -> None:
+                    ids: list[int] = []
+                    connects = 0
+                    with srv.client() as rc:
+                        while True:
+                            connects += 1
+                            limit = drops.pop(0) if drops else None
+                            headers = {"Last-Event-ID": str(ids[-1])} if ids else {}
+                            try:
+                                n, ended = 0, True
+                                for _, ev in _sse_timed(rc, sid, headers):
+                                    ids.append(int(ev["id"]))
+                                    n += 1
+                                    if limit is not None and n >= limit:
+                                        ended = False
+                                        break
+                            except Exception as exc:  # noqa: BLE001
+                                errors.append(f"reader {i} ({sid}): {exc}")
+                                break
+                            if ended:
+                                break
+                    readers[i] = {"sid": sid, "ids": ids, "connects": connects}
+
+                def poll() -> None:
+                    with srv.client() as pc_:
+                        k = 0
+                        while solving.is_set():
+                            sid = sids[k % len(sids)]
+                            k += 1
+                            t = time.perf_counter()
+                            r = pc_.get(f"/v1/sessions/{sid}")
+                            get_ms.append((time.perf_counter() - t) * 1000)
+                            if r.status_code != 200:
+                                errors.append(f"GET {sid}: {r.status_code}")
+                            time.sleep(0.02)
+
                 threads = [threading.Thread(target=watch, args=(sid,)) for sid in sids]
+                threads += [threading.Thread(target=reconnecting, args=(i, sid, list(d)))
+                            for i, (sid, d) in enumerate(plans)]
+                poller = threading.Thread(target=poll, daemon=True)
                 t0 = time.perf_counter()
+                solving.set()
+                poller.start()
                 for sid in sids:
                     r = c.post(f"/v1/sessions/{sid}/solves", json={"levels": levels})
                     if r.status_code != 202:
@@ -110,7 +167,18 @@ def main() -> int:
                 for t in threads:
                     t.join(1800)
                 wall = time.perf_counter() - t0
+                solving.clear()
+                poller.join(30)
                 states = [c.get(f"/v1/sessions/{sid}").json()["state"] for sid in sids]
+                final = {sid: [int(json.loads(x)["id"])
+                               for x in c.get(f"/v1/sessions/{sid}/events.jsonl").text.splitlines()] for sid in sids}
+                reader_dup = reader_missing = 0
+                for i, rd in enumerate(readers):
+                    got, want = rd.get("ids", []), final[rd.get("sid", sids[0])]
+                    reader_dup += len(got) - len(set(got))
+                    reader_missing += len(set(want) - set(got))
+                    if got != want:
+                        errors.append(f"reader {i}: {len(got)} events, {len(want)} in the log")
             stop.set()
             sampler.join()
         finally:
@@ -135,6 +203,11 @@ def main() -> int:
            "latency_ms_p50": round(float(np.percentile(lat_ms, 50)), 1) if lat else None,
            "latency_ms_p95": round(float(np.percentile(lat_ms, 95)), 1) if lat else None,
            "latency_ms_max": round(float(lat_ms.max()), 1) if lat else None,
+           "readers": args.readers, "reader_connects": sum(r.get("connects", 0) for r in readers),
+           "reader_duplicates": reader_dup, "reader_missing": reader_missing,
+           "get_session_n": len(get_ms),
+           "get_session_ms_p50": round(float(np.percentile(get_ms, 50)), 1) if get_ms else None,
+           "get_session_ms_p99": round(float(np.percentile(get_ms, 99)), 1) if get_ms else None,
            "rss_idle_mb": round(idle_rss / 2**20), "rss_peak_mb": round(peak[0] / 2**20),
            "load_avg": os.getloadavg()[0]}
     for k, v in out.items():
@@ -142,13 +215,16 @@ def main() -> int:
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(out, indent=1) + "\n")
-    return 0 if not errors and n_frames == args.sessions * (args.frames - 1) and not dup else 1
+    p99_ok = not get_ms or float(np.percentile(get_ms, 99)) < 200
+    ok = not errors and n_frames == args.sessions * (args.frames - 1) and not dup and not reader_dup
+    return 0 if ok and not reader_missing and p99_ok else 1
 
 
-def _sse_timed(client: httpx.Client, sid: str):
+def _sse_timed(client: httpx.Client, sid: str, headers: dict[str, str] | None = None):
     """(receive time, event) for each SSE event until the session is idle."""
     cur: dict = {}
-    with client.stream("GET", f"/v1/sessions/{sid}/events", params={"until": "idle"}, timeout=1800) as r:
+    with client.stream("GET", f"/v1/sessions/{sid}/events", params={"until": "idle"}, headers=headers or {},
+                       timeout=1800) as r:
         for line in r.iter_lines():
             if not line:
                 if "data" in cur:
