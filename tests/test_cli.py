@@ -281,6 +281,10 @@ BAD_TRACK = {
                                ["cam.json", "focal_length_mm"]),
     "unknown --lock name": (lambda s, d: {"extra": ["--lock", "jawOpen,noSuchControl"]}, ["--lock", "noSuchControl"]),
     "bad --levels": (lambda s, d: {"extra": ["--levels", "64,100"]}, ["--levels", "power of two"]),
+    "empty --levels": (lambda s, d: {"extra": ["--levels", ""]}, ["--levels", "empty"]),
+    "key outside a control's range": (
+        lambda s, d: {"key": f"1001={_write(d / 'k.json', json.dumps({'jawOpen': 7}))}"},
+        ["k.json", "'jawOpen'", "outside its range"]),
     "bad --frames": (lambda s, d: {"frames": "1004-1001"}, ["--frames", "reversed"]),
     "missing rig": (lambda s, d: {"rig": d / "missing.glb"}, ["missing.glb", "does not exist"]),
     "unknown option": (lambda s, d: {"extra": ["--bogus"]}, ["--bogus"]),
@@ -324,6 +328,15 @@ def test_out_holding_something_else_is_refused(shot, tmp_path) -> None:
     assert out.read_text() == "my notes"
 
 
+def test_out_naming_a_folder_is_refused_by_its_name(shot, tmp_path) -> None:
+    folder = tmp_path / "results"
+    folder.mkdir()
+    rc, _, se = run(track_argv(shot, folder))
+    line = one_line_error(se)
+    assert rc == 2 and f"{folder} is a folder" in line and ".tmp" not in line
+    assert list(folder.iterdir()) == []
+
+
 def test_bad_project_input(shot, tmp_path) -> None:
     base = ["project", "--rig", shot.rig_path, "--camera", shot.camera_path, "--out", tmp_path / "t.exr"]
     rc, _, se = run([*base, "--plate", tmp_path / "plate.1001.exr", "--size", 64])
@@ -333,6 +346,11 @@ def test_bad_project_input(shot, tmp_path) -> None:
     bad = _write(tmp_path / "p.json", json.dumps({"jawOpen": 0.2, "smileX": 1}))
     rc, _, se = run([*base, "--plate", shot.plates[1001], "--params", bad])
     assert rc == 2 and "smileX" in one_line_error(se)
+    bad = _write(tmp_path / "p.json", json.dumps({"jawOpen": 7.0}))
+    rc, _, se = run([*base, "--plate", shot.plates[1001], "--size", 64, "--params", bad])
+    line = one_line_error(se)
+    assert rc == 2 and "'jawOpen'" in line and "outside its range" in line
+    assert not (tmp_path / "t.exr").exists()
 
 
 # ---- demo ---------------------------------------------------------------------------------------------------
@@ -410,3 +428,18 @@ def test_track_names_a_plate_with_nan_pixels(shot, tmp_path) -> None:
     rc, _, se = run(argv)
     assert rc == 2
     assert bad.name in se and "2 pixel(s) hold NaN" in se and "Traceback" not in se, se
+
+
+def test_readme_lists_every_serve_option_and_gitignore_has_the_data_dir() -> None:
+    """README's `primitex serve` synopsis names every option the command takes; the default data dir is ignored."""
+    from primitex.cli import build_parser
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if a.__class__.__name__ == "_SubParsersAction")  # noqa: SLF001
+    serve = sub.choices["serve"]
+    options = {o for a in serve._actions for o in a.option_strings if o.startswith("--") and o != "--help"}  # noqa: SLF001
+    readme = (REPO / "README.md").read_text()
+    synopsis = readme[readme.index("primitex serve [--host"):]
+    synopsis = synopsis[:synopsis.index("```")]
+    assert not sorted(o for o in options if o not in synopsis), synopsis
+    assert "/primitex-data/" in (REPO / ".gitignore").read_text().splitlines()

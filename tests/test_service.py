@@ -225,6 +225,151 @@ def test_kill9_during_solve_then_restart(tmp_path, shots):
         srv.stop()
 
 
+def test_second_server_on_the_same_data_dir_exits_naming_the_holder(tmp_path, shots):
+    """A second `primitex serve` on a data dir in use exits non-zero with one line naming the first one's pid, and
+    leaves the first server's solve alone (no solve.interrupted, one solve.finished, one event per frame)."""
+    import subprocess
+    import sys
+
+    from service_helpers import free_port
+
+    root, shot, _ = shots
+    data = tmp_path / "data"
+    srv = Server(data, "--workers", "1", "--allow-root", str(root))
+    try:
+        srv.start()
+        with srv.client() as c:
+            sid = make_session(c, shot, "locked")
+            assert c.post(f"/v1/sessions/{sid}/solves", json={"levels": LEVELS}).status_code == 202
+            with c.stream("GET", f"/v1/sessions/{sid}/events.jsonl", params={"follow": "true"}, timeout=60) as r:
+                for line in r.iter_lines():  # the solve is under way (its first frame is in)
+                    if line.strip() and json.loads(line)["type"] == "frame":
+                        break
+            second = subprocess.run([sys.executable, "-m", "primitex", "serve", "--port", str(free_port()),
+                                     "--data-dir", str(data), "--workers", "1", "--log-level", "warning"],
+                                    capture_output=True, text=True, timeout=120)
+            assert second.returncode != 0
+            lines = second.stderr.strip().splitlines()
+            assert len(lines) == 1 and f"pid {srv.proc.pid}" in lines[0] and str(data) in lines[0], second.stderr
+            events = wait_idle(c, sid)
+            types = [e["type"] for e in events]
+            assert "solve.interrupted" not in types and types.count("solve.finished") == 1, types
+            frames = collections.Counter(e["data"]["frame"] for e in events if e["type"] == "frame")
+            assert sorted(frames) == shot.frames[1:] and set(frames.values()) == {1}
+            assert c.get(f"/v1/sessions/{sid}/solves").json()["solves"][0]["state"] == "done"
+        assert (data / "primitex.lock").read_text().strip() == str(srv.proc.pid)
+        not_a_dir = tmp_path / "file"
+        not_a_dir.write_text("x")
+        bad = subprocess.run([sys.executable, "-m", "primitex", "serve", "--data-dir", str(not_a_dir)],
+                             capture_output=True, text=True, timeout=120)
+        assert bad.returncode == 2 and bad.stderr.strip().count("\n") == 0 and "not a folder" in bad.stderr, bad.stderr
+    finally:
+        srv.stop()
+
+
+def test_delete_during_a_solve_leaves_nothing_behind(tmp_path, shots, monkeypatch):
+    """DELETE while a worker solves: 204, the worker stops, and nothing of the session is written afterwards (a
+    preview after every frame here, so the frame in flight at the DELETE would write one)."""
+    root, a, b = shots
+    monkeypatch.setenv("PRIMITEX_PREVIEW_EVERY_S", "0")
+    data = tmp_path / "data"
+    srv = Server(data, "--workers", "1", "--allow-root", str(root))
+    try:
+        srv.start()
+        with srv.client() as c:
+            sid = make_session(c, b, "doomed")
+            assert c.post(f"/v1/sessions/{sid}/solves", json={"levels": LEVELS}).status_code == 202
+            with c.stream("GET", f"/v1/sessions/{sid}/events.jsonl", params={"follow": "true"}, timeout=60) as r:
+                for line in r.iter_lines():  # a frame is solved: the worker is on the next one
+                    if line.strip() and json.loads(line)["type"] == "frame":
+                        break
+            assert c.delete(f"/v1/sessions/{sid}").status_code == 204
+            assert c.get(f"/v1/sessions/{sid}").status_code == 404
+            # one worker: a solve of another session starts only once the deleted one's task has ended
+            other = make_session(c, a, "after")
+            assert c.post(f"/v1/sessions/{other}/solves", json={"levels": LEVELS}).status_code == 202
+            wait_idle(c, other)
+            assert c.get(f"/v1/sessions/{other}").json()["state"] == "done"
+        assert not (data / "sessions" / sid).exists(), sorted(p.name for p in (data / "sessions" / sid).rglob("*"))
+    finally:
+        srv.stop()
+
+
+def test_server_stop_leaks_no_semaphores(tmp_path):
+    """SIGTERM stops the server cleanly: its workers' queues are released, so multiprocessing's resource tracker
+    (which outlives the server by a moment) has no "leaked semaphore objects" to warn about."""
+    import signal
+
+    srv = Server(tmp_path / "data", "--workers", "1")
+    try:
+        srv.start()
+        srv.proc.send_signal(signal.SIGTERM)
+        assert srv.proc.wait(60) == 128 + signal.SIGTERM
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:  # the tracker and any worker gone: the log is complete
+            try:
+                os.killpg(srv.proc.pid, 0)
+            except ProcessLookupError:
+                break
+            time.sleep(0.2)
+        log = srv.log.read_text()
+        assert "leaked semaphore" not in log and "Traceback" not in log, log
+    finally:
+        srv.stop()
+
+
+def _worker_pids(server_pid: int) -> list[int]:
+    """The server's solve workers (spawned children running multiprocessing's spawn_main, not its tracker)."""
+    out = []
+    for task in Path(f"/proc/{server_pid}/task").iterdir():  # children of any of its threads
+        for pid in (task / "children").read_text().split():
+            try:
+                cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+            except OSError:
+                continue
+            if "spawn_main" in cmd and "resource_tracker" not in cmd:
+                out.append(int(pid))
+    return out
+
+
+def test_worker_killed_mid_frame_is_retried(tmp_path, shots):
+    """kill -9 of a solve worker (not the server) while it solves: its segment is sent again from the frames it
+    had committed, the solve finishes done, and every frame is streamed exactly once, ids contiguous."""
+    import signal
+
+    root, _, shot = shots
+    srv = Server(tmp_path / "data", "--workers", "1", "--allow-root", str(root))
+    try:
+        srv.start()
+        with srv.client() as c:
+            sid = make_session(c, shot, "workerkill")
+            assert c.post(f"/v1/sessions/{sid}/solves", json={"levels": LEVELS}).status_code == 202
+            frames_seen = 0
+            with c.stream("GET", f"/v1/sessions/{sid}/events.jsonl", params={"follow": "true"}, timeout=60) as r:
+                for line in r.iter_lines():  # two frames in: the worker is on the third
+                    if line.strip() and json.loads(line)["type"] == "frame":
+                        frames_seen += 1
+                        if frames_seen == 2:
+                            break
+            (victim,) = _worker_pids(srv.proc.pid)
+            os.kill(victim, signal.SIGKILL)
+            events = wait_idle(c, sid, timeout=300)
+            assert [e["id"] for e in events] == list(range(1, len(events) + 1))
+            frames = collections.Counter(e["data"]["frame"] for e in events if e["type"] == "frame")
+            assert sorted(frames) == shot.frames[1:] and set(frames.values()) == {1}, frames
+            finished = [e for e in events if e["type"] == "solve.finished"]
+            assert len(finished) == 1 and finished[0]["data"]["state"] == "done", finished
+            assert finished[0]["data"]["solved"] == len(shot.frames) - 1
+            solved = [e["data"]["solved"] for e in events if e["type"] == "frame"]
+            assert solved == list(range(1, len(shot.frames)))
+            res = c.get(f"/v1/sessions/{sid}/result").json()
+            assert sorted(map(int, res["frames"])) == shot.frames
+        assert victim not in _worker_pids(srv.proc.pid)  # a new worker took its place
+        assert "sent again (1 of" in srv.log.read_text()
+    finally:
+        srv.stop()
+
+
 def test_token(tmp_path):
     srv = Server(tmp_path / "data", "--workers", "1", token="s3cret")
     try:
@@ -472,3 +617,108 @@ def test_demo_session_is_created(tmp_path):
         service.store.close()
     time.sleep(0)
     assert Path(tmp_path / "d" / "demo-shot" / "shot.json").exists()
+
+
+def test_a_dead_workers_segment_goes_on_from_its_committed_frames(tmp_path, shots, monkeypatch):
+    """The scheduler's side of a killed worker: the segment is sent again with the frames it committed as known;
+    a frame the new worker sends again is not streamed twice; after MAX_RETRIES deaths the solve fails."""
+    from primitex.api.backends.base import WORKER_DIED
+    from primitex.api.scheduler import MAX_RETRIES
+
+    root, shot, _ = shots
+    stats = {"cost": {"64": 0.1}, "valid_fraction": {"64": 0.9}, "time_s": 0.01}
+    with inprocess_client(monkeypatch, tmp_path / "d", allow_roots=[root]) as c:
+        backend = c.app.state.service.backend
+        sid = make_session(c, shot, "retry")
+        assert c.post(f"/v1/sessions/{sid}/solves", json={"levels": [64]}).status_code == 202
+        task, on_frame, on_done = backend.tasks[-1]
+        key = next(iter(task.keys.values()))
+        todo = [int(f) for f in task.segment["frames"]]
+        for f in todo[:2]:
+            on_frame(task.id, f, dict(key), stats)
+        on_done(task.id, f"{WORKER_DIED} (exit code -9)")
+        assert len(backend.tasks) == 2
+        again = backend.tasks[-1][0]
+        assert again.id == task.id and {int(f) for f in again.known} >= set(todo[:2])
+        backend.finish(-1)  # sends every frame, the two committed ones included
+        events = c.get(f"/v1/sessions/{sid}/events.jsonl").text.splitlines()
+        events = [json.loads(x) for x in events]
+        frames = collections.Counter(e["data"]["frame"] for e in events if e["type"] == "frame")
+        assert sorted(frames) == todo and set(frames.values()) == {1}
+        assert events[-1]["type"] == "solve.finished" and events[-1]["data"]["state"] == "done"
+
+        assert c.post(f"/v1/sessions/{sid}/solves", json={"levels": [64], "resolve": True}).status_code == 202
+        for _ in range(MAX_RETRIES + 1):
+            task, _, on_done = backend.tasks[-1]
+            on_done(task.id, f"{WORKER_DIED} (exit code -9)")
+        solve = c.get(f"/v1/sessions/{sid}/solves").json()["solves"][0]
+        assert solve["state"] == "failed" and WORKER_DIED in solve["error"]
+
+
+def _tmpfs(path: Path, size: str) -> bool:
+    """Mount a small tmpfs at `path` (root only); False when this machine does not allow it."""
+    import shutil
+    import subprocess
+
+    path.mkdir(parents=True, exist_ok=True)
+    if os.geteuid() != 0 or shutil.which("mount") is None:
+        return False
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)], capture_output=True)
+    return r.returncode == 0
+
+
+def test_disk_full_uploads_are_507_and_nothing_is_lost(tmp_path, shots):
+    """The data dir on a small tmpfs, filled up: uploads (plates, a new session) are a 507 naming the problem,
+    no partial file is left, and once space returns the committed frames and the database are intact."""
+    import sqlite3
+    import subprocess
+
+    root, shot, _ = shots
+    mnt = tmp_path / "small"
+    if not _tmpfs(mnt, "24m"):
+        pytest.skip("cannot mount a tmpfs here (needs root)")
+    srv = Server(mnt / "data", "--workers", "1", "--allow-root", str(root))
+    srv.log = tmp_path / "server.log"
+    filler = mnt / "filler"
+    try:
+        srv.start()
+        with srv.client() as c:
+            sid = make_session(c, shot, "full")
+            assert c.post(f"/v1/sessions/{sid}/solves", json={"levels": [64]}).status_code == 202
+            wait_idle(c, sid)
+            before = c.get(f"/v1/sessions/{sid}/result").json()
+            up = _upload_session(c, shot, name="upfull")
+            plate = shot.plates[shot.frames[0]].read_bytes()
+            with open(filler, "wb") as fh:  # fill the file system to the last block
+                try:
+                    while True:
+                        fh.write(b"\0" * (1 << 16))
+                        fh.flush()
+                except OSError:
+                    pass
+            other = shot.plates[shot.frames[1]].read_bytes()  # other bytes than the stored plate: to be written
+            r = c.put(f"/v1/sessions/{up}/plates/{shot.frames[0]}", content=other)
+            assert r.status_code == 507 and "full" in r.json()["detail"], r.text
+            files = [("rig", ("rig.json", shot.rig_path.read_bytes())),
+                     ("rig_files", ("head.glb", (shot.rig_path.parent / "head.glb").read_bytes())),
+                     ("camera", ("camera.json", shot.camera_path.read_bytes()))]
+            r = c.post("/v1/sessions", data={"name": "nospace"}, files=files)
+            assert r.status_code == 507 and "full" in r.json()["detail"], r.text
+            leftovers = [p for p in (mnt / "data").rglob("*") if ".part" in p.name or ".staging" in p.name
+                         or ".old" in p.name]
+            assert not leftovers, leftovers
+            assert c.get(f"/v1/sessions/{sid}/result").json() == before  # reads still work
+            filler.unlink()  # space returns
+            assert c.get(f"/v1/sessions/{sid}/result").json() == before
+            plates = c.get(f"/v1/sessions/{up}/plates").json()
+            assert plates["sha256"][str(shot.frames[0])] == hashlib.sha256(plate).hexdigest()
+            assert (mnt / "data" / "sessions" / up / "plates" / f"plate.{shot.frames[0]}.exr").read_bytes() == plate
+            r = c.put(f"/v1/sessions/{up}/plates/{shot.frames[0]}", content=other)
+            assert r.status_code == 200, r.text
+            assert c.post("/v1/sessions", data={"name": "nospace"}, files=files).status_code == 201
+        with sqlite3.connect(mnt / "data" / "primitex.sqlite3") as db:
+            assert db.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+    finally:
+        srv.stop()
+        if subprocess.run(["umount", str(mnt)], capture_output=True).returncode != 0:
+            subprocess.run(["umount", "-l", str(mnt)], capture_output=True)  # busy: detach it lazily

@@ -137,3 +137,167 @@ def test_session_route_errors(env):
         _detail(c.post(f"/v1/sessions/{sid}/solves", json={"lock": ["ghost"]}), 400, "ghost")
         _detail(c.post(f"/v1/sessions/{sid}/solves", json={"frames": 1001}), 422, "frames")
         _detail(c.post(f"/v1/sessions/{sid}/solves", json={"resolve": True, "extra": 1}), 422, "extra")
+
+
+def test_plate_swapped_for_a_symlink_outside_the_root_fails_the_solve(env):
+    """Plates referenced under --allow-root, then one frame swapped for a symlink to a file outside: every open
+    is checked again, so the solve fails naming that frame instead of reading the outside file."""
+    import shutil
+    from pathlib import Path
+
+    from primitex.plates import PlateSequence
+    from service_helpers import wait_idle
+
+    srv, shot, root, outside = env
+    folder = root / "swap"
+    folder.mkdir()
+    src = PlateSequence(shot.plate_pattern, shot.frame_range)
+    for p in src.paths():
+        shutil.copy(p, folder / p.name)
+    pattern = str(folder / Path(shot.plate_pattern).name)
+    victim_frame = shot.frames[1]
+    with srv.client() as c:
+        r = c.post("/v1/sessions", json={"name": "swap", "rig_path": str(shot.rig_path),
+                                         "camera_path": str(shot.camera_path)})
+        assert r.status_code == 201, r.text
+        sid = r.json()["id"]
+        assert c.post(f"/v1/sessions/{sid}/plates", json={"pattern": pattern, "frames": shot.frame_range}
+                      ).status_code == 200
+        assert c.put(f"/v1/sessions/{sid}/keys/{shot.first_frame}",
+                     json=shot.truth_dict(shot.first_frame)).status_code == 200
+        victim = PlateSequence(pattern, shot.frame_range).path(victim_frame)
+        stolen = outside / "stolen.exr"
+        shutil.copy(victim, stolen)
+        victim.unlink()
+        os.symlink(stolen, victim)
+        r = c.post(f"/v1/sessions/{sid}/solves", json={"levels": [64]})
+        assert r.status_code == 202, r.text
+        events = wait_idle(c, sid)
+        finished = [e for e in events if e["type"] == "solve.finished"]
+        assert len(finished) == 1 and finished[0]["data"]["state"] == "failed", finished
+        error = finished[0]["data"]["error"]
+        assert f"frame {victim_frame}" in error and "outside the allowed roots" in error, error
+        assert not [e for e in events if e["type"] == "frame" and e["data"]["frame"] >= victim_frame]
+        assert c.get(f"/v1/sessions/{sid}").json()["state"] == "failed"
+
+
+def test_names_ids_settings_and_event_ids(env):
+    """Names of the form of an id, '.' and '..' are refused; every setting's type and range is checked on create
+    and on POST solves (400 naming it, nothing queued); event ids past SQLite's range are a 400, not a cut stream."""
+    srv, shot, root, outside = env
+    rig, cam = str(shot.rig_path), str(shot.camera_path)
+    camb = shot.camera_path.read_bytes()
+    glb = (shot.rig_path.parent / "head.glb").read_bytes()
+    with srv.client() as c:
+        sid = make_session(c, shot, "named")
+        for bad in (sid, "s_0123abcd", ".", ".."):
+            _detail(c.post("/v1/sessions", json={"name": bad, "rig_path": rig, "camera_path": cam}), 400, repr(bad))
+            _detail(c.post("/v1/sessions", data={"name": bad}, files=[("rig", ("head.glb", glb)),
+                                                                      ("camera", ("camera.json", camb))]),
+                    400, repr(bad))
+        assert c.get(f"/v1/sessions/{sid}").json()["name"] == "named"
+        assert c.post("/v1/sessions", json={"name": "S_0123ABCD", "rig_path": rig, "camera_path": cam}
+                      ).status_code == 201  # ids are lower case: this is a name
+        bad_settings = [({"max_nfev": "abc"}, "max_nfev"), ({"max_nfev": -5}, "max_nfev"),
+                        ({"max_nfev": 2.5}, "max_nfev"), ({"gpu_lm": 1}, "gpu_lm"), ({"levels": [100]}, "levels"),
+                        ({"levels": "64"}, "levels"), ({"ftol": 0}, "ftol"), ({"temporal_weight": -1}, "temporal"),
+                        ({"seed": True}, "seed"), ({"solver": 3}, "solver"), ({"max_texels": [1, 2]}, "max_texels"),
+                        ({"hidden_cost": 10 ** 400}, "hidden_cost")]
+        for settings, word in bad_settings:
+            _detail(c.post("/v1/sessions", json={"name": "set1", "rig_path": rig, "camera_path": cam,
+                                                 "settings": settings}), 400, "settings", word)
+            _detail(c.post("/v1/sessions", data={"name": "set2", "settings": json.dumps(settings)},
+                           files=[("rig", ("head.glb", glb)), ("camera", ("camera.json", camb))]), 400, word)
+            _detail(c.post(f"/v1/sessions/{sid}/solves", json={"levels": [64], "settings": settings}), 400, word)
+        assert c.get(f"/v1/sessions/{sid}/solves").json()["solves"] == []
+        names = {s["name"] for s in c.get("/v1/sessions").json()["sessions"]}
+        assert "set1" not in names and "set2" not in names
+        for params, headers in (({"after": 2 ** 63}, {}), ({"after": 10 ** 30}, {}),
+                                ({}, {"Last-Event-ID": str(2 ** 63)}), ({}, {"Last-Event-ID": "9" * 400})):
+            for route in ("events", "events.jsonl"):
+                d = _detail(c.get(f"/v1/sessions/{sid}/{route}", params=params, headers=headers), 400, "event id")
+                assert len(d) < 200
+        r = c.get(f"/v1/sessions/{sid}/events.jsonl", params={"after": 2 ** 63 - 1})
+        assert r.status_code == 200 and r.text == ""
+
+
+def test_uploads_are_checked_as_the_solve_reads_them(env):
+    """A plate with NaN pixels is refused on upload (not at solve time); a corrupt rig's error names the uploaded
+    file, not the service's staging folder."""
+    import numpy as np
+
+    from primitex.plates import write_image
+
+    srv, shot, root, outside = env
+    camb = shot.camera_path.read_bytes()
+    with srv.client() as c:
+        r = c.post("/v1/sessions", data={"name": "corrupt"}, files=[("rig", ("corrupt.glb", b"glTF\x02" + b"\0" * 40)),
+                                                                   ("camera", ("camera.json", camb))])
+        d = _detail(r, 400, "corrupt.glb")
+        assert ".staging" not in d and "/sessions/" not in d, d
+        r = c.post("/v1/sessions", json={"name": "nan", "rig_path": str(shot.rig_path),
+                                         "camera_path": str(shot.camera_path)})
+        sid = r.json()["id"]
+        img = np.full((180, 320, 3), 0.5, np.float32)
+        img[10, 20] = np.nan
+        path = write_image(root / "nan.exr", img)
+        d = _detail(c.put(f"/v1/sessions/{sid}/plates/1001", content=path.read_bytes()), 400, "plate 1001", "NaN")
+        assert ".part" not in d, d
+        _detail(c.put(f"/v1/sessions/{sid}/plates/1001", content=b"not an image"), 400, "plate 1001")
+        assert c.get(f"/v1/sessions/{sid}").json()["plates"]["count"] == 0
+        img[10, 20] = 0.5
+        assert c.put(f"/v1/sessions/{sid}/plates/1001", content=write_image(root / "ok.exr", img).read_bytes()
+                     ).status_code == 200
+
+
+def test_json_bodies_are_limited_and_never_echoed(env):
+    """A JSON body over the JSON limit is a 413 before it is parsed (whatever its content type); a 422 quotes no
+    large input back."""
+    from primitex.api.security import JSON_LIMIT
+
+    srv, shot, root, outside = env
+    with srv.client() as c:
+        sid = make_session(c, shot, "bodies")
+        big = b'{"jawOpen": "' + b"x" * (JSON_LIMIT + 10) + b'"}'
+        for ctype in ("application/json", "text/plain"):
+            _detail(c.put(f"/v1/sessions/{sid}/keys/1001", content=big, headers={"content-type": ctype}), 413, "limit")
+        _detail(c.post("/v1/sessions", content=big, headers={"content-type": "application/json"}), 413, "limit")
+        _detail(c.post(f"/v1/sessions/{sid}/solves", content=big, headers={"content-type": "application/json"}),
+                413, "limit")
+
+        def chunks():
+            yield big[: JSON_LIMIT // 2]
+            yield big[JSON_LIMIT // 2:]
+
+        _detail(c.put(f"/v1/sessions/{sid}/keys/1001", content=chunks(), headers={"content-type": "application/json"}),
+                413, "limit")  # no Content-Length: counted as it comes
+        medium = {"jawOpen": "x" * 100_000}
+        r = c.put(f"/v1/sessions/{sid}/keys/1001", json=medium)
+        assert r.status_code == 422 and len(r.content) < 2000, len(r.content)
+        assert "jawOpen" in r.text and "not echoed" in r.text
+        r = c.post("/v1/sessions", json={"name": "n" * 50_000, "rig_path": "/x", "camera_path": "/y"})
+        assert r.status_code == 422 and len(r.content) < 2000, len(r.content)
+        assert c.put(f"/v1/sessions/{sid}/keys/1001", json={"jawOpen": 0.25}).status_code == 200
+
+
+def test_schema_conformance_details(env):
+    """OPTIONS names every method of a path; POST /v1/sessions documents its 422; the SSE route's errors are
+    documented (and sent) as JSON; rig_path says it is absolute."""
+    srv, shot, root, outside = env
+    with srv.client() as c:
+        r = c.options("/v1/sessions")
+        assert r.status_code == 405
+        allowed = {m.strip() for m in r.headers["allow"].split(",")}
+        assert {"GET", "POST"} <= allowed, r.headers["allow"]
+        sid = make_session(c, shot, "schema")
+        r = c.request("OPTIONS", f"/v1/sessions/{sid}")
+        assert r.status_code == 405 and {"GET", "DELETE"} <= {m.strip() for m in r.headers["allow"].split(",")}
+        schema = c.get("/openapi.json").json()
+        assert "422" in schema["paths"]["/v1/sessions"]["post"]["responses"]
+        sse = schema["paths"]["/v1/sessions/{sid}/events"]["get"]["responses"]
+        assert "application/json" in sse["404"]["content"], sse["404"]
+        r = c.get("/v1/sessions/nope/events")
+        assert r.status_code == 404 and r.headers["content-type"].startswith("application/json")
+        ref = schema["paths"]["/v1/sessions"]["post"]["requestBody"]["content"]["application/json"]["schema"]
+        ref = ref["properties"]
+        assert "absolute" in ref["rig_path"]["description"] and "absolute" in ref["camera_path"]["description"]

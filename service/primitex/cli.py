@@ -100,9 +100,15 @@ def read_params(path: str | os.PathLike, rig: Rig, what: str = "params") -> np.n
         if isinstance(v, bool) or not isinstance(v, int | float):
             raise CLIError(f"{what} {path}: control {k!r} must be a number, got {v!r}")
     try:
-        return rig.params_from_dict(doc)
+        theta = rig.params_from_dict(doc)
     except RigError as exc:
         raise CLIError(f"{what} {path}: {exc}") from None
+    by_name = {p.name: p for p in rig.params}
+    for k, v in doc.items():  # the service's rule for keys: a value outside the control's range is refused
+        p = by_name[k]
+        if not p.min <= float(v) <= p.max:
+            raise CLIError(f"{what} {path}: control {k!r} = {v} is outside its range [{p.min:g}, {p.max:g}]")
+    return theta
 
 
 def parse_key(spec: str) -> tuple[int, Path]:
@@ -121,6 +127,8 @@ def parse_levels(spec: str | Sequence[int]) -> tuple[int, ...]:
     """'256,512,1024' -> (256, 512, 1024): powers of two 64..4096, increasing (coarse to fine)."""
     from .gl.projector import ProjectorError, check_size
 
+    if isinstance(spec, str) and not spec.strip():
+        raise CLIError("--levels is empty (expected e.g. 256,512,1024,2048)")
     items = spec.split(",") if isinstance(spec, str) else list(spec)
     out = []
     for item in items:
@@ -157,6 +165,12 @@ def _frames(spec: str) -> list[int]:
         raise CLIError(f"--frames: {exc}") from None
 
 
+def check_out(path: str | os.PathLike | None, what: str = "--out") -> None:
+    """CLIError when an output file names a folder (the write would fail naming its temporary file instead)."""
+    if path is not None and Path(path).is_dir():
+        raise CLIError(f"{what} {path} is a folder: give a file name inside it")
+
+
 def write_json_atomic(path: str | os.PathLike, doc: Any) -> Path:
     """Write JSON to a temporary file beside `path`, then rename it over `path`."""
     from .export import write_text_atomic
@@ -181,6 +195,8 @@ def _camera_frame(cameras: CameraFile, plate: Path, frame: int | None) -> int | 
 
 def cmd_project(args: argparse.Namespace) -> int:
     """`primitex project`: one plate into the rig's texture space, as a float RGBA EXR (+ preview)."""
+    check_out(args.out)
+    check_out(args.preview, "--preview")
     from .camera import CameraError, CameraFile
     from .gl.projector import Projector, ProjectorError, check_size
     from .plates import PlateSequence, write_image, write_preview
@@ -569,6 +585,7 @@ def _report_track(summary: TrackSummary, out_s: TextIO, err_s: TextIO) -> None:
 
 def cmd_track(args: argparse.Namespace) -> int:
     """`primitex track`: solve a shot from its keys; write the result JSON."""
+    check_out(args.out)
     keys: dict[int, Path] = {}
     for spec in args.key or []:
         f, p = parse_key(spec)
@@ -577,7 +594,7 @@ def cmd_track(args: argparse.Namespace) -> int:
         keys[f] = p
     req = TrackRequest(
         rig=Path(args.rig), camera=Path(args.camera), plates=args.plates, frames=_frames(args.frames), keys=keys,
-        out=Path(args.out), levels=parse_levels(args.levels) if args.levels else None,
+        out=Path(args.out), levels=parse_levels(args.levels) if args.levels is not None else None,
         mask=Path(args.mask) if args.mask else None,
         lock=tuple(n.strip() for n in (args.lock or "").split(",") if n.strip()),
         jacobian=args.jacobian, solver=args.solver, robust=args.robust, colorspace=args.plate_colorspace,
@@ -596,6 +613,7 @@ def cmd_export(args: argparse.Namespace) -> int:
     from .export import export, format_for, load_result
     from .rig import load_rig
 
+    check_out(args.out)
     result = load_result(args.result)
     fmt = format_for(args.out, args.format)
     rig = load_rig(args.rig) if args.rig else None
@@ -631,7 +649,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     out = Path(args.out or DEFAULT_DEMO_DIR)
     n_frames = args.frames if args.frames is not None else (6 if args.quick else 24)
     size = parse_size(args.size) if args.size else ((640, 360) if args.quick else (1280, 720))
-    levels = parse_levels(args.levels) if args.levels else ((256, 512) if args.quick else None)
+    levels = parse_levels(args.levels) if args.levels is not None else ((256, 512) if args.quick else None)
     if n_frames < 2:
         raise CLIError(f"--frames {n_frames}: the demo needs at least 2 frames (a key and one to solve)")
     from .solve.settings import SolveSettings
@@ -826,6 +844,17 @@ def cmd_serve(args: argparse.Namespace) -> int:
             from .api.backends import ray as _ray  # noqa: F401
         except ImportError as exc:
             raise CLIError(f"--backend ray is not available ({exc}); use --backend local") from None
+    from .api import lock
+
+    data_dir = Path(args.data_dir).expanduser()
+    if data_dir.exists() and not data_dir.is_dir():
+        raise CLIError(f"--data-dir {args.data_dir}: not a folder")
+    try:
+        lock.acquire(data_dir)  # one server per data dir: a second one exits here, touching nothing
+    except lock.DataDirLocked as exc:
+        raise CLIError(str(exc)) from None
+    except OSError as exc:
+        raise CLIError(f"--data-dir {args.data_dir}: cannot use it ({exc.strerror or exc})") from None
     opts = {"address": args.ray_address} if args.backend == "ray" and args.ray_address else {}
     config = ServiceConfig.from_env(data_dir=Path(args.data_dir), workers=args.workers, backend=args.backend,
                                     backend_opts=opts, token=args.token, allow_roots=list(args.allow_root),

@@ -9,6 +9,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import os
+import sqlite3
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from dataclasses import dataclass
@@ -16,17 +17,23 @@ from typing import Any
 from urllib.parse import urlencode
 
 from fastapi import FastAPI, Request
+from fastapi.exception_handlers import http_exception_handler
+from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.docs import get_swagger_ui_html
-from fastapi.responses import HTMLResponse, JSONResponse
+from fastapi.responses import HTMLResponse, JSONResponse, Response
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 
 from .. import __version__
+from . import lock
 from .backends.base import Backend, make_backend
 from .config import ServiceConfig
 from .events import Hub
+from .files import StorageFull, storage_full
 from .models import Health
 from .routes import router
 from .scheduler import Scheduler
-from .security import ApiError, Roots, TokenMiddleware
+from .security import ApiError, BodyLimitMiddleware, Roots, TokenMiddleware, short_error
 from .sessions import Sessions
 from .store import Store
 
@@ -52,7 +59,8 @@ class Service:
 
 
 def build_service(config: ServiceConfig, backend: Backend | None = None) -> Service:
-    """Open the store and start the backend (the server process never creates a GL context)."""
+    """Lock the data dir, open the store and start the backend (the server process never creates a GL context)."""
+    lock.acquire(config.data_dir)  # before anything reads or re-queues the solves of another server
     store = Store(config.data_dir)
     hub = Hub()
     store.on_event = hub.publish
@@ -102,6 +110,7 @@ def create_app(config: ServiceConfig | None = None) -> FastAPI:
             service.scheduler.close()
             await asyncio.to_thread(service.backend.close)
             service.store.close()
+            lock.release(config.data_dir)
 
     app = FastAPI(title="Primitex", version=__version__, lifespan=lifespan, docs_url=None,
                   description="Markerless facial motion capture service: sessions, plates, keys, solves, events "
@@ -111,6 +120,35 @@ def create_app(config: ServiceConfig | None = None) -> FastAPI:
     @app.exception_handler(ApiError)
     async def _api_error(_: Request, exc: ApiError) -> JSONResponse:
         return JSONResponse({"detail": exc.detail}, status_code=exc.status)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(request: Request, exc: StarletteHTTPException) -> Response:
+        """Starlette's errors; a 405's Allow header names every method of the path (not the first route's)."""
+        if exc.status_code != 405:
+            return await http_exception_handler(request, exc)
+        methods = {m for m in ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE")
+                   if any(route.matches({**request.scope, "method": m})[0] is Match.FULL
+                          for route in request.app.router.routes)}
+        headers = {"Allow": ", ".join(sorted(methods))} if methods else dict(exc.headers or {})
+        return JSONResponse({"detail": exc.detail}, status_code=405, headers=headers)
+
+    @app.exception_handler(StorageFull)
+    async def _full(_: Request, exc: StorageFull) -> JSONResponse:
+        """507 when the data folder is full: nothing half-written is kept, and the request can be sent again."""
+        return JSONResponse({"detail": exc.strerror or str(exc)}, status_code=507)
+
+    @app.exception_handler(sqlite3.OperationalError)
+    async def _db(_: Request, exc: sqlite3.OperationalError) -> JSONResponse:
+        """507 when SQLite cannot grow (disk full: the transaction was rolled back), else 503."""
+        if storage_full(exc):
+            return JSONResponse({"detail": "the server's data folder is full: nothing was changed"}, status_code=507)
+        log.error("database error: %s", exc)
+        return JSONResponse({"detail": f"the database is not available ({exc})"}, status_code=503)
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(_: Request, exc: RequestValidationError) -> JSONResponse:
+        """FastAPI's 422 list, with large inputs left out (never echo a big body back, once or twice)."""
+        return JSONResponse({"detail": [short_error(e) for e in exc.errors()]}, status_code=422)
 
     @app.get("/health", response_model=Health, responses={503: {"description": "not ready"}})
     async def health(request: Request) -> Any:
@@ -135,6 +173,7 @@ def create_app(config: ServiceConfig | None = None) -> FastAPI:
 
     if hasattr(web, "install"):
         web.install(app)
-    if config.token:
+    app.add_middleware(BodyLimitMiddleware)
+    if config.token:  # added last, so it runs first: no body is read before the token is checked
         app.add_middleware(TokenMiddleware, token=config.token)
     return app

@@ -16,6 +16,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, BinaryIO
 
+from .. import confine
 from ..rig.model import Rig
 from .files import UploadTooLarge, commit_temp, copy_stream_atomic, fsync_dir, remove_tree, sha256_file, sha256_text
 from .security import ApiError, Roots, check_rig_refs
@@ -49,6 +50,31 @@ def check_settings(settings: Any, what: str = "settings") -> dict[str, Any]:
     except (ValueError, TypeError) as exc:
         raise ApiError(400, f"{what}: {exc}") from None
     return dict(settings)
+
+
+ID_FORM = re.compile(r"^s_[0-9a-f]{8}$")  # what _new_id makes
+
+
+def check_name(name: str) -> str:
+    """A new session's name; 400 for '.' and '..' (no URL can reach them) and for names of the form of an id
+    (`s_` and 8 hex digits), so a name never shadows or aliases another session's id."""
+    if name in (".", ".."):
+        raise ApiError(400, f"name {name!r} is not allowed: clients normalise it out of URLs, so the session could "
+                       "never be reached")
+    if ID_FORM.match(name):
+        raise ApiError(400, f"name {name!r} is not allowed: it has the form of a session id (s_ and 8 hex digits); "
+                       "pick another name")
+    return name
+
+
+def _no_tmp(exc: BaseException, tmp: Path) -> str:
+    """An error's text without the service's temporary file names (the caller names the upload)."""
+    return str(exc).replace(f"cannot read {tmp}: ", "").replace(str(tmp), "the upload").replace(tmp.name, "the upload")
+
+
+def _status_of(exc: BaseException) -> int:
+    """403 when a read was refused for leaving the allowed roots (directly or as the cause), else 400."""
+    return 403 if isinstance(exc, confine.OutsideRoots) or isinstance(exc.__cause__, confine.OutsideRoots) else 400
 
 
 def safe_file_name(name: str | None, what: str) -> str:
@@ -121,6 +147,10 @@ class Sessions:
         with self._rig_lock:
             return self._doc_locks.setdefault(sid, threading.RLock())
 
+    def read_roots(self, sid: str) -> list[str]:
+        """The folders a session's inputs may be opened from: the allowed roots and the session's own folder."""
+        return [*(str(r) for r in self.roots.roots), str(self.store.session_dir(sid).resolve())]
+
     # ---- lookup ---------------------------------------------------------------------------------------
     def get_row(self, ref: str) -> dict[str, Any]:
         """The session row for an id or a name; 404 when there is none."""
@@ -135,9 +165,14 @@ class Sessions:
             rig = self._rigs.get(sid)
         if rig is None:
             from ..rig import load_rig
+            from ..rig.model import RigError
 
             doc = doc or self.get_row(sid)["doc"]
-            rig = load_rig(doc["rig"]["path"])
+            try:
+                with confine.confined(self.read_roots(sid)):
+                    rig = load_rig(doc["rig"]["path"])
+            except (RigError, ValueError, OSError, KeyError) as exc:
+                raise ApiError(_status_of(exc), f"the session's rig cannot be loaded: {exc}") from None
             with self._rig_lock:
                 self._rigs[sid] = rig
         return rig
@@ -183,6 +218,7 @@ class Sessions:
                       rig_files: Sequence[tuple[str | None, BinaryIO]], camera: tuple[str | None, BinaryIO],
                       settings_text: str | None) -> tuple[dict[str, Any], bool]:
         """Create a session from uploaded files; (row, created). Same name + same inputs returns the old one."""
+        check_name(name)
         settings = self._parse_settings_text(settings_text)
         rig_name = safe_file_name(rig[0], "rig")
         if Path(rig_name).suffix.lower() not in RIG_EXTS:
@@ -213,7 +249,8 @@ class Sessions:
                     return existing, False
                 rig_path = staging / "rig" / rig_name
                 check_rig_refs(rig_path, staging / "rig")
-                params, resolution = self._validate_inputs(rig_path, staging / "camera" / cam_name)
+                params, resolution = self._validate_inputs(rig_path, staging / "camera" / cam_name, [staging],
+                                                           staging)
                 sid = self._new_id()
                 final = self.store.session_dir(sid)
                 os.replace(staging, final)
@@ -230,6 +267,7 @@ class Sessions:
     def create_reference(self, name: str, rig_path: str, camera_path: str, settings: dict[str, Any] | None
                          ) -> tuple[dict[str, Any], bool]:
         """Create a session from files under an allowed root (paths kept, contents checked and fingerprinted)."""
+        check_name(name)
         settings = check_settings(settings)
         rig = self.roots.check(rig_path, "rig_path")
         cam = self.roots.check(camera_path, "camera_path")
@@ -245,7 +283,7 @@ class Sessions:
             existing = self._existing(name, fingerprint)
             if existing is not None:
                 return existing, False
-            params, resolution = self._validate_inputs(rig, cam)
+            params, resolution = self._validate_inputs(rig, cam, self.roots.roots)
             sid = self._new_id()
             self.store.session_dir(sid).mkdir(parents=True, exist_ok=True)
             doc = {"rig": {"source": "reference", "path": str(rig), "params": params},
@@ -271,25 +309,35 @@ class Sessions:
                            "settings); pick another name or delete that session")
         return row
 
-    def _validate_inputs(self, rig_path: Path, cam_path: Path) -> tuple[list[str], list[int]]:
+    def _validate_inputs(self, rig_path: Path, cam_path: Path, roots: Sequence[Path], staging: Path | None = None
+                         ) -> tuple[list[str], list[int]]:
         from ..camera import CameraError, CameraFile
         from ..rig import load_rig
         from ..rig.model import RigError
 
-        try:
-            rig = load_rig(rig_path)
-        except (RigError, ValueError, OSError, KeyError) as exc:
-            raise ApiError(400, f"rig {rig_path.name}: {exc}") from None
-        try:
-            cams = CameraFile.load(cam_path)
-        except (CameraError, ValueError, OSError, KeyError) as exc:
-            raise ApiError(400, f"camera {cam_path.name}: {exc}") from None
+        def text(exc: BaseException) -> str:  # an upload's errors name the uploaded files, not the staging folder
+            msg = str(exc)
+            if staging is not None:
+                for sub in ("rig", "camera"):
+                    msg = msg.replace(f"{staging / sub}{os.sep}", "")
+                msg = msg.replace(str(staging), "the upload")
+            return msg
+
+        with confine.confined(roots):
+            try:
+                rig = load_rig(rig_path)
+            except (RigError, ValueError, OSError, KeyError) as exc:
+                raise ApiError(_status_of(exc), f"rig {rig_path.name}: {text(exc)}") from None
+            try:
+                cams = CameraFile.load(cam_path)
+            except (CameraError, ValueError, OSError, KeyError) as exc:
+                raise ApiError(_status_of(exc), f"camera {cam_path.name}: {text(exc)}") from None
         cam = cams.camera(None)
         return list(rig.param_names), [int(cam.width), int(cam.height)]
 
     def _new_id(self) -> str:
         while True:
-            sid = f"s_{secrets.token_hex(4)}"
+            sid = f"s_{secrets.token_hex(4)}"  # of ID_FORM, which no name may have
             if self.store.session_row(sid) is None:
                 return sid
 
@@ -326,7 +374,7 @@ class Sessions:
 
     def put_plate(self, row: dict[str, Any], frame: int, ext: str, tmp: Path, sha: str) -> bool:
         """Commit one uploaded plate (a fsynced temp file); True when it changed. Checks format and resolution."""
-        from ..plates import PlateError, _probe  # noqa: PLC2701 - header-only probe
+        from ..plates import PlateError, check_plate
 
         sid, doc = row["id"], row["doc"]
         ext = ext.lower()
@@ -336,9 +384,13 @@ class Sessions:
         if plates is not None and plates.get("ext") not in (None, ext):
             raise ApiError(400, f"plate {frame}: extension .{ext} differs from the session's .{plates['ext']} plates")
         try:
-            w, h = _probe(tmp)
-        except (PlateError, OSError, RuntimeError, ValueError) as exc:
-            raise ApiError(400, f"plate {frame}: not an image OpenImageIO can read ({exc})") from None
+            w, h = check_plate(tmp)  # every pixel, as the solve reads it: a NaN is refused now, not at solve time
+        except PlateError as exc:
+            if "NaN or infinite" in str(exc):
+                raise ApiError(400, f"plate {frame}: {exc}") from None
+            raise ApiError(400, f"plate {frame}: not an image OpenImageIO can read ({_no_tmp(exc, tmp)})") from None
+        except (OSError, RuntimeError, ValueError) as exc:
+            raise ApiError(400, f"plate {frame}: not an image OpenImageIO can read ({_no_tmp(exc, tmp)})") from None
         res = [int(w), int(h)]
         want = (plates or {}).get("resolution") or doc["camera"]["resolution"]
         if res != list(want):
@@ -350,16 +402,31 @@ class Sessions:
         if self.plate_unchanged(row, frame, ext, sha):
             tmp.unlink(missing_ok=True)
             return False
-        commit_temp(tmp, path)
         plates = dict(plates or {"source": "upload", "pattern": str(folder / f"plate.####.{ext}"), "frames": [],
                                  "ext": ext, "sha": {}, "colorspace": None})
         plates["frames"] = sorted(set(plates["frames"]) | {frame})
         plates["sha"] = {**plates.get("sha", {}), str(frame): sha}
         plates["resolution"] = res
         doc = {**doc, "plates": plates}
-        with self.store.transaction() as tx:
-            tx.update_session_doc(sid, doc)
-            tx.event(sid, "session.updated", {"what": "plates", "frame": frame})
+        # the file and its row change together: if the row cannot be written (a full disk), the old file comes back
+        backup = path.with_name(f".{path.name}.old{os.getpid()}") if path.exists() else None
+        if backup is not None:
+            os.link(path, backup)
+        try:
+            commit_temp(tmp, path)
+            with self.store.transaction() as tx:
+                tx.update_session_doc(sid, doc)
+                tx.event(sid, "session.updated", {"what": "plates", "frame": frame})
+        except BaseException:
+            if backup is not None:
+                os.replace(backup, path)
+                backup = None
+            else:
+                path.unlink(missing_ok=True)
+            raise
+        finally:
+            if backup is not None:
+                backup.unlink(missing_ok=True)
         return True
 
     def reference_plates(self, row: dict[str, Any], pattern: str, frames_spec: str, colorspace: str | None) -> None:
@@ -378,7 +445,7 @@ class Sessions:
         if not folder.is_dir():
             raise ApiError(400, f"pattern folder {str(pat.parent)!r} is not a folder")
         try:
-            seq = PlateSequence(folder / pat.name, frames, colorspace)
+            seq = PlateSequence(folder / pat.name, frames, colorspace, roots=self.roots.roots)
         except PlateError as exc:
             raise ApiError(400, f"pattern: {exc}") from None
         if seq.literal:
