@@ -259,6 +259,7 @@ class TrackRequest:
     colorspace: str | None = None
     settings: SolveSettings | None = None
     progress: bool = True
+    refine_keys: bool = False
 
 
 @dataclass
@@ -275,6 +276,8 @@ class TrackSummary:
     solved: list[int] = field(default_factory=list)
     seconds: float = 0.0
     warnings: dict[int, list[str]] = field(default_factory=dict)
+    key_warnings: list[str] = field(default_factory=list)
+    refined: str = ""  # what --refine-keys changed in the camera, when it ran
 
     @property
     def seconds_per_frame(self) -> float:
@@ -437,6 +440,8 @@ def run_track(req: TrackRequest, stdout: TextIO | None = None, stderr: TextIO | 
         if not req.robust >= 0:
             raise CLIError(f"--robust {req.robust!r}: use 0 (off) or a positive scale, e.g. 0.5")
         settings = replace(settings, robust_c=float(req.robust))
+    if req.refine_keys:
+        settings = replace(settings, refine_keys=True)
 
     holder: dict[str, Any] = {}
     mask = mask_function(req.mask, rig, lambda: holder["tracker"]) if req.mask is not None else None
@@ -490,7 +495,8 @@ def run_track(req: TrackRequest, stdout: TextIO | None = None, stderr: TextIO | 
     def write(result: TrackResult | None = None, force: bool = False) -> None:
         if not (force or (dirty[0] and time.monotonic() - last_write[0] >= WRITE_EVERY_S)):
             return
-        res = result or TrackResult(rig.param_names, dict(final), dict(stats))
+        res = result or TrackResult(rig.param_names, dict(final), dict(stats), dict(tracker.key_checks),
+                                    tracker.refined_camera)
         write_json_atomic(out, res.to_json())
         last_write[0] = time.monotonic()
         dirty[0] = False
@@ -542,7 +548,10 @@ def run_track(req: TrackRequest, stdout: TextIO | None = None, stderr: TextIO | 
         except Exception:  # noqa: BLE001 - releasing GL objects must not mask the real error
             pass
     if result is None:
-        result = TrackResult(rig.param_names, dict(final), dict(stats))
+        # nothing left to solve: the keys are still checked (and the camera refined) for the result JSON
+        tracker.prepare_keys(track_keys)
+        result = TrackResult(rig.param_names, dict(final), dict(stats), dict(tracker.key_checks),
+                             tracker.refined_camera)
     for f in kept:  # the tracker marks kept frames its own way ({"kept": True}): keep their earlier stats
         result.frames[f] = final[f]
         result.stats[f] = stats[f]
@@ -552,9 +561,24 @@ def run_track(req: TrackRequest, stdout: TextIO | None = None, stderr: TextIO | 
     solved = [f for f in todo if f in result.frames]
     warnings = {f: ws for f in solved if (ws := _frame_warnings(result.stats.get(f) or {}))}
     return TrackSummary(result, rig, getattr(tracker, "cameras", cameras), plates, settings, out, kept, solved,
-                        seconds, warnings)
+                        seconds, warnings, list(tracker.key_warnings),
+                        _refined_text(cameras, tracker.cameras) if settings.refine_keys else "")
+
+
+def _refined_text(given: Any, refined: Any) -> str:
+    """What --refine-keys changed in the camera (base camera): focal length, position, rotation."""
+    a, b = given.camera(), refined.camera()
+    turn = np.degrees(np.arccos(np.clip((np.trace(a.world_from_camera[:3, :3].T @ b.world_from_camera[:3, :3]) - 1) / 2,
+                                        -1.0, 1.0)))
+    return (f"focal length {100 * (b.fx / a.fx - 1):+.2f}%, moved {1000 * np.linalg.norm(b.position - a.position):.1f} "
+            f"mm, turned {turn:.2f} deg")
 
 def _report_track(summary: TrackSummary, out_s: TextIO, err_s: TextIO) -> None:
+    if summary.refined:
+        print(f"refined the camera from the keys ({summary.refined}); the frames were solved through it and it is "
+              f"in {summary.out} ('camera')", file=out_s)
+    for w in summary.key_warnings:
+        _err(f"warning: {w}", err_s)
     for f, ws in sorted(summary.warnings.items()):
         for w in ws:
             _err(f"warning: frame {f}: {w}", err_s)
@@ -581,7 +605,7 @@ def cmd_track(args: argparse.Namespace) -> int:
         mask=Path(args.mask) if args.mask else None,
         lock=tuple(n.strip() for n in (args.lock or "").split(",") if n.strip()),
         jacobian=args.jacobian, solver=args.solver, robust=args.robust, colorspace=args.plate_colorspace,
-        progress=not args.no_progress,
+        progress=not args.no_progress, refine_keys=args.refine_keys,
     )
     summary = run_track(req)
     _report_track(summary, sys.stdout, sys.stderr)
@@ -754,6 +778,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="robust texel weights 1/sqrt(1 + r^2/C^2) (off by default; 0.5 for lit rigs whose shading "
                     "changes on moving lips: docs/accuracy.md)")
     tr.add_argument("--plate-colorspace", help="convert plates from this colourspace to linear (OCIO name)")
+    tr.add_argument("--refine-keys", action="store_true",
+                    help="line the keys up with their plates first: refine the camera (position, rotation, focal "
+                         "length) from the keys' outlines and eye and mouth openings against the plates' edges, "
+                         "solve through it and write it into the result ('camera')")
     tr.add_argument("--no-progress", action="store_true", help="no progress bar")
     tr.add_argument("--out", required=True, help="result JSON")
     tr.set_defaults(func=cmd_track)

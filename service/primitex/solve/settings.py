@@ -60,6 +60,9 @@ class SolveSettings:
     # gpu path: LM's steps solved on the GPU too (gl/lm.py: the level's loop queued at once, one read-back per
     # level); False: our LM on the host, one read-back per step (the two agree: tests/test_gram.py)
     gpu_lm: bool = True
+    # line the keys up with their plates before tracking: refine the camera (extrinsics, focal length) from the
+    # keys' contours against the plates' edges and solve every frame through it (solve/keys.py; --refine-keys)
+    refine_keys: bool = False
 
     def __post_init__(self) -> None:
         for name, allowed in (("bounds", BOUNDS), ("jacobian", ("analytic", "fd")), ("solver", SOLVERS),

@@ -59,15 +59,28 @@ class TrackResult:
     param_names: list[str]
     frames: dict[int, np.ndarray] = field(default_factory=dict)
     stats: dict[int, dict[str, Any]] = field(default_factory=dict)
+    keys: dict[int, dict[str, Any]] = field(default_factory=dict)  # key check per key (solve/keys.py)
+    camera: dict[str, Any] | None = None  # the refined camera JSON (--refine-keys), else None
 
     def to_json(self) -> dict[str, Any]:
-        out = {
+        out: dict[str, Any] = {
             "params": list(self.param_names),
             "frames": {str(f): {n: float(v) for n, v in zip(self.param_names, th, strict=True)}
                        for f, th in sorted(self.frames.items())},
             "stats": {str(f): s for f, s in sorted(self.stats.items())},
         }
+        if self.keys:
+            out["keys"] = {str(f): dict(k) for f, k in sorted(self.keys.items())}
+        if self.camera is not None:
+            out["camera"] = self.camera
         return out
+
+
+def _camera_json(cameras: CameraFile) -> dict[str, Any]:
+    """A camera file as plain JSON data (DESIGN.md's camera JSON)."""
+    from ..camera import _jsonable
+
+    return _jsonable(cameras.to_dict())
 
 
 ProgressFn = Callable[[int, dict[str, Any]], None]
@@ -81,6 +94,7 @@ class ShotTracker:
                  projector_settings: ProjectorSettings | None = None, progress: ProgressFn | None = None):
         self.rig, self.plates = rig, plates
         self.cameras = cameras
+        self.base_cameras = cameras  # the camera file as given (self.cameras may become the refined one)
         self.settings = settings or SolveSettings()
         self.mask = mask
         unknown = [n for n in locked if n not in rig.param_names]
@@ -95,6 +109,10 @@ class ShotTracker:
         self._prefetched: dict[int, Future[np.ndarray]] = {}
         self._highpass: GpuHighpass | None = None  # made on the gpu path's first plate
         self._highpass_failed = False
+        self.key_warnings: list[str] = []
+        self.key_checks: dict[int, dict[str, Any]] = {}  # set by prepare_keys (the result JSON's `keys`)
+        self.refined_camera: dict[str, Any] | None = None  # set by prepare_keys with refine_keys
+        self._prepared: tuple[tuple[int, bytes], ...] | None = None
 
     # ---- plumbing -----------------------------------------------------------------------------------
     def _plate(self, frame: int) -> np.ndarray:
@@ -174,6 +192,47 @@ class ShotTracker:
             s = self.projector.sample(self._level(size).texels, gradient=False)
             out[size] = Reference(s[:, :3].astype(np.float64), s[:, 3] > 0.5)
         return out
+
+    # ---- keys -----------------------------------------------------------------------------------------
+    def prepare_keys(self, keys: Mapping[int, np.ndarray]) -> dict[int, dict[str, Any]]:
+        """Check every key against its plate (solve/keys.py) and, with `refine_keys`, first refine the camera
+        from all of them; the frames are then solved through the refined camera. Done once per set of keys.
+
+        Returns the result JSON's `keys` entries; warnings go to the log and to `key_warnings`.
+        """
+        from .keys import KeyAligner, KeyCheckError
+
+        token = tuple((int(f), np.asarray(th, dtype=np.float64).tobytes()) for f, th in sorted(keys.items()))
+        if self._prepared == token:
+            return self.key_checks
+        aligner = KeyAligner(self.rig, self.projector)
+        plates = {int(f): self._plate(int(f)) for f in keys}
+        thetas = {int(f): np.asarray(th, dtype=np.float64) for f, th in keys.items()}
+        self.key_warnings = []
+        if self.settings.refine_keys:
+            try:
+                refined, corr = aligner.refine(thetas, self.base_cameras, plates)
+            except KeyCheckError as exc:
+                raise TrackError(f"--refine-keys: {exc}") from None
+            self.cameras = refined
+            self.refined_camera = _camera_json(refined)
+            log.info("refined the camera from key(s) %s: %s", ", ".join(map(str, sorted(thetas))), corr.describe())
+        checks: dict[int, dict[str, Any]] = {}
+        for f, th in sorted(thetas.items()):
+            try:
+                kc = aligner.check(f, th, self.cameras.camera(f), plates[f])
+            except KeyCheckError as exc:
+                checks[f] = {"misalignment_px": None, "ok": False}
+                self.key_warnings.append(f"key {f}: not checked: {exc}")
+                continue
+            checks[f] = kc.to_json()
+            if not kc.ok:
+                self.key_warnings.append(kc.warning(aligner.threshold_px))
+        for w in self.key_warnings:
+            log.warning("%s", w)
+        self.key_checks = checks
+        self._prepared = token
+        return checks
 
     # ---- one frame ------------------------------------------------------------------------------------
     def solve_frame(self, frame: int, init: np.ndarray, previous: dict[int, Reference],
@@ -278,7 +337,8 @@ class ShotTracker:
             raise TrackError(f"key frame(s) {', '.join(map(str, sorted(outside)))} outside the frame range "
                              f"{frames[0]}-{frames[-1]}")
         kf = sorted(keys)
-        result = TrackResult(self.rig.param_names)
+        self.prepare_keys(keys)
+        result = TrackResult(self.rig.param_names, keys=dict(self.key_checks), camera=self.refined_camera)
         for k in kf:
             result.frames[k] = np.asarray(keys[k], dtype=np.float64)
             result.stats[k] = {"key": True}
