@@ -257,15 +257,18 @@ class Session:
 
     def solve(self, frames: str | Sequence[int] | None = None, levels: Sequence[int] | None = None, *,
               resolve: bool = False, lock: Sequence[str] = (), settings: Mapping[str, Any] | None = None,
-              wait_if_busy: bool = True) -> SolveRun:
+              wait_if_busy: bool = True, refine_keys: bool = False) -> SolveRun:
         """Start a solve and iterate its frames as they finish (FrameResult: frame, params, stats).
 
         Frames already solved with the same keys are kept, not solved again (unless `resolve`). When another
         solve of this session is running (`wait_if_busy`), its frames that are among `frames` are yielded as
         they finish and this solve is sent once it ends. The stream survives dropped connections and server
         restarts (an interrupted solve is resumed), and yields every frame once. Raises SolveFailed or
-        SolveCancelled when the solve ends that way.
+        SolveCancelled when the solve ends that way. `refine_keys`: line the keys up with their plates first (the
+        server refines the camera from them; the result's `camera` holds it), the setting `refine_keys`.
         """
+        if refine_keys:
+            settings = {**dict(settings or {}), "refine_keys": True}
         return SolveRun(self, _solve_body(frames, levels, resolve, lock, settings), wait_if_busy)
 
     def solves(self) -> list[SolveInfo]:

@@ -232,6 +232,8 @@ def cmd_solve(args: argparse.Namespace) -> int:
             raise UsageError(f"--settings is not JSON: {exc}") from None
         if not isinstance(settings, dict):
             raise UsageError("--settings must be a JSON object, e.g. '{\"max_nfev\": 6}'")
+    if args.refine_keys:
+        settings = {**(settings or {}), "refine_keys": True}
     lock = [x for item in args.lock or [] for x in item.split(",") if x]
     if not args.reference:
         missing = [str(p) for f in sorted(set(chunk) | set(keys)) if not (p := plate_path(args.plates, f)).is_file()]
@@ -365,6 +367,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="an extra file the rig refers to (found automatically for rig JSON, OBJ targets, .gltf)")
     p.add_argument("--lock", action="append", metavar="NAMES", help="controls to keep fixed, comma-separated")
     p.add_argument("--settings", default=None, help="solve settings as JSON, e.g. '{\"max_nfev\": 6}'")
+    p.add_argument("--refine-keys", action="store_true",
+                   help="line the keys up with their plates first: the server refines the camera from them and "
+                        "solves through it (the result's 'camera'), as primitex track --refine-keys")
     p.add_argument("--resolve", action="store_true", help="solve again frames that are already solved")
     p.add_argument("--out", default=None, help="write the result JSON of --frames here (atomically)")
     p.add_argument("--quiet", action="store_true", help="no line per uploaded plate")

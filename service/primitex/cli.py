@@ -528,6 +528,13 @@ def run_track(req: TrackRequest, stdout: TextIO | None = None, stderr: TextIO | 
     t0 = time.perf_counter()
     cameras.last_frame = None
     try:
+        # the key check (and --refine-keys) first, so that its warnings come before the frames
+        tracker.prepare_keys(track_keys)
+        if settings.refine_keys:
+            print(f"refined the camera from the keys ({_refined_text(cameras, tracker.cameras)}); solving through it "
+                  f"(written into {out} as 'camera')", file=out_s)
+        for w in tracker.key_warnings:
+            _err(f"warning: {w}", err_s)
         result = tracker.track(frames, track_keys, already=keep) if todo else None
     except BaseException as exc:
         bar.close()
@@ -548,8 +555,7 @@ def run_track(req: TrackRequest, stdout: TextIO | None = None, stderr: TextIO | 
         except Exception:  # noqa: BLE001 - releasing GL objects must not mask the real error
             pass
     if result is None:
-        # nothing left to solve: the keys are still checked (and the camera refined) for the result JSON
-        tracker.prepare_keys(track_keys)
+        # nothing left to solve: the keys were still checked (and the camera refined) for the result JSON
         result = TrackResult(rig.param_names, dict(final), dict(stats), dict(tracker.key_checks),
                              tracker.refined_camera)
     for f in kept:  # the tracker marks kept frames its own way ({"kept": True}): keep their earlier stats
@@ -574,11 +580,9 @@ def _refined_text(given: Any, refined: Any) -> str:
             f"mm, turned {turn:.2f} deg")
 
 def _report_track(summary: TrackSummary, out_s: TextIO, err_s: TextIO) -> None:
-    if summary.refined:
-        print(f"refined the camera from the keys ({summary.refined}); the frames were solved through it and it is "
-              f"in {summary.out} ('camera')", file=out_s)
-    for w in summary.key_warnings:
-        _err(f"warning: {w}", err_s)
+    if summary.key_warnings:
+        _err(f"warning: {len(summary.key_warnings)} key(s) do not line up with their plates (see 'keys' in "
+             f"{summary.out})", err_s)
     for f, ws in sorted(summary.warnings.items()):
         for w in ws:
             _err(f"warning: frame {f}: {w}", err_s)

@@ -30,7 +30,16 @@ def result_doc(store: Store, sid: str, rig: Rig) -> dict[str, Any]:
         else:
             out_frames[str(f)] = frames[f][0]
             stats[str(f)] = frames[f][1]
-    return {"params": list(rig.param_names), "frames": out_frames, "stats": stats}
+    out: dict[str, Any] = {"params": list(rig.param_names), "frames": out_frames, "stats": stats}
+    # the key check of the latest solve that made one (and its refined camera, with refine_keys)
+    checked = [s for s in store.solves(sid) if isinstance(s.get("key_check"), dict)]
+    if checked:
+        kc = max(checked, key=lambda s: int(s.get("id", 0)))["key_check"]
+        if kc.get("keys"):
+            out["keys"] = kc["keys"]
+        if kc.get("camera") is not None:
+            out["camera"] = kc["camera"]
+    return out
 
 
 def export_bytes(doc: dict[str, Any], fmt: str, rig: Rig, scratch: Path) -> bytes:

@@ -159,6 +159,8 @@ class Scheduler:
         kept_total = 0
         run = _Run(sid, int(solve["id"]), pending)
         preview_dir = str(self.store.session_dir(sid) / "previews")
+        # every task gets all the solve's keys: each worker checks them all (and refines the camera from all)
+        all_keys = {k: v for item in solve["plan"] for k, v in item["keys"].items()}
         for item in solve["plan"]:
             seg, basis = item["segment"], item["basis"]
             # a re-solve keeps only what it solved itself before an interruption
@@ -170,7 +172,7 @@ class Scheduler:
             if len(kept) == len(seg["frames"]):
                 continue
             tid = f"{sid}:{solve['id']}:{seg['index']}"
-            pending.append(SegmentTask(tid, solve["spec"], seg, item["keys"], {str(f): p for f, p in known.items()},
+            pending.append(SegmentTask(tid, solve["spec"], seg, all_keys, {str(f): p for f, p in known.items()},
                                        preview_dir))
             run.bases[tid] = basis
         solve.update(state="queued", kept=kept_total, solved=kept_total, error=None, finished=None)
@@ -225,6 +227,11 @@ class Scheduler:
         return self._runs.get((sid, int(solve_id)))
 
     def _on_frame(self, task_id: str, frame: int, params: dict, stats: dict) -> None:
+        from ..solve.jobs import KEY_REPORT
+
+        if KEY_REPORT in stats:
+            self._on_key_report(task_id, stats[KEY_REPORT])
+            return
         stats = dict(stats)
         solved_at = stats.pop("_solved_at", None)
         with self._lock:
@@ -244,6 +251,24 @@ class Scheduler:
                 tx.event(run.sid, "frame", {"solve": run.solve_id, "frame": frame, "params": params, "stats": stats,
                                             "solved": doc["solved"], "total": doc["total"]},
                          time=iso_of(solved_at) if isinstance(solved_at, float) else None)
+
+    def _on_key_report(self, task_id: str, report: dict) -> None:
+        """A worker's key checks (and refined camera): kept with the solve, streamed once as a `keys` event."""
+        with self._lock:
+            run = self._run_of(task_id)
+            if run is None or run.deleted:
+                return
+            with self.store.transaction() as tx:
+                doc = tx.get_solve(run.sid, run.solve_id)
+                if doc is None or doc.get("key_check") is not None:
+                    return  # every worker reports the same: the first one counts
+                doc["key_check"] = {"keys": report.get("keys") or {}, "camera": report.get("camera")}
+                tx.put_solve(run.sid, doc)
+                tx.event(run.sid, "keys", {"solve": run.solve_id, "keys": report.get("keys") or {},
+                                           "refined_camera": report.get("camera") is not None,
+                                           "warnings": list(report.get("warnings") or [])})
+            for w in report.get("warnings") or []:
+                log.warning("session %s: %s", run.sid, w)
 
     def _on_done(self, task_id: str, error: str | None) -> None:
         with self._lock:

@@ -20,6 +20,9 @@ from .track import ShotTracker, TrackError
 
 ParamsDict = dict[str, float]
 OnFrame = Callable[[int, ParamsDict, dict[str, Any]], None]
+# the stats key of the report a worker sends through on_frame before its frames: the key checks (and the refined
+# camera) of every key of the solve, not a frame (the service keeps it with the solve)
+KEY_REPORT = "_key_report"
 
 _SETTING_NAMES = {f.name for f in fields(SolveSettings)}
 
@@ -107,6 +110,13 @@ class SegmentWorker:
             if on_frame is not None:
                 on_frame(frame, to_dict(theta), stats)
 
+        # every key of the solve is checked (and with refine_keys the camera refined from all of them) before the
+        # segment: each worker comes to the same camera, so segments solved apart agree with `primitex track`
+        checks = tracker.prepare_keys(key_theta)
+        if on_frame is not None:
+            on_frame(min(key_theta), {}, {KEY_REPORT: {"keys": {str(f): c for f, c in checks.items()},
+                                                       "camera": tracker.refined_camera,
+                                                       "warnings": list(tracker.key_warnings)}})
         done = solve_segment(tracker, segment, key_theta, known_theta, emit, should_stop)
         return {f: (to_dict(th), st) for f, (th, st) in done.items()}
 

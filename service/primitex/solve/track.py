@@ -198,7 +198,7 @@ class ShotTracker:
         """Check every key against its plate (solve/keys.py) and, with `refine_keys`, first refine the camera
         from all of them; the frames are then solved through the refined camera. Done once per set of keys.
 
-        Returns the result JSON's `keys` entries; warnings go to the log and to `key_warnings`.
+        Returns the result JSON's `keys` entries; the warnings are in `key_warnings` (and the log, at info).
         """
         from .keys import KeyAligner, KeyCheckError
 
@@ -228,8 +228,8 @@ class ShotTracker:
             checks[f] = kc.to_json()
             if not kc.ok:
                 self.key_warnings.append(kc.warning(aligner.threshold_px))
-        for w in self.key_warnings:
-            log.warning("%s", w)
+        for w in self.key_warnings:  # at info: the CLI prints them, the service streams them as events
+            log.info("%s", w)
         self.key_checks = checks
         self._prepared = token
         return checks

@@ -18,7 +18,7 @@ const STATE_WORDS = {
   cancelled: "Cancelled", interrupted: "Interrupted",
 };
 const EVENT_TYPES = ["session.created", "session.updated", "solve.queued", "solve.started", "frame",
-  "solve.finished", "solve.interrupted"];
+  "solve.finished", "solve.interrupted", "keys"];
 
 /* ---- small DOM helpers ---------------------------------------------------------------------------- */
 function h(tag, attrs, ...children) {
@@ -603,6 +603,15 @@ class SessionView {
       box.append(h("div", { class: "alert warn" }, h("strong", { text: "The server stopped during this solve." }),
         h("p", { text: "Solved frames are kept. Starting the solve again (or restarting the server) resumes it." })));
     }
+    const kc = this.keyCheck;
+    if (kc && (kc.warnings || []).length) {
+      box.append(h("div", { class: "alert warn key-check" }, h("strong", { text: "Keys do not line up with their plates." }),
+        h("ul", {}, ...kc.warnings.map((w) => h("li", { text: w })))));
+    } else if (kc && kc.refined_camera) {
+      box.append(h("div", { class: "alert info key-check" },
+        h("strong", { text: "The camera was refined from the keys" }),
+        h("p", { text: "The frames are solved through it; it is in the result JSON ('camera')." })));
+    }
     const warned = [...this.frames.entries()].filter(([, fr]) => (fr.stats && fr.stats.warnings || []).length);
     if (warned.length) {
       const items = warned.slice(-30).map(([f, fr]) => h("li", {}, h("b", { text: `frame ${f}: ` }), fr.stats.warnings.join(" ")));
@@ -707,6 +716,10 @@ class SessionView {
       this.schedule();
       this.refreshPreviews(false);
       this.progressEl = updateProgress(this.progressEl, ss.state, ss.progress.solved || 0, ss.progress.total || 0);
+    } else if (type === "keys") {
+      this.keyCheck = d;
+      this.alertsDirty = true;
+      this.schedule();
     } else if (type.startsWith("solve.")) {
       const prev = this.solveEvents.get(d.solve) || {};
       const stateOf = { "solve.queued": "queued", "solve.started": "running", "solve.interrupted": "interrupted" };

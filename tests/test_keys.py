@@ -1,0 +1,193 @@
+"""Key check (misalignment_px, ok) and --refine-keys: real GL (llvmpipe), synthetic shots with ground truth."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+
+import numpy as np
+import pytest
+
+from primitex.camera import Camera, CameraFile
+from primitex.cli import main
+
+LEVELS = "256,512"
+SIZE = (640, 360)
+
+
+@pytest.fixture(scope="module")
+def still_shot(gl_ctx, tmp_path_factory):
+    """A rig without head controls, no head motion, the camera file 3% / 5 mm / 0.5 deg off (6 frames; the true
+    key lands 7.5 px off through it)."""
+    from primitex.synth.head import make_head
+    from primitex.synth.shot import make_shot
+
+    return make_shot(tmp_path_factory.mktemp("keys_still"), rig=make_head(rigid=False), n_frames=6, resolution=SIZE,
+                     rigid_motion=False, focal_error=0.03, position_error_m=0.005, rotation_error_deg=0.5, seed=0,
+                     albedo_size=512, noise_sigma=0.005)
+
+
+@pytest.fixture(scope="module")
+def posed_shot(gl_ctx, tmp_path_factory):
+    """The head with its head controls, the same camera error: its key_camera is posed through the camera file."""
+    from primitex.synth.shot import make_shot
+
+    return make_shot(tmp_path_factory.mktemp("keys_posed"), n_frames=1, resolution=SIZE, rigid_motion=True,
+                     focal_error=0.03, position_error_m=0.005, rotation_error_deg=0.5, seed=2, albedo_size=512,
+                     noise_sigma=0.005)
+
+
+def _aligner(rig):
+    from primitex.gl.projector import Projector
+    from primitex.solve.keys import KeyAligner
+
+    return KeyAligner(rig, Projector(rig))
+
+
+def _plate(shot, frame):
+    from primitex.plates import read_image
+
+    return read_image(shot.plates[frame])[..., :3]
+
+
+def _offset(rig, theta, cam: Camera, true_cam: Camera, true_theta=None) -> float:
+    a, _ = cam.project(rig.deform(theta))
+    b, _ = true_cam.project(rig.deform(theta if true_theta is None else true_theta))
+    return float(np.linalg.norm(a - b, axis=1).mean())
+
+
+def test_a_key_posed_through_the_camera_is_ok(posed_shot):
+    s, f = posed_shot, posed_shot.first_frame
+    assert s.key_camera is not None
+    cam = s.camera.camera(f)
+    truth = _offset(s.rig, s.key_camera, cam, s.camera_true.camera(f), s.truth[f])
+    assert truth <= 1.0
+    kc = _aligner(s.rig).check(f, s.key_camera, cam, _plate(s, f))
+    assert kc.ok and kc.misalignment_px < 1.0
+    assert kc.to_json() == {"misalignment_px": round(kc.misalignment_px, 3), "ok": True}
+
+
+@pytest.mark.parametrize("direction", [0.0, 2.0])
+def test_a_key_about_20_px_off_is_flagged_with_its_offset(still_shot, direction):
+    from primitex.solve.keys import CameraCorrection
+
+    s, f = still_shot, still_shot.first_frame
+    true_cam = s.camera_true.camera(f)
+    a = np.arctan(20.0 / true_cam.fx)
+    cam = CameraCorrection(np.array([-a * np.sin(direction), a * np.cos(direction), 0, 0, 0, 0, 0])).apply(true_cam)
+    truth = _offset(s.rig, s.truth[f], cam, true_cam)
+    assert 18.0 < truth < 22.0
+    kc = _aligner(s.rig).check(f, s.truth[f], cam, _plate(s, f))
+    assert not kc.ok
+    assert abs(kc.misalignment_px - truth) < 2.0
+    assert "px from the face" in kc.warning()
+
+
+def test_a_plate_without_the_face_cannot_be_checked(still_shot):
+    from primitex.solve.keys import KeyCheckError
+
+    s, f = still_shot, still_shot.first_frame
+    flat = np.full((SIZE[1], SIZE[0], 3), 0.2, dtype=np.float32)
+    with pytest.raises(KeyCheckError, match="key 1001"):
+        _aligner(s.rig).check(f, s.truth[f], s.camera_true.camera(f), flat)
+
+
+def _track(shot, out, *extra) -> tuple[int, str, str]:
+    key = out.parent / "key.json"
+    key.write_text(json.dumps(shot.truth_dict(shot.first_frame)))
+    argv = ["track", "--rig", shot.rig_path, "--camera", shot.camera_path, "--plates", shot.plate_pattern,
+            "--frames", shot.frame_range, "--key", f"{shot.first_frame}={key}", "--levels", LEVELS, "--no-progress",
+            "--out", out, *extra]
+    so, se = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(so), contextlib.redirect_stderr(se):
+        rc = main([str(a) for a in argv])
+    return rc, so.getvalue(), se.getvalue()
+
+
+def test_track_flags_a_misplaced_key_and_refine_keys_lines_it_up(still_shot, tmp_path):
+    from primitex.solve.evaluate import accuracy
+
+    s, f = still_shot, still_shot.first_frame
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    plain, refined = tmp_path / "a" / "result.json", tmp_path / "b" / "result.json"
+    rc, _, err = _track(s, plain)
+    assert rc == 0
+    doc = json.loads(plain.read_text())
+    assert "camera" not in doc
+    assert doc["keys"][str(f)]["ok"] is False and doc["keys"][str(f)]["misalignment_px"] > 4.0
+    assert f"warning: key {f}:" in err
+
+    rc, out, err = _track(s, refined, "--refine-keys")
+    assert rc == 0, err
+    assert "refined the camera" in out and f"warning: key {f}" not in err
+    doc2 = json.loads(refined.read_text())
+    cams = CameraFile.from_dict(doc2["camera"])  # the camera JSON format
+    assert doc2["keys"][str(f)]["ok"] is True and doc2["keys"][str(f)]["misalignment_px"] < 1.0
+    assert _offset(s.rig, s.truth[f], cams.camera(f), s.camera_true.camera(f)) < 0.5
+
+    def score(d, cameras):
+        solved = {int(k): s.rig.params_from_dict(v) for k, v in d["frames"].items()}
+        return accuracy(s.rig, solved, s.truth, s.camera_true, skip={f}, camera_tracked=cameras)
+
+    before, after = score(doc, s.camera), score(doc2, cams)
+    assert after["plate_error_px_mean"] < 0.5 < before["plate_error_px_mean"]
+    assert after["control_rmse"] < before["control_rmse"]
+
+
+def test_refine_keys_is_a_solve_setting_and_a_client_flag():
+    from primitex.solve.jobs import settings_from_dict
+
+    assert settings_from_dict({"refine_keys": True}).refine_keys is True
+    from primitex_client.cli import build_parser
+
+    args = build_parser().parse_args(["solve", "--name", "n", "--rig", "r.glb", "--camera", "c.json", "--plates",
+                                      "p.####.exr", "--frames", "1-2", "--refine-keys"])
+    assert args.refine_keys is True
+
+
+def test_a_worker_reports_the_key_check_and_the_refined_camera_first(still_shot):
+    from primitex.solve.jobs import KEY_REPORT, SegmentWorker, ShotSpec
+    from primitex.solve.segments import split_shot
+
+    s, f = still_shot, still_shot.first_frame
+    spec = ShotSpec.from_dict({"rig": str(s.rig_path), "camera": str(s.camera_path), "plates": s.plate_pattern,
+                               "frames": s.frames, "settings": {"levels": [256], "refine_keys": True}})
+    seg = split_shot(s.frames[:3], [f])[0]
+    seen: list[tuple[int, dict]] = []
+    worker = SegmentWorker()
+    try:
+        worker.solve(spec, seg, {f: s.truth_dict(f)}, on_frame=lambda fr, p, st: seen.append((fr, st)))
+    finally:
+        worker.close()
+    frame, first = seen[0]
+    report = first[KEY_REPORT]
+    assert frame == f and report["keys"][str(f)]["ok"] is True
+    CameraFile.from_dict(report["camera"])
+    assert [fr for fr, _ in seen[1:]] == list(seg.frames)
+
+
+def test_the_service_streams_the_key_check_and_puts_it_in_the_result(still_shot, tmp_path, monkeypatch):
+    from primitex.solve.jobs import KEY_REPORT
+    from service_helpers import inprocess_client, make_session
+
+    s, f = still_shot, still_shot.first_frame
+    with inprocess_client(monkeypatch, tmp_path / "d", allow_roots=[s.root]) as c:
+        backend = c.app.state.service.backend
+        sid = make_session(c, s, "keys")
+        r = c.post(f"/v1/sessions/{sid}/solves", json={"settings": {"refine_keys": True}, "levels": [256]})
+        assert r.status_code in (200, 201, 202), r.text
+        task, on_frame, _ = backend.tasks[-1]
+        assert ("refine_keys", True) in [tuple(x) for x in task.spec["settings"].items()]
+        assert set(task.keys) == {str(f)}
+        check = {str(f): {"misalignment_px": 12.5, "ok": False}}
+        camera = json.loads(s.camera_path.read_text())
+        on_frame(task.id, f, {}, {KEY_REPORT: {"keys": check, "camera": camera, "warnings": ["key 1001: off"]}})
+        backend.finish()
+        events = [json.loads(x) for x in c.get(f"/v1/sessions/{sid}/events.jsonl").text.splitlines()]
+        keys_events = [e for e in events if e["type"] == "keys"]
+        assert len(keys_events) == 1 and keys_events[0]["data"]["warnings"] == ["key 1001: off"]
+        doc = c.get(f"/v1/sessions/{sid}/result").json()
+        assert doc["keys"] == check and doc["camera"] == camera
+        assert not any(KEY_REPORT in (st or {}) for st in doc["stats"].values())  # the report is not a frame
