@@ -158,7 +158,8 @@ def test_a_worker_reports_the_key_check_and_the_refined_camera_first(still_shot)
     seen: list[tuple[int, dict]] = []
     worker = SegmentWorker()
     try:
-        worker.solve(spec, seg, {f: s.truth_dict(f)}, on_frame=lambda fr, p, st: seen.append((fr, st)))
+        worker.solve(spec, seg, {f: s.truth_dict(f)}, on_frame=lambda fr, p, st: seen.append((fr, st)),
+                     on_keys=lambda report: seen.append((f, {KEY_REPORT: report})))
     finally:
         worker.close()
     frame, first = seen[0]

@@ -83,7 +83,7 @@ def run_segment_task(worker: SegmentWorker, task: SegmentTask, on_frame: Callabl
     """
     import numpy as np
 
-    from ...solve.jobs import ShotSpec
+    from ...solve.jobs import KEY_REPORT, ShotSpec
 
     spec = ShotSpec.from_dict(task.spec)
     writer = _preview_writer() if task.preview_dir else None
@@ -105,7 +105,10 @@ def run_segment_task(worker: SegmentWorker, task: SegmentTask, on_frame: Callabl
         except Exception as exc:  # noqa: BLE001 - previews are a convenience, never a reason to fail
             log.warning("preview of frame %s (task %s) failed: %s", frame, task.id, exc)
 
-    worker.solve(spec, task.segment, task.keys, task.known, frame_cb, should_stop)
+    def keys_cb(report: dict) -> None:  # through the backend's frame channel, marked (the scheduler keeps it apart)
+        on_frame(min(int(k) for k in task.keys), {}, {KEY_REPORT: report})
+
+    worker.solve(spec, task.segment, task.keys, task.known, frame_cb, should_stop, keys_cb)
 
 
 def make_backend(name: str, workers: int | None, **opts: Any) -> Backend:
