@@ -42,6 +42,7 @@ MIN_EDGE_POINTS = 24  # fewer weighted contour points than this: the key cannot 
 # prior scales of the correction (a weak pull to none): rotation (rad), translation (m), log focal
 PRIOR_SCALE = np.array([np.radians(3.0)] * 3 + [0.05] * 3 + [0.2])
 PRIOR_WEIGHT = 1e-2
+SEAM_JUMP, SEAM_JUMP_M = 0.006, 0.004  # the least depth step (relative, metres) across a contour
 LUM_EPS = 1e-3  # added to the luminance before the log (plates are linear, ~0..1)
 
 
@@ -154,12 +155,14 @@ class KeyAligner:
         self.projector.update(theta)
         return self.projector.shadow_depth()
 
-    def contour(self, verts: np.ndarray, cam: Camera, depth: np.ndarray, spacing_px: float
+    def contour(self, verts: np.ndarray, cam: Camera, depth: np.ndarray, spacing_px: float, side_px: float = 2.5
                 ) -> tuple[np.ndarray, np.ndarray]:
         """Visible contour samples: world points (M, 3) and the contour edge's 3D endpoints (M, 2, 3).
 
         Contour edges: boundary edges of a camera-facing triangle, and edges between a facing and a turned
-        away triangle. Samples hidden behind other parts of the mesh (the depth map) are left out.
+        away triangle. Samples hidden behind other parts of the mesh (the depth map) are left out, and so are
+        samples without a step in depth across them (`side_px` to either side): a seam where two parts of the
+        mesh meet is a boundary of both but no edge on the plate.
         """
         pc = cam.to_camera(verts)
         tri = pc[self.rig.faces]
@@ -196,7 +199,25 @@ class KeyAligner:
                 z = depth[np.clip(iy + dy, 0, h - 1), np.clip(ix + dx, 0, w - 1)]
                 around = np.maximum(around, np.where(z < 1e29, z, -np.inf))
         visible = ~np.isfinite(around) | (d <= around + np.maximum(0.01 * d, 0.004))
-        return pts[visible], ends[visible]
+        px, d, pts, ends = px[visible], d[visible], pts[visible], ends[visible]
+        # a contour is a step in depth across it: the surface on one side, background or a farther surface on
+        # the other. A boundary where two parts of the mesh meet (a seam: the face's mask against the scalp)
+        # has the surface going on across it, and the plate shows no edge there.
+        pa, _ = cam.project(ends[:, 0])
+        pb, _ = cam.project(ends[:, 1])
+        tangent = pb - pa
+        tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-9)
+        normal = np.stack([-tangent[:, 1], tangent[:, 0]], axis=1)
+        sides = []
+        for sgn in (1.0, -1.0):
+            q = px + sgn * side_px * normal
+            jx = np.clip(np.floor(q[:, 0]).astype(np.int64), 0, w - 1)
+            jy = np.clip(np.floor(q[:, 1]).astype(np.int64), 0, h - 1)
+            z = depth[jy, jx].astype(np.float64)
+            sides.append(np.where(z < 1e29, z, np.inf))
+        near, far = np.minimum(*sides), np.maximum(*sides)
+        step = ~np.isfinite(far) | (far - d > np.maximum(SEAM_JUMP * d, SEAM_JUMP_M) + 2.0 * np.abs(near - d))
+        return pts[step], ends[step]
 
     def visible_vertices(self, verts: np.ndarray, cam: Camera, depth: np.ndarray) -> np.ndarray:
         """Indices of the vertices the camera sees (in the frame, not hidden by the mesh)."""
