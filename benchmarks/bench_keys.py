@@ -1,10 +1,11 @@
 """Key check and --refine-keys benchmark (issue 13, items 4 and 5) on synthetic shots with ground truth.
 
 Key check: the true first-frame key seen through the true camera turned so that its mesh lands 0, 1, 4, 8 or
-20 px off on the plate (a seeded direction), and the shot's own cases: the key posed through the camera file
+20 or 40 px off on the plate (a seeded direction), and the shot's own cases: the key posed through the camera file
 (`key_camera`, head controls lined up with the plate: the artist's key) and, on a rig without head controls,
 the true key through the camera file that is 3% / 5 mm / 0.5 deg off. Reports the true mean offset of the
-visible vertices, the estimate and `ok` (targets: >= 8 px flagged, <= 1 px not).
+visible vertices, the estimate and `ok` (targets: >= 8 px flagged, <= 1 px not); a key the check could not
+check (KeyCheckError: the result JSON's `misalignment_px: null`) is reported with its reason.
 
 --refine-keys: the rig without head controls, the camera 3% / 5 mm / 0.5 deg off, the true key; tracked through
 the camera file and with --refine-keys (run_track, as `primitex track` runs). Reports control RMSE, the error on
@@ -34,12 +35,12 @@ from primitex.plates import read_image
 from primitex.rig import load_rig
 from primitex.rig.model import Rig
 from primitex.solve.evaluate import accuracy
-from primitex.solve.keys import CameraCorrection, KeyAligner
+from primitex.solve.keys import CameraCorrection, KeyAligner, KeyCheckError
 from primitex.synth.head import make_head
 from primitex.synth.shot import Shot, make_shot
 
 ICT = Path(__file__).resolve().parents[1].parent / "shared" / "assets" / "ict-face" / "ict_face.glb"
-OFFSETS = (0.0, 1.0, 4.0, 8.0, 20.0)
+OFFSETS = (0.0, 1.0, 4.0, 8.0, 20.0, 40.0)
 
 
 def true_offset(rig: Rig, theta: np.ndarray, cam: Camera, cam_true: Camera) -> float:
@@ -84,9 +85,13 @@ def key_check_rows(shot: Shot, rig_shot_hc: Shot | None, seed: int) -> list[dict
                       _posed_offset(hc.rig, hc.key_camera, cam, hc.camera_true.camera(f), hc)))
     for label, cam, th, al, pl, truth_px in cases:
         t0 = time.perf_counter()
-        kc = al.check(f, th, cam, pl)
-        rows.append({"seed": seed, "case": label, "true_px": truth_px, "estimate_px": kc.misalignment_px,
-                     "ok": kc.ok, "edge_points": kc.edge_points, "seconds": time.perf_counter() - t0})
+        try:
+            kc = al.check(f, th, cam, pl)
+            est, ok, points, note = kc.misalignment_px, kc.ok, kc.edge_points, ""
+        except KeyCheckError as exc:  # what the tracker reports as misalignment_px: null, ok: false
+            est, ok, points, note = None, False, 0, str(exc)
+        rows.append({"seed": seed, "case": label, "true_px": truth_px, "estimate_px": est, "ok": ok,
+                     "edge_points": points, "not_checked": note, "seconds": time.perf_counter() - t0})
     projector.release()
     if extra_projector is not None:
         extra_projector.release()
@@ -163,9 +168,10 @@ def main() -> int:
                 for row in key_check_rows(shot, shot_hc, seed):
                     row["rig"] = name
                     report["check"].append(row)
+                    est = "  null" if row["estimate_px"] is None else f"{row['estimate_px']:6.2f}"
                     print(f"{name} seed {seed} {row['case']:<52} true {row['true_px']:6.2f} px  estimate "
-                          f"{row['estimate_px']:6.2f} px  ok {row['ok']!s:<5} ({row['edge_points']} edge points, "
-                          f"{row['seconds']:.1f} s)", flush=True)
+                          f"{est} px  ok {row['ok']!s:<5} ({row['edge_points']} edge points, "
+                          f"{row['seconds']:.1f} s) {row['not_checked']}", flush=True)
                 if args.no_refine:
                     continue
                 for row in refine_rows(shot, levels, seed, root):

@@ -93,6 +93,59 @@ def test_a_plate_without_the_face_cannot_be_checked(still_shot):
         _aligner(s.rig).check(f, s.truth[f], s.camera_true.camera(f), flat)
 
 
+@pytest.fixture(scope="module")
+def ict_shot(gl_ctx, ict_path, tmp_path_factory):
+    """The ICT face (53 targets, a face mask stitched onto a scalp) with head controls, the same camera error."""
+    from primitex.synth.shot import make_shot
+
+    return make_shot(tmp_path_factory.mktemp("keys_ict"), rig=ict_path, n_frames=1, resolution=SIZE,
+                     rigid_motion=True, focal_error=0.03, position_error_m=0.005, rotation_error_deg=0.5, seed=0,
+                     albedo_size=512, noise_sigma=0.005)
+
+
+def test_on_the_ict_face_a_posed_key_is_ok_and_a_key_20_px_off_is_measured(ict_shot):
+    """The ICT face's mask meets its scalp at a seam (a boundary of both parts, no edge on the plate): it once
+    carried the fit hundreds of pixels away."""
+    from primitex.solve.keys import CameraCorrection
+
+    s, f = ict_shot, ict_shot.first_frame
+    assert s.key_camera is not None
+    aligner = _aligner(s.rig)
+    cam, true_cam = s.camera.camera(f), s.camera_true.camera(f)
+    assert _offset(s.rig, s.key_camera, cam, true_cam, s.truth[f]) <= 1.0
+    posed = aligner.check(f, s.key_camera, cam, _plate(s, f))
+    assert posed.ok and posed.misalignment_px < 1.0
+    a = np.arctan(20.0 / true_cam.fx)
+    off = CameraCorrection(np.array([0.0, a, 0, 0, 0, 0, 0])).apply(true_cam)
+    truth = _offset(s.rig, s.truth[f], off, true_cam)
+    kc = aligner.check(f, s.truth[f], off, _plate(s, f))
+    assert not kc.ok and abs(kc.misalignment_px - truth) < 0.25 * truth
+
+
+def _far_camera(shot, px: float):
+    """The shot's true camera file turned so that the mesh lands about `px` off: no key near its plate."""
+    from primitex.solve.keys import CameraCorrection
+
+    a = np.arctan(px / shot.camera_true.camera(shot.first_frame).fx)
+    return CameraCorrection(np.array([0.0, a, 0, 0, 0, 0, 0])).apply_file(shot.camera_true)
+
+
+def test_a_key_far_off_its_plate_is_not_checked_rather_than_given_a_false_figure(still_shot, tmp_path):
+    from primitex.solve.keys import KeyCheckError
+
+    s, f = still_shot, still_shot.first_frame
+    cams = _far_camera(s, 80.0)
+    with pytest.raises(KeyCheckError, match="could not be checked"):
+        _aligner(s.rig).check(f, s.truth[f], cams.camera(f), _plate(s, f))
+    camera = tmp_path / "far_camera.json"
+    camera.write_text(json.dumps(cams.to_dict(), default=lambda x: np.asarray(x).tolist()))
+    out = tmp_path / "result.json"
+    rc, _, err = _track(s, out, "--frames", f"{f}-{f + 1}", "--levels", "256", "--camera", camera)
+    assert rc == 0, err
+    assert json.loads(out.read_text())["keys"][str(f)] == {"misalignment_px": None, "ok": False}
+    assert f"warning: key {f}: not checked" in err and "could not be checked" in err
+
+
 def _track(shot, out, *extra) -> tuple[int, str, str]:
     key = out.parent / "key.json"
     key.write_text(json.dumps(shot.truth_dict(shot.first_frame)))

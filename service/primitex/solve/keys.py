@@ -38,6 +38,8 @@ REFERENCE_WIDTH = 1280.0  # the stage sizes below are in pixels of a plate this 
 STAGES = ((6.0, 40.0, 4), (3.0, 14.0, 4), (1.5, 6.0, 4), (1.0, 3.0, 3))
 SHIFT_SEARCH_PX, SHIFT_STEP_PX, SHIFT_SIGMA_PX = 64.0, 4.0, 4.0  # the coarse grid search of an image shift
 SAMPLE_SPACING_PX = 2.0  # contour sample spacing on the plate
+MAX_SHIFT_FRACTION = 0.15  # a fit that moves the mesh more than this part of its size on the plate: not checked
+LINE_SEARCH_HALVINGS, SCORE_TOLERANCE, SCORE_CAP = 5, 2e-3, 20.0  # a step must not lower the edge score
 MIN_EDGE_POINTS = 24  # fewer weighted contour points than this: the key cannot be checked
 # prior scales of the correction (a weak pull to none): rotation (rad), translation (m), log focal
 PRIOR_SCALE = np.array([np.radians(3.0)] * 3 + [0.05] * 3 + [0.2])
@@ -231,19 +233,25 @@ class KeyAligner:
 
     # ---- the fit --------------------------------------------------------------------------------------
     def fit(self, observations: Sequence[_Observation], what: str) -> tuple[CameraCorrection, int]:
-        """One camera correction that lines every observation's contours up with its plate's edges."""
-        c = np.zeros(7)
+        """One camera correction that lines every observation's contours up with its plate's edges.
+
+        Each Gauss-Newton step must not lower the contours' edge score (`_edge_score`: halved until it does, else
+        the stage ends), and a correction that moves the mesh by more than MAX_SHIFT_FRACTION of the face's size
+        on the plate is no key near its plate: KeyCheckError (not checked) rather than a huge false figure.
+        """
         scale = max(max(o.camera.width, o.camera.height) for o in observations) / REFERENCE_WIDTH
         meshes = [self.rig.deform(o.theta) for o in observations]
+        limits = [MAX_SHIFT_FRACTION * _extent_px(v, o.camera) for o, v in zip(observations, meshes, strict=True)]
         used = 0
         c = self._coarse_shift(observations, meshes, scale)
         for sigma, reach, rounds in STAGES:
             sigma_px, reach_px = max(sigma * scale, 0.7), max(reach * scale, 2.5)
             edges = [plate_edges(o.plate, sigma_px) for o in observations]
+            levels = [float(np.median(np.hypot(gx, gy))) + 1e-4 for gx, gy in edges]
             for _ in range(rounds):
-                rows_j, rows_t, rows_w = [], [], []
+                rows_j, rows_t, rows_w, seen, seen_limits = [], [], [], [], []
                 corr = CameraCorrection(c)
-                for o, verts, (gx, gy) in zip(observations, meshes, edges, strict=True):
+                for o, verts, (gx, gy), level, limit in zip(observations, meshes, edges, levels, limits, strict=True):
                     cam = corr.apply(o.camera)
                     depth = self._depth(o.theta, cam)
                     pts, ends = self.contour(verts, cam, depth, SAMPLE_SPACING_PX * max(scale, 0.5))
@@ -255,6 +263,8 @@ class KeyAligner:
                     rows_j.append(jac)
                     rows_t.append(offset)
                     rows_w.append(strength)
+                    seen.append((o.camera, pts, ends, gx, gy, level))
+                    seen_limits.append(limit)
                 if not rows_j:
                     raise KeyCheckError(f"{what}: the camera sees no contour of the mesh (outline, eye or mouth "
                                         "openings) to line up with the plate")
@@ -268,7 +278,24 @@ class KeyAligner:
                 big = float(np.percentile(moved, 90))
                 if big > reach_px:  # a step past the search window is not trusted in full
                     step *= reach_px / big
+                    big = reach_px
+                before = _edge_score(seen, c)
+                for _ in range(LINE_SEARCH_HALVINGS):  # a step that lowers the edge score is halved
+                    if _edge_score(seen, c + step) >= before - SCORE_TOLERANCE * abs(before):
+                        break
+                    step, big = step / 2, big / 2
+                else:
+                    break  # no step along this direction helps: the stage has converged (or cannot go on)
                 c = c + step
+                for (cam0, pts, _, _, _, _), limit in zip(seen, seen_limits, strict=True):
+                    a, _ = cam0.project(pts)
+                    b, _ = CameraCorrection(c).apply(cam0).project(pts)
+                    shift = float(np.linalg.norm(a - b, axis=1).mean())
+                    if shift > limit:
+                        raise KeyCheckError(
+                            f"{what}: the fit moves the mesh {shift:.0f} px on the plate, more than "
+                            f"{100 * MAX_SHIFT_FRACTION:.0f}% of the face's size ({limit:.0f} px): the key is not near "
+                            "its plate or the plate's edges mislead the fit; it could not be checked")
                 if big < 0.02 * scale:
                     break
         return CameraCorrection(c), used
@@ -361,6 +388,32 @@ def _edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     second = ~first
     owners[inv[order][second], 1] = owner[order][second]  # a third triangle on one edge: the last one wins
     return uniq, owners
+
+
+def _extent_px(verts: np.ndarray, cam: Camera) -> float:
+    """The larger side (px) of the box the mesh's vertices in front of the camera cover on the plate."""
+    px, d = cam.project(verts)
+    px = px[d > 0]
+    if len(px) == 0:
+        return 0.0
+    return float(np.max(px.max(axis=0) - px.min(axis=0)))
+
+
+def _edge_score(seen: Sequence[tuple[Camera, np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]], c: np.ndarray
+                ) -> float:
+    """How strongly the plate's edges lie under the contour samples through the corrected camera (mean of the
+    normal gradient over its image median, capped): what a step of the fit must not lower."""
+    corr = CameraCorrection(c)
+    total, count = 0.0, 0
+    for cam0, pts, ends, gx, gy, level in seen:
+        px, normal = _image_normals(corr.apply(cam0), pts, ends)
+        coords = [px[:, 1] - 0.5, px[:, 0] - 0.5]
+        sx = map_coordinates(gx, coords, order=1, mode="nearest")
+        sy = map_coordinates(gy, coords, order=1, mode="nearest")
+        g = np.abs(sx * normal[:, 0] + sy * normal[:, 1]) / level
+        total += float(np.minimum(g, SCORE_CAP).sum())
+        count += len(g)
+    return total / max(count, 1)
 
 
 def _image_normals(cam: Camera, pts: np.ndarray, ends: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

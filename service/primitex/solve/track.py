@@ -223,7 +223,8 @@ class ShotTracker:
                 kc = aligner.check(f, th, self.cameras.camera(f), plates[f])
             except KeyCheckError as exc:
                 checks[f] = {"misalignment_px": None, "ok": False}
-                self.key_warnings.append(f"key {f}: not checked: {exc}")
+                reason = str(exc).removeprefix(f"key {f}: ")
+                self.key_warnings.append(f"key {f}: not checked: {reason}")
                 continue
             checks[f] = kc.to_json()
             if not kc.ok:
