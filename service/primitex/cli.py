@@ -581,8 +581,8 @@ def _refined_text(given: Any, refined: Any) -> str:
 
 def _report_track(summary: TrackSummary, out_s: TextIO, err_s: TextIO) -> None:
     if summary.key_warnings:
-        _err(f"warning: {len(summary.key_warnings)} key(s) do not line up with their plates (see 'keys' in "
-             f"{summary.out})", err_s)
+        _err(f"warning: {len(summary.key_warnings)} key(s) do not line up with their plates or could not be "
+             f"checked (see 'keys' in {summary.out})", err_s)
     for f, ws in sorted(summary.warnings.items()):
         for w in ws:
             _err(f"warning: frame {f}: {w}", err_s)

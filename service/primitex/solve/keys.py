@@ -14,6 +14,12 @@ length, in the camera's own frame) to the offsets by iteratively reweighted leas
 fine (the plate blurred less and the search window narrowed at each stage). Points whose profile has no
 clear edge, or whose offset disagrees with the fit (clutter, hair, a wrong expression), get no weight.
 
+A boundary is a contour only where the depth steps across it: rigs built of parts (the ICT face's mask
+stitched onto a scalp) have seams, boundaries of both parts that the plate shows no edge at, and they once
+carried the fit hundreds of pixels away. No step of the fit may lower the contours' edge score, and a fit
+that would move the mesh by more than MAX_SHIFT_FRACTION of its size is reported as not checked
+(KeyCheckError; the result JSON's `misalignment_px: null`) rather than as a figure.
+
 `misalignment_px` is then the mean distance, over the key's visible vertices, between where the mesh
 lands through the given camera and where it lands through the corrected one. `refine_camera` fits one
 correction to all keys at once and returns the camera file with it applied (`--refine-keys`).

@@ -605,7 +605,7 @@ class SessionView {
     }
     const kc = this.keyCheck;
     if (kc && (kc.warnings || []).length) {
-      box.append(h("div", { class: "alert warn key-check" }, h("strong", { text: "Keys do not line up with their plates." }),
+      box.append(h("div", { class: "alert warn key-check" }, h("strong", { text: "Keys do not line up with their plates, or could not be checked." }),
         h("ul", {}, ...kc.warnings.map((w) => h("li", { text: w })))));
     } else if (kc && kc.refined_camera) {
       box.append(h("div", { class: "alert info key-check" },
