@@ -1,11 +1,12 @@
 """Key check and --refine-keys benchmark (issue 13, items 4 and 5) on synthetic shots with ground truth.
 
-Key check: the true first-frame key seen through the true camera turned so that its mesh lands 0, 1, 4, 8 or
-20 or 40 px off on the plate (a seeded direction), and the shot's own cases: the key posed through the camera file
-(`key_camera`, head controls lined up with the plate: the artist's key) and, on a rig without head controls,
-the true key through the camera file that is 3% / 5 mm / 0.5 deg off. Reports the true mean offset of the
-visible vertices, the estimate and `ok` (targets: >= 8 px flagged, <= 1 px not); a key the check could not
-check (KeyCheckError: the result JSON's `misalignment_px: null`) is reported with its reason.
+Key check: the true first-frame key seen through the true camera turned so that its mesh lands 0, 1, 4, 8,
+20, 40 or 120 px off on the plate (a seeded direction; 120 px is no key near its plate, beyond the coarse
+search), and the shot's own cases: the key posed through the camera file (`key_camera`, head controls lined
+up with the plate: the artist's key) and, on a rig without head controls, the true key through the camera
+file that is 3% / 5 mm / 0.5 deg off. Reports the true mean offset of the visible vertices, the estimate and
+`ok` (targets: >= 8 px flagged, <= 1 px not); a key the check could not check (KeyCheckError: the result
+JSON's `misalignment_px: null`) is reported with its reason.
 
 --refine-keys: the rig without head controls, the camera 3% / 5 mm / 0.5 deg off, the true key; tracked through
 the camera file and with --refine-keys (run_track, as `primitex track` runs). Reports control RMSE, the error on
@@ -40,7 +41,7 @@ from primitex.synth.head import make_head
 from primitex.synth.shot import Shot, make_shot
 
 ICT = Path(__file__).resolve().parents[1].parent / "shared" / "assets" / "ict-face" / "ict_face.glb"
-OFFSETS = (0.0, 1.0, 4.0, 8.0, 20.0, 40.0)
+OFFSETS = (0.0, 1.0, 4.0, 8.0, 20.0, 40.0, 120.0)
 
 
 def true_offset(rig: Rig, theta: np.ndarray, cam: Camera, cam_true: Camera) -> float:
