@@ -12,7 +12,7 @@ os.environ.update({"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "RAY_USAGE_STATS_EN
 ray = pytest.importorskip("ray", reason="ray is not installed: pip install -e '.[ray]' (or '.[test]')")
 
 from primitex.api.backends.base import CANCELLED, SegmentTask  # noqa: E402
-from primitex.solve.jobs import SegmentWorker, ShotSpec  # noqa: E402
+from primitex.solve.jobs import KEY_REPORT, SegmentWorker, ShotSpec  # noqa: E402
 from primitex.solve.segments import split_shot  # noqa: E402
 
 SETTINGS = (("levels", (64, 128)), ("max_nfev", 6), ("max_texels", 8000))
@@ -79,16 +79,22 @@ def backend(cluster):
 
 
 class Collector:
-    """on_frame/on_done callbacks recording every frame delivered and each task's end."""
+    """on_frame/on_done callbacks recording every frame delivered, each task's key reports (the key check a
+    worker sends over the frame channel, marked KEY_REPORT, before its frames) and each task's end."""
 
     def __init__(self, hook=None) -> None:
         self.frames: dict[str, list[tuple[int, dict]]] = {}
+        self.key_reports: dict[str, list[dict]] = {}
         self.done: dict[str, str | None] = {}
         self.hook = hook
         self._cv = threading.Condition()
 
     def on_frame(self, task_id: str, frame: int, params: dict, stats: dict) -> None:
         with self._cv:
+            if KEY_REPORT in stats:
+                assert task_id not in self.frames, "a key report after the task's frames"
+                self.key_reports.setdefault(task_id, []).append(stats[KEY_REPORT])
+                return
             self.frames.setdefault(task_id, []).append((frame, params))
             n = len(self.frames[task_id])
         if self.hook is not None:
@@ -125,6 +131,8 @@ def test_two_actors_solve_a_multi_key_shot_as_in_process(shot, spec, reference, 
     assert c.done == {t.id: None for t in tasks}
     delivered = [f for fr in c.frames.values() for f, _ in fr]
     assert sorted(delivered) == sorted(set(shot.frames) - set(kf))  # every frame once
+    for t in tasks:  # each task checked its keys once, before its frames
+        assert [set(r["keys"]) for r in c.key_reports[t.id]] == [set(t.keys)]
     assert_same({f: p for fr in c.frames.values() for f, p in fr}, want, shot.rig.param_names)
 
 
