@@ -21,6 +21,9 @@ from .track import ShotTracker, TrackError
 
 ParamsDict = dict[str, float]
 OnFrame = Callable[[int, ParamsDict, dict[str, Any]], None]
+# the stats key of the report a worker sends through on_frame before its frames: the key checks (and the refined
+# camera) of every key of the solve, not a frame (the service keeps it with the solve)
+KEY_REPORT = "_key_report"
 
 _SETTING_NAMES = {f.name for f in fields(SolveSettings)}
 
@@ -37,6 +40,8 @@ _RANGES: dict[str, tuple[str, float, float, str]] = {
     "anchor_weight": ("float", 0, math.inf, "a number >= 0"),
     "relevance_min_m": ("float", 0, math.inf, "a number >= 0"),
     "robust_c": ("float", 0, math.inf, "a number >= 0 (0 = off)"),
+    "weak_weight": ("float", 0, math.inf, "a number >= 0 (0 = off)"),
+    "weak_ratio": ("float", 0, 1, "a number from 0 to 1"),
     "predict": ("float", 0, 10, "a number from 0 to 10"),
     "fd_step": ("float", 1e-9, 1, "a number above 0, at most 1"),
     "filter_sigma_px": ("float", 1e-6, 1e4, "a number above 0 (pixels)"),
@@ -90,7 +95,7 @@ def check_setting(name: str, v: Any) -> Any:
                 raise TrackError(f"max_texels: expected a positive integer, got {_show(v)}")
             return int(v)
         return _int_list(name, v, 1, _INT_MAX, "positive integers (one per level)")
-    if name in ("relevance", "gpu_lm"):
+    if name in ("relevance", "gpu_lm", "pose_first", "refine_keys"):
         if not isinstance(v, bool):
             raise TrackError(f"{name}: expected true or false, got {_show(v)}")
         return v
@@ -173,9 +178,12 @@ class SegmentWorker:
 
     def solve(self, spec: ShotSpec | Mapping[str, Any], segment: Segment | Mapping[str, Any],
               keys: Mapping[int | str, ParamsDict], known: Mapping[int | str, ParamsDict] | None = None,
-              on_frame: OnFrame | None = None, should_stop: Callable[[], bool] | None = None
+              on_frame: OnFrame | None = None, should_stop: Callable[[], bool] | None = None,
+              on_keys: Callable[[dict[str, Any]], None] | None = None
               ) -> dict[int, tuple[ParamsDict, dict[str, Any]]]:
-        """Solve one segment; `on_frame(frame, params, stats)` as each frame is final. Returns all of them."""
+        """Solve one segment; `on_frame(frame, params, stats)` as each frame is final. Returns all of them.
+
+        `on_keys(report)` gets the key check of every key given (and the refined camera) before any frame."""
         spec = spec if isinstance(spec, ShotSpec) else ShotSpec.from_dict(spec)
         segment = segment if isinstance(segment, Segment) else Segment.from_dict(segment)
         tracker = self.tracker(spec)
@@ -191,6 +199,12 @@ class SegmentWorker:
             if on_frame is not None:
                 on_frame(frame, to_dict(theta), stats)
 
+        # every key of the solve is checked (and with refine_keys the camera refined from all of them) before the
+        # segment: each worker comes to the same camera, so segments solved apart agree with `primitex track`
+        checks = tracker.prepare_keys(key_theta)
+        if on_keys is not None:
+            on_keys({"keys": {str(f): c for f, c in checks.items()}, "camera": tracker.refined_camera,
+                     "warnings": list(tracker.key_warnings)})
         done = solve_segment(tracker, segment, key_theta, known_theta, emit, should_stop)
         return {f: (to_dict(th), st) for f, (th, st) in done.items()}
 
