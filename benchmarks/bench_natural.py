@@ -85,9 +85,9 @@ def track_case(shot: Shot, settings: SolveSettings, keys: dict[int, np.ndarray],
     tracker._show(first, keys[first])
     for size in settings.levels:  # each level's texel set, made once per shot: not counted per frame
         tracker._level(size)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     result = tracker.track(frames, keys)
-    elapsed = time.perf_counter() - t0
+    elapsed, cpu = time.perf_counter() - t0, time.process_time() - c0
     solved = [f for f in frames if f not in keys]
     acc = accuracy(shot.rig, result.frames, shot.truth, shot.camera_true, skip=set(keys), camera_tracked=cams)
     blend = np.flatnonzero(~shot.rig.is_rigid())
@@ -102,6 +102,9 @@ def track_case(shot: Shot, settings: SolveSettings, keys: dict[int, np.ndarray],
     return {"control_rmse": acc["control_rmse"], "plate_px": acc["plate_error_px_mean"],
             "plate_p95": acc["plate_error_px_p95"], "zero_max": worst_zero, "zero_max_control": worst_name,
             "s_per_frame": elapsed / max(len(solved), 1), "evaluations_per_frame": float(np.mean(evals)),
+            # the process's CPU time (all threads: BLAS, llvmpipe) a frame: less disturbed by other work than wall
+            # time on a shared machine; wall time on an idle 2-core one lies between cpu/2 and cpu
+            "cpu_s_per_frame": cpu / max(len(solved), 1),
             "worst_frame_true_cam_px": max(per_frame.values()),
             "worst_controls": sorted(acc["per_control_rmse"].items(), key=lambda kv: -kv[1])[:3]}
 
@@ -168,18 +171,19 @@ def main() -> int:
                         print(f"{lighting:11s} {speed:4.1f} deg/f seed {seed} {name:14s} RMSE {r['control_rmse']:.4f} "
                               f"plate {r['plate_px']:.3f} px (floor {floor:.3f}, excess {r['excess_px']:+.3f}) "
                               f"zero-truth max {r['zero_max']:.3f} {r['zero_max_control']:14s} "
-                              f"{r['s_per_frame']:.2f} s/f (shot {made:.0f} s); worst: "
+                              f"{r['s_per_frame']:.2f} s/f, cpu {r['cpu_s_per_frame']:.2f} s/f "
+                              f"(shot {made:.0f} s); worst: "
                               + ", ".join(f"{n} {v:.3f}" for n, v in r["worst_controls"]), flush=True)
     finally:
         if root_ctx:
             root_ctx.cleanup()
     print("\n| lighting | deg/frame | seed | variant | control RMSE | plate px | floor | excess | zero-truth max "
-          "| s/frame |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "| s/frame | cpu s/frame |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['lighting']} | {r['speed']:g} | {r['seed']} | {r['variant']} | {r['control_rmse']:.4f} | "
               f"{r['plate_px']:.3f} | {r['floor_px']:.3f} | {r['excess_px']:+.3f} | {r['zero_max']:.3f} "
-              f"({r['zero_max_control']}) | {r['s_per_frame']:.2f} |")
+              f"({r['zero_max_control']}) | {r['s_per_frame']:.2f} | {r['cpu_s_per_frame']:.2f} |")
     if args.json:
         args.json.write_text(json.dumps({"renderer": renderer_name(), "rows": rows}, indent=1) + "\n")
     return 0
