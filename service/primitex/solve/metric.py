@@ -290,13 +290,13 @@ def factored_jacobian_sums(out: NormalEquations, sums: ResidualSums, grad: np.nd
     p = dx.shape[2]
     n = len(omega)
     root = np.sqrt(omega)
+    jac = np.matmul(grad, dx)  # (N, 3, P): dB/dtheta per texel and channel, float32
     aug = np.empty((n, 3, p + 1), dtype=np.float32)
-    np.matmul(grad * root.astype(np.float32)[:, :, None], dx, out=aug[:, :, :p])
+    np.multiply(jac, root.astype(np.float32)[:, :, None], out=aug[:, :, :p])
     aug[:, :, p] = np.divide(big_r, root, out=np.zeros_like(big_r), where=root > 0)
-    # m_qc = sum_i w2_qi grad_ic . dx_i: one GEMM of U (3Q columns, rows (i, d)) with dx as (3N, P)
-    u = np.stack([w2.astype(np.float32)[:, None, None] * grad for w2 in w2s], 1)  # (N, Q, 3c, 3d)
-    u = u.transpose(0, 3, 1, 2).reshape(3 * n, -1)  # rows (i, d), columns (q, c)
-    means = (u.T @ dx.reshape(3 * n, p)).reshape(len(w2s), 3, p)
+    # m_kc = sum_i u_ki j_ic for every projection term k: one GEMM of U (N, K) with the Jacobian as (N, 3P)
+    u = np.stack(w2s, 1).astype(np.float32)
+    means = (u.T @ jac.reshape(n, 3 * p)).reshape(len(w2s), 3, p)
     return _finish(out, aug, means, corr)
 
 
@@ -304,10 +304,9 @@ def _finish(out: NormalEquations, aug: np.ndarray, means: np.ndarray, corr: list
     p = aug.shape[2] - 1
     flat = aug.reshape(-1, p + 1)
     gram = (flat.T @ flat).astype(np.float64)
-    jtj = gram[:p, :p].copy()
-    for m, cq in zip(means.astype(np.float64), corr, strict=True):
-        jtj -= np.einsum("c,cp,cq->pq", cq, m, m)
-    out.jtj = jtj
+    # the projection's terms, sum_kc corr_kc m_kc m_kc^T, as one product of the scaled means
+    scaled = (means.astype(np.float64) * np.sqrt(np.asarray(corr, dtype=np.float64))[:, :, None]).reshape(-1, p)
+    out.jtj = gram[:p, :p] - scaled.T @ scaled
     out.jtr = -gram[:p, p]
     return out
 
