@@ -196,3 +196,54 @@ def inprocess_client(monkeypatch: Any, data_dir: Path, backend: Any | None = Non
     monkeypatch.delenv("PRIMITEX_TOKEN", raising=False)
     cfg = ServiceConfig.from_env(data_dir=data_dir, **config)
     return TestClient(app_mod.create_app(cfg))
+
+
+def follow_sse(url: str, sid: str, give_up_s: float = 90.0, token: str | None = None) -> list[dict[str, Any]]:
+    """Every SSE event of a session until it is idle, across server restarts: a broken or refused connection is
+    retried (with `Last-Event-ID` of the last event read) until one has failed for `give_up_s` seconds."""
+    got: list[dict[str, Any]] = []
+    failing_since: float | None = None
+    headers = {"Authorization": f"Bearer {token}"} if token else {}
+    with httpx.Client(base_url=url, headers=headers, timeout=30.0) as client:
+        while True:
+            cur: dict[str, Any] = {}
+            last = {"Last-Event-ID": got[-1]["id"]} if got else {}
+            try:
+                with client.stream("GET", f"/v1/sessions/{sid}/events", params={"until": "idle"}, headers=last,
+                                   timeout=120.0) as r:
+                    r.raise_for_status()
+                    for line in r.iter_lines():
+                        if not line:
+                            if "data" in cur:
+                                got.append(cur)
+                                failing_since = None
+                            cur = {}
+                        elif not line.startswith(":"):
+                            k, _, v = line.partition(":")
+                            v = v[1:] if v.startswith(" ") else v
+                            cur[k] = json.loads(v) if k == "data" else v
+                return got
+            except httpx.HTTPError:
+                failing_since = failing_since or time.monotonic()
+                if time.monotonic() - failing_since > give_up_s:
+                    raise
+                time.sleep(0.2)
+
+
+def group_alive(pgid: int, wait_s: float = 5.0) -> list[int]:
+    """The live (not zombie) processes of process group `pgid`, after waiting up to `wait_s` for them to go."""
+    deadline = time.monotonic() + wait_s
+    while True:
+        alive = []
+        for entry in os.listdir("/proc"):
+            if entry.isdigit():
+                try:
+                    with open(f"/proc/{entry}/stat") as fh:
+                        fields = fh.read().rsplit(")", 1)[1].split()
+                    if int(fields[2]) == pgid and fields[0] != "Z":
+                        alive.append(int(entry))
+                except (OSError, ValueError, IndexError):
+                    pass
+        if not alive or time.monotonic() > deadline:
+            return alive
+        time.sleep(0.1)
