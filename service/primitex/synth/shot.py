@@ -367,10 +367,10 @@ def _head_turn(rig: Rig, theta: np.ndarray, n_frames: int, speed_deg: float, rng
     """Rigid controls of a head turning at up to `speed_deg` a frame in yaw (in place): a sinusoidal turn
     of 15-20 degrees whose fastest point is near the first frame, pitch and roll at a third and a sixth of
     the yaw's speed, and 2-5 mm of translation."""
-    k = np.arange(n_frames, dtype=np.float64)
-    idx = rig.rigid_index()
     if speed_deg <= 0:
         return
+    k = np.arange(n_frames, dtype=np.float64)
+    idx = rig.rigid_index()
     amp = float(rng.uniform(15.0, 20.0))
     omega = np.radians(speed_deg) / np.radians(amp)  # rad a frame: peak speed amp * omega
     phase = float(rng.uniform(-0.3, 0.3))
