@@ -449,3 +449,25 @@ def test_the_key_set_through_the_camera_lines_the_mesh_up_with_the_plate(tmp_pat
     np.testing.assert_allclose(load_shot(shot.root).key_camera, key)
     same = key_through_camera(rig, shot.truth[f], shot.camera_true, shot.camera_true, f)
     np.testing.assert_allclose(same, shot.truth[f], atol=1e-6)  # an exact camera keeps the true pose
+
+
+def test_natural_shot_turns_the_head_lights_it_from_the_world_and_quantises(tmp_path: Path) -> None:
+    """make_shot's natural-shot options: the yaw's speed, world-fixed lights (one moving), 8-bit plates, the jaw."""
+    from primitex.plates import read_image
+    from primitex.synth.shot import make_shot
+
+    shot = make_shot(tmp_path, n_frames=5, resolution=(160, 90), albedo_size=128, head_speed_deg=3.0,
+                     lighting="side-moving", plate_bits=8, jaw_open=0.8, light_drift=0.0, seed=2)
+    ry = shot.rig.param_names.index("head_ry")
+    yaw = np.array([shot.truth[f][ry] for f in shot.frames])
+    speed = np.abs(np.diff(yaw))
+    assert speed.max() <= 3.0 + 1e-9 and speed[0] > 2.5  # fastest near the first frame
+    lights = [shot.lights[f] for f in shot.frames]
+    assert all(lt.direction == lights[0].direction and lt.fill_intensity > 0 for lt in lights)
+    turn = np.degrees(np.arccos(np.clip(np.dot(lights[0].fill_direction, lights[-1].fill_direction), -1, 1)))
+    assert turn > 50.0  # the second light travels around the face
+    plate = np.clip(read_image(shot.plates[shot.frames[1]])[..., :3].astype(np.float64), 0, 1)
+    srgb = np.where(plate <= 0.0031308, 12.92 * plate, 1.055 * plate ** (1 / 2.4) - 0.055) * 255
+    assert np.abs(srgb - np.round(srgb)).max() < 0.02  # 8-bit sRGB codes
+    with pytest.raises(ValueError, match="lighting"):
+        make_shot(tmp_path / "bad", n_frames=2, lighting="studio")
