@@ -85,6 +85,9 @@ def track_case(shot: Shot, settings: SolveSettings, keys: dict[int, np.ndarray],
     tracker._show(first, keys[first])
     for size in settings.levels:  # each level's texel set, made once per shot: not counted per frame
         tracker._level(size)
+    t_keys = time.perf_counter()
+    key_checks = tracker.prepare_keys(keys)  # the key check, once per shot (track() reuses it): timed apart
+    t_keys = time.perf_counter() - t_keys
     t0, c0 = time.perf_counter(), time.process_time()
     result = tracker.track(frames, keys)
     elapsed, cpu = time.perf_counter() - t0, time.process_time() - c0
@@ -104,7 +107,8 @@ def track_case(shot: Shot, settings: SolveSettings, keys: dict[int, np.ndarray],
             "s_per_frame": elapsed / max(len(solved), 1), "evaluations_per_frame": float(np.mean(evals)),
             # the process's CPU time (all threads: BLAS, llvmpipe) a frame: less disturbed by other work than wall
             # time on a shared machine; wall time on an idle 2-core one lies between cpu/2 and cpu
-            "cpu_s_per_frame": cpu / max(len(solved), 1),
+            "cpu_s_per_frame": cpu / max(len(solved), 1), "key_check_s": t_keys,
+            "keys": {str(f): k for f, k in key_checks.items()},
             "worst_frame_true_cam_px": max(per_frame.values()),
             "worst_controls": sorted(acc["per_control_rmse"].items(), key=lambda kv: -kv[1])[:3]}
 
