@@ -1,0 +1,51 @@
+"""The service gives `primitex track`'s answers: the same shot, keys and levels solved both ways agree."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from primitex.cli import main
+from service_helpers import Server, make_session, wait_idle
+
+LEVELS = [64, 128]
+
+
+@pytest.fixture(scope="module")
+def shot(tmp_path_factory, gl_ctx):
+    from primitex.synth.shot import make_shot
+
+    return make_shot(tmp_path_factory.mktemp("consistency"), n_frames=4, resolution=(320, 180), albedo_size=256,
+                     head_speed_deg=1.5, lighting="side-moving", progress=False, seed=4)
+
+
+def test_the_service_solves_what_primitex_track_solves(shot, tmp_path: Path) -> None:
+    out = tmp_path / "track.json"
+    argv = ["track", "--rig", shot.rig_path, "--camera", shot.camera_path, "--plates", shot.plate_pattern,
+            "--frames", shot.frame_range, "--levels", ",".join(map(str, LEVELS)), "--out", out,
+            "--key", f"{shot.first_frame}={shot.key_path}"]
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+        assert main([str(a) for a in argv]) == 0
+    by_cli = json.loads(out.read_text())
+    srv = Server(tmp_path / "data", "--workers", "1", "--allow-root", str(shot.root))
+    try:
+        srv.start()
+        with srv.client() as c:
+            sid = make_session(c, shot, "consistency")
+            assert c.post(f"/v1/sessions/{sid}/solves", json={"levels": LEVELS}).status_code == 202
+            events = wait_idle(c, sid)
+            assert any(e["type"] == "solve.finished" for e in events), [e["type"] for e in events]
+            by_service = c.get(f"/v1/sessions/{sid}/result").json()
+    finally:
+        srv.stop()
+    assert sorted(by_service["frames"]) == sorted(by_cli["frames"])
+    for f, params in by_cli["frames"].items():
+        got = by_service["frames"][f]
+        np.testing.assert_allclose([got[n] for n in by_cli["params"]], [params[n] for n in by_cli["params"]],
+                                   rtol=0, atol=1e-9, err_msg=f"frame {f}")
+    assert by_service.get("keys") == by_cli.get("keys")
