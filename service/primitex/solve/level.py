@@ -563,11 +563,16 @@ class LevelSolver:
             ne.jtr += weight * d * inv2
             ne.cost += float(weight * np.sum(d * d * inv2))
         if self._weak is not None and np.array_equal(self._weak[0], cols):
-            _, r, target = self._weak
-            d = theta[cols] - target
-            ne.jtj += r
-            ne.jtr += r @ d
-            ne.cost += float(d @ r @ d)
+            self._add_weak_prior(ne, theta)
+
+    def _add_weak_prior(self, ne: NormalEquations, theta: np.ndarray) -> None:
+        """The weak-direction prior's cost, J^T J and J^T r terms at theta (set by hold_weak_directions)."""
+        assert self._weak is not None
+        cols, r, target = self._weak
+        d = np.asarray(theta, dtype=np.float64)[cols] - target
+        ne.jtj += r
+        ne.jtr += r @ d
+        ne.cost += float(d @ r @ d)
 
     def hold_weak_directions(self, ne: NormalEquations, theta: np.ndarray, cols: np.ndarray) -> None:
         """Find the directions of the expression controls that the plate hardly constrains at this level and
@@ -606,10 +611,7 @@ class LevelSolver:
         target = np.asarray(theta, dtype=np.float64)[cols].copy()
         target[blend] = np.asarray(target_src, dtype=np.float64)[cols][blend]
         self._weak = (np.asarray(cols).copy(), r, target)
-        d = np.asarray(theta, dtype=np.float64)[cols] - target
-        ne.jtj += r
-        ne.jtr += r @ d
-        ne.cost += float(d @ r @ d)
+        self._add_weak_prior(ne, theta)
         self.weak_directions = int(weak.sum())
 
     # ---- LM ------------------------------------------------------------------------------------------
