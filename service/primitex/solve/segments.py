@@ -135,6 +135,17 @@ def solve_segment(tracker: ShotTracker, segment: Segment, keys: Mapping[int, np.
     if all(f in known for f in segment.frames):
         return done
     seg = list(segment.frames)
+    if tracker.settings.between_keys == "nearest":
+        # each frame once, from the nearer key (ties: the left one): half the solves of a blend
+        near_a = [f for f in seg if f - a <= b - f]
+        near_b = [f for f in seg if f - a > b - f]
+        halves = ((a, near_a), (b, near_b[::-1]))
+        for key, order in halves:
+            for f, o in tracker.iter_run(key, np.asarray(keys[key], dtype=np.float64), order, before_frame=check):
+                done[f] = (o.theta, o.stats)
+        for f in seg:
+            emit(f, *done[f])
+        return done
     fwd = dict(tracker.iter_run(a, np.asarray(keys[a], dtype=np.float64), seg, before_frame=check))
     bwd = dict(tracker.iter_run(b, np.asarray(keys[b], dtype=np.float64), seg[::-1], before_frame=check))
     for f in seg:

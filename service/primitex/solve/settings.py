@@ -11,6 +11,7 @@ from dataclasses import dataclass
 BOUNDS = ("projected", "active-set", "clamp", "trf", "none")
 SOLVERS = ("auto", "gpu", "cpu", "scipy")
 PLATE_FILTERS = ("log-shading", "log-highpass", "none")
+BETWEEN_KEYS = ("blend", "nearest")
 
 
 @dataclass(frozen=True)
@@ -31,6 +32,9 @@ class SolveSettings:
     # moving light, 3 deg/frame: the largest zero-truth control 0.148 -> 0.097, RMSE 0.0365 -> 0.0339
     # (docs/accuracy.md). The numpy paths only (the gpu path falls back to cpu).
     weak_weight: float = 1.0
+    # frames between two keys: "blend" solves each from both keys (forward and backward) and blends the two by
+    # the frame's place between them; "nearest" solves each once, from the nearer key (half the solves)
+    between_keys: str = "blend"
     # solve the head's rigid controls alone at the coarsest level before every level solves all controls
     pose_first: bool = False
     weak_ratio: float = 0.01
@@ -83,7 +87,8 @@ class SolveSettings:
 
     def __post_init__(self) -> None:
         for name, allowed in (("bounds", BOUNDS), ("jacobian", ("analytic", "fd")), ("solver", SOLVERS),
-                              ("plate_filter", PLATE_FILTERS)):
+                              ("plate_filter", PLATE_FILTERS),
+                              ("between_keys", BETWEEN_KEYS)):
             value = getattr(self, name)
             if value not in allowed:
                 raise ValueError(f"{name} must be one of {', '.join(allowed)}, got {value!r}")
