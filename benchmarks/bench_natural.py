@@ -83,13 +83,16 @@ def track_case(shot: Shot, settings: SolveSettings, keys: dict[int, np.ndarray],
     tracker = ShotTracker(shot.rig, cams, PlateSequence(shot.plate_pattern, frames), settings)
     first = min(keys)
     tracker._show(first, keys[first])
-    for size in settings.levels:  # each level's texel set, made once per shot: not counted per frame
+    for size in tracker.levels_for(first, keys[first]):  # each level's texel set, made once per shot: not timed
         tracker._level(size)
     t_keys = time.perf_counter()
     key_checks = tracker.prepare_keys(keys)  # the key check, once per shot (track() reuses it): timed apart
     t_keys = time.perf_counter() - t_keys
     t0, c0 = time.perf_counter(), time.process_time()
-    result = tracker.track(frames, keys)
+    try:
+        result = tracker.track(frames, keys)
+    finally:
+        tracker.release()
     elapsed, cpu = time.perf_counter() - t0, time.process_time() - c0
     solved = [f for f in frames if f not in keys]
     acc = accuracy(shot.rig, result.frames, shot.truth, shot.camera_true, skip=set(keys), camera_tracked=cams)

@@ -480,3 +480,37 @@ def test_shading_basis_removes_smooth_shading_and_its_jacobian_sums_are_exact():
     assert got.cost == pytest.approx(cost, rel=1e-9)
     np.testing.assert_allclose(got.jtr, jtr, rtol=2e-4, atol=1e-6 * np.abs(jtr).max())
     np.testing.assert_allclose(got.jtj, jtj, rtol=2e-4, atol=1e-5 * np.abs(jtj).max())
+
+
+@pytest.mark.parametrize("weak_weight", [1.0, 0.0])
+def test_a_direction_the_plate_cannot_see_is_held_at_the_key(shot, weak_weight):
+    """A control that duplicates jawOpen: their difference moves nothing. Started away from the key along
+    that difference (as a motion prediction may), the weak-direction prior takes it back to the key's;
+    without it, it stays where it started. The sum, which the plate sees, is solved either way."""
+    rig0 = shot.rig
+    jaw = rig0.param_names.index("jawOpen")
+    ghost = replace(rig0.params[jaw], name="jawGhost")
+    rig = rig0.with_params([*rig0.params, ghost])
+    f, key = shot.frames[2], shot.frames[0]
+    tr = ShotTracker(rig, shot.camera_true, PlateSequence(shot.plate_pattern, shot.frames),
+                     settings(weak_weight=weak_weight))
+    key_theta = np.append(shot.truth[key], 0.0)
+    tr._show(key, key_theta)
+    refs = tr.references(key_theta)
+    tr._show(f, key_theta)
+    start = np.append(shot.truth[f], 0.0)
+    moved = min(0.15, float(start[jaw]))  # along the invisible difference: jawOpen + jawGhost stays the truth's
+    assert moved > 0.08, "the test needs a frame whose jaw is open"
+    start[jaw] -= moved
+    start[-1] += moved
+    # no temporal prior: it too pulls every direction (weakly) towards the frame before
+    out = tr.solve_frame(f, start, refs, None, None, hold=key_theta)
+    diff = out.theta[jaw] - out.theta[-1]
+    key_diff = key_theta[jaw] - key_theta[-1]
+    total = out.theta[jaw] + out.theta[-1]
+    assert total == pytest.approx(shot.truth[f][jaw], abs=0.05)
+    if weak_weight > 0:
+        assert abs(diff - key_diff) < 0.03, (diff, key_diff)
+        assert any(n >= 1 for n in out.stats.get("weak_directions", {}).values())
+    else:
+        assert abs(diff - (start[jaw] - start[-1])) < 0.03, (diff, start[jaw] - start[-1])

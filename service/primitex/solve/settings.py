@@ -19,6 +19,11 @@ class SolveSettings:
     """Knobs of the per-frame solve (defaults are the benchmark's best; see docs/accuracy.md)."""
 
     levels: tuple[int, ...] = (256, 512, 1024, 2048)
+    # levels finer than the plate resolves are left out: a run solves the `levels` whose texels span at least this
+    # many plate pixels at its key (median over the visible texels; the coarsest is always solved;
+    # solve/footprint.py). 0 = every level. Natural shots at 1280x720, ICT face: 2048^2 texels span 0.28 px and
+    # are left out (docs/accuracy.md); 4K plates of the same face keep them.
+    min_texel_px: float = 0.5
     # texels per level used by the solve (a fixed random subset above this); one number for every level or
     # one per level, coarse to fine
     max_texels: int | tuple[int, ...] = 32768

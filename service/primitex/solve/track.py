@@ -24,6 +24,7 @@ from ..gl.programs import ShaderError
 from ..gl.projector import Projector, ProjectorSettings
 from ..plates import PlateSequence
 from ..rig.model import Rig
+from .footprint import resolvable_levels, texel_footprint_px
 from .level import LevelData, LevelResult, LevelSolver, solve_levels_on_gpu, uses_gpu
 from .metric import Reference
 from .prefilter import EPS as PLATE_EPS
@@ -113,6 +114,18 @@ class ShotTracker:
         self.key_checks: dict[int, dict[str, Any]] = {}  # set by prepare_keys (the result JSON's `keys`)
         self.refined_camera: dict[str, Any] | None = None  # set by prepare_keys with refine_keys
         self._prepared: tuple[tuple[int, bytes], ...] | None = None
+        # the levels the current run solves: settings.levels up to what the plate resolves (levels_for)
+        self.levels: tuple[int, ...] = tuple(settings.levels)
+
+    def release(self) -> None:
+        """Free the GPU objects (levels, projector) now: moderngl frees nothing at garbage collection."""
+        for data in self._levels.values():
+            data.release()
+        self._levels.clear()
+        if self._highpass is not None:
+            self._highpass.release()
+            self._highpass = None
+        self.projector.release()
 
     # ---- plumbing -----------------------------------------------------------------------------------
     def _plate(self, frame: int) -> np.ndarray:
@@ -190,10 +203,25 @@ class ShotTracker:
         else:
             self.projector.update(theta)
         out = {}
-        for size in self.settings.levels:
+        for size in self.levels:
             s = self.projector.sample(self._level(size).texels, gradient=False)
             out[size] = Reference(s[:, :3].astype(np.float64), s[:, 3] > 0.5)
         return out
+
+    def levels_for(self, frame: int, theta: np.ndarray) -> tuple[int, ...]:
+        """The levels a run from the key (`frame`, `theta`) solves: settings.levels less those whose texels span
+        fewer than min_texel_px pixels of that key's plate (solve/footprint.py). The key's plate must be shown;
+        the same key always gives the same levels, whichever worker solves the run."""
+        s = self.settings
+        if s.min_texel_px <= 0 or len(s.levels) < 2:
+            return tuple(s.levels)
+        size = s.levels[0]
+        data = self._level(size)
+        self.projector.update(theta)
+        samples = self.projector.sample(data.texels, gradient=False)
+        px = texel_footprint_px(self.rig, self.projector.vertices, data.tri, samples[:, 15], samples[:, 3] > 0.5,
+                                data.weights, self.cameras.camera(frame).fx, size)
+        return resolvable_levels(s.levels, px, s.min_texel_px)
 
     # ---- keys -----------------------------------------------------------------------------------------
     def prepare_keys(self, keys: Mapping[int, np.ndarray]) -> dict[int, dict[str, Any]]:
@@ -249,7 +277,7 @@ class ShotTracker:
         stats: dict[str, Any] = {"cost": {}, "initial_cost": {}, "iterations": {}, "valid_fraction": {},
                                  "warnings": []}
         solvers = []
-        for size in s.levels:
+        for size in self.levels:
             refs = [previous[size]]
             if anchor is not None and anchor is not previous and s.anchor_weight > 0:
                 refs.append(replace(anchor[size], weight=s.anchor_weight))
@@ -257,7 +285,7 @@ class ShotTracker:
         rigid_free = np.array([i for i in self.free if self.rig.params[i].rigid is not None], dtype=np.int64)
         if s.pose_first and rigid_free.size and len(rigid_free) < len(self.free):
             # the head's pose alone at the coarsest level first: six controls the whole face sees
-            size = s.levels[0]
+            size = self.levels[0]
             refs = [previous[size]]
             pose = LevelSolver(self.rig, self.projector, self._level(size), refs, s, prior, hold)
             res = pose.solve(theta, rigid_free, min_valid=MIN_VALID_FRACTION, min_texels=MIN_VALID_TEXELS)
@@ -268,7 +296,7 @@ class ShotTracker:
         if all(solver.level_queueable(self.free) for solver in solvers):
             # the whole frame on the GPU: one wait for it instead of one a level
             queued = solve_levels_on_gpu(solvers, theta, self.free, MIN_VALID_FRACTION, MIN_VALID_TEXELS)
-        for level_index, (size, solver) in enumerate(zip(s.levels, solvers, strict=True)):
+        for level_index, (size, solver) in enumerate(zip(self.levels, solvers, strict=True)):
             if queued is not None:
                 res = queued[level_index]
             else:
@@ -309,6 +337,7 @@ class ShotTracker:
         called before each frame's solve (it may raise to stop the run).
         """
         self._show(key_frame, key_theta)
+        self.levels = self.levels_for(key_frame, key_theta)
         anchor = self.references(key_theta)
         previous, prev_theta, prev_frame = anchor, key_theta, key_frame
         older: np.ndarray | None = None  # the frame before prev, for the motion prediction
