@@ -224,9 +224,13 @@ void update() {
     } else if (tid == 0u) {
         st[S_MU] *= st[S_NU];
         st[S_NU] *= 2.0;
-        if (nfev >= double(max_nfev)) { stop = true; st[S_WHY] = 1.0; }
     }
-    if (!accept && nfev >= double(max_nfev)) stop = true;
+    // MINPACK's ftol test holds for a rejected step too: the model promises little and the plate gives less
+    bool flat = !accept && abs(actual) <= st[S_FTOL] * cost && predicted <= st[S_FTOL] * cost;
+    if (!accept && (flat || nfev >= double(max_nfev))) {
+        stop = true;
+        if (tid == 0u) st[S_WHY] = flat ? 3.0 : 1.0;
+    }
     if (tid == 0u) {
         st[S_NFEV] = nfev;
         if (stop) st[S_DONE] = 1.0;

@@ -514,3 +514,26 @@ def test_a_direction_the_plate_cannot_see_is_held_at_the_key(shot, weak_weight):
         assert any(n >= 1 for n in out.stats.get("weak_directions", {}).values())
     else:
         assert abs(diff - (start[jaw] - start[-1])) < 0.03, (diff, start[jaw] - start[-1])
+
+
+def test_the_solve_runs_on_one_blas_thread_and_gives_the_callers_back(shot, monkeypatch):
+    """OpenBLAS's threads spin on the solve's skinny products when other jobs load the machine (41 s a frame
+    against 2.2 s): a run limits BLAS to one thread, and the caller's setting is back once it ends."""
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    def blas_threads() -> set[int]:
+        return {int(i["num_threads"]) for i in threadpool_info() if i["user_api"] == "blas"}
+
+    seen: list[set[int]] = []
+    tr = tracker(shot)
+    real = tr.solve_frame
+
+    def spy(*args, **kwargs):
+        seen.append(blas_threads())
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(tr, "solve_frame", spy)
+    with threadpool_limits(limits=2, user_api="blas"):
+        tr.run(shot.frames[0], shot.truth[shot.frames[0]], shot.frames[1:3])
+        assert blas_threads() == {2}
+    assert seen == [{1}, {1}]

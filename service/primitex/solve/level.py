@@ -916,5 +916,7 @@ class LevelSolver:
                 mu *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
                 nu = 2.0
             else:
+                if abs(actual) <= s.ftol * cost and predicted <= s.ftol * cost:
+                    break  # MINPACK's ftol test on a rejected step: little promised, less found
                 mu, nu = mu * nu, nu * 2
         return theta_of(x), float(cost), _held_at_bound(cols, x, lo, hi, held)

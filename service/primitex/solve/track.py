@@ -30,6 +30,7 @@ from .metric import Reference
 from .prefilter import EPS as PLATE_EPS
 from .prefilter import log_highpass
 from .settings import SolveSettings
+from .threads import single_blas_thread
 
 log = logging.getLogger("primitex.solve")
 
@@ -230,11 +231,16 @@ class ShotTracker:
 
         Returns the result JSON's `keys` entries; the warnings are in `key_warnings` (and the log, at info).
         """
-        from .keys import KeyAligner, KeyCheckError
-
         token = tuple((int(f), np.asarray(th, dtype=np.float64).tobytes()) for f, th in sorted(keys.items()))
         if self._prepared == token:
             return self.key_checks
+        with single_blas_thread():
+            return self._prepare_keys(keys, token)
+
+    def _prepare_keys(self, keys: Mapping[int, np.ndarray], token: tuple[tuple[int, bytes], ...]
+                      ) -> dict[int, dict[str, Any]]:
+        from .keys import KeyAligner, KeyCheckError
+
         aligner = KeyAligner(self.rig, self.projector)
         plates = {int(f): self._plate(int(f)) for f in keys}
         thetas = {int(f): np.asarray(th, dtype=np.float64) for f, th in keys.items()}
@@ -336,6 +342,12 @@ class ShotTracker:
         frame this run solved: a resumed run picks up where the earlier one stopped. `before_frame()` is
         called before each frame's solve (it may raise to stop the run).
         """
+        with single_blas_thread():
+            yield from self._run(key_frame, key_theta, frames, known, sequence, before_frame)
+
+    def _run(self, key_frame: int, key_theta: np.ndarray, frames: list[int], known: Mapping[int, np.ndarray] | None,
+             sequence: list[int] | None, before_frame: Callable[[], None] | None
+             ) -> Iterator[tuple[int, FrameOutcome]]:
         self._show(key_frame, key_theta)
         self.levels = self.levels_for(key_frame, key_theta)
         anchor = self.references(key_theta)
