@@ -226,10 +226,10 @@ void update() {
         st[S_NU] *= 2.0;
     }
     // MINPACK's ftol test holds for a rejected step too: the model promises little and the plate gives less
-    bool flat = !accept && abs(actual) <= st[S_FTOL] * cost && predicted <= st[S_FTOL] * cost;
-    if (!accept && (flat || nfev >= double(max_nfev))) {
+    bool no_gain = !accept && abs(actual) <= st[S_FTOL] * cost && predicted <= st[S_FTOL] * cost;
+    if (!accept && (no_gain || nfev >= double(max_nfev))) {
         stop = true;
-        if (tid == 0u) st[S_WHY] = flat ? 3.0 : 1.0;
+        if (tid == 0u) st[S_WHY] = no_gain ? 3.0 : 1.0;
     }
     if (tid == 0u) {
         st[S_NFEV] = nfev;
