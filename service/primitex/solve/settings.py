@@ -26,7 +26,8 @@ class SolveSettings:
     min_texel_px: float = 0.5
     # texels per level used by the solve (a fixed random subset above this); one number for every level or
     # one per level, coarse to fine
-    max_texels: int | tuple[int, ...] = 32768
+    # (natural shots, 12 cases: 24576 against 32768 gives the same accuracy within the seeds' spread, 10-25% faster)
+    max_texels: int | tuple[int, ...] = 24576
     max_nfev: int = 6  # LM evaluations per level (later active-set rounds get half)
     hidden_cost: float = 1.0  # valid-set shrinkage penalty (normalised units); 0 = the paper's metric
     temporal_weight: float = 0.01  # pull towards the previous frame's controls (benchmark: RMSE 0.0189 -> 0.0170)
@@ -76,7 +77,11 @@ class SolveSettings:
     # exactly such texels: docs/accuracy.md. The numpy paths only (the gpu path falls back to cpu).
     robust_c: float = 0.0
     filter_sigma_px: float = 8.0
-    ftol: float = 1e-3
+    # LM stops when a step's actual and predicted reductions are both below ftol x the cost (MINPACK's test, on
+    # accepted and rejected steps). 1e-2: natural shots, 12 cases x 2 lightings, accuracy unchanged within the
+    # seeds' spread and a third less time than 1e-3 (docs/accuracy.md); the finer levels' later steps reduce the
+    # cost by hundredths of a percent, mostly noise
+    ftol: float = 1e-2
     xtol: float = 1e-3
     seed: int = 0
     # "gpu": J^T J, J^T r, cost reduced on the GPU + our LM on the normal equations; "cpu": numpy reductions +
