@@ -241,8 +241,7 @@ def test_a_gpu_reduction_that_disagrees_with_numpy_is_caught_on_first_use(shot, 
     import primitex.solve.level as level
     from primitex.gl.gram import GramReducer
 
-    monkeypatch.setattr(level, "_gpu_unusable", [])
-    monkeypatch.setattr(level, "_gpu_checked", [])
+    monkeypatch.setattr(level, "GPU_HEALTH", replace(level.GPU_HEALTH, reduction_checked=False, reduction_failed=""))
     monkeypatch.setattr(level, "gpu_solver_available", lambda: True)  # as on a hardware GPU
     honest = GramReducer.reduce
     monkeypatch.setattr(GramReducer, "reduce", lambda self, **kw: 1.5 * honest(self, **kw))
@@ -258,7 +257,7 @@ def test_a_gpu_reduction_that_disagrees_with_numpy_is_caught_on_first_use(shot, 
     assert got.cost == pytest.approx(want.cost, rel=1e-6)  # numpy's sums (the sigmas came from the GPU's)
     assert "unusable" in caplog.text and "numpy" in caplog.text
     assert not uses_gpu(_settings(solver="auto"), 5)  # the rest of the process stays on numpy
-    monkeypatch.setattr(level, "_gpu_checked", [])
+    monkeypatch.setattr(level, "GPU_HEALTH", replace(level.GPU_HEALTH, reduction_checked=False))
     strict = LevelSolver(shot.rig, tr.projector, data, [refs[SIZE]], _settings(solver="gpu"))
     with pytest.raises(level.GpuSolverError, match="--solver cpu"):
         strict.normal_equations(theta, cols)
@@ -357,8 +356,7 @@ def test_lm_on_the_gpu_that_disagrees_with_the_host_is_caught_on_first_use(shot,
     import primitex.solve.level as level
     from primitex.gl.lm import GpuLevelLM
 
-    monkeypatch.setattr(level, "_gpu_lm_failed", [])
-    monkeypatch.setattr(level, "_gpu_lm_checked", [])
+    monkeypatch.setattr(level, "GPU_HEALTH", replace(level.GPU_HEALTH, lm_checked=False, lm_failed=""))
     honest = GpuLevelLM.solve
 
     def wrong(self, problem, reducer, **kw):
@@ -380,7 +378,7 @@ def test_lm_on_the_gpu_that_disagrees_with_the_host_is_caught_on_first_use(shot,
     assert got.nfev == host.nfev
     later = LevelSolver(shot.rig, tr.projector, tr._level(SIZE), [refs[SIZE]], _settings(solver="gpu"), prior=theta)
     np.testing.assert_allclose(later.solve(theta, free).theta, host.theta, atol=1e-9)  # the (wrong) GPU loop unused
-    assert level._gpu_lm_failed
+    assert level.GPU_HEALTH.lm_failed
 
 
 def test_reference_slots_are_uploaded_again_only_when_their_sources_change(shot):
@@ -424,9 +422,7 @@ def test_a_level_queued_whole_on_the_gpu_solves_as_the_host(shot, monkeypatch, c
     evaluations and LM, initial cost and valid fraction included."""
     import primitex.solve.level as level
 
-    monkeypatch.setattr(level, "_gpu_checked", [True])
-    monkeypatch.setattr(level, "_gpu_lm_checked", [True])
-    monkeypatch.setattr(level, "_gpu_lm_failed", [])
+    monkeypatch.setattr(level, "GPU_HEALTH", level.GpuHealth(reduction_checked=True, lm_checked=True))
     queued = []
     honest = LevelSolver._solve_on_gpu
     monkeypatch.setattr(LevelSolver, "_solve_on_gpu", lambda self, *a: queued.append(1) or honest(self, *a))
@@ -485,9 +481,7 @@ def test_lm_on_the_gpu_with_the_compute_shadow_pass(shot, monkeypatch):
     import primitex.solve.level as level
     from primitex.gl.projector import ProjectorSettings
 
-    monkeypatch.setattr(level, "_gpu_checked", [True])
-    monkeypatch.setattr(level, "_gpu_lm_checked", [True])
-    monkeypatch.setattr(level, "_gpu_lm_failed", [])
+    monkeypatch.setattr(level, "GPU_HEALTH", level.GpuHealth(reduction_checked=True, lm_checked=True))
     rig = shot.rig
     f0, f1 = shot.frames[:2]
     theta = shot.truth[f0] + np.where(rig.is_rigid(), 0.2, 0.04)
@@ -518,9 +512,7 @@ def test_a_frame_queued_whole_solves_as_level_by_level(shot, monkeypatch, min_va
     controls (kept where they start) included."""
     import primitex.solve.level as level
 
-    monkeypatch.setattr(level, "_gpu_checked", [True])
-    monkeypatch.setattr(level, "_gpu_lm_checked", [True])
-    monkeypatch.setattr(level, "_gpu_lm_failed", [])
+    monkeypatch.setattr(level, "GPU_HEALTH", level.GpuHealth(reduction_checked=True, lm_checked=True))
     tr, refs = _level_problem(shot, "gpu")
     rig = shot.rig
     theta = shot.truth[shot.frames[0]] + np.where(rig.is_rigid(), 0.3, 0.05)
@@ -563,9 +555,7 @@ def test_pass_timings_of_the_gpu_loop_leave_its_answer_alone(shot, monkeypatch):
     name; the level's answer is the untimed one's."""
     import primitex.solve.level as level
 
-    monkeypatch.setattr(level, "_gpu_checked", [True])
-    monkeypatch.setattr(level, "_gpu_lm_checked", [True])
-    monkeypatch.setattr(level, "_gpu_lm_failed", [])
+    monkeypatch.setattr(level, "GPU_HEALTH", level.GpuHealth(reduction_checked=True, lm_checked=True))
     tr, refs = _level_problem(shot, "gpu")
     theta = shot.truth[shot.frames[0]] + 0.03
     free = np.arange(shot.rig.n_params)
@@ -588,9 +578,7 @@ def test_lm_loops_of_two_rigs_keep_their_own_constants(shot, monkeypatch):
 
     import primitex.solve.level as level
 
-    monkeypatch.setattr(level, "_gpu_checked", [True])
-    monkeypatch.setattr(level, "_gpu_lm_checked", [True])
-    monkeypatch.setattr(level, "_gpu_lm_failed", [])
+    monkeypatch.setattr(level, "GPU_HEALTH", level.GpuHealth(reduction_checked=True, lm_checked=True))
     f0, f1 = shot.frames[:2]
     free = np.arange(shot.rig.n_params)
     moved = replace(shot.rig, pivot=shot.rig.pivot + np.array([0.03, -0.02, 0.01]))

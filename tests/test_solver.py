@@ -360,9 +360,9 @@ def test_each_frame_starts_at_the_constant_velocity_prediction(shot, monkeypatch
     starts, solved = [], []
     original = tr.solve_frame
 
-    def spy(frame, init, *args):
+    def spy(frame, init, *args, **kwargs):
         starts.append(init.copy())
-        out = original(frame, init, *args)
+        out = original(frame, init, *args, **kwargs)
         solved.append(out.theta.copy())
         return out
 
@@ -537,3 +537,34 @@ def test_the_solve_runs_on_one_blas_thread_and_gives_the_callers_back(shot, monk
         tr.run(shot.frames[0], shot.truth[shot.frames[0]], shot.frames[1:3])
         assert blas_threads() == {2}
     assert seen == [{1}, {1}]
+
+
+def test_with_anchor_keys_both_a_segment_matches_both_of_its_keys(shot, monkeypatch):
+    """anchor_keys "both": every frame between two keys is compared with the far key's texture too (each run
+    one more reference per level, at the far key's own plate and controls); a one-key run has none."""
+    from primitex.solve.level import LevelSolver as Solver
+
+    frames = shot.frames
+    keys = {frames[0]: shot.truth[frames[0]], frames[-1]: shot.truth[frames[-1]]}
+    counts: list[int] = []
+    real_init = Solver.__init__
+
+    def spy(self, rig, projector, data, references, *args, **kwargs):
+        counts.append(len(references))
+        real_init(self, rig, projector, data, references, *args, **kwargs)
+
+    monkeypatch.setattr(Solver, "__init__", spy)
+    tr = tracker(shot, anchor_keys="both")
+    res = tr.track(frames, keys)
+    n_levels = len(tr.levels)
+    # per run: the first frame's reference is its key, and the far key; then the frame before, the key, the far key
+    run = [2] * n_levels + [3] * ((len(frames) - 3) * n_levels)
+    assert counts == run + run
+    counts.clear()
+    one = tracker(shot, anchor_keys="both").track(frames[:3], {frames[0]: shot.truth[frames[0]]})
+    assert counts == [1] * n_levels + [2] * n_levels  # the key, then the frame before and the key
+    from primitex.solve.evaluate import accuracy
+
+    acc = accuracy(shot.rig, res.frames, shot.truth, shot.camera_true, skip=set(keys))
+    assert acc["control_rmse"] < 0.05, acc
+    assert set(one.frames) == set(frames[:3])

@@ -42,6 +42,7 @@ from ..gl.lm import GpuLevelLM, LevelProblem
 from ..gl.programs import ShaderError
 from ..gl.projector import Projector, TexelSet
 from ..rig.model import Rig
+from .lm import AT_BOUND, levenberg_marquardt
 from .metric import (
     NormalEquations,
     Reference,
@@ -58,7 +59,6 @@ from .metric import (
 from .settings import SolveSettings
 
 log = logging.getLogger("primitex.solve")
-AT_BOUND = 1e-12  # how close to a bound counts as at it (LM's scaled units)
 
 
 @dataclass
@@ -295,24 +295,6 @@ def gram_layout(rig: Rig, data: LevelData, cols: np.ndarray) -> tuple[np.ndarray
     return layout
 
 
-def _solve_damped(jtj: np.ndarray, jtr: np.ndarray, damping: np.ndarray, step: np.ndarray) -> np.ndarray:
-    """The LM step h of the `step` controls: (J^T J + diag(damping)) h = -J^T r on them, by Cholesky (LAPACK's
-    dposv: one call, no checks, since LM solves one per evaluation). Raises LinAlgError when the damped
-    system is not positive definite or not finite, so LM raises the damping."""
-    if step.all():
-        a, b, dmp = jtj.copy(), -jtr, damping
-    else:
-        idx = np.flatnonzero(step)
-        a, b, dmp = jtj[np.ix_(idx, idx)], -jtr[idx], damping[idx]
-    a[np.diag_indices(len(b))] += dmp
-    if not (np.isfinite(a).all() and np.isfinite(b).all()):
-        raise np.linalg.LinAlgError("the damped normal equations are not finite")
-    _, h, info = scipy.linalg.lapack.dposv(a, b, overwrite_a=True)
-    if info != 0:
-        raise np.linalg.LinAlgError(f"the damped normal equations are not positive definite (dposv info {info})")
-    return h
-
-
 def _held_at_bound(cols: np.ndarray, x: np.ndarray, lo: np.ndarray, hi: np.ndarray, held: np.ndarray) -> list[int]:
     """The controls LM's last step held that end at a bound (x within 1e-12 of lo or hi, scaled units)."""
     at_bound = (x <= lo + AT_BOUND) | (x >= hi - AT_BOUND)
@@ -335,11 +317,18 @@ class GpuSolverError(RuntimeError):
     """The GPU reduction failed or disagreed with numpy's on this machine (solver="gpu" was asked for)."""
 
 
-# Set when the GPU reduction failed its first-use check in this process: "auto" then stays on numpy.
-_gpu_unusable: list[str] = []
-_gpu_checked: list[bool] = []  # the first-use check ran
-_gpu_lm_failed: list[str] = []  # lm.comp failed to build or run in this process: LM steps on the host
-_gpu_lm_checked: list[bool] = []  # the first-use check of lm.comp against the host's LM ran
+@dataclass
+class GpuHealth:
+    """What this process has learnt of its GPU paths: each is checked against the host's once, on first use,
+    and one that failed (the reason kept) is not used again in the process."""
+
+    reduction_checked: bool = False  # the GPU reduction's first-use check against numpy's ran
+    reduction_failed: str = ""  # why it failed: "auto" then stays on numpy
+    lm_checked: bool = False  # lm.comp's first-use check against the host's LM ran
+    lm_failed: str = ""  # why lm.comp failed to build, run or agree: LM steps on the host
+
+
+GPU_HEALTH = GpuHealth()  # the process's (tests replace it with a fresh one)
 
 
 def _disagreement(gpu: NormalEquations, ref: NormalEquations, tol: float = 1e-3) -> str:
@@ -362,7 +351,7 @@ def uses_gpu(settings: SolveSettings, n_cols: int) -> bool:
     if (resolve_solver(settings) != "gpu" or settings.jacobian != "analytic" or settings.relevance
             or settings.robust_c > 0 or settings.plate_filter == "log-shading" or settings.weak_weight > 0):
         return False
-    if _gpu_unusable and settings.solver == "auto":
+    if GPU_HEALTH.reduction_failed and settings.solver == "auto":
         return False
     return n_cols <= MAX_PARAMS
 
@@ -372,9 +361,9 @@ def _gpu_check_failed(settings: SolveSettings, why: str) -> None:
     message = f"the GPU reduction of the normal equations is unusable on {renderer_name()}: {why}"
     if settings.solver == "gpu":
         raise GpuSolverError(message + " (use --solver cpu)")
-    if not _gpu_unusable:
+    if not GPU_HEALTH.reduction_failed:
         log.warning("%s; solving with numpy's sums instead", message)
-    _gpu_unusable.append(why)
+        GPU_HEALTH.reduction_failed = why or "failed"
 
 
 def uses_own_lm(settings: SolveSettings) -> bool:
@@ -398,7 +387,7 @@ def solve_levels_on_gpu(solvers: list[LevelSolver], theta: np.ndarray, free: np.
                 for i, (solver, (lm, problem)) in enumerate(zip(solvers, queued, strict=True))]
     except ShaderError as exc:  # a driver that cannot run the chained levels: level by level, as before
         log.warning("the frame queued on the GPU is unusable here (%s); solving level by level", exc)
-        _gpu_lm_failed.append(str(exc))
+        GPU_HEALTH.lm_failed = str(exc) or "failed"
         out = []
         for solver in solvers:
             res = solver.solve(theta, free, min_valid, min_texels)
@@ -502,7 +491,8 @@ class LevelSolver:
         s, data = self.settings, self.data
         self.nfev += 1
         first = not self.sigma
-        check = first and jacobian and not _gpu_checked  # the once-per-process check needs the samples here
+        # the once-per-process check needs the samples here
+        check = first and jacobian and not GPU_HEALTH.reduction_checked
         self.projector.update_on_gpu(theta)
         samples = self.projector.sample(data.texels, gradient=jacobian, read=check)
         reducer = data.gram_reducer(self.projector)
@@ -529,7 +519,7 @@ class LevelSolver:
             ref_ne = accumulate_factored(self.references, rgb, valid, data.weights, self.sigma, g_rest, dx,
                                          s.hidden_cost)
             why = _disagreement(total, ref_ne)
-            _gpu_checked.append(True)
+            GPU_HEALTH.reduction_checked = True
             if why:
                 _gpu_check_failed(s, why)
                 total = ref_ne
@@ -631,7 +621,7 @@ class LevelSolver:
                 return self._solve_on_gpu(theta, free, min_valid, min_texels)
             except ShaderError as exc:  # a driver that cannot run the queued level: the host's evaluations
                 log.warning("the level queued on the GPU is unusable here (%s); stepping on the host", exc)
-                _gpu_lm_failed.append(str(exc))
+                GPU_HEALTH.lm_failed = str(exc) or "failed"
         # the first evaluation (with its Jacobian) checks the valid set and seeds LM's first step
         first = self.normal_equations(theta, free, jacobian=True)
         initial_cost = first.cost
@@ -647,7 +637,7 @@ class LevelSolver:
                     return LevelResult(theta, cost, initial_cost, self.nfev, n_valid / max(n_seen, 1), active)
                 except ShaderError as exc:  # a driver that cannot run lm.comp: the host's LM
                     log.warning("LM on the GPU is unusable here (%s); stepping on the host", exc)
-                    _gpu_lm_failed.append(str(exc))
+                    GPU_HEALTH.lm_failed = str(exc) or "failed"
             theta, cost, active = self._lm_normal(theta, free, s.max_nfev, first, project=True)
             n_valid, n_seen = self.last_counts
             return LevelResult(theta, cost, initial_cost, self.nfev, n_valid / max(n_seen, 1), active)
@@ -681,8 +671,8 @@ class LevelSolver:
         on the GPU with projected bounds, once this process's first-use checks of the reduction and of
         lm.comp have passed (the first level of a process goes the checked way)."""
         s = self.settings
-        return (s.gpu_lm and s.bounds == "projected" and uses_own_lm(s) and bool(_gpu_checked)
-                and bool(_gpu_lm_checked) and not _gpu_lm_failed and not _gpu_unusable
+        return (s.gpu_lm and s.bounds == "projected" and uses_own_lm(s) and GPU_HEALTH.reduction_checked
+                and GPU_HEALTH.lm_checked and not GPU_HEALTH.lm_failed and not GPU_HEALTH.reduction_failed
                 and uses_gpu(s, len(free)) and self.rig.n_params <= GPU_LM_MAX_THETA)
 
     def _solve_on_gpu(self, theta: np.ndarray, free: np.ndarray, min_valid: float, min_texels: int
@@ -768,7 +758,7 @@ class LevelSolver:
 
     def _lm_on_gpu_usable(self, free: np.ndarray) -> bool:
         """Whether this solve's LM steps run on the GPU (gl/lm.py): the gpu path with its reduction in use."""
-        return (self.settings.gpu_lm and not _gpu_lm_failed and self._refs_on_gpu is not None
+        return (self.settings.gpu_lm and not GPU_HEALTH.lm_failed and self._refs_on_gpu is not None
                 and uses_gpu(self.settings, len(free)) and self.rig.n_params <= GPU_LM_MAX_THETA)
 
     def _lm_on_gpu(self, theta: np.ndarray, cols: np.ndarray, max_nfev: int, prime: NormalEquations
@@ -791,17 +781,17 @@ class LevelSolver:
         result = out.theta(problem.cols, problem.scale)
         assert problem.lo is not None and problem.hi is not None
         active = _held_at_bound(problem.cols, out.x, problem.lo, problem.hi, out.held)
-        if not _gpu_lm_checked:
+        if not GPU_HEALTH.lm_checked:
             # once per process: the host's LM from the same start must agree (a driver that miscompiles
             # lm.comp is caught, and the host's LM takes over for the rest of the process)
-            _gpu_lm_checked.append(True)
+            GPU_HEALTH.lm_checked = True
             self.nfev = nfev0
             theta_h, cost_h, active_h = self._lm_normal(base, cols, max_nfev, prime, project=True)
             off = float(np.max(np.abs(theta_h - result) / self.span))
             if off > 1e-3 or not abs(cost_h - out.cost) <= 1e-3 * max(abs(cost_h), 1e-12):
                 log.warning("LM on the GPU disagrees with the host's on %s (controls off by %.1e of their range, "
                             "cost %.6g against %.6g); stepping on the host", renderer_name(), off, out.cost, cost_h)
-                _gpu_lm_failed.append("disagreed with the host's LM")
+                GPU_HEALTH.lm_failed = "disagreed with the host's LM"
                 return theta_h, cost_h, active_h
         self.projector.update_on_gpu(result)  # the mesh where the solve ended (the loop left its last trial)
         return result, out.cost, active
@@ -849,15 +839,9 @@ class LevelSolver:
 
     def _lm_normal(self, theta: np.ndarray, cols: np.ndarray, max_nfev: int, prime: NormalEquations | None,
                    project: bool = False) -> tuple[np.ndarray, float, list[int]]:
-        """Levenberg-Marquardt on the normal equations: Marquardt's diagonal scaling, Nielsen's damping update.
-
-        Stops as MINPACK does: after `max_nfev` evaluations, when a step changes the scaled controls by less
-        than xtol (relative), or when both the actual and the predicted relative reductions of the cost are
-        below ftol. With `project`, every step stays inside the controls' ranges: a control at a bound whose
-        gradient points out of the range is held there for the step, and the step of the others is clipped to
-        the box (its predicted reduction is the clipped step's). Returns theta, its cost and the controls held
-        at a bound by the last step.
-        """
+        """Our LM (solve/lm.py) over the controls `cols` from theta, in the controls' range-scaled units; `prime`
+        is theta's own evaluation, if made. With `project`, every step stays inside the controls' ranges.
+        Returns theta, its cost and the controls held at a bound by the last step."""
         s = self.settings
         scale = self.span[cols]
         base = theta.copy()
@@ -869,54 +853,13 @@ class LevelSolver:
             t[cols] = base[cols] + x * scale
             return t
 
-        x = np.zeros(len(cols))
+        def trial(x: np.ndarray) -> tuple[float, Callable[[], NormalEquations]]:
+            ev = self.evaluate(theta_of(x), cols)
+            return ev.cost, lambda: _in_x_units(ev.complete(), scale)
+
         if prime is not None and prime.jtj.shape == (len(cols), len(cols)):
-            ne, nfev = _in_x_units(prime, scale), 0
+            first, nfev = _in_x_units(prime, scale), 0
         else:
-            ne, nfev = _in_x_units(self.normal_equations(theta_of(x), cols), scale), 1
-        cost = ne.cost
-        diag = np.diag(ne.jtj).copy()
-        floor = 1e-12 * max(float(diag.max(initial=0.0)), 1e-300)
-        d2 = np.maximum(diag, floor)
-        mu, nu = 1e-3, 2.0  # damping relative to the scaled diagonal
-        held = np.zeros(len(cols), dtype=bool)
-        eps = AT_BOUND
-        while nfev < max_nfev:
-            if project:  # at a bound with the descent direction (-J^T r) pointing out: held this step
-                held = ((x <= lo + eps) & (ne.jtr > 0)) | ((x >= hi - eps) & (ne.jtr < 0))
-            step = ~held
-            if not step.any():
-                break
-            try:
-                h = np.zeros(len(cols))
-                h[step] = _solve_damped(ne.jtj, ne.jtr, mu * d2, step)
-            except np.linalg.LinAlgError:
-                if not np.isfinite(mu * nu) or mu > 1e16:
-                    break  # no damping makes the system solvable (non-finite sums): keep the last good x
-                mu, nu = mu * nu, nu * 2
-                continue
-            if project:
-                h = np.clip(x + h, lo, hi) - x
-            dn = np.sqrt(d2)
-            if np.linalg.norm(dn * h) <= s.xtol * (np.linalg.norm(dn * x) + s.xtol):
-                break
-            trial = self.evaluate(theta_of(x + h), cols)
-            nfev += 1
-            predicted = -(2.0 * h @ ne.jtr + h @ ne.jtj @ h)
-            actual = cost - trial.cost
-            rho = actual / predicted if predicted > 0 else -1.0
-            if rho > 0:
-                x = x + h
-                done = actual <= s.ftol * cost and predicted <= s.ftol * cost
-                cost = trial.cost
-                if done or nfev >= max_nfev:
-                    break  # the accepted point's Jacobian is never needed
-                ne = _in_x_units(trial.complete(), scale)
-                d2 = np.maximum(d2, np.diag(ne.jtj))
-                mu *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
-                nu = 2.0
-            else:
-                if abs(actual) <= s.ftol * cost and predicted <= s.ftol * cost:
-                    break  # MINPACK's ftol test on a rejected step: little promised, less found
-                mu, nu = mu * nu, nu * 2
-        return theta_of(x), float(cost), _held_at_bound(cols, x, lo, hi, held)
+            first, nfev = _in_x_units(self.normal_equations(theta_of(np.zeros(len(cols))), cols), scale), 1
+        out = levenberg_marquardt(first, trial, lo, hi, max_nfev, nfev, s.ftol, s.xtol, project)
+        return theta_of(out.x), out.cost, _held_at_bound(cols, out.x, lo, hi, out.held)

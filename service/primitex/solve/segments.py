@@ -139,15 +139,17 @@ def solve_segment(tracker: ShotTracker, segment: Segment, keys: Mapping[int, np.
         # each frame once, from the nearer key (ties: the left one): half the solves of a blend
         near_a = [f for f in seg if f - a <= b - f]
         near_b = [f for f in seg if f - a > b - f]
-        halves = ((a, near_a), (b, near_b[::-1]))
-        for key, order in halves:
-            for f, o in tracker.iter_run(key, np.asarray(keys[key], dtype=np.float64), order, before_frame=check):
+        ka, kb = np.asarray(keys[a], dtype=np.float64), np.asarray(keys[b], dtype=np.float64)
+        halves = ((a, ka, near_a, (b, kb)), (b, kb, near_b[::-1], (a, ka)))
+        for key, theta, order, other in halves:
+            for f, o in tracker.iter_run(key, theta, order, before_frame=check, other_key=other):
                 done[f] = (o.theta, o.stats)
         for f in seg:
             emit(f, *done[f])
         return done
-    fwd = dict(tracker.iter_run(a, np.asarray(keys[a], dtype=np.float64), seg, before_frame=check))
-    bwd = dict(tracker.iter_run(b, np.asarray(keys[b], dtype=np.float64), seg[::-1], before_frame=check))
+    ka, kb = np.asarray(keys[a], dtype=np.float64), np.asarray(keys[b], dtype=np.float64)
+    fwd = dict(tracker.iter_run(a, ka, seg, before_frame=check, other_key=(b, kb)))
+    bwd = dict(tracker.iter_run(b, kb, seg[::-1], before_frame=check, other_key=(a, ka)))
     for f in seg:
         alpha = (f - a) / (b - a)
         theta = (1 - alpha) * fwd[f].theta + alpha * bwd[f].theta

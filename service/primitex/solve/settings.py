@@ -50,6 +50,9 @@ class SolveSettings:
     # weight of the key frame's texture as a second reference (drift); 1.0 with keys set through the camera: head
     # RMSE 0.0213 -> 0.0182, ICT 0.469 -> 0.447 px on the plate against 0.5 (docs/accuracy.md)
     anchor_weight: float = 1.0
+    # between two keys, "both": each frame is compared with both keys' textures (each at anchor_weight) as well as
+    # the frame before; "near": with the key its run starts from only (the earlier behaviour)
+    anchor_keys: str = "near"
     # "projected" (our LM keeps controls in range at every step: those at a bound that the gradient pushes out
     # are held there, the others stepped and the step clipped to the box; the scipy solver does "active-set"
     # instead), "active-set" (lm, then controls past their range fixed at it and the rest solved again),
@@ -98,7 +101,7 @@ class SolveSettings:
     def __post_init__(self) -> None:
         for name, allowed in (("bounds", BOUNDS), ("jacobian", ("analytic", "fd")), ("solver", SOLVERS),
                               ("plate_filter", PLATE_FILTERS),
-                              ("between_keys", BETWEEN_KEYS)):
+                              ("between_keys", BETWEEN_KEYS), ("anchor_keys", ("near", "both"))):
             value = getattr(self, name)
             if value not in allowed:
                 raise ValueError(f"{name} must be one of {', '.join(allowed)}, got {value!r}")

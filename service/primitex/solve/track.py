@@ -274,9 +274,11 @@ class ShotTracker:
     # ---- one frame ------------------------------------------------------------------------------------
     def solve_frame(self, frame: int, init: np.ndarray, previous: dict[int, Reference],
                     anchor: dict[int, Reference] | None, prior: np.ndarray | None,
-                    hold: np.ndarray | None = None) -> FrameOutcome:
+                    hold: np.ndarray | None = None, far_anchors: list[dict[int, Reference]] | None = None
+                    ) -> FrameOutcome:
         """Solve `frame` (its plate must be shown) from `init`, coarse to fine; `hold`: where the directions
-        the plate hardly constrains are kept (the key's controls)."""
+        the plate hardly constrains are kept (the key's controls); `far_anchors`: more key textures to match
+        (a between-keys segment's far key)."""
         t0 = time.perf_counter()
         s = self.settings
         theta = init.copy()
@@ -287,6 +289,8 @@ class ShotTracker:
             refs = [previous[size]]
             if anchor is not None and anchor is not previous and s.anchor_weight > 0:
                 refs.append(replace(anchor[size], weight=s.anchor_weight))
+            for far in (far_anchors or []) if s.anchor_weight > 0 else ():  # a between-keys segment's far key
+                refs.append(replace(far[size], weight=s.anchor_weight))
             solvers.append(LevelSolver(self.rig, self.projector, self._level(size), refs, s, prior, hold))
         rigid_free = np.array([i for i in self.free if self.rig.params[i].rigid is not None], dtype=np.int64)
         if s.pose_first and rigid_free.size and len(rigid_free) < len(self.free):
@@ -334,8 +338,12 @@ class ShotTracker:
 
     def iter_run(self, key_frame: int, key_theta: np.ndarray, frames: list[int],
                  known: Mapping[int, np.ndarray] | None = None, sequence: list[int] | None = None,
-                 before_frame: Callable[[], None] | None = None) -> Iterator[tuple[int, FrameOutcome]]:
+                 before_frame: Callable[[], None] | None = None,
+                 other_key: tuple[int, np.ndarray] | None = None) -> Iterator[tuple[int, FrameOutcome]]:
         """Track `frames` in the given order from a key, yielding (frame, outcome) as each is solved.
+
+        `other_key` (frame, controls): the far key of a between-keys segment; with anchor_keys "both" its
+        texture is a reference of every frame too, so the run knows where it has to arrive.
 
         With `known` (frames already solved) and `sequence` (all frames in travel order), each frame is
         solved against the frame just before it in `sequence` when that one is known, not against the last
@@ -343,13 +351,19 @@ class ShotTracker:
         called before each frame's solve (it may raise to stop the run).
         """
         with single_blas_thread():
-            yield from self._run(key_frame, key_theta, frames, known, sequence, before_frame)
+            yield from self._run(key_frame, key_theta, frames, known, sequence, before_frame, other_key)
 
     def _run(self, key_frame: int, key_theta: np.ndarray, frames: list[int], known: Mapping[int, np.ndarray] | None,
-             sequence: list[int] | None, before_frame: Callable[[], None] | None
-             ) -> Iterator[tuple[int, FrameOutcome]]:
+             sequence: list[int] | None, before_frame: Callable[[], None] | None,
+             other_key: tuple[int, np.ndarray] | None = None) -> Iterator[tuple[int, FrameOutcome]]:
         self._show(key_frame, key_theta)
         self.levels = self.levels_for(key_frame, key_theta)
+        far: list[dict[int, Reference]] = []  # the far key's textures (anchor_keys "both")
+        if other_key is not None and self.settings.anchor_keys == "both":
+            far_frame, far_theta = other_key
+            self._show(far_frame, far_theta)
+            far.append(self.references(np.asarray(far_theta, dtype=np.float64)))
+            self._show(key_frame, key_theta)
         anchor = self.references(key_theta)
         previous, prev_theta, prev_frame = anchor, key_theta, key_frame
         older: np.ndarray | None = None  # the frame before prev, for the motion prediction
@@ -376,7 +390,7 @@ class ShotTracker:
                 guess = prev_theta + self.settings.predict * (prev_theta - older)
                 init = np.clip(guess, self.rig.lower, self.rig.upper)
                 init[list(self.locked)] = prev_theta[list(self.locked)]
-            o = self.solve_frame(f, init, previous, anchor, prev_theta, key_theta)
+            o = self.solve_frame(f, init, previous, anchor, prev_theta, key_theta, far_anchors=far)
             o.stats["from_key"] = key_frame
             previous = self.references(o.theta)
             older, prev_theta, prev_frame = prev_theta, o.theta, f
