@@ -1,5 +1,6 @@
 #version 430
-// The solver's normal equations on the GPU, as Gram matrices (solve/gram.py has the algebra).
+// The solver's normal equations on the GPU, as Gram matrices (solve/metric.py's gram_rows makes the
+// same rows in numpy).
 // For every texel, colour channel c and reference q, one row of
 //   z = [ w dB_c/dtheta / sb_c  (P) | w e_c (3) | w d_c (1) | w hidden_cost if hidden (1) | counted (1) ]
 // with w the texel's weight in q (0 where q does not see it), d_c = a_c / sa_c - b_c / sb_c - shift_c and
@@ -11,12 +12,9 @@ layout(local_size_x = 256) in;
 #include "mesh_common.glsl"
 #include "pose.glsl"
 
-#define CHUNK 16u
+// CHUNK (texels per workgroup step), MAX_COLS (P + 6) and MAX_REFS come from gl/gram.py (GRAM_DEFINES)
 #define LANES 16u                 // threads per texel while building rows
-#define MAX_COLS 72u              // P + 6
-#define MAX_REFS 2u
-#define ENTRIES_PER_THREAD 11u    // 256 * 11 >= 72 * 73 / 2
-#define MAX_RIGID 8
+#define ENTRIES_PER_THREAD ((MAX_COLS * (MAX_COLS + 1u) / 2u + 255u) / 256u)  // 256 threads cover the triangle
 
 struct Texel { uint tri; float b1; float b2; float pad; };
 layout(std430, binding = 3) readonly buffer TexelList { Texel texels[]; };

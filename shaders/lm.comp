@@ -18,50 +18,10 @@ layout(local_size_x = 64) in;
 #define POSE_WRITER
 #include "pose.glsl"
 
-#define MAX_P 66u          // free controls (gram.py MAX_PARAMS)
-#define MAX_THETA 256u     // all the rig's controls
-#define MAX_REFS 2u
-#define N_ARGS 23u         // indirect arguments: draw (5), deform, texels, gram, gram_sum, raster, resolve (3 each)
-
-// state layout in doubles (gl/lm.py has the same numbers)
-#define S_COST 0u
-#define S_MU 1u
-#define S_NU 2u
-#define S_NFEV 3u          // trial evaluations so far
-#define S_DONE 4u
-#define S_FTOL 5u
-#define S_XTOL 6u
-#define S_W_PRIOR 7u
-#define S_W_DEFAULT 8u
-#define S_REF_W 9u         // 2: each reference's weight
-#define S_N_SEEN 11u       // 2: texels each reference sees
-#define S_LAST_VALID 13u   // counts of the last evaluation
-#define S_LAST_SEEN 14u
-#define S_WHY 15u          // why LM stopped: 1 budget, 2 xtol, 3 ftol, 4 all held, 5 no damping helps
-#define S_TRIAL_COST 16u
-#define S_MIN_VALID 17u    // mode 2: the level is skipped below this fraction of valid texels...
-#define S_MIN_TEXELS 18u   // ... or this many
-#define S_INITIAL_COST 19u
-#define S_START_VALID 20u  // counts of the start's evaluation
-#define S_START_SEEN 21u
-#define S_SKIPPED 22u
-#define S_X 32u
-#define S_H (S_X + MAX_P)
-#define S_LO (S_H + MAX_P)
-#define S_HI (S_LO + MAX_P)
-#define S_SCALE (S_HI + MAX_P)
-#define S_D2 (S_SCALE + MAX_P)
-#define S_JTR (S_D2 + MAX_P)
-#define S_HELD (S_JTR + MAX_P)
-#define S_PRIOR (S_HELD + MAX_P)
-#define S_DEFAULT (S_PRIOR + MAX_P)
-#define S_TJTR (S_DEFAULT + MAX_P)
-#define S_LOWER (S_TJTR + MAX_P)  // the free controls' ranges (theta units), for mode 3
-#define S_UPPER (S_LOWER + MAX_P)
-#define S_BASE (S_UPPER + MAX_P)
-#define S_JTJ (S_BASE + MAX_THETA)
-#define S_TJTJ (S_JTJ + MAX_P * MAX_P)
-#define S_A (S_TJTJ + MAX_P * MAX_P)
+// gl/lm.py owns the constants (LM_DEFINES, written in after the #version line) and says what each holds:
+// MAX_P (free controls), MAX_THETA (all the rig's controls), N_ARGS (indirect arguments) and the state
+// buffer's layout in doubles, S_COST ... S_SKIPPED, then the vectors S_X ... S_UPPER, S_BASE and the
+// matrices S_JTJ, S_TJTJ, S_A.
 
 layout(std430, binding = 8) readonly buffer Total { float total[]; };   // [ref][packed upper triangle]
 layout(std430, binding = 13) coherent buffer State { double st[]; };

@@ -4,8 +4,7 @@
 // double precision. The result is what gram.comp reads (binding 16).
 layout(local_size_x = 1) in;
 
-#define MAX_REFS 2u
-#define N_STATS 13u  // w2, then (a, a2, b, b2) x 3 channels
+// MAX_REFS and N_STATS (w2, then (a, a2, b, b2) x 3 channels) come from gl/gram.py (STATS_DEFINES)
 
 layout(std430, binding = 8) readonly buffer Stats { float stats[]; };   // [ref][stat]
 layout(std430, binding = 16) writeonly buffer Scales { float scales[]; };  // [ref][inv_sa, inv_sb, shift]

@@ -5,8 +5,7 @@
 // the samples. Workgroup sums in shared memory; gram_sum.comp adds the workgroups.
 layout(local_size_x = 256) in;
 
-#define MAX_REFS 2u
-#define N_STATS 13u  // w2, then (a, a2, b, b2) x 3 channels
+// MAX_REFS and N_STATS (w2, then (a, a2, b, b2) x 3 channels) come from gl/gram.py (STATS_DEFINES)
 
 layout(std430, binding = 4) readonly buffer Samples { float samples[]; };      // texels.comp's 16 floats
 layout(std430, binding = 6) readonly buffer Refs { vec4 refs[]; };             // [ref][texel]: a.rgb, weight

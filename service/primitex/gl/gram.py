@@ -20,13 +20,16 @@ from .context import activate
 from .programs import compute, mark_uniforms, uniforms_hold
 from .projector import Projector, ProjectorError, TexelSet
 
-MAX_COLS = 72  # P + 6, as compiled into gram.comp
+MAX_COLS = 72  # P + 6
 MAX_PARAMS = MAX_COLS - 6
 MAX_REFS = 2
 MAX_RIGID = pose.MAX_RIGID
 CHUNK = 16  # texels per workgroup step
 EXTRA_COLS = 6  # e_r, e_g, e_b, d, hidden, count
 N_STATS = 13  # texstats.comp: w^2, then (a, a^2, b, b^2) per channel
+# the constants compiled into the shaders (programs.compute writes them in: the .comp files do not declare them)
+GRAM_DEFINES = {"MAX_COLS": MAX_COLS, "MAX_REFS": MAX_REFS, "CHUNK": CHUNK}  # gram.comp
+STATS_DEFINES = {"MAX_REFS": MAX_REFS, "N_STATS": N_STATS}  # texstats.comp, sigmas.comp
 
 
 _owners = itertools.count(1)
@@ -47,9 +50,9 @@ class GramReducer:
         self.projector, self.texels = projector, texels
         self.ctx: moderngl.Context = projector.ctx
         activate(self.ctx)
-        self._gram = compute(self.ctx, "gram.comp")
+        self._gram = compute(self.ctx, "gram.comp", GRAM_DEFINES)
         self._sum = compute(self.ctx, "gram_sum.comp")
-        self._texstats = compute(self.ctx, "texstats.comp")
+        self._texstats = compute(self.ctx, "texstats.comp", STATS_DEFINES)
         self._stats: tuple[moderngl.Buffer, moderngl.Buffer] | None = None
         n = texels.n
         # [slot][texel][xyz]: consecutive texels of one control are adjacent
@@ -238,7 +241,7 @@ class GramReducer:
         total = self._texture_stats_pass()
         prog = self._sigmas
         if prog is None:
-            prog = self._sigmas = compute(self.ctx, "sigmas.comp")
+            prog = self._sigmas = compute(self.ctx, "sigmas.comp", STATS_DEFINES)
         prog["n_refs"].value = self.n_refs
         total.bind_to_storage_buffer(8)
         self._scales.bind_to_storage_buffer(16)

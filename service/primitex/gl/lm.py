@@ -25,12 +25,18 @@ from .gram import MAX_PARAMS, GramReducer
 from .programs import ShaderError, compute, mark_uniforms, uniforms_hold
 from .projector import Projector, ProjectorError
 
-MAX_THETA = 256  # lm.comp's MAX_THETA
+MAX_THETA = 256  # all the rig's controls
 _owners = itertools.count(1)
-# state layout in doubles: lm.comp's S_* constants
+# lm.comp's state buffer, in doubles (LM_DEFINES writes this layout into the shader). S_NFEV: trial evaluations
+# so far; S_REF_W, S_N_SEEN: 2 each, each reference's weight and the texels it sees; S_LAST_VALID, S_LAST_SEEN:
+# the counts of the last evaluation; S_WHY: why LM stopped (WHY's codes); S_MIN_VALID, S_MIN_TEXELS: mode 2
+# skips the level below this fraction of valid texels or this many; S_START_VALID, S_START_SEEN: the counts of
+# the start's evaluation.
 S_COST, S_MU, S_NU, S_NFEV, S_DONE, S_FTOL, S_XTOL, S_W_PRIOR, S_W_DEFAULT = range(9)
 S_REF_W, S_N_SEEN, S_LAST_VALID, S_LAST_SEEN, S_WHY, S_TRIAL_COST = 9, 11, 13, 14, 15, 16
 S_MIN_VALID, S_MIN_TEXELS, S_INITIAL_COST, S_START_VALID, S_START_SEEN, S_SKIPPED = 17, 18, 19, 20, 21, 22
+# then MAX_PARAMS doubles per vector (lower, upper: the free controls' ranges in theta units, for mode 3), the
+# MAX_THETA base controls and three MAX_PARAMS^2 matrices
 S_X = 32
 _VECTORS = ("x", "h", "lo", "hi", "scale", "d2", "jtr", "held", "prior", "default", "tjtr", "lower", "upper")
 _AT = {name: S_X + i * MAX_PARAMS for i, name in enumerate(_VECTORS)}
@@ -39,9 +45,20 @@ S_JTJ = S_BASE + MAX_THETA
 S_TJTJ = S_JTJ + MAX_PARAMS * MAX_PARAMS
 S_A = S_TJTJ + MAX_PARAMS * MAX_PARAMS
 N_STATE = S_A + MAX_PARAMS * MAX_PARAMS
-# draw command (5 uints), then deform, texels, gram, gram_sum, shadow raster, shadow resolve workgroups (3 each)
+# indirect arguments: the draw command (5 uints), then deform, texels, gram, gram_sum, shadow raster, shadow
+# resolve workgroups (3 each); lm.comp zeroes them once LM has stopped
 N_ARGS = 23
 ARG_DRAW, ARG_DEFORM, ARG_TEXELS, ARG_GRAM, ARG_SUM, ARG_RASTER, ARG_RESOLVE = 0, 5, 8, 11, 14, 17, 20
+
+
+def _defines() -> dict[str, int]:
+    """lm.comp's compile-time constants: the limits, then the state layout (every S_* above, a base per vector)."""
+    scalars = {name: value for name, value in globals().items() if name.startswith("S_")}
+    vectors = {f"S_{name.upper()}": at for name, at in _AT.items()}
+    return {"MAX_P": MAX_PARAMS, "MAX_THETA": MAX_THETA, "N_ARGS": N_ARGS, **scalars, **vectors}
+
+
+LM_DEFINES = _defines()  # programs.compute writes them into lm.comp, which does not declare them itself
 WHY = {0: "running", 1: "evaluation budget", 2: "xtol", 3: "ftol", 4: "every control held at a bound",
        5: "no damping makes the system solvable", 6: "too few valid texels at the start"}
 
@@ -114,7 +131,7 @@ class GpuLevelLM:
             raise ProjectorError(f"the GPU's LM takes rigs of up to {MAX_THETA} controls, this one has {rig.n_params}")
         self.projector, self.ctx = projector, projector.ctx
         activate(self.ctx)
-        self._prog = compute(self.ctx, "lm.comp")  # ShaderError where the driver cannot build it
+        self._prog = compute(self.ctx, "lm.comp", LM_DEFINES)  # ShaderError where the driver cannot build it
         self._state = self.ctx.buffer(reserve=8 * N_STATE)
         mix = np.ascontiguousarray(rig.target_mix, dtype=np.float32)
         self._mix = self.ctx.buffer(mix.tobytes() if mix.size else b"\0" * 16)

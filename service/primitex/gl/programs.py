@@ -1,14 +1,23 @@
-"""Shader loading: GLSL sources from the `shaders/` folder (shipped as primitex.shaders), one cache."""
+"""Shader loading: GLSL sources from the `shaders/` folder (shipped as primitex.shaders), one cache per context.
+
+Constants that the host and a shader must agree on are owned by Python: the module that drives a shader passes
+them as `defines`, and they are written into the source after its `#version` line (as pyrender's
+ShaderProgramCache does), so the .comp file never declares them itself. `#include "file.glsl"` lines are
+resolved by moderngl from `ctx.includes`, which holds every .glsl file of the folder (one level of includes).
+"""
 
 from __future__ import annotations
 
-import re
+from collections.abc import Callable, Mapping
 from functools import cache
 from importlib import resources
+from typing import TypeVar
 
 import moderngl
 
-_INCLUDE = re.compile(r'^\s*#include\s+"([^"]+)"\s*$', re.MULTILINE)
+Defines = Mapping[str, int | str]  # an int is written as a GLSL uint ("66u"), a str as it stands
+_CACHE = "primitex.programs"  # the key of this module's cache in ctx.extra
+_P = TypeVar("_P", moderngl.Program, moderngl.ComputeShader)
 
 
 class ShaderError(RuntimeError):
@@ -16,46 +25,67 @@ class ShaderError(RuntimeError):
 
 
 @cache
-def shader_source(name: str) -> str:
-    """The text of shaders/<name> with `#include "file"` lines expanded (one level is all we use)."""
+def _file_text(name: str) -> str:
     try:
-        text = resources.files("primitex.shaders").joinpath(name).read_text()
+        return resources.files("primitex.shaders").joinpath(name).read_text()
     except FileNotFoundError:
         raise ShaderError(f"shader {name!r} not found in primitex.shaders") from None
 
-    def expand(m: re.Match[str]) -> str:
-        return shader_source(m.group(1))
 
-    return _INCLUDE.sub(expand, text)
+def define_lines(defines: Defines) -> str:
+    """`#define NAME VALUE` lines, one per entry, in the mapping's order."""
+    return "".join(f"#define {k} {f'{v}u' if isinstance(v, int) else v}\n" for k, v in defines.items())
 
 
-_programs: dict[tuple[int, tuple[str, ...]], moderngl.Program | moderngl.ComputeShader] = {}
+def shader_source(name: str, defines: Defines | None = None) -> str:
+    """The text of shaders/<name> as it is compiled: `defines` placed right after its `#version` line."""
+    text = _file_text(name)
+    if not defines:
+        return text
+    head, sep, body = text.partition("\n")
+    if not head.startswith("#version"):
+        raise ShaderError(f"shader {name!r} must begin with its #version line to take defines")
+    return head + sep + define_lines(defines) + body
+
+
+def include_names() -> list[str]:
+    """The .glsl files that shaders may `#include`."""
+    return sorted(f.name for f in resources.files("primitex.shaders").iterdir() if f.name.endswith(".glsl"))
+
+
+def _cache(ctx: moderngl.Context) -> dict[tuple[object, ...], moderngl.Program | moderngl.ComputeShader]:
+    """This context's programs, kept on the context itself (an id(ctx) key could be reused by a later context);
+    the first call also gives the context the include files."""
+    if ctx.extra is None:
+        ctx.extra = {}
+    programs = ctx.extra.get(_CACHE)
+    if programs is None:
+        for inc in include_names():
+            ctx.includes[inc] = _file_text(inc)
+        programs = ctx.extra[_CACHE] = {}
+    return programs
+
+
+def _build(ctx: moderngl.Context, key: tuple[object, ...], what: str, make: Callable[[], _P]) -> _P:
+    programs = _cache(ctx)
+    if key not in programs:
+        try:
+            programs[key] = make()
+        except (moderngl.Error, KeyError) as e:  # KeyError: moderngl's "cannot include" for an unknown file
+            raise ShaderError(f"{what}: {e}") from None
+    return programs[key]  # type: ignore[return-value]
 
 
 def program(ctx: moderngl.Context, vertex: str, fragment: str | None = None) -> moderngl.Program:
     """A linked program from shader files, cached per context."""
-    key = (id(ctx), (vertex, fragment or ""))
-    if key not in _programs:
-        try:
-            _programs[key] = ctx.program(
-                vertex_shader=shader_source(vertex),
-                fragment_shader=shader_source(fragment) if fragment else None,
-            )
-        except moderngl.Error as e:
-            raise ShaderError(f"{vertex} + {fragment}: {e}") from None
-    return _programs[key]  # type: ignore[return-value]
+    return _build(ctx, ("program", vertex, fragment or ""), f"{vertex} + {fragment}", lambda: ctx.program(
+        vertex_shader=shader_source(vertex), fragment_shader=shader_source(fragment) if fragment else None))
 
 
-def compute(ctx: moderngl.Context, name: str) -> moderngl.ComputeShader:
-    """A compute shader from a .comp file, cached per context."""
-    key = (id(ctx), (name,))
-    if key not in _programs:
-        try:
-            _programs[key] = ctx.compute_shader(shader_source(name))
-        except moderngl.Error as e:
-            raise ShaderError(f"{name}: {e}") from None
-    return _programs[key]  # type: ignore[return-value]
-
+def compute(ctx: moderngl.Context, name: str, defines: Defines | None = None) -> moderngl.ComputeShader:
+    """A compute shader from a .comp file with the host's `defines`, cached per context and defines."""
+    key = ("compute", name, tuple((defines or {}).items()))
+    return _build(ctx, key, name, lambda: ctx.compute_shader(shader_source(name, defines)))
 
 
 def uniforms_hold(prog: moderngl.Program | moderngl.ComputeShader, group: str, key: object) -> bool:
