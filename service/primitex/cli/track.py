@@ -1,0 +1,521 @@
+"""`primitex track`: solve a shot from its keys and write the result JSON.
+
+`run_track` is three steps: `validate` loads and checks every input before any solve, `plan` decides what an
+earlier result at --out lets this run keep, and `solve_and_write` tracks the rest, rewriting the result as it
+grows.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, TextIO
+
+import numpy as np
+
+from ..camera import CameraFile
+from .common import (
+    CLIError,
+    add_rig_and_camera,
+    check_out,
+    err,
+    parse_frames,
+    parse_key,
+    parse_levels,
+    read_params,
+    user_errors,
+    write_json_atomic,
+)
+
+if TYPE_CHECKING:
+    from ..camera import Camera
+    from ..plates import PlateSequence
+    from ..rig.model import Rig
+    from ..solve.settings import SolveSettings
+    from ..solve.track import TrackResult
+    from ._tracker import RecordingTracker
+
+WRITE_EVERY_S = 2.0  # the result JSON is rewritten at most this often while a shot is solved (and at the end)
+
+
+HELP = "solve the rig controls of a plate sequence from keyed frames"
+DESCRIPTION = ("Solve every frame's rig controls from one or more keyed frames; writes the "
+               "result JSON (rewritten as frames are solved; a rerun resumes).")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The `track` command's arguments."""
+    add_rig_and_camera(parser, "camera JSON (per-frame overrides for moving cameras)")
+    parser.add_argument("--plates", required=True, help="plate pattern, e.g. 'DIR/plate.####.exr'")
+    parser.add_argument("--frames", required=True, help="frame range, e.g. 1001-1100, 1001-1100x2, 1001,1005,1010-1020")
+    parser.add_argument("--key", action="append", metavar="FRAME=KEY.json",
+                    help="a keyed frame and its params JSON (repeat for several keys)")
+    parser.add_argument("--levels", help="pyramid texture sizes, coarse to fine (default 256,512,1024,2048)")
+    parser.add_argument("--mask", help="texture-space mask: an image or a mask JSON")
+    parser.add_argument("--lock", help="comma-separated controls to keep at their key values")
+    parser.add_argument("--jacobian", choices=("analytic", "fd"), help="Jacobian: analytic (default) or fd")
+    parser.add_argument("--solver", choices=("auto", "gpu", "cpu", "scipy"),
+                    help="where the normal equations are summed and LM runs: gpu (compute shader), cpu (numpy), "
+                    "scipy (numpy + scipy's MINPACK, the reference); auto (default): gpu on a hardware GPU, cpu on "
+                    "llvmpipe")
+    parser.add_argument("--robust", type=float, metavar="C",
+                    help="robust texel weights 1/sqrt(1 + r^2/C^2) (off by default; 0.5 for lit rigs whose shading "
+                    "changes on moving lips: docs/accuracy.md)")
+    parser.add_argument("--plate-colorspace", help="convert plates from this colourspace to linear (OCIO name)")
+    parser.add_argument("--refine-keys", action="store_true",
+                    help="line the keys up with their plates first: refine the camera (position, rotation, focal "
+                         "length) from the keys' outlines and eye and mouth openings against the plates' edges, "
+                         "solve through it and write it into the result ('camera')")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--out", required=True, help="result JSON")
+
+
+def run(args: argparse.Namespace) -> int:
+    """`primitex track`: solve a shot from its keys; write the result JSON."""
+    check_out(args.out)
+    keys: dict[int, Path] = {}
+    for spec in args.key or []:
+        f, p = parse_key(spec)
+        if f in keys:
+            raise CLIError(f"--key: frame {f} is keyed twice ({keys[f]} and {p})")
+        keys[f] = p
+    req = TrackRequest(
+        rig=Path(args.rig), camera=Path(args.camera), plates=args.plates, frames=parse_frames(args.frames), keys=keys,
+        out=Path(args.out), levels=parse_levels(args.levels) if args.levels is not None else None,
+        mask=Path(args.mask) if args.mask else None,
+        lock=tuple(n.strip() for n in (args.lock or "").split(",") if n.strip()),
+        jacobian=args.jacobian, solver=args.solver, robust=args.robust, colorspace=args.plate_colorspace,
+        progress=not args.no_progress, refine_keys=args.refine_keys,
+    )
+    summary = run_track(req)
+    report(summary, sys.stdout, sys.stderr)
+    return 0
+
+
+@dataclass
+class TrackRequest:
+    """Everything `primitex track` needs (what its command line names)."""
+
+    rig: Path
+    camera: Path
+    plates: str
+    frames: list[int]
+    keys: dict[int, Path]
+    out: Path
+    levels: tuple[int, ...] | None = None
+    mask: Path | None = None
+    lock: tuple[str, ...] = ()
+    jacobian: str | None = None
+    solver: str | None = None
+    robust: float | None = None
+    colorspace: str | None = None
+    settings: SolveSettings | None = None
+    progress: bool = True
+    refine_keys: bool = False
+
+
+@dataclass
+class TrackSummary:
+    """What a track run did: the result, what was kept and solved, warnings, timing."""
+
+    result: TrackResult
+    rig: Rig
+    cameras: Any  # the camera file, or the tracker's refined cameras (same .camera(frame) interface)
+    plates: PlateSequence
+    settings: SolveSettings
+    out: Path
+    kept: list[int] = field(default_factory=list)
+    solved: list[int] = field(default_factory=list)
+    seconds: float = 0.0
+    warnings: dict[int, list[str]] = field(default_factory=dict)
+    key_warnings: list[str] = field(default_factory=list)
+    refined: str = ""  # what --refine-keys changed in the camera, when it ran
+
+    @property
+    def seconds_per_frame(self) -> float:
+        """Wall-clock solve time per frame solved in this run."""
+        return self.seconds / max(len(self.solved), 1)
+
+
+def run_track(req: TrackRequest, stdout: TextIO | None = None, stderr: TextIO | None = None) -> TrackSummary:
+    """`primitex track`'s work: validate everything, check the plates, solve the shot, write the result JSON.
+
+    The result is rewritten atomically while frames are solved (and whatever is solved is written when a
+    later frame fails or the run is interrupted); an earlier result at `req.out` for the same controls and
+    keys is resumed from.
+    """
+    out_s = stdout or sys.stdout
+    err_s = stderr or sys.stderr
+    inputs = validate(req)
+    return solve_and_write(inputs, plan(inputs, out_s, err_s), out_s, err_s)
+
+
+# ---- validate ---------------------------------------------------------------------------------------------
+class WatchedCameras(CameraFile):
+    """A camera file whose .last_frame is the last frame .camera() was asked for: it names the frame a failure
+    in the middle of a solve happened at."""
+
+    last_frame: int | None = None
+
+    @classmethod
+    def watch(cls, cameras: CameraFile) -> WatchedCameras:
+        """`cameras` watched."""
+        return cls(cameras.base, cameras.frames, cameras.source)
+
+    def camera(self, frame: int | None = None) -> Camera:
+        """The camera of `frame` (the base camera for None), remembered as the last asked for."""
+        self.last_frame = frame
+        return super().camera(frame)
+
+
+class TrackerSlot:
+    """The tracker of a run, made after the inputs that ask for it (the mask's per-level weights)."""
+
+    def __init__(self) -> None:
+        self.tracker: RecordingTracker | None = None
+
+    def get(self) -> RecordingTracker:
+        """The run's tracker (once solve_and_write has made it)."""
+        assert self.tracker is not None, "the tracker is made before any level is solved"
+        return self.tracker
+
+
+@dataclass
+class TrackInputs:
+    """A request's inputs, loaded and checked: nothing here is solved yet."""
+
+    req: TrackRequest
+    frames: list[int]
+    rig: Rig
+    keys: dict[int, np.ndarray]
+    cameras: WatchedCameras
+    plates: PlateSequence
+    settings: SolveSettings
+    mask: Callable[[int], np.ndarray] | None
+    slot: TrackerSlot
+
+
+def validate(req: TrackRequest) -> TrackInputs:
+    """Load and check the rig, keys, locks, camera, plates and settings of a request, before any solve."""
+    from ..camera import CameraError
+    from ..plates import PlateSequence, format_frames
+    from ..rig import load_rig
+    from ..solve.jobs import mask_function
+    from ..solve.track import TrackError
+
+    frames = sorted(set(req.frames))
+    if not frames:
+        raise CLIError("--frames is empty")
+    rig = load_rig(req.rig)
+
+    # keys, locks
+    if not req.keys:
+        raise TrackError("no key: give at least one keyed frame (--key FRAME=KEY.json)")
+    keys = {f: read_params(p, rig, f"key {f}") for f, p in sorted(req.keys.items())}
+    outside = [f for f in keys if f not in frames]
+    if outside:
+        raise TrackError(f"key frame {', '.join(map(str, outside))} ({req.keys[outside[0]]}) is outside the frame "
+                         f"range {format_frames(frames)}")
+    unknown = [n for n in req.lock if n not in rig.param_names]
+    if unknown:
+        raise TrackError(f"--lock names unknown control(s) {', '.join(map(repr, unknown))}; the rig's controls are "
+                         f"{', '.join(rig.param_names)}")
+    if req.lock and set(req.lock) >= set(rig.param_names):
+        raise TrackError("--lock locks every control: nothing is left to solve")
+
+    # camera, plates (all checked before any solve)
+    cameras = WatchedCameras.watch(CameraFile.load(req.camera))
+    plates = PlateSequence(req.plates, frames, req.colorspace)
+    plates.check()
+    w, h = plates.resolution
+    for f in frames:
+        cam = cameras.camera(f)
+        if cam.resolution != (w, h):
+            raise CLIError(f"camera {req.camera} (frame {f}) is {cam.width}x{cam.height} but the plates "
+                           f"{plates.pattern.name} are {w}x{h}")
+    for f, th in keys.items():
+        try:
+            cameras.camera(f).check_sees(rig.deform(th), f"the rig at key frame {f}")
+        except CameraError as exc:
+            raise CameraError(f"camera {req.camera} (frame {f}): {exc}") from None
+    # a frame whose camera sees nothing of the rig (posed as its nearest key) cannot be solved: say so now
+    blind = []
+    posed = {k: rig.deform(th) for k, th in keys.items()}
+    for f in frames:
+        nearest = min(keys, key=lambda k: (abs(k - f), k))
+        try:
+            cameras.camera(f).check_sees(posed[nearest])
+        except CameraError:
+            blind.append(f)
+    if blind:
+        raise CameraError(f"camera {req.camera} sees none of the rig at frame(s) {format_frames(blind)} (posed as "
+                          "the nearest key): check the per-frame world_from_camera overrides")
+
+    settings = _settings(req)
+    slot = TrackerSlot()
+    mask = mask_function(req.mask, rig, slot.get) if req.mask is not None else None
+    return TrackInputs(req, frames, rig, keys, cameras, plates, settings, mask, slot)
+
+
+def _settings(req: TrackRequest) -> SolveSettings:
+    """The request's solve settings: its SolveSettings (or the defaults) with the command line's overrides."""
+    from ..solve.settings import SOLVERS, SolveSettings
+
+    settings = req.settings or SolveSettings()
+    if req.levels is not None:
+        settings = replace(settings, levels=parse_levels(req.levels))
+    if req.jacobian is not None:
+        if req.jacobian not in ("analytic", "fd"):
+            raise CLIError(f"--jacobian {req.jacobian!r}: use analytic or fd")
+        settings = replace(settings, jacobian=req.jacobian)
+    if req.solver is not None:
+        if req.solver not in SOLVERS:
+            raise CLIError(f"--solver {req.solver!r}: use {', '.join(SOLVERS)}")
+        settings = replace(settings, solver=req.solver)
+    if req.robust is not None:
+        if not req.robust >= 0:
+            raise CLIError(f"--robust {req.robust!r}: use 0 (off) or a positive scale, e.g. 0.5")
+        settings = replace(settings, robust_c=float(req.robust))
+    if req.refine_keys:
+        settings = replace(settings, refine_keys=True)
+    return settings
+
+
+# ---- plan -------------------------------------------------------------------------------------------------
+@dataclass
+class TrackPlan:
+    """What this run keeps from an earlier result at --out, and what is left to solve."""
+
+    out: Path
+    kept: list[int]  # frames kept from the earlier result
+    final: dict[int, np.ndarray]  # the keys and the kept frames (solved frames join as they become final)
+    stats: dict[int, dict[str, Any]]
+    todo: list[int]  # the frames to solve
+    n_solves: int  # frame solves that makes (a frame between two keys is solved from both)
+
+    def keep(self) -> dict[int, np.ndarray]:
+        """The kept frames' controls, for the tracker."""
+        return {f: self.final[f] for f in self.kept}
+
+
+def _resumable(out: Path, rig: Rig, keys: dict[int, np.ndarray], frames: list[int]
+               ) -> tuple[dict[int, np.ndarray], dict[int, Any], str]:
+    """Frames of an earlier result at `out` that this run can keep, their stats, and a note for the user.
+
+    Kept only when the result is for the same controls and the same keys (frames and values).
+    """
+    from ..export import ExportError, load_result
+
+    if not out.exists():
+        return {}, {}, ""
+    try:
+        old = load_result(out)
+    except ExportError as exc:
+        raise CLIError(f"--out {out} exists but is not a primitex result ({exc}); remove it or pick another --out"
+                       ) from None
+    if old.params != rig.param_names:
+        return {}, {}, f"{out} holds a result for other controls: solving from scratch and replacing it"
+    old_keys = {f for f, s in old.stats.items() if isinstance(s, dict) and s.get("key")}
+    same = old_keys == set(keys) and all(
+        f in old.frames and np.allclose(rig.params_from_dict(old.frames[f]), th, rtol=0, atol=1e-9)
+        for f, th in keys.items())
+    if not same:
+        return {}, {}, f"{out} holds a result from other keys: solving from scratch and replacing it"
+    wanted = set(frames) - set(keys)
+    already = {f: rig.params_from_dict(v) for f, v in old.frames.items() if f in wanted}
+    return already, {f: old.stats.get(f, {}) for f in already}, ""
+
+
+def plan(inputs: TrackInputs, out_s: TextIO, err_s: TextIO) -> TrackPlan:
+    """The frames an earlier result at --out lets this run keep, and those left to solve (said on the streams).
+
+    Frames before the first key and after the last are each solved from one key, so a frame there is final as
+    soon as it is solved: of those, the already-solved run that joins the key is kept, and the tracker goes on
+    from its last frame (still anchored to the key). A segment between two keys is kept only when complete,
+    since it is blended from both ends.
+    """
+    from ..plates import format_frames
+
+    frames, keys = inputs.frames, inputs.keys
+    out = Path(inputs.req.out)
+    already, old_stats, note = _resumable(out, inputs.rig, keys, frames)
+    if note:
+        print(note, file=err_s)
+    kf = sorted(keys)
+    before = [f for f in frames if f < kf[0]][::-1]
+    after = [f for f in frames if f > kf[-1]]
+    kept: list[int] = []
+    for order in (before, after):
+        n = 0
+        while n < len(order) and order[n] in already:
+            n += 1
+        kept += order[:n]
+    n_segment = 0
+    for a, b in zip(kf[:-1], kf[1:], strict=False):
+        seg = [f for f in frames if a < f < b]
+        if seg and all(f in already for f in seg):
+            kept += seg
+        else:
+            n_segment += len(seg)
+    kept.sort()
+    final: dict[int, np.ndarray] = dict(keys)
+    stats: dict[int, dict[str, Any]] = {f: {"key": True} for f in keys}
+    for f in kept:
+        final[f] = already[f]
+        stats[f] = {**(old_stats.get(f) or {}), "kept": True}
+    if kept:
+        print(f"resuming {out}: kept {len(kept)} frame(s) already solved ({format_frames(kept)}); "
+              "delete it to solve them again", file=out_s)
+    todo = [f for f in frames if f not in final]
+    lo, hi = min(keys), max(keys)
+    n_solves = len([f for f in todo if f < lo or f > hi]) + 2 * n_segment
+    return TrackPlan(out, kept, final, stats, todo, n_solves)
+
+
+# ---- solve and write --------------------------------------------------------------------------------------
+class ResultWriter:
+    """The result JSON at `out`, rewritten atomically at most every WRITE_EVERY_S while frames are solved."""
+
+    def __init__(self, out: Path, current: Callable[[], TrackResult]):
+        self.out, self._current = out, current
+        self._last = time.monotonic()
+        self.dirty = False  # frames became final since the last write
+
+    def write(self, result: TrackResult | None = None, force: bool = False) -> None:
+        """Write `result` (default: the current one) when forced, or when it changed and the interval is over."""
+        if not (force or (self.dirty and time.monotonic() - self._last >= WRITE_EVERY_S)):
+            return
+        write_json_atomic(self.out, (result or self._current()).to_json())
+        self._last = time.monotonic()
+        self.dirty = False
+
+
+class ShotRun:
+    """The solve-and-write step of one track: its tracker, progress bar and the result as it grows."""
+
+    def __init__(self, inputs: TrackInputs, plan: TrackPlan, err_s: TextIO):
+        from tqdm import tqdm
+
+        from ._tracker import RecordingTracker
+
+        self.inputs, self.plan = inputs, plan
+        self.lo, self.hi = min(inputs.keys), max(inputs.keys)
+        self.writer = ResultWriter(plan.out, self.current)
+        self.bar = tqdm(total=plan.n_solves, desc="track", unit="frame", file=err_s,
+                        disable=not inputs.req.progress or plan.n_solves == 0, dynamic_ncols=True)
+        self.tracker = RecordingTracker(inputs.rig, inputs.cameras, inputs.plates, inputs.settings, mask=inputs.mask,
+                                        locked=tuple(inputs.req.lock), progress=self.on_progress)
+        inputs.slot.tracker = self.tracker
+
+    def current(self) -> TrackResult:
+        """The result so far: the keys, the kept frames and the frames already final."""
+        from ..solve.track import TrackResult
+
+        p, t = self.plan, self.tracker
+        return TrackResult(self.inputs.rig.param_names, dict(p.final), dict(p.stats), dict(t.key_checks),
+                           t.refined_camera)
+
+    def on_progress(self, frame: int, st: dict[str, Any]) -> None:
+        """The tracker solved `frame`: advance the bar; a frame solved from one key is final, so write it."""
+        cost = st.get("cost") or {}
+        valid = st.get("valid_fraction") or {}
+        post: dict[str, Any] = {"frame": frame}
+        if cost:
+            post["cost"] = f"{list(cost.values())[-1]:.3g}"
+        if valid:
+            post["valid"] = f"{list(valid.values())[-1]:.0%}"
+        self.bar.set_postfix(post, refresh=False)
+        self.bar.update(1)
+        if (frame < self.lo or frame > self.hi) and frame in self.tracker.last:  # solved from one key: final now
+            self.plan.final[frame] = self.tracker.last[frame]
+            self.plan.stats[frame] = st
+            self.writer.dirty = True
+            self.writer.write()
+
+
+def solve_and_write(inputs: TrackInputs, plan: TrackPlan, out_s: TextIO, err_s: TextIO) -> TrackSummary:
+    """Check the keys (and refine the camera), solve the frames left to solve and write the result JSON."""
+    cameras, settings, out, final, stats = inputs.cameras, inputs.settings, plan.out, plan.final, plan.stats
+    shot = ShotRun(inputs, plan, err_s)
+    tracker = shot.tracker
+    t0 = time.perf_counter()
+    cameras.last_frame = None
+    try:
+        # the key check (and --refine-keys) first, so that its warnings come before the frames
+        tracker.prepare_keys(inputs.keys)
+        if settings.refine_keys:
+            print(f"refined the camera from the keys ({refined_text(cameras, tracker.cameras)}); solving through it "
+                  f"(written into {out} as 'camera')", file=out_s)
+        for w in tracker.key_warnings:
+            err(f"warning: {w}", err_s)
+        result = tracker.track(inputs.frames, inputs.keys, already=plan.keep()) if plan.todo else None
+    except BaseException as exc:
+        shot.bar.close()
+        n_done = len([f for f in plan.todo if f in final])
+        if n_done:
+            shot.writer.write(force=True)
+            print(f"{out}: kept the {len(final)} frame(s) solved so far ({n_done} in this run); "
+                  "run the same command again to resume", file=err_s)
+        where = cameras.last_frame
+        if isinstance(exc, user_errors()) and where is not None and f"frame {where}" not in str(exc):
+            raise CLIError(f"frame {where}: {exc}") from exc  # name the frame the failure happened at
+        raise
+    finally:
+        shot.bar.close()
+        seconds = time.perf_counter() - t0
+        try:
+            tracker.projector.release()
+        except Exception:  # noqa: BLE001 - releasing GL objects must not mask the real error
+            pass
+    if result is None:
+        # nothing left to solve: the keys were still checked (and the camera refined) for the result JSON
+        result = shot.current()
+    for f in plan.kept:  # the tracker marks kept frames its own way ({"kept": True}): keep their earlier stats
+        result.frames[f] = final[f]
+        result.stats[f] = stats[f]
+    result.frames = dict(sorted(result.frames.items()))
+    result.stats = dict(sorted(result.stats.items()))
+    shot.writer.write(result, force=True)
+    solved = [f for f in plan.todo if f in result.frames]
+    warnings = {f: ws for f in solved if (ws := _frame_warnings(result.stats.get(f) or {}))}
+    return TrackSummary(result, inputs.rig, getattr(tracker, "cameras", cameras), inputs.plates, settings, out,
+                        plan.kept, solved, seconds, warnings, list(tracker.key_warnings),
+                        refined_text(cameras, tracker.cameras) if settings.refine_keys else "")
+
+
+def _frame_warnings(stats: dict[str, Any]) -> list[str]:
+    out = list(stats.get("warnings", []) or [])
+    back = stats.get("backward")
+    if isinstance(back, dict):
+        out += [f"(backward) {w}" for w in back.get("warnings", []) or []]
+    return out
+
+
+def refined_text(given: Any, refined: Any) -> str:
+    """What --refine-keys changed in the camera (base camera): focal length, position, rotation."""
+    a, b = given.camera(), refined.camera()
+    turn = np.degrees(np.arccos(np.clip((np.trace(a.world_from_camera[:3, :3].T @ b.world_from_camera[:3, :3]) - 1) / 2,
+                                        -1.0, 1.0)))
+    return (f"focal length {100 * (b.fx / a.fx - 1):+.2f}%, moved {1000 * np.linalg.norm(b.position - a.position):.1f} "
+            f"mm, turned {turn:.2f} deg")
+
+
+def report(summary: TrackSummary, out_s: TextIO, err_s: TextIO) -> None:
+    """The end of a track run on the streams: the warnings, then what was solved, kept and written."""
+    if summary.key_warnings:
+        err(f"warning: {len(summary.key_warnings)} key(s) do not line up with their plates or could not be "
+            f"checked (see 'keys' in {summary.out})", err_s)
+    for f, ws in sorted(summary.warnings.items()):
+        for w in ws:
+            err(f"warning: frame {f}: {w}", err_s)
+    if summary.warnings:
+        err(f"warning: {len(summary.warnings)} frame(s) solved with warnings (see 'warnings' in the stats of "
+            f"{summary.out})", err_s)
+    n = len(summary.solved)
+    rate = f" in {summary.seconds:.1f} s ({summary.seconds_per_frame:.2f} s/frame)" if n else ""
+    print(f"solved {n} frame(s){rate}, kept {len(summary.kept)}, {len(summary.result.frames)} in all; "
+          f"wrote {summary.out}", file=out_s)
