@@ -16,9 +16,10 @@ from typing import Any
 import numpy as np
 
 from . import confine
+from .errors import PrimitexError
 
 
-class CameraError(ValueError):
+class CameraError(PrimitexError, ValueError):
     """A camera file or camera that cannot be used; the message says which field is wrong."""
 
 

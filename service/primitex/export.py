@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from .errors import PrimitexError
 from .rig.model import Rig, RigError
 
 FORMATS = ("csv", "anim", "gltf")
@@ -34,7 +35,7 @@ _MAYA_TIME_UNITS = {15.0: "game", 24.0: "film", 25.0: "pal", 30.0: "ntsc", 48.0:
                     60.0: "ntscf"}
 
 
-class ExportError(ValueError):
+class ExportError(PrimitexError, ValueError):
     """A result file or export request that cannot be used; the message names the file, frame or control."""
 
 

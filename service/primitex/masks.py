@@ -20,11 +20,12 @@ from typing import Any
 import numpy as np
 
 from . import confine
+from .errors import PrimitexError
 from .plates import read_image
 from .rig.model import Rig
 
 
-class MaskError(ValueError):
+class MaskError(PrimitexError, ValueError):
     """A mask that cannot be used; the message names the file and region."""
 
 

@@ -27,6 +27,7 @@ import numpy as np
 import OpenImageIO as oiio
 
 from . import confine
+from .errors import PrimitexError
 
 __all__ = [
     "PlateError",
@@ -75,7 +76,7 @@ def all_finite(a: np.ndarray) -> bool:
     return a.size == 0 or bool(np.isfinite(a.min()) and np.isfinite(a.max()))
 
 
-class PlateError(ValueError):
+class PlateError(PrimitexError, ValueError):
     """A plate, sequence, frame range or colourspace problem, with a message meant for the user.
 
     ``missing``, ``unreadable`` and ``mismatched`` carry the details of a failed ``PlateSequence.check``.

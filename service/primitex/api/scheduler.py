@@ -89,7 +89,7 @@ class Scheduler:
     def start(self, row: dict[str, Any], frames_spec: str | None, levels: list[int] | None, resolve: bool,
               lock: list[str], settings: dict[str, Any]) -> dict[str, Any]:
         """Plan and queue a solve; 400 for bad frames/keys/settings, 409 while another solve is active."""
-        from ..gl.projector import ProjectorError, check_size
+        from ..sizes import check_increasing, check_size
         from ..solve.jobs import ShotSpec
         from ..solve.segments import split_shot
         from ..solve.track import TrackError
@@ -124,10 +124,12 @@ class Scheduler:
         if levels is not None:
             try:
                 lv = [check_size(int(s)) for s in levels]
-            except (ProjectorError, ValueError) as exc:
+            except ValueError as exc:  # SizeError is one too
                 raise ApiError(400, f"levels: {exc}") from None
-            if any(b <= a for a, b in zip(lv, lv[1:], strict=False)):
-                raise ApiError(400, f"levels {lv}: sizes must increase (coarse to fine)")
+            try:
+                check_increasing(lv)
+            except ValueError as exc:
+                raise ApiError(400, f"levels {lv}: {exc}") from None
             merged["levels"] = lv
         check_settings(merged)
         spec = ShotSpec.from_dict({"rig": doc["rig"]["path"], "camera": doc["camera"]["path"],

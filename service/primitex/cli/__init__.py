@@ -87,7 +87,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except Exception as exc:  # noqa: BLE001 - the one place every failure becomes a message and a status
         if isinstance(exc, user_errors()):
             err(f"{name}: error: {exc}")
-            return 2
+            return int(getattr(exc, "exit_status", 2))  # PrimitexError's; 2 for the others that mean bad input
         if isinstance(exc, OSError) and exc.errno in (errno.ENOENT, errno.EACCES, errno.EISDIR, errno.ENOTDIR,
                                                        errno.ENOSPC, errno.EROFS):
             what = f"{exc.filename}: " if exc.filename else ""

@@ -12,13 +12,15 @@ from typing import TYPE_CHECKING, Any, TextIO
 
 import numpy as np
 
+from ..errors import PrimitexError
 from ..jsonutil import json_default
+from ..sizes import SizeError, check_increasing, check_size
 
 if TYPE_CHECKING:
     from ..rig.model import Rig
 
 
-class CLIError(ValueError):
+class CLIError(PrimitexError, ValueError):
     """A bad command line or input file: printed as one line, exit status 2."""
 
 
@@ -36,17 +38,10 @@ def add_rig_and_camera(parser: argparse.ArgumentParser, camera_help: str) -> Non
 
 
 def user_errors() -> tuple[type[BaseException], ...]:
-    """Exception types that mean bad input (exit 2)."""
-    from ..camera import CameraError
-    from ..export import ExportError
-    from ..gl.projector import ProjectorError
-    from ..masks import MaskError
-    from ..plates import PlateError
-    from ..rig.model import RigError
-    from ..solve.track import TrackError
+    """Exception types that mean bad input: every PrimitexError, the tracker's TrackError and malformed JSON."""
+    from ..solve.track import TrackError  # not a PrimitexError yet: solve/track.py is being restructured
 
-    return (CLIError, RigError, CameraError, PlateError, MaskError, TrackError, ProjectorError, ExportError,
-            json.JSONDecodeError)
+    return (PrimitexError, TrackError, json.JSONDecodeError)
 
 
 def one_line(msg: object) -> str:
@@ -114,8 +109,6 @@ def parse_key(spec: str) -> tuple[int, Path]:
 
 def parse_levels(spec: str | Sequence[int]) -> tuple[int, ...]:
     """'256,512,1024' -> (256, 512, 1024): powers of two 64..4096, increasing (coarse to fine)."""
-    from ..gl.projector import ProjectorError, check_size
-
     if isinstance(spec, str) and not spec.strip():
         raise CLIError("--levels is empty (expected e.g. 256,512,1024,2048)")
     items = spec.split(",") if isinstance(spec, str) else list(spec)
@@ -123,13 +116,15 @@ def parse_levels(spec: str | Sequence[int]) -> tuple[int, ...]:
     for item in items:
         try:
             out.append(check_size(int(str(item).strip())))
-        except (ValueError, ProjectorError) as exc:
-            why = exc if isinstance(exc, ProjectorError) else f"{str(item).strip()!r} is not a number"
+        except ValueError as exc:  # SizeError is one too
+            why = exc if isinstance(exc, SizeError) else f"{str(item).strip()!r} is not a number"
             raise CLIError(f"--levels {spec if isinstance(spec, str) else ','.join(map(str, spec))}: {why}") from None
     if not out:
         raise CLIError("--levels is empty (expected e.g. 256,512,1024,2048)")
-    if any(b <= a for a, b in zip(out, out[1:], strict=False)):
-        raise CLIError(f"--levels {','.join(map(str, out))}: sizes must increase (coarse to fine)")
+    try:
+        check_increasing(out)
+    except SizeError as exc:
+        raise CLIError(f"--levels {','.join(map(str, out))}: {exc}") from None
     return tuple(out)
 
 

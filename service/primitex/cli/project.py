@@ -46,13 +46,14 @@ def run(args: argparse.Namespace) -> int:
     check_out(args.out)
     check_out(args.preview, "--preview")
     from ..camera import CameraError, CameraFile
-    from ..gl.projector import Projector, ProjectorError, check_size
+    from ..gl.projector import Projector
     from ..plates import PlateSequence, write_image, write_preview
     from ..rig import load_rig
+    from ..sizes import SizeError, check_size
 
     try:
         size = check_size(args.size)
-    except ProjectorError as exc:
+    except SizeError as exc:
         raise CLIError(f"--size: {exc}") from None
     rig = load_rig(args.rig)
     cameras = CameraFile.load(args.camera)

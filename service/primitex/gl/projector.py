@@ -16,14 +16,16 @@ from functools import partial
 import moderngl
 import numpy as np
 
+from .. import sizes
 from ..camera import Camera, CameraError
+from ..errors import PrimitexError
 from ..plates import all_finite
 from ..rig.model import Rig
 from . import pose
 from .context import activate, get_context, software_renderer
 from .programs import compute, mark_uniforms, program, uniforms_hold
 
-MIN_SIZE, MAX_SIZE = 64, 4096
+MIN_SIZE, MAX_SIZE = sizes.MIN_SIZE, sizes.MAX_SIZE
 FAR_AWAY = 1.0e30
 _owners = itertools.count(1)  # tokens naming whose uniforms a shared program holds
 
@@ -56,7 +58,7 @@ def _encode_plate(rgb: np.ndarray, fmt: str) -> tuple[bytes, float]:
     return out.tobytes(), scale
 
 
-class ProjectorError(ValueError):
+class ProjectorError(PrimitexError, ValueError):
     """Bad input to the projector (size, plate shape, camera); the message says which."""
 
 
@@ -129,11 +131,11 @@ SAMPLE_FIELDS = 16  # per texel: rgb, valid, dI/dX for r, g, b (3 x 3), pixel x,
 
 
 def check_size(size: int) -> int:
-    """Validate a texture size: a power of two in 64..4096."""
-    s = int(size)
-    if s != size or s < MIN_SIZE or s > MAX_SIZE or s & (s - 1):
-        raise ProjectorError(f"texture size must be a power of two from {MIN_SIZE} to {MAX_SIZE}, got {size}")
-    return s
+    """Validate a texture size (primitex.sizes has the rule): a power of two in 64..4096, else ProjectorError."""
+    try:
+        return sizes.check_size(size)
+    except sizes.SizeError as exc:
+        raise ProjectorError(str(exc)) from None
 
 
 class _Level:

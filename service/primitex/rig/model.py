@@ -16,10 +16,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..errors import PrimitexError
+
 RIGID_KINDS = ("rotate_x", "rotate_y", "rotate_z", "translate_x", "translate_y", "translate_z")
 
 
-class RigError(ValueError):
+class RigError(PrimitexError, ValueError):
     """A rig that cannot be used: the message names the file, control or region at fault."""
 
 
