@@ -34,6 +34,8 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 import numpy as np  # noqa: E402
 
+from primitex.egl_device import egl_device_setting  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
 ICT = ROOT.parent / "shared" / "assets" / "ict-face" / "ict_face.glb"
 TARGETS_MS = {2048: 80.0, 256: 8.0}  # the foundation issue's targets on the 2-core development machine
@@ -250,7 +252,7 @@ def main(argv: list[str] | None = None) -> int:
         "date": _dt.date.today().isoformat(), "renderer": renderer_name(ctx),
         "gl_version": str(ctx.info.get("GL_VERSION", "")), "cpu_count": os.cpu_count(),
         "machine": platform.machine(), "python": platform.python_version(),
-        "egl_device": os.environ.get("PRIMITEX_EGL_DEVICE") or "default",
+        "egl_device": egl_device_setting() or "default",
         "subject": subject, "vertices": int(len(rig.vertices)), "triangles": int(len(rig.faces)),
         "controls": int(rig.n_params), "plate": [w, h], "repeats": args.repeats, "warmup": args.warmup,
         "load_average_before": _loadavg(),

@@ -31,7 +31,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from primitex.api.backends.base import SegmentTask, make_backend
+from primitex.api.backends import make_backend
+from primitex.api.backends.base import SegmentTask
 from primitex.solve.jobs import SegmentWorker, ShotSpec
 from primitex.solve.segments import split_shot
 

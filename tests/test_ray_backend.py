@@ -71,7 +71,7 @@ def cluster():
 
 @pytest.fixture(scope="module")
 def backend(cluster):
-    from primitex.api.backends.base import make_backend
+    from primitex.api.backends import make_backend
 
     b = make_backend("ray", 2)
     yield b
@@ -202,7 +202,7 @@ def test_cancel_stops_a_running_segment_between_frames_and_drops_a_queued_one(sh
 
 def test_the_local_pool_gives_the_same_frames(shot, spec, reference):
     """The embedded default (a process pool) and the Ray actors agree: both equal the in-process solve."""
-    from primitex.api.backends.base import make_backend
+    from primitex.api.backends import make_backend
 
     kf, want = reference
     local = make_backend("local", 2)

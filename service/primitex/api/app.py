@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import os
 import sqlite3
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -26,7 +25,7 @@ from starlette.routing import Match
 
 from .. import __version__
 from . import lock
-from .backends.base import Backend, make_backend
+from .backends import Backend, backend_for
 from .config import ServiceConfig
 from .events import Hub
 from .files import StorageFull, storage_full
@@ -68,18 +67,7 @@ def build_service(config: ServiceConfig, backend: Backend | None = None) -> Serv
     sessions = Sessions(store, roots, config.max_upload_bytes)
     sessions.cleanup_orphans()
     if backend is None:
-        from .backends.local import default_workers, nvidia_gpus
-
-        opts = dict(config.backend_opts)
-        if config.backend == "ray":  # no --workers: as many actors as the cluster has GPUs (or CPU shares)
-            backend = make_backend("ray", config.workers, **opts)
-        else:
-            n = config.workers or default_workers()
-            gpus = nvidia_gpus()
-            pinned = bool(os.environ.get("PRIMITEX_EGL_DEVICE", "").strip())  # the user chose one device
-            if gpus and not pinned and "gpu_devices" not in opts:  # worker i renders on GPU i mod the GPU count
-                opts["gpu_devices"] = [i % gpus for i in range(n)]
-            backend = make_backend("local", n, **opts)
+        backend = backend_for(config)
     workers = int(getattr(backend, "capacity", None) or config.workers or 1)
     scheduler = Scheduler(store, sessions, backend, workers)
     return Service(config, store, roots, sessions, backend, scheduler, hub, workers)

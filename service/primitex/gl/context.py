@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import ctypes.util
-import os
 import threading
 
 import moderngl
+
+from ..egl_device import egl_device_index
 
 REQUIRED_GL = 430  # SSBOs and compute shaders
 
@@ -19,14 +20,11 @@ class GLContextError(RuntimeError):
 
 
 def egl_device_from_env() -> int | None:
-    """The EGL device index named by PRIMITEX_EGL_DEVICE, if any."""
-    raw = os.environ.get("PRIMITEX_EGL_DEVICE", "").strip()
-    if not raw:
-        return None
+    """The EGL device index named by PRIMITEX_EGL_DEVICE, if any (GLContextError when it is no integer)."""
     try:
-        return int(raw)
-    except ValueError:
-        raise GLContextError(f"PRIMITEX_EGL_DEVICE must be an integer device index, got {raw!r}") from None
+        return egl_device_index()
+    except ValueError as exc:
+        raise GLContextError(str(exc)) from None
 
 
 def _create(device: int | None) -> moderngl.Context:

@@ -50,6 +50,7 @@ from OpenGL import GL  # noqa: E402
 from pyrender.renderer import Renderer as _PyRenderer  # noqa: E402
 
 from primitex.camera import Camera  # noqa: E402
+from primitex.egl_device import egl_device_index  # noqa: E402
 from primitex.rig.model import Rig  # noqa: E402
 
 BACKGROUND = 0.05  # linear grey where no face is seen
@@ -104,8 +105,8 @@ class PlateRenderer:
         self.last_coverage: np.ndarray | None = None
         self._albedo = np.ascontiguousarray(albedo[..., :3])
         self._tex_uv = np.stack([rig.uvs[:, 0], 1.0 - rig.uvs[:, 1]], 1).astype(np.float32)
-        if device is None and "EGL_DEVICE_ID" not in os.environ and os.environ.get("PRIMITEX_EGL_DEVICE", "").strip():
-            device = int(os.environ["PRIMITEX_EGL_DEVICE"])
+        if device is None and "EGL_DEVICE_ID" not in os.environ:
+            device = egl_device_index()
         self.device = device  # EGL device index (pyrender's EGL_DEVICE_ID); None: pyrender's default
         self._renderer: pyrender.OffscreenRenderer | None = None
         self._scene: pyrender.Scene | None = None

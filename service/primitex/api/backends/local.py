@@ -20,6 +20,7 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
+from ...egl_device import egl_device_env
 from .base import CANCELLED, WORKER_DIED, OnDone, OnFrame, SegmentTask
 
 log = logging.getLogger("primitex.api.backends.local")
@@ -53,7 +54,7 @@ def _worker_main(wid: int, tasks: Any, results: Any, cancel: Any, parent: int, e
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     from ...solve.jobs import SegmentWorker
     from ...solve.segments import SegmentCancelled
-    from .base import run_segment_task
+    from .task import run_segment_task
 
     worker = SegmentWorker()
     results.put(("ready", wid))
@@ -139,7 +140,7 @@ class LocalBackend:
     def _spawn(self, wid: int) -> _Worker:
         env = {}
         if self._gpu_devices is not None and wid < len(self._gpu_devices):
-            env["PRIMITEX_EGL_DEVICE"] = str(self._gpu_devices[wid])
+            env.update(egl_device_env(self._gpu_devices[wid]))
         tasks = self._ctx.Queue()
         cancel = self._ctx.Event()
         proc = self._ctx.Process(target=_worker_main, args=(wid, tasks, self._results, cancel, os.getpid(), env),

@@ -28,11 +28,12 @@ from typing import Any
 import ray
 from ray.exceptions import ActorUnavailableError, GetTimeoutError, RayActorError
 
-from .base import CANCELLED, OnDone, OnFrame, SegmentTask, run_segment_task
+from ...egl_device import egl_device_env, egl_device_setting
+from .base import CANCELLED, OnDone, OnFrame, SegmentTask
+from .task import run_segment_task
 
 log = logging.getLogger("primitex.api.backends.ray")
 
-EGL_DEVICE_ENV = "PRIMITEX_EGL_DEVICE"
 EGL_MAP_ENV = "PRIMITEX_EGL_DEVICE_FOR_GPU"  # "3,2,1,0": the EGL device of GPU id 0, 1, ... (overrides the lookup)
 EGL_CUDA_DEVICE_NV = 0x323A
 PING_TIMEOUT_S = 120.0  # an actor (re)starting: process, imports, EGL
@@ -105,7 +106,7 @@ class SegmentActor:
     def __init__(self) -> None:
         self.gpu_ids = [str(g) for g in ray.get_gpu_ids()]
         if self.gpu_ids:  # before anything starts GL: the EGL device of this actor's GPU
-            os.environ[EGL_DEVICE_ENV] = str(egl_device_for_gpu(int(self.gpu_ids[0])))
+            os.environ.update(egl_device_env(egl_device_for_gpu(int(self.gpu_ids[0]))))
         self._calls: queue.Queue[Callable[[], None] | None] = queue.Queue()
         self._stop: set[str] = set()
         self._lock = threading.Lock()
@@ -137,7 +138,7 @@ class SegmentActor:
         """Process id, node, GPU ids, the EGL device chosen and the GL renderer."""
         self._gl_ready.wait(PING_TIMEOUT_S)
         return {"pid": os.getpid(), "node": ray.util.get_node_ip_address(), "gpu_ids": self.gpu_ids,
-                "egl_device": os.environ.get(EGL_DEVICE_ENV), "renderer": self._renderer}
+                "egl_device": egl_device_setting() or None, "renderer": self._renderer}
 
     @ray.method(concurrency_group="control")
     def ping(self) -> int:
