@@ -75,10 +75,6 @@ class Camera:
         jc[:, 1, 2] = -self.fy * pc[:, 1] / d**2
         return jc @ m
 
-    def gl_view(self) -> np.ndarray:
-        """The 4x4 view matrix (camera_from_world), row-major."""
-        return self.camera_from_world.copy()
-
     def gl_projection(self, near: float, far: float, flip_y: bool = True) -> np.ndarray:
         """OpenGL clip-from-camera matrix (row-major) reproducing the pinhole model.
 

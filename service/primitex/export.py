@@ -18,7 +18,6 @@ import math
 import os
 import re
 import struct
-from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -251,36 +250,6 @@ def write_anim(result: Result, path: str | os.PathLike, rig: Rig | None = None, 
     return write_text_atomic(Path(path), anim_text(result, rig, fps, node))
 
 
-def parse_anim(text: str) -> dict[str, Any]:
-    """Parse a Maya .anim file: header values and curves {attr: {'node', 'output', 'keys': [(time, value)]}}."""
-    header: dict[str, str] = {}
-    curves: dict[str, dict[str, Any]] = {}
-    current: dict[str, Any] | None = None
-    in_keys = False
-    for raw in text.splitlines():
-        line = raw.strip()
-        if not line:
-            continue
-        if line.startswith("anim "):
-            parts = line.rstrip(";").split()
-            current = {"node": parts[3] if len(parts) > 3 else "", "output": None, "keys": []}
-            curves[parts[1]] = current
-            in_keys = False
-        elif current is None:
-            key, _, value = line.rstrip(";").partition(" ")
-            header[key] = value
-        elif line.startswith("output "):
-            current["output"] = line.rstrip(";").split()[1]
-        elif line.startswith("keys"):
-            in_keys = True
-        elif line == "}":
-            in_keys = False
-        elif in_keys:
-            parts = line.rstrip(";").split()
-            current["keys"].append((float(parts[0]), float(parts[1])))
-    return {"header": header, "curves": curves}
-
-
 # ---- glTF -----------------------------------------------------------------------------------------------
 def _quat_xyzw(r: np.ndarray) -> np.ndarray:
     from scipy.spatial.transform import Rotation
@@ -415,9 +384,3 @@ def export(result: Result | str | os.PathLike, fmt: str | None, out: str | os.Pa
     if rig is None:
         raise ExportError("--format gltf needs --rig RIG (the .glb/.gltf or rig JSON the result was solved with)")
     return write_gltf(res, rig, out, fps)
-
-
-def thetas_by_frame(result: Result, rig: Rig) -> Mapping[int, np.ndarray]:
-    """The result's control vectors per frame in the rig's order."""
-    _, values = result.matrix(rig)
-    return {f: values[i] for i, f in enumerate(result.frame_numbers)}

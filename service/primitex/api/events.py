@@ -10,7 +10,6 @@ import asyncio
 import json
 import threading
 from collections.abc import AsyncIterator, Callable
-from typing import Any
 
 from fastapi.sse import ServerSentEvent
 
@@ -139,8 +138,3 @@ def parse_last_event_id(header: str | None, after: int | None) -> int:
     if not 0 <= n <= MAX_EVENT_ID:
         raise ValueError("out of range")
     return n
-
-
-def as_dicts(events: list[Event]) -> list[dict[str, Any]]:
-    """Events as API dicts."""
-    return [e.to_dict() for e in events]

@@ -87,10 +87,6 @@ class Shot:
         """The true controls of `frame` as a params dict."""
         return self.rig.params_to_dict(self.truth[frame])
 
-    def truth_vertices(self, frame: int) -> np.ndarray:
-        """The true deformed vertices of `frame`, (V, 3)."""
-        return self.rig.deform(self.truth[frame])
-
 
 def make_shot(out_dir: str | Path, rig: Rig | str | Path | None = None, n_frames: int = 24, first_frame: int = 1001,
               resolution: tuple[int, int] = (1280, 720), n_moving: int = 12, rigid_motion: bool = True,
