@@ -10,7 +10,15 @@ import pytest
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
+# the ICT face rig, in ../shared beside the repository: the tests take it from the `ict_path` fixture (or mark
+# themselves `ict`), and both skip when it is not there
 ICT_GLB = Path(__file__).resolve().parents[1].parent / "shared" / "assets" / "ict-face" / "ict_face.glb"
+
+
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    """Tests marked `ict` are skipped without the ICT face rig."""
+    if item.get_closest_marker("ict") is not None and not ICT_GLB.is_file():
+        pytest.skip(f"ICT face rig not present at {ICT_GLB}")
 
 
 @pytest.fixture(scope="session")
@@ -21,9 +29,27 @@ def gl_ctx():
     return get_context()
 
 
+@pytest.fixture(autouse=True)
+def _no_gl_error_left(request: pytest.FixtureRequest):
+    """A test that uses gl_ctx (itself or through its fixtures) fails when it leaves a GL error behind, as in
+    moderngl's own tests; an error pending before it (from a test that made GL calls without gl_ctx) is cleared."""
+    if "gl_ctx" not in request.fixturenames:
+        yield
+        return
+    from primitex.gl.context import activate
+
+    ctx = request.getfixturevalue("gl_ctx")
+    activate(ctx)
+    ctx.error  # noqa: B018 - reading it clears it
+    yield
+    activate(ctx)
+    assert ctx.error == "GL_NO_ERROR", "the test left a GL error"
+
+
 @pytest.fixture(scope="session")
 def ict_path() -> Path:
-    if not ICT_GLB.exists():
+    """The ICT face rig's .glb (the test is skipped without it)."""
+    if not ICT_GLB.is_file():
         pytest.skip(f"ICT face rig not present at {ICT_GLB}")
     return ICT_GLB
 

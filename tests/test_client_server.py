@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import re
@@ -23,15 +24,19 @@ LEVELS = [64, 128]
 PROGRESS = re.compile(r"^primitex: frame (\d+) solved \((\d+)/(\d+), (\d+)%\) cost=\S+ valid=[\d.]+ t=[\d.]+s")
 
 
-def _has_serve() -> bool:
+def _server_module_exists() -> bool:
+    """Whether primitex.api.server is there at all (only its absence skips: an error importing it must fail)."""
     try:
-        from primitex.api import server  # noqa: F401
-    except ImportError:
+        return importlib.util.find_spec("primitex.api.server") is not None
+    except ModuleNotFoundError as exc:  # primitex.api itself is missing
+        if exc.name not in ("primitex", "primitex.api"):
+            raise
         return False
-    return True
 
 
-pytestmark = pytest.mark.skipif(not _has_serve(), reason="primitex serve is not built yet")
+if not _server_module_exists():
+    pytest.skip("primitex serve is not built yet (no primitex.api.server)", allow_module_level=True)
+from primitex.api import server as _server  # noqa: E402, F401 - an ImportError inside primitex fails this module
 
 
 def serve(data_dir: Path, *args: str, token: str | None = None) -> Server:

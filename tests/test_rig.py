@@ -32,9 +32,6 @@ from primitex.rig import (
     validate_rig,
 )
 
-ICT = Path(__file__).resolve().parents[1].parent / "shared" / "assets" / "ict-face" / "ict_face.glb"
-needs_ict = pytest.mark.skipif(not ICT.is_file(), reason=f"{ICT} not present")
-
 
 # ================================================================================================
 # test meshes
@@ -750,11 +747,11 @@ def test_uv_islands() -> None:
 # the ICT face (skipped when ../shared is absent)
 # ================================================================================================
 @pytest.fixture(scope="module")
-def ict() -> Rig:
-    return load_rig(ICT)
+def ict(ict_path: Path) -> Rig:
+    return load_rig(ict_path)
 
 
-@needs_ict
+@pytest.mark.ict
 def test_ict_loads_and_validates(ict: Rig) -> None:
     assert ict.vertices.shape == (9547, 3) and ict.faces.shape == (18460, 3)
     assert len(ict.target_names) == 53 and len(ict.params) == 53
@@ -768,7 +765,7 @@ def test_ict_loads_and_validates(ict: Rig) -> None:
     assert (time.perf_counter() - t0) / 3 < 1.0  # ~0.07 s on the 2-core dev machine; lenient for slow CI
 
 
-@needs_ict
+@pytest.mark.ict
 def test_ict_jaw_open_deforms(ict: Rig) -> None:
     k = ict.target_names.index("jawOpen")
     theta = np.zeros(ict.n_params)
@@ -785,15 +782,15 @@ def test_ict_jaw_open_deforms(ict: Rig) -> None:
     assert np.abs(d[forehead]).max() < 1e-4  # the forehead stays
 
 
-@needs_ict
-def test_ict_matches_trimesh(ict: Rig) -> None:
+@pytest.mark.ict
+def test_ict_matches_trimesh(ict: Rig, ict_path: Path) -> None:
     trimesh = pytest.importorskip("trimesh")
-    (geom,) = trimesh.load(ICT, process=False).geometry.values()
+    (geom,) = trimesh.load(ict_path, process=False).geometry.values()
     np.testing.assert_array_equal(np.asarray(geom.vertices, dtype=np.float64), ict.vertices)
     np.testing.assert_array_equal(geom.faces, ict.faces)
 
 
-@needs_ict
+@pytest.mark.ict
 def test_ict_glb_round_trip(ict: Rig, tmp_path: Path) -> None:
     back = load_gltf(save_gltf(ict, tmp_path / "ict.glb"))
     assert_same_mesh(ict, back)

@@ -13,8 +13,6 @@ from primitex.rig import load_gltf, load_rig, uv_overlap, validate_rig
 from primitex.rig.model import Param, Rig
 from primitex.synth import EXPRESSIONS, make_head, skin_albedo
 
-ICT = Path(__file__).resolve().parents[1] / ".." / "shared" / "assets" / "ict-face" / "ict_face.glb"
-
 
 @pytest.fixture(scope="module")
 def head() -> Rig:
@@ -414,15 +412,13 @@ def test_make_shot_tiny(tmp_path: Path) -> None:
     assert np.std(diff) == pytest.approx(0.01, rel=0.05) and abs(diff.mean()) < 1e-3
 
 
-@pytest.mark.ict
-@pytest.mark.skipif(not ICT.exists(), reason="../shared/assets/ict-face is not here")
-def test_make_shot_ict(tmp_path: Path) -> None:
+def test_make_shot_ict(tmp_path: Path, ict_path: Path) -> None:
     from primitex.synth import make_shot
 
-    shot = make_shot(tmp_path, rig=ICT, n_frames=2, resolution=(160, 90), albedo_size=64, n_moving=5)
+    shot = make_shot(tmp_path, rig=ict_path, n_frames=2, resolution=(160, 90), albedo_size=64, n_moving=5)
     assert shot.rig_path.resolve() == (tmp_path / "rig.json").resolve()
     doc = json.loads((tmp_path / "rig.json").read_text())
-    assert Path(tmp_path / doc["mesh"]).resolve() == ICT.resolve()
+    assert Path(tmp_path / doc["mesh"]).resolve() == ict_path.resolve()
     assert len(shot.rig.target_names) == 53 and len(shot.rig.rigid_index()) == 6
     assert not (tmp_path / "head.glb").exists()
     series = np.array([shot.truth[f] for f in shot.frames])
