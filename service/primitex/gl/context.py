@@ -85,6 +85,12 @@ def activate(ctx: moderngl.Context) -> moderngl.Context:
     return ctx
 
 
+def unbind_framebuffer(ctx: moderngl.Context) -> None:
+    """Bind the default framebuffer before framebuffers are released: moderngl binds the framebuffer it last used
+    again whenever it makes a new one, and a released one's name is a GL_INVALID_OPERATION there."""
+    ctx.detect_framebuffer(0).use()
+
+
 SOFTWARE_RENDERERS = ("llvmpipe", "softpipe", "swrast", "lavapipe")
 
 

@@ -22,7 +22,7 @@ from ..errors import PrimitexError
 from ..plates import all_finite
 from ..rig.model import Rig
 from . import pose
-from .context import activate, get_context, software_renderer
+from .context import activate, get_context, software_renderer, unbind_framebuffer
 from .programs import compute, mark_uniforms, program, uniforms_hold
 
 MIN_SIZE, MAX_SIZE = sizes.MIN_SIZE, sizes.MAX_SIZE
@@ -233,6 +233,7 @@ class Projector:
         activate(self.ctx)
         if self._shadow is None or self._shadow[0].size != camera.resolution:
             if self._shadow is not None:
+                unbind_framebuffer(self.ctx)
                 for o in self._shadow[::-1]:
                     o.release()
             tex = self.ctx.texture(camera.resolution, 1, dtype="f4")
@@ -699,6 +700,7 @@ class Projector:
     def release(self) -> None:
         """Free the GPU objects now rather than at garbage collection."""
         activate(self.ctx)
+        unbind_framebuffer(self.ctx)  # the levels' and the shadow pass's framebuffers go
         for lv in self._levels.values():
             lv.release()
         self._levels.clear()
