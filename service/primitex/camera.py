@@ -16,9 +16,10 @@ from typing import Any
 import numpy as np
 
 from . import confine
+from .errors import PrimitexError
 
 
-class CameraError(ValueError):
+class CameraError(PrimitexError, ValueError):
     """A camera file or camera that cannot be used; the message says which field is wrong."""
 
 
@@ -73,10 +74,6 @@ class Camera:
         jc[:, 1, 1] = -self.fy / d
         jc[:, 1, 2] = -self.fy * pc[:, 1] / d**2
         return jc @ m
-
-    def gl_view(self) -> np.ndarray:
-        """The 4x4 view matrix (camera_from_world), row-major."""
-        return self.camera_from_world.copy()
 
     def gl_projection(self, near: float, far: float, flip_y: bool = True) -> np.ndarray:
         """OpenGL clip-from-camera matrix (row-major) reproducing the pinhole model.
