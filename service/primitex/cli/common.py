@@ -38,10 +38,9 @@ def add_rig_and_camera(parser: argparse.ArgumentParser, camera_help: str) -> Non
 
 
 def user_errors() -> tuple[type[BaseException], ...]:
-    """Exception types that mean bad input: every PrimitexError, the tracker's TrackError and malformed JSON."""
-    from ..solve.track import TrackError  # not a PrimitexError yet: solve/track.py is being restructured
-
-    return (PrimitexError, TrackError, json.JSONDecodeError)
+    """Exception types that mean bad input: every PrimitexError (the tracker's TrackError among them) and
+    malformed JSON."""
+    return (PrimitexError, json.JSONDecodeError)
 
 
 def one_line(msg: object) -> str:

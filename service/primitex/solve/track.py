@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from ..camera import CameraFile
+from ..errors import PrimitexError
 from ..gl.highpass import GpuHighpass
 from ..gl.programs import ShaderError
 from ..gl.projector import Projector, ProjectorSettings
@@ -44,7 +45,7 @@ def _reader() -> ThreadPoolExecutor:
     return ThreadPoolExecutor(max_workers=1, thread_name_prefix="primitex-plates")
 
 
-class TrackError(ValueError):
+class TrackError(PrimitexError, ValueError):
     """Bad tracking input (keys, frames, locks); the message names the key or control at fault."""
 
 
