@@ -111,3 +111,21 @@ def test_a_resumed_segment_ends_where_the_uninterrupted_one_does(shot):
     for f in frames[3:]:
         np.testing.assert_allclose([resumed[f][0][n] for n in names], [whole[f][0][n] for n in names], atol=1e-5,
                                    err_msg=f"frame {f}")
+
+
+def test_what_a_resumed_segment_keeps_is_one_rule():
+    """Segment.kept: a one-key segment keeps the unbroken run of solved frames next to its key; a segment between
+    two keys only when every frame is solved (it is blended from both ends). The CLI and the scheduler use it."""
+    from primitex.api.scheduler import kept_frames
+    from primitex.solve.segments import split_shot
+
+    before, between, after = split_shot(range(1, 11), [4, 8])
+    assert (before.kind, between.kind, after.kind) == ("before", "between", "after")
+    known = {3: 0, 1: 0, 5: 0, 6: 0, 7: 0, 9: 0}
+    assert before.kept(known) == [3]  # 2 is missing: 1 cannot be kept (it was solved from 2)
+    assert between.kept(known) == [5, 6, 7]
+    assert between.kept({5: 0, 7: 0}) == []
+    assert after.kept(known) == [9]
+    assert after.kept({10: 0}) == []
+    for seg in (before, between, after):
+        assert kept_frames(seg.to_dict(), known) == seg.kept(known)

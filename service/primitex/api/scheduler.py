@@ -41,17 +41,10 @@ def segment_basis(seg: dict[str, Any], keys: dict[int, dict[str, float]]) -> str
 
 
 def kept_frames(seg: dict[str, Any], known: dict[int, Any]) -> list[int]:
-    """Frames of a segment the worker will keep from `known` (as solve_segment does)."""
-    frames = list(seg["frames"])
-    if seg.get("left") is not None and seg.get("right") is not None:
-        return frames if all(f in known for f in frames) else []
-    order = frames[::-1] if seg.get("left") is None else frames
-    out = []
-    for f in order:
-        if f not in known:
-            break
-        out.append(f)
-    return out
+    """Frames of a segment (as plain data) the worker will keep from `known`: `Segment.kept`, the one rule."""
+    from ..solve.segments import Segment
+
+    return Segment.from_dict(seg).kept(known)
 
 
 @dataclass

@@ -345,22 +345,15 @@ def plan(inputs: TrackInputs, out_s: TextIO, err_s: TextIO) -> TrackPlan:
     already, old_stats, note = _resumable(out, inputs.rig, keys, frames)
     if note:
         print(note, file=err_s)
-    kf = sorted(keys)
-    before = [f for f in frames if f < kf[0]][::-1]
-    after = [f for f in frames if f > kf[-1]]
+    from ..solve.segments import split_shot
+
     kept: list[int] = []
-    for order in (before, after):
-        n = 0
-        while n < len(order) and order[n] in already:
-            n += 1
-        kept += order[:n]
-    n_segment = 0
-    for a, b in zip(kf[:-1], kf[1:], strict=False):
-        seg = [f for f in frames if a < f < b]
-        if seg and all(f in already for f in seg):
-            kept += seg
-        else:
-            n_segment += len(seg)
+    n_solves = 0  # frame solves left: a frame between two keys is solved from both (blend) or the nearer one
+    twice = inputs.settings.between_keys == "blend"
+    for seg in split_shot(frames, list(keys)):
+        held = seg.kept(already)
+        kept += held
+        n_solves += (len(seg.frames) - len(held)) * (2 if seg.kind == "between" and twice else 1)
     kept.sort()
     final: dict[int, np.ndarray] = dict(keys)
     stats: dict[int, dict[str, Any]] = {f: {"key": True} for f in keys}
@@ -371,8 +364,6 @@ def plan(inputs: TrackInputs, out_s: TextIO, err_s: TextIO) -> TrackPlan:
         print(f"resuming {out}: kept {len(kept)} frame(s) already solved ({format_frames(kept)}); "
               "delete it to solve them again", file=out_s)
     todo = [f for f in frames if f not in final]
-    lo, hi = min(keys), max(keys)
-    n_solves = len([f for f in todo if f < lo or f > hi]) + 2 * n_segment
     return TrackPlan(out, kept, final, stats, todo, n_solves)
 
 

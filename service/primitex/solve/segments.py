@@ -46,6 +46,21 @@ class Segment:
         """The key frames this segment needs."""
         return tuple(k for k in (self.left, self.right) if k is not None)
 
+    def kept(self, known: Mapping[int, Any]) -> list[int]:
+        """The frames of this segment a resumed solve keeps from `known` (frames solved earlier), in travel order:
+        the one rule `solve_segment`, the CLI's resume and the service's scheduler all follow.
+
+        A one-key segment keeps the unbroken run of known frames next to its key (each was final once solved);
+        a between-keys segment is kept whole when every frame is known, else solved again (it is blended from
+        both ends)."""
+        if self.kind == "between":
+            return list(self.frames) if all(f in known for f in self.frames) else []
+        order = self.frames[::-1] if self.kind == "before" else self.frames
+        n = 0
+        while n < len(order) and order[n] in known:
+            n += 1
+        return list(order[:n])
+
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON data (for a queue, a Ray task or the session's log)."""
         d = asdict(self)
@@ -117,10 +132,7 @@ def solve_segment(tracker: ShotTracker, segment: Segment, keys: Mapping[int, np.
         key = segment.right if segment.kind == "before" else segment.left
         assert key is not None
         order = list(segment.frames[::-1] if segment.kind == "before" else segment.frames)
-        n = 0
-        while n < len(order) and order[n] in known:
-            n += 1
-        todo = order[n:]
+        todo = order[len(segment.kept(known)):]
         if not todo:
             return done
         key_theta = np.asarray(keys[key], dtype=np.float64)
@@ -132,7 +144,7 @@ def solve_segment(tracker: ShotTracker, segment: Segment, keys: Mapping[int, np.
 
     a, b = segment.left, segment.right
     assert a is not None and b is not None
-    if all(f in known for f in segment.frames):
+    if segment.kept(known):
         return done
     seg = list(segment.frames)
     if tracker.settings.between_keys == "nearest":

@@ -16,27 +16,25 @@ BETWEEN_KEYS = ("blend", "nearest")
 
 @dataclass(frozen=True)
 class SolveSettings:
-    """Knobs of the per-frame solve (defaults are the benchmark's best; see docs/accuracy.md)."""
+    """Knobs of the per-frame solve. The defaults are the benchmarks' best: what each one bought, measured, is in
+    docs/accuracy.md and docs/design-notes.md (the comments here say what a setting does, not its figures)."""
 
     levels: tuple[int, ...] = (256, 512, 1024, 2048)
     # levels finer than the plate resolves are left out: a run solves the `levels` whose texels span at least this
     # many plate pixels at its key (median over the visible texels; the coarsest is always solved;
-    # solve/footprint.py). 0 = every level. Natural shots at 1280x720, ICT face: 2048^2 texels span 0.28 px and
-    # are left out (docs/accuracy.md); 4K plates of the same face keep them.
+    # solve/footprint.py). 0 = every level.
     min_texel_px: float = 0.5
     # texels per level used by the solve (a fixed random subset above this); one number for every level or
     # one per level, coarse to fine
-    # (natural shots, 12 cases: 24576 against 32768 gives the same accuracy within the seeds' spread, 10-25% faster)
     max_texels: int | tuple[int, ...] = 24576
     max_nfev: int = 6  # LM evaluations per level (later active-set rounds get half)
     hidden_cost: float = 1.0  # valid-set shrinkage penalty (normalised units); 0 = the paper's metric
-    temporal_weight: float = 0.01  # pull towards the previous frame's controls (benchmark: RMSE 0.0189 -> 0.0170)
+    temporal_weight: float = 0.01  # pull towards the previous frame's controls
     default_weight: float = 0.0  # pull towards the rig defaults
     # weak directions (solve/level.py, hold_weak_directions): the expression directions whose information from
     # the plate at a level is below weak_ratio x the median control's are pulled to the key with weak_weight x
-    # that median (controls the plate cannot see, and opposing pairs' sums). 0 = off. Natural shot, side +
-    # moving light, 3 deg/frame: the largest zero-truth control 0.148 -> 0.097, RMSE 0.0365 -> 0.0339
-    # (docs/accuracy.md). The numpy paths only (the gpu path falls back to cpu).
+    # that median (controls the plate cannot see, and opposing pairs' sums). 0 = off. The numpy paths only (the
+    # gpu path falls back to cpu).
     weak_weight: float = 1.0
     # frames between two keys: "blend" solves each from both keys (forward and backward) and blends the two by
     # the frame's place between them; "nearest" solves each once, from the nearer key (half the solves)
@@ -44,11 +42,9 @@ class SolveSettings:
     # solve the head's rigid controls alone at the coarsest level before every level solves all controls
     pose_first: bool = False
     weak_ratio: float = 0.01
-    # start each frame at prev + predict * (prev - the one before): constant velocity (benchmark, 12 frames,
-    # true camera: 0.240 px -> 0.133 px mean vertex error, 28 -> 25 evaluations per frame)
+    # start each frame at prev + predict * (prev - the one before): constant velocity
     predict: float = 1.0
-    # weight of the key frame's texture as a second reference (drift); 1.0 with keys set through the camera: head
-    # RMSE 0.0213 -> 0.0182, ICT 0.469 -> 0.447 px on the plate against 0.5 (docs/accuracy.md)
+    # weight of the key frame's texture as a second reference (against drift)
     anchor_weight: float = 1.0
     # between two keys, "both": each frame is compared with both keys' textures (each at anchor_weight) as well as
     # the frame before; "near": with the key its run starts from only (the earlier behaviour)
@@ -67,23 +63,19 @@ class SolveSettings:
     relevance_min_m: float = 1e-4
     # "log-shading": plates in log, and each texture difference has its projection onto a shading basis
     # (spherical harmonics of the rest pose's normals, per level) removed: no part depends on the pose, so the
-    # metric's minimum stays at the truth as the head turns under a light fixed in the world (natural shots,
-    # side light + moving light, 3 deg/frame: RMSE 0.218 -> 0.037, 2.43 -> 0.06 px over the floor; docs/accuracy.md).
+    # metric's minimum stays at the truth as the head turns under a light fixed in the world.
     # "log-highpass": the plate's log minus its local mean over the face, masked by the mesh at the frame's
     # starting pose (the mask follows the pose estimate: wrong as soon as the head moves); numpy and GPU paths.
     # "none": the paper, plates as they are.
     plate_filter: str = "log-shading"
     # robust weights (opt-in): each level's texels weighted by 1/sqrt(1 + r^2/c^2), r their residual where the
     # level's solve starts (normalised units), so texels no motion explains (shading that changes on a moving
-    # lip, occluders) pull less. 0 = off. It helps the lit ICT face (24 frames: RMSE 0.0533 -> 0.0338 at 0.5)
-    # and hurts the procedural head (0.0197 -> 0.0260 at 1.0), whose lips carry mouthPucker's signal in
-    # exactly such texels: docs/accuracy.md. The numpy paths only (the gpu path falls back to cpu).
+    # lip, occluders) pull less. 0 = off: it helps some shots and hurts others (docs/accuracy.md). The numpy
+    # paths only (the gpu path falls back to cpu).
     robust_c: float = 0.0
     filter_sigma_px: float = 8.0
     # LM stops when a step's actual and predicted reductions are both below ftol x the cost (MINPACK's test, on
-    # accepted and rejected steps). 1e-2: natural shots, 12 cases x 2 lightings, accuracy unchanged within the
-    # seeds' spread and a third less time than 1e-3 (docs/accuracy.md); the finer levels' later steps reduce the
-    # cost by hundredths of a percent, mostly noise
+    # accepted and rejected steps)
     ftol: float = 1e-2
     xtol: float = 1e-3
     seed: int = 0
@@ -92,7 +84,7 @@ class SolveSettings:
     # cpu on llvmpipe. fd Jacobians and relevance regions reduce with numpy; trf bounds use scipy.
     solver: str = "auto"
     # gpu path: LM's steps solved on the GPU too (gl/lm.py: the level's loop queued at once, one read-back per
-    # level); False: our LM on the host, one read-back per step (the two agree: tests/test_gram.py)
+    # level); False: our LM on the host, one read-back per step
     gpu_lm: bool = True
     # line the keys up with their plates before tracking: refine the camera (extrinsics, focal length) from the
     # keys' contours against the plates' edges and solve every frame through it (solve/keys.py; --refine-keys)
