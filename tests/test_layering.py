@@ -21,6 +21,8 @@ def test_importing_the_service_loads_no_gl() -> None:
         import primitex.api.app, primitex.api.routes, primitex.api.scheduler, primitex.api.sessions
         import primitex.api.backends, primitex.api.backends.local
         import primitex.sizes, primitex.egl_device, primitex.errors
+        # what the scheduler uses to check and plan a solve: settings, shot specs, segments, the resume rule
+        import primitex.solve.jobs, primitex.solve.segments, primitex.solve.errors
         gl = sorted(m for m in sys.modules if m == "moderngl" or m.startswith(("moderngl.", "primitex.gl")))
         assert not gl, gl
         print("ok")

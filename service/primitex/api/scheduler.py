@@ -83,9 +83,9 @@ class Scheduler:
               lock: list[str], settings: dict[str, Any]) -> dict[str, Any]:
         """Plan and queue a solve; 400 for bad frames/keys/settings, 409 while another solve is active."""
         from ..sizes import check_increasing, check_size
+        from ..solve.errors import TrackError
         from ..solve.jobs import ShotSpec
         from ..solve.segments import split_shot
-        from ..solve.track import TrackError
 
         sid, doc = row["id"], row["doc"]
         plates = doc.get("plates")

@@ -204,8 +204,9 @@ def validate(req: TrackRequest) -> TrackInputs:
     from ..camera import CameraError
     from ..plates import PlateSequence, format_frames
     from ..rig import load_rig
+    from ..solve.errors import TrackError
     from ..solve.jobs import mask_function
-    from ..solve.track import TrackError
+    from ..solve.segments import check_keys
 
     frames = sorted(set(req.frames))
     if not frames:
@@ -213,13 +214,8 @@ def validate(req: TrackRequest) -> TrackInputs:
     rig = load_rig(req.rig)
 
     # keys, locks
-    if not req.keys:
-        raise TrackError("no key: give at least one keyed frame (--key FRAME=KEY.json)")
+    check_keys(frames, req.keys, {f: str(p) for f, p in req.keys.items()})
     keys = {f: read_params(p, rig, f"key {f}") for f, p in sorted(req.keys.items())}
-    outside = [f for f in keys if f not in frames]
-    if outside:
-        raise TrackError(f"key frame {', '.join(map(str, outside))} ({req.keys[outside[0]]}) is outside the frame "
-                         f"range {format_frames(frames)}")
     unknown = [n for n in req.lock if n not in rig.param_names]
     if unknown:
         raise TrackError(f"--lock names unknown control(s) {', '.join(map(repr, unknown))}; the rig's controls are "

@@ -11,13 +11,16 @@ import math
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from .errors import TrackError
 from .segments import Segment, solve_segment
 from .settings import SolveSettings
-from .track import ShotTracker, TrackError
+
+if TYPE_CHECKING:  # the tracker (and its GL) is imported only by a worker that solves
+    from .track import ShotTracker
 
 ParamsDict = dict[str, float]
 OnFrame = Callable[[int, ParamsDict, dict[str, Any]], None]
@@ -225,6 +228,7 @@ def _make_tracker(spec: ShotSpec) -> ShotTracker:
     from ..camera import CameraFile
     from ..plates import PlateSequence
     from ..rig import load_rig
+    from .track import ShotTracker
 
     holder: dict[str, ShotTracker] = {}
     with confine.confined(spec.roots or None):

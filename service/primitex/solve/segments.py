@@ -8,13 +8,16 @@ as many workers as it has segments and the result is the same as solving it in o
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .track import ShotTracker, TrackError
+from .errors import TrackError
+
+if TYPE_CHECKING:  # the tracker imports this module, not the other way round
+    from .track import ShotTracker
 
 FrameFn = Callable[[int, np.ndarray, dict[str, Any]], None]
 
@@ -75,6 +78,23 @@ class Segment:
                    None if d.get("right") is None else int(d["right"]))
 
 
+def check_keys(frames: Sequence[int], key_frames: Iterable[int], sources: Mapping[int, str] | None = None) -> None:
+    """The one check of a solve's keys against its frames (`primitex track`, ShotTracker.track, the segments):
+    TrackError when there is none, or when one is outside the frames (named with its file from `sources`)."""
+    kf = sorted(set(int(k) for k in key_frames))
+    if not kf:
+        raise TrackError("no key: give at least one keyed frame (--key FRAME=KEY.json)")
+    fs = sorted(set(int(f) for f in frames))
+    have = set(fs)
+    outside = [k for k in kf if k not in have]
+    if outside:
+        from ..plates import format_frames
+
+        source = f" ({sources[outside[0]]})" if sources and outside[0] in sources else ""
+        span = format_frames(fs) if fs else "(none)"
+        raise TrackError(f"key frame(s) {', '.join(map(str, outside))}{source} outside the frame range {span}")
+
+
 def split_shot(frames: Sequence[int], key_frames: Sequence[int]) -> list[Segment]:
     """The segments of a shot: `frames` (any order; keys among them) split at `key_frames`.
 
@@ -82,11 +102,7 @@ def split_shot(frames: Sequence[int], key_frames: Sequence[int]) -> list[Segment
     """
     fs = sorted(set(int(f) for f in frames))
     kf = sorted(set(int(k) for k in key_frames))
-    if not kf:
-        raise TrackError("no key: give at least one keyed frame")
-    outside = [k for k in kf if k not in fs]
-    if outside:
-        raise TrackError(f"key frame(s) {', '.join(map(str, outside))} outside the frames {fs[0]}-{fs[-1]}")
+    check_keys(fs, kf)
     keyset = set(kf)
     out: list[Segment] = []
     before = tuple(f for f in fs if f < kf[0])

@@ -19,17 +19,18 @@ from typing import Any
 import numpy as np
 
 from ..camera import CameraFile
-from ..errors import PrimitexError
 from ..gl.highpass import GpuHighpass
 from ..gl.programs import ShaderError
 from ..gl.projector import Projector, ProjectorSettings
 from ..plates import PlateSequence
 from ..rig.model import Rig
+from .errors import TrackError
 from .footprint import resolvable_levels, texel_footprint_px
 from .level import LevelData, LevelResult, LevelSolver, solve_levels_on_gpu, uses_gpu
 from .metric import Reference
 from .prefilter import EPS as PLATE_EPS
 from .prefilter import log_highpass
+from .segments import check_keys, solve_segment, split_shot
 from .settings import SolveSettings
 from .threads import single_blas_thread
 
@@ -45,8 +46,6 @@ def _reader() -> ThreadPoolExecutor:
     return ThreadPoolExecutor(max_workers=1, thread_name_prefix="primitex-plates")
 
 
-class TrackError(PrimitexError, ValueError):
-    """Bad tracking input (keys, frames, locks); the message names the key or control at fault."""
 
 
 @dataclass
@@ -403,12 +402,7 @@ class ShotTracker:
               ) -> TrackResult:
         """Solve every frame in `frames` from the keys; segments between keys are solved both ways and blended."""
         frames = sorted(set(frames))
-        if not keys:
-            raise TrackError("no key: give at least one keyed frame (--key FRAME=KEY.json)")
-        outside = [k for k in keys if k not in frames]
-        if outside:
-            raise TrackError(f"key frame(s) {', '.join(map(str, sorted(outside)))} outside the frame range "
-                             f"{frames[0]}-{frames[-1]}")
+        check_keys(frames, keys)
         kf = sorted(keys)
         self.prepare_keys(keys)
         result = TrackResult(self.rig.param_names, keys=dict(self.key_checks), camera=self.refined_camera)
@@ -419,8 +413,6 @@ class ShotTracker:
             if f in frames and f not in keys:
                 result.frames[f] = np.asarray(th, dtype=np.float64)
                 result.stats[f] = {"kept": True}
-        from .segments import solve_segment, split_shot
-
         for seg in split_shot(frames, kf):
             for f, (theta, st) in solve_segment(self, seg, result.frames, known=result.frames).items():
                 result.frames[f], result.stats[f] = theta, st
