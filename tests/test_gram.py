@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from primitex.plates import PlateSequence
-from primitex.solve.level import LevelSolver, SolveSettings, gram_columns, texel_jacobian, uses_gpu, uses_own_lm
+from primitex.solve.level import LevelSolver, SolveSettings, uses_gpu, uses_own_lm
+from primitex.solve.level_data import gram_columns, texel_jacobian
 from primitex.solve.metric import Reference, accumulate, from_gram, gram_rows, texture_sigmas
 from primitex.solve.track import ShotTracker
 

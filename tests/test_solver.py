@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from primitex.plates import PlateSequence
-from primitex.solve.level import LevelData, LevelSolver, SolveSettings, texel_jacobian
+from primitex.solve.level import LevelData, LevelSolver, SolveSettings
+from primitex.solve.level_data import texel_jacobian
 from primitex.solve.metric import NormalEquations, Reference, accumulate, compress
 from primitex.solve.track import ShotTracker, TrackError
 

@@ -26,7 +26,8 @@ from ..plates import PlateSequence
 from ..rig.model import Rig
 from .errors import TrackError
 from .footprint import resolvable_levels, texel_footprint_px
-from .level import LevelData, LevelResult, LevelSolver, solve_levels_on_gpu, uses_gpu
+from .level import LevelResult, LevelSolver, solve_levels_on_gpu, uses_gpu
+from .level_data import LevelData
 from .metric import Reference
 from .prefilter import EPS as PLATE_EPS
 from .prefilter import log_highpass
