@@ -26,6 +26,7 @@ from .programs import ShaderError, compute, mark_uniforms, uniforms_hold
 from .projector import Projector, ProjectorError
 
 MAX_THETA = 256  # all the rig's controls
+INITIAL_DAMPING = 1e-3  # LM's first mu, relative to the scaled diagonal (solve/lm.py starts the same)
 _owners = itertools.count(1)
 # lm.comp's state buffer, in doubles (LM_DEFINES writes this layout into the shader). S_NFEV: trial evaluations
 # so far; S_REF_W, S_N_SEEN: 2 each, each reference's weight and the texels it sees; S_LAST_VALID, S_LAST_SEEN:
@@ -246,7 +247,7 @@ class GpuLevelLM:
     def _pack(self, pb: LevelProblem) -> np.ndarray:
         p = len(pb.cols)
         st = np.zeros(N_STATE)
-        st[S_COST], st[S_MU], st[S_NU] = pb.cost, 1e-3, 2.0
+        st[S_COST], st[S_MU], st[S_NU] = pb.cost, INITIAL_DAMPING, 2.0
         st[S_FTOL], st[S_XTOL] = pb.ftol, pb.xtol
         st[S_W_PRIOR] = pb.prior_weight if pb.prior is not None else 0.0
         st[S_W_DEFAULT] = pb.default_weight

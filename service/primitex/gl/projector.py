@@ -27,6 +27,10 @@ from .programs import compute, mark_uniforms, program, uniforms_hold
 
 MIN_SIZE, MAX_SIZE = sizes.MIN_SIZE, sizes.MAX_SIZE
 FAR_AWAY = 1.0e30
+# the shadow pass's depth range: the mesh's nearest depth x NEAR_FRACTION (at least MIN_NEAR metres) to its
+# farthest x FAR_FACTOR + FAR_PAD: generous on both sides, so no texel of the mesh is ever clipped
+NEAR_FRACTION, MIN_NEAR, FAR_FACTOR, FAR_PAD = 0.5, 1e-4, 2.0, 1e-3
+MIN_PLATE_SCALE = 1e-6  # an all-black plate still gets a positive scale for its 8-bit encoding
 _owners = itertools.count(1)  # tokens naming whose uniforms a shared program holds
 
 
@@ -51,7 +55,7 @@ def _encode_plate(rgb: np.ndarray, fmt: str) -> tuple[bytes, float]:
         return np.ascontiguousarray(rgb, dtype=np.float32).tobytes(), 1.0
     if fmt == "f16":
         return np.ascontiguousarray(rgb, dtype=np.float16).tobytes(), 1.0
-    scale = float(max(rgb.max(), 1e-6))
+    scale = float(max(rgb.max(), MIN_PLATE_SCALE))
     idx = np.clip(rgb * (65535.0 / scale), 0, 65535).astype(np.uint16)
     out = np.full(rgb.shape[:2] + (4,), 255, dtype=np.uint8)
     out[:, :, :3] = _SRGB_LUT[idx]
@@ -380,7 +384,7 @@ class Projector:
         front = d[d > 0]
         if front.size == 0:
             raise CameraError("the camera sees none of the mesh: every vertex is behind the camera")
-        return max(float(front.min()) * 0.5, 1e-4), float(front.max()) * 2.0 + 1e-3
+        return max(float(front.min()) * NEAR_FRACTION, MIN_NEAR), float(front.max()) * FAR_FACTOR + FAR_PAD
 
     def _bounded_depth_range(self, cam: Camera, theta: np.ndarray) -> tuple[float, float]:
         """Near and far planes from a sphere around the mesh (rest bound plus the largest target motions)."""
@@ -392,7 +396,8 @@ class Projector:
         _, d = cam.project(c[None])
         if d[0] + radius <= 0:
             raise CameraError("the camera sees none of the mesh: every vertex is behind the camera")
-        return max((float(d[0]) - radius) * 0.5, 1e-4), (float(d[0]) + radius) * 2.0 + 1e-3
+        return (max((float(d[0]) - radius) * NEAR_FRACTION, MIN_NEAR),
+                (float(d[0]) + radius) * FAR_FACTOR + FAR_PAD)
 
     def _shadow_pass(self) -> None:
         cam = self.camera
@@ -453,7 +458,7 @@ class Projector:
             raster["camera_from_world"].write(cam.camera_from_world.T.astype("f4").tobytes())
             raster["intrinsics"].value = (cam.fx, cam.fy, cam.cx, cam.cy)
             raster["plate_size"].value = (w, h)
-            raster["near"].value = 1e-4
+            raster["near"].value = MIN_NEAR
             mark_uniforms(raster, "view", self._view_key)
         if not uniforms_hold(resolve, "view", self._view_key):
             resolve["plate_size"].value = (w, h)

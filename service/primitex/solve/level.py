@@ -40,7 +40,7 @@ from ..gl.programs import ShaderError
 from ..gl.projector import Projector
 from ..rig.model import Rig
 from .level_data import LevelData, gram_columns, gram_layout, robust_weights, texel_dx
-from .lm import AT_BOUND, levenberg_marquardt
+from .lm import AT_BOUND, DIAG_FLOOR, levenberg_marquardt
 from .metric import (
     NormalEquations,
     Reference,
@@ -56,6 +56,15 @@ from .metric import (
 from .settings import SolveSettings
 
 log = logging.getLogger("primitex.solve")
+
+# ---- tolerances (named once) ------------------------------------------------------------------------------
+GPU_AGREEMENT = 1e-3  # the GPU's sums, and its LM's answer, must match the host's to this (relative; first use)
+MIN_SPAN = 1e-9  # a control's range is at least this (a fixed control still scales)
+OUT_OF_RANGE = 1e-12  # past a bound by more than this, an active-set round fixes the control there
+VALID = 0.5  # a sample's validity channel is 0 or 1: above this it is valid
+TINY = 1e-300  # a floor for scales that may be 0
+COST_FLOOR = 1e-12  # the GPU LM's cost check is relative to at least this
+TRF_MARGIN = 1e-12  # scipy's trf wants lo < x0 < hi strictly: a control at its bound gets this much room
 
 
 @dataclass
@@ -137,13 +146,13 @@ class GpuHealth:
 GPU_HEALTH = GpuHealth()  # the process's (tests replace it with a fresh one)
 
 
-def _disagreement(gpu: NormalEquations, ref: NormalEquations, tol: float = 1e-3) -> str:
+def _disagreement(gpu: NormalEquations, ref: NormalEquations, tol: float = GPU_AGREEMENT) -> str:
     """Why the GPU's normal equations are not numpy's (relative to each one's scale), or ''."""
     if gpu.n_valid != ref.n_valid:
         return f"{gpu.n_valid} valid texels against numpy's {ref.n_valid}"
     for name, a, b in (("cost", gpu.cost, ref.cost), ("J^T r", gpu.jtr, ref.jtr), ("J^T J", gpu.jtj, ref.jtj)):
         a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
-        scale = max(float(np.max(np.abs(b))), 1e-300)
+        scale = max(float(np.max(np.abs(b))), TINY)
         if not np.all(np.isfinite(a)) or float(np.max(np.abs(a - b))) > tol * scale:
             return f"{name} differs from numpy's by {float(np.max(np.abs(a - b))) / scale:.1e} (relative)"
     return ""
@@ -214,7 +223,7 @@ class LevelSolver:
         # where the directions the plate hardly constrains are held (the segment's key); None: the prior
         self.hold = hold
         self._weak: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # (cols, R in theta units, target)
-        self.span = np.maximum(rig.upper - rig.lower, 1e-9)
+        self.span = np.maximum(rig.upper - rig.lower, MIN_SPAN)
         self.weights = data.weights  # the texel weights of the cost: the mask's, times the robust weights if on
         self.sigma: list[np.ndarray] = []
         self.nfev = 0
@@ -251,7 +260,7 @@ class LevelSolver:
         analytic = jacobian and s.jacobian == "analytic"
         samples = self.sample(theta, gradient=analytic)
         rgb = samples[:, :3].astype(np.float64)
-        valid = samples[:, 3] > 0.5
+        valid = samples[:, 3] > VALID
         basis = self.data.shading_basis() if s.plate_filter == "log-shading" else None
         if not self.sigma:
             self.sigma = [texture_sigmas(ref.rgb, rgb, ref.valid & valid & (self.data.weights > 0), self.data.weights,
@@ -320,7 +329,7 @@ class LevelSolver:
             total.add(ne)
         if check:
             # once per process: the GPU's sums must be numpy's (a driver that miscompiles gram.comp is caught)
-            rgb, valid = samples[:, :3].astype(np.float64), samples[:, 3] > 0.5
+            rgb, valid = samples[:, :3].astype(np.float64), samples[:, 3] > VALID
             g_rest, dx = texel_dx(self.rig, data, samples, theta, cols)
             ref_ne = accumulate_factored(self.references, rgb, valid, data.weights, self.sigma, g_rest, dx,
                                          s.hidden_cost)
@@ -461,7 +470,7 @@ class LevelSolver:
             if s.bounds in ("none", "clamp"):
                 theta = np.clip(theta, lo, hi) if s.bounds == "clamp" else theta
                 break
-            over = [int(c) for c in cols if theta[c] < lo[c] - 1e-12 or theta[c] > hi[c] + 1e-12]
+            over = [int(c) for c in cols if theta[c] < lo[c] - OUT_OF_RANGE or theta[c] > hi[c] + OUT_OF_RANGE]
             theta = np.clip(theta, lo, hi)
             if not over:
                 break
@@ -575,7 +584,7 @@ class LevelSolver:
         base = theta.copy()
         ne = _in_x_units(prime, self.span[cols])
         diag = np.diag(ne.jtj).copy()
-        d2 = np.maximum(diag, 1e-12 * max(float(diag.max(initial=0.0)), 1e-300))
+        d2 = np.maximum(diag, DIAG_FLOOR * max(float(diag.max(initial=0.0)), TINY))
         assert self._refs_on_gpu is not None
         problem = self._problem(base, np.asarray(cols, dtype=np.int64), max_nfev, jtj=ne.jtj, jtr=ne.jtr,
                                 cost=ne.cost, d2=d2)
@@ -594,7 +603,7 @@ class LevelSolver:
             self.nfev = nfev0
             theta_h, cost_h, active_h = self._lm_normal(base, cols, max_nfev, prime, project=True)
             off = float(np.max(np.abs(theta_h - result) / self.span))
-            if off > 1e-3 or not abs(cost_h - out.cost) <= 1e-3 * max(abs(cost_h), 1e-12):
+            if off > GPU_AGREEMENT or not abs(cost_h - out.cost) <= GPU_AGREEMENT * max(abs(cost_h), COST_FLOOR):
                 log.warning("LM on the GPU disagrees with the host's on %s (controls off by %.1e of their range, "
                             "cost %.6g against %.6g); stepping on the host", renderer_name(), off, out.cost, cost_h)
                 GPU_HEALTH.lm_failed = "disagreed with the host's LM"
@@ -637,7 +646,8 @@ class LevelSolver:
             lo = (self.rig.lower[cols] - base[cols]) / scale
             hi = (self.rig.upper[cols] - base[cols]) / scale
             res = least_squares(lambda x: evaluate(x)[0], x0, jac=lambda x: evaluate(x)[1], method="trf",
-                                bounds=(np.minimum(lo, -1e-12), np.maximum(hi, 1e-12)), x_scale="jac", **kwargs)
+                                bounds=(np.minimum(lo, -TRF_MARGIN), np.maximum(hi, TRF_MARGIN)), x_scale="jac",
+                                **kwargs)
         else:
             res = least_squares(lambda x: evaluate(x)[0], x0, jac=lambda x: evaluate(x)[1], method="lm",
                                 x_scale="jac", **kwargs)
