@@ -604,7 +604,7 @@ def test_lm_loops_of_two_rigs_keep_their_own_constants(shot, monkeypatch):
 
 
 def test_the_gpu_lm_starts_as_the_host_lm_does():
-    """lm.comp's loop and solve/lm.py must take the same steps: the same first damping and bound tolerance."""
+    """lm.comp's loop and solve/lm.py must take the same steps: they start from the same damping."""
     import primitex.gl.lm as gpu_lm
     import primitex.solve.lm as host_lm
 
