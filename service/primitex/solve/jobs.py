@@ -213,10 +213,10 @@ class SegmentWorker:
         return {f: (to_dict(th), st) for f, (th, st) in done.items()}
 
     def close(self) -> None:
-        """Release the GL objects of the warm tracker."""
+        """Release the GL objects of the warm tracker (its levels' texel sets and reducers, its projector)."""
         if self._tracker is not None:
             try:
-                self._tracker.projector.release()
+                self._tracker.release()
             finally:
                 self._tracker, self._spec = None, None
 

@@ -163,11 +163,11 @@ def solve_segment(tracker: ShotTracker, segment: Segment, keys: Mapping[int, np.
     if segment.kept(known):
         return done
     seg = list(segment.frames)
+    ka, kb = np.asarray(keys[a], dtype=np.float64), np.asarray(keys[b], dtype=np.float64)
     if tracker.settings.between_keys == "nearest":
         # each frame once, from the nearer key (ties: the left one): half the solves of a blend
         near_a = [f for f in seg if f - a <= b - f]
         near_b = [f for f in seg if f - a > b - f]
-        ka, kb = np.asarray(keys[a], dtype=np.float64), np.asarray(keys[b], dtype=np.float64)
         halves = ((a, ka, near_a, (b, kb)), (b, kb, near_b[::-1], (a, ka)))
         for key, theta, order, other in halves:
             for f, o in tracker.iter_run(key, theta, order, before_frame=check, other_key=other):
@@ -175,7 +175,6 @@ def solve_segment(tracker: ShotTracker, segment: Segment, keys: Mapping[int, np.
         for f in seg:
             emit(f, *done[f])
         return done
-    ka, kb = np.asarray(keys[a], dtype=np.float64), np.asarray(keys[b], dtype=np.float64)
     fwd = dict(tracker.iter_run(a, ka, seg, before_frame=check, other_key=(b, kb)))
     bwd = dict(tracker.iter_run(b, kb, seg[::-1], before_frame=check, other_key=(a, ka)))
     for f in seg:

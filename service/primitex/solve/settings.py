@@ -12,6 +12,7 @@ BOUNDS = ("projected", "active-set", "clamp", "trf", "none")
 SOLVERS = ("auto", "gpu", "cpu", "scipy")
 PLATE_FILTERS = ("log-shading", "log-highpass", "none")
 BETWEEN_KEYS = ("blend", "nearest")
+ANCHOR_KEYS = ("near", "both")
 
 
 @dataclass(frozen=True)
@@ -93,7 +94,7 @@ class SolveSettings:
     def __post_init__(self) -> None:
         for name, allowed in (("bounds", BOUNDS), ("jacobian", ("analytic", "fd")), ("solver", SOLVERS),
                               ("plate_filter", PLATE_FILTERS),
-                              ("between_keys", BETWEEN_KEYS), ("anchor_keys", ("near", "both"))):
+                              ("between_keys", BETWEEN_KEYS), ("anchor_keys", ANCHOR_KEYS)):
             value = getattr(self, name)
             if value not in allowed:
                 raise ValueError(f"{name} must be one of {', '.join(allowed)}, got {value!r}")

@@ -47,8 +47,6 @@ def _reader() -> ThreadPoolExecutor:
     return ThreadPoolExecutor(max_workers=1, thread_name_prefix="primitex-plates")
 
 
-
-
 @dataclass
 class FrameOutcome:
     theta: np.ndarray
@@ -286,12 +284,13 @@ class ShotTracker:
         stats: dict[str, Any] = {"cost": {}, "initial_cost": {}, "iterations": {}, "valid_fraction": {},
                                  "warnings": []}
         solvers = []
+        # the key textures matched besides the frame before: the run's key (unless it is the frame before) and
+        # a between-keys segment's far key
+        keyed = ([anchor] if anchor is not None and anchor is not previous else []) + list(far_anchors or [])
         for size in self.levels:
             refs = [previous[size]]
-            if anchor is not None and anchor is not previous and s.anchor_weight > 0:
-                refs.append(replace(anchor[size], weight=s.anchor_weight))
-            for far in (far_anchors or []) if s.anchor_weight > 0 else ():  # a between-keys segment's far key
-                refs.append(replace(far[size], weight=s.anchor_weight))
+            if s.anchor_weight > 0:
+                refs += [replace(k[size], weight=s.anchor_weight) for k in keyed]
             solvers.append(LevelSolver(self.rig, self.projector, self._level(size), refs, s, prior, hold))
         rigid_free = np.array([i for i in self.free if self.rig.params[i].rigid is not None], dtype=np.int64)
         if s.pose_first and rigid_free.size and len(rigid_free) < len(self.free):
