@@ -100,6 +100,12 @@ def _parse_anim(text: str) -> tuple[list[str], list[dict]]:
     return header, curves
 
 
+# Maya's transform channels, as animExport writes them (full name, leaf name)
+MAYA_CHANNELS = {"rotate_x": ("rotate.rotateX", "rotateX"), "rotate_y": ("rotate.rotateY", "rotateY"),
+                 "translate_x": ("translate.translateX", "translateX"),
+                 "translate_z": ("translate.translateZ", "translateZ")}
+
+
 def test_anim_has_a_curve_per_control_with_a_key_per_frame(rigs, tmp_path) -> None:
     rig = rigs["json_rig"]
     res, thetas = _result(rig, tmp_path / "result.json", seed=1)
@@ -109,11 +115,12 @@ def test_anim_has_a_curve_per_control_with_a_key_per_frame(rigs, tmp_path) -> No
     header, curves = _parse_anim(out.read_text())
     assert header == ["animVersion 1.1;", "mayaVersion 2024;", "timeUnit film;", "linearUnit cm;",
                       "angularUnit deg;", f"startTime {FRAMES[0]};", f"endTime {FRAMES[-1]};"]
-    assert [c["attr"] for c in curves] == rig.param_names
     assert [c["index"] for c in curves] == list(range(rig.n_params))
     for j, c in enumerate(curves):
         p = rig.params[j]
-        assert c["leaf"] == p.name and c["node"] == "primitex_rig"
+        # head controls drive the node's own rotate/translate channels, in degrees and centimetres
+        attr, leaf = MAYA_CHANNELS.get(p.rigid, (p.name, p.name))
+        assert (c["attr"], c["leaf"], c["node"]) == (attr, leaf, "primitex_rig"), p.name
         assert c["input"] == "time" and c["weighted"] == "0"
         assert c["preInfinity"] == c["postInfinity"] == "constant"
         expected_output, scale = {"rotate": ("angular", 1.0), "translate": ("linear", 100.0)}.get(
@@ -124,16 +131,80 @@ def test_anim_has_a_curve_per_control_with_a_key_per_frame(rigs, tmp_path) -> No
         assert np.allclose(values, [thetas[f][j] * scale for f in FRAMES], rtol=1e-8, atol=1e-9)
 
 
-def test_anim_without_a_rig_and_another_frame_rate(rigs, tmp_path) -> None:
-    rig = rigs["glb_rig"]
-    res, _ = _result(rig, tmp_path / "result.json")
+def test_anim_head_on_its_own_node_in_another_linear_unit(rigs, tmp_path) -> None:
+    rig = rigs["json_rig"]
+    res, thetas = _result(rig, tmp_path / "result.json", seed=5)
     out = tmp_path / "result.anim"
-    rc, _, se = run(["export", res, "--out", out, "--fps", 25, "--node", "face ctrl"])  # format from the extension
+    rc, _, se = run(["export", res, "--rig", rigs["json"], "--out", out, "--node", "rig|ns:face_blendShape",
+                     "--head-node", "ns:head_ctrl", "--linear-unit", "mm"])
     assert rc == 0, se
     header, curves = _parse_anim(out.read_text())
-    assert header[2] == "timeUnit pal;"
-    assert len(curves) == rig.n_params and all(c["output"] == "unitless" for c in curves)
-    assert all(c["node"] == "face_ctrl" and len(c["keys"]) == len(FRAMES) for c in curves)
+    assert header[3] == "linearUnit mm;"
+    tx = rig.param_names.index("head_tx")
+    for j, c in enumerate(curves):
+        assert c["node"] == ("ns:head_ctrl" if rig.params[j].rigid else "rig|ns:face_blendShape")
+    c = next(c for c in curves if c["attr"] == "translate.translateX")
+    assert np.allclose([v for _, v in c["keys"]], [thetas[f][tx] * 1000.0 for f in FRAMES], rtol=1e-8)
+
+
+# Maya's time units for frame rates: the animImport format's names (Maya help, "ANIM file format") and
+# OpenMaya.MTime's "<rate>fps" units (the NTSC ones from Maya 2017)
+MAYA_UNITS = {15: "game", 24: "film", 25: "pal", 30: "ntsc", 48: "show", 50: "palf", 60: "ntscf",
+              23.976: "23.976fps", 24000 / 1001: "23.976fps", 29.97: "29.97fps", 59.94: "59.94fps",
+              47.952: "47.952fps", 12: "12fps", 120: "120fps", 100: "100fps", 2: "2fps"}
+
+
+@pytest.mark.parametrize("fps", list(MAYA_UNITS))
+def test_anim_time_unit_is_the_maya_name(rigs, tmp_path, fps) -> None:
+    res, _ = _result(rigs["glb_rig"], tmp_path / "result.json")
+    out = tmp_path / "result.anim"
+    rc, _, se = run(["export", res, "--out", out, "--fps", fps])
+    assert rc == 0, se
+    assert _parse_anim(out.read_text())[0][2] == f"timeUnit {MAYA_UNITS[fps]};"
+
+
+@pytest.mark.parametrize("fps", [23.5, 7, 14.985, 1000])
+def test_anim_frame_rate_without_a_maya_unit_is_an_error(rigs, tmp_path, fps) -> None:
+    res, _ = _result(rigs["glb_rig"], tmp_path / "result.json")
+    rc, _, se = run(["export", res, "--out", tmp_path / "result.anim", "--fps", fps])
+    assert rc == 2 and len(se.strip().splitlines()) == 1, se
+    assert "no Maya time unit" in se and "24 (film)" in se and "23.976" in se
+    assert not (tmp_path / "result.anim").exists()
+
+
+def _rig_named(names: list[str]) -> Rig:
+    head = make_head()
+    params = [Param(n, 0.0, 1.0, 0.0, {t: 1.0}) for n, t in zip(names, head.target_names, strict=False)]
+    return head.with_params(params)
+
+
+def test_anim_controls_whose_maya_names_collide_are_an_error(tmp_path) -> None:
+    rig = _rig_named(["Key 1", "Key_1"])
+    res, _ = _result(rig, tmp_path / "result.json")
+    rig_path = save_rig_json(rig, tmp_path / "rig.json", save_gltf(rig.with_params([]), tmp_path / "m.glb").name)
+    rc, _, se = run(["export", res, "--out", tmp_path / "a.anim"])
+    assert rc == 2 and "'Key 1'" in se and "'Key_1'" in se and "Key_1" in se, se
+    rc, _, se = run(["export", res, "--rig", rig_path, "--out", tmp_path / "a.anim"])
+    assert rc == 2 and "'Key 1'" in se and "'Key_1'" in se, se
+    assert not (tmp_path / "a.anim").exists()
+
+
+@pytest.mark.parametrize(("node", "written"), [("ns:face", "ns:face"), ("rig|ns:face", "rig|ns:face"),
+                                               ("|rig|ns:sub:face", "|rig|ns:sub:face"), (":face", ":face"),
+                                               ("face ctrl", "face_ctrl"), ("rig|face 2", "rig|face_2")])
+def test_anim_keeps_namespaces_and_dag_paths(rigs, tmp_path, node, written) -> None:
+    res, _ = _result(rigs["glb_rig"], tmp_path / "result.json")
+    out = tmp_path / "result.anim"
+    rc, _, se = run(["export", res, "--out", out, "--node", node])
+    assert rc == 0, se
+    assert {c["node"] for c in _parse_anim(out.read_text())[1]} == {written}
+
+
+@pytest.mark.parametrize("node", ["", "rig||face", "face:", "ns::face"])
+def test_anim_empty_node_names_are_an_error(rigs, tmp_path, node) -> None:
+    res, _ = _result(rigs["glb_rig"], tmp_path / "result.json")
+    rc, _, se = run(["export", res, "--out", tmp_path / "a.anim", "--node", node])
+    assert rc == 2 and "--node" in se, se
 
 
 @pytest.mark.parametrize("which", ["json", "glb"])

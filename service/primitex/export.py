@@ -1,9 +1,10 @@
 """Exports of a result JSON (DESIGN.md): CSV, Maya ASCII `.anim` curves, and a glTF copy of the rig animated.
 
 * CSV: header ``frame,<param>...`` in the result's control order, one row per frame, frames ascending.
-* Maya `.anim` (animImport/animExport ASCII, version 1.1): one curve per control on one node, keys at the
-  result's frame numbers, linear tangents. Blendshape controls are ``unitless``; rigid rotate controls are
-  ``angular`` (degrees) and rigid translate controls ``linear`` (centimetres, as the header says).
+* Maya `.anim` (animImport/animExport ASCII, version 1.1): one curve per control, keys at the result's frame
+  numbers, linear tangents, the time unit Maya's own name for the fps. Blendshape controls are ``unitless``
+  attributes of one node; rigid head controls drive that (or another) node's ``rotate.rotateX``... (degrees)
+  and ``translate.translateX``... (in the file's linearUnit, centimetres by default).
 * glTF: the rig's mesh and morph targets (`save_gltf`) with a LINEAR morph-weights animation whose weights are
   ``rig.target_weights(theta)`` (so controls that mix targets are converted), time = (frame - first) / fps.
   Rigid head controls become a translation + rotation animation of the mesh's node (about the rig's pivot).
@@ -29,9 +30,6 @@ from .rig.model import Rig, RigError
 
 FORMATS = ("csv", "anim", "gltf")
 _EXT_FORMAT = {".csv": "csv", ".anim": "anim", ".glb": "gltf", ".gltf": "gltf"}
-# Maya timeUnit names for the common frame rates
-_MAYA_TIME_UNITS = {15.0: "game", 24.0: "film", 25.0: "pal", 30.0: "ntsc", 48.0: "show", 50.0: "palf",
-                    60.0: "ntscf"}
 
 
 class ExportError(PrimitexError, ValueError):
@@ -184,13 +182,45 @@ def write_csv(result: Result, path: str | os.PathLike, rig: Rig | None = None) -
 
 
 # ---- Maya .anim -----------------------------------------------------------------------------------------
+# Maya's time units. The animImport/animExport format documents `timeUnit [game|film|pal|ntsc|show|palf|ntscf|
+# hour|min|sec|millisec]` ("ANIM file format", Maya help, e.g. help.autodesk.com/cloudhelp/2016/ENU/Maya/files/
+# GUID-87541258-2463-497A-A3D7-3DEA4C852644.htm); the other frame rates are Maya's MTime units (OpenMaya.MTime:
+# k2FPS ... k6000FPS, and from Maya 2017 k23_976FPS, k29_97FPS, k47_952FPS, k59_94FPS, k90FPS, k119_88FPS;
+# help.autodesk.com/cloudhelp/2026/CHS/MAYA-API-REF/py_ref/class_open_maya_1_1_m_time.html), which
+# `currentUnit -time` names "<rate>fps". A rate with no Maya unit is an error, never a made-up name.
+MAYA_NAMED_TIME_UNITS = {"game": 15.0, "film": 24.0, "pal": 25.0, "ntsc": 30.0, "show": 48.0, "palf": 50.0,
+                         "ntscf": 60.0}
+_MAYA_INTEGER_FPS = (2, 3, 4, 5, 6, 8, 10, 12, 16, 20, 40, 75, 80, 90, 100, 120, 125, 150, 200, 240, 250, 300, 375,
+                     400, 500, 600, 750, 1200, 1500, 2000, 3000, 6000)
+# NTSC rates: Maya's names, and the exact rate (n * 1000 / 1001) each stands for
+_MAYA_NTSC_FPS = {"23.976fps": 24000 / 1001, "29.97fps": 30000 / 1001, "47.952fps": 48000 / 1001,
+                  "59.94fps": 60000 / 1001, "119.88fps": 120000 / 1001}
+MAYA_TIME_UNITS: dict[str, float] = {**MAYA_NAMED_TIME_UNITS, **{f"{n}fps": float(n) for n in _MAYA_INTEGER_FPS},
+                                     **_MAYA_NTSC_FPS}
+# the animImport format's linear units, and how many of each a metre is
+MAYA_LINEAR_UNITS = {"mm": 1000.0, "cm": 100.0, "m": 1.0, "km": 0.001, "in": 1 / 0.0254, "ft": 1 / 0.3048,
+                     "yd": 1 / 0.9144, "mi": 1 / 1609.344}
+# rigid head controls -> the transform's channels (Maya's long attribute names)
+_MAYA_CHANNELS = {"rotate_x": ("rotate.rotateX", "rotateX"), "rotate_y": ("rotate.rotateY", "rotateY"),
+                  "rotate_z": ("rotate.rotateZ", "rotateZ"), "translate_x": ("translate.translateX", "translateX"),
+                  "translate_y": ("translate.translateY", "translateY"),
+                  "translate_z": ("translate.translateZ", "translateZ")}
+
+
 def maya_time_unit(fps: float) -> str:
-    """Maya's timeUnit name for a frame rate (film = 24, pal = 25, ntsc = 30, ..., else '<fps>fps')."""
+    """Maya's timeUnit name for a frame rate (film = 24, pal = 25, ntsc = 30, 23.976fps, 120fps, ...).
+
+    An NTSC rate may be given rounded (23.976, 29.97, 59.94) or exactly (24000/1001); a rate Maya has no unit for
+    is an ExportError listing the ones it has."""
     fps = float(fps)
-    for rate, name in _MAYA_TIME_UNITS.items():
-        if abs(fps - rate) < 1e-6:
+    for name, rate in MAYA_TIME_UNITS.items():
+        tol = 1e-6 * rate if name not in _MAYA_NTSC_FPS else 6e-4 * rate / 24.0  # 23.976 vs 24000/1001
+        if abs(fps - rate) <= tol:
             return name
-    return f"{fps:g}fps"
+    named = ", ".join(f"{r:g} ({n})" for n, r in MAYA_NAMED_TIME_UNITS.items())
+    raise ExportError(f"--fps {fps:g} has no Maya time unit: use {named}, "
+                      f"{', '.join(_MAYA_NTSC_FPS).replace('fps', '')} or "
+                      f"{', '.join(map(str, _MAYA_INTEGER_FPS))}")
 
 
 def maya_name(name: str) -> str:
@@ -199,55 +229,113 @@ def maya_name(name: str) -> str:
     return s if s and not s[0].isdigit() else f"_{s}"
 
 
+def maya_node_name(node: str) -> str:
+    """A Maya node name or DAG path kept as given: namespaces (`ns:face`) and parents (`rig|ns:face`) stay.
+
+    Each name between the `|` and `:` separators is made valid as `maya_name` does (spaces become `_`);
+    an empty name (`rig||face`, `face:`) is an error."""
+    if not node.strip():
+        raise ExportError("--node must name a Maya node, got an empty name")
+    parts = re.split(r"([|:])", node.strip())
+    out = []
+    for i, part in enumerate(parts):
+        if part in ("|", ":"):
+            out.append(part)
+        elif part:
+            out.append(maya_name(part))
+        elif i != 0:  # only a leading '|' (absolute path) or ':' (root namespace) may have nothing before it
+            raise ExportError(f"--node {node!r}: empty name between separators")
+    return "".join(out)
+
+
 def _fmt(x: float) -> str:
     s = f"{x:.9g}"
     return "0" if s == "-0" else s
 
 
-def anim_text(result: Result, rig: Rig | None = None, fps: float = 24.0, node: str = "primitex_rig") -> str:
-    """The Maya ASCII animation (.anim, animImport format 1.1): one curve per control on `node`."""
-    _check_nonempty(result)
-    names, values = result.matrix(rig)
-    frames = result.frame_numbers
+@dataclass(frozen=True)
+class AnimCurve:
+    """One .anim curve: the attribute's full and leaf names, its node, its output unit and scale from rig units."""
+
+    attr: str
+    leaf: str
+    node: str
+    output: str
+    scale: float
+    control: str
+
+
+def anim_curves(names: list[str], rig: Rig | None, node: str, head_node: str | None = None,
+                linear_unit: str = "cm") -> list[AnimCurve]:
+    """The .anim curve of each control: blendshape controls as unitless attributes on `node`, head controls
+    (rigid, rig/model.py) as the transform channels rotate.rotateX... (degrees) and translate.translateX...
+    (in `linear_unit`, from the rig's metres) of `head_node` (default `node`).
+
+    Two controls whose Maya names collide ("Key 1" and "Key_1") are an error, not two curves for one attribute."""
+    if linear_unit not in MAYA_LINEAR_UNITS:
+        raise ExportError(f"--linear-unit {linear_unit!r} is not a Maya linear unit "
+                          f"(use {', '.join(MAYA_LINEAR_UNITS)})")
+    node_name = maya_node_name(node)
+    head_name = maya_node_name(head_node) if head_node else node_name
     rigid = {p.name: p.rigid for p in rig.params if p.rigid} if rig is not None else {}
-    node_name = maya_name(node)
+    curves: list[AnimCurve] = []
+    seen: dict[tuple[str, str], str] = {}
+    for name in names:
+        kind = rigid.get(name)
+        if kind is not None:
+            attr, leaf = _MAYA_CHANNELS[kind]
+            scale = 1.0 if kind.startswith("rotate") else MAYA_LINEAR_UNITS[linear_unit]
+            curve = AnimCurve(attr, leaf, head_name, "angular" if kind.startswith("rotate") else "linear", scale, name)
+        else:
+            attr = maya_name(name)
+            curve = AnimCurve(attr, attr, node_name, "unitless", 1.0, name)
+        key = (curve.node, curve.leaf)
+        if key in seen:
+            raise ExportError(f"controls {seen[key]!r} and {name!r} both become Maya attribute "
+                              f"{curve.node}.{curve.leaf}: rename one in the rig")
+        seen[key] = name
+        curves.append(curve)
+    return curves
+
+
+def anim_text(result: Result, rig: Rig | None = None, fps: float = 24.0, node: str = "primitex_rig",
+              head_node: str | None = None, linear_unit: str = "cm") -> str:
+    """The Maya ASCII animation (.anim, animImport format 1.1): one curve per control (see `anim_curves`)."""
+    _check_nonempty(result)
+    time_unit = maya_time_unit(fps)
+    names, values = result.matrix(rig)
+    curves = anim_curves(names, rig, node, head_node, linear_unit)
+    frames = result.frame_numbers
     lines = [
         "animVersion 1.1;",
         "mayaVersion 2024;",
-        f"timeUnit {maya_time_unit(fps)};",
-        "linearUnit cm;",
+        f"timeUnit {time_unit};",
+        f"linearUnit {linear_unit};",
         "angularUnit deg;",
         f"startTime {frames[0]};",
         f"endTime {frames[-1]};",
     ]
-    for j, name in enumerate(names):
-        kind = rigid.get(name)
-        if kind is not None and kind.startswith("rotate"):
-            output, scale = "angular", 1.0  # degrees, as rig JSON stores them
-        elif kind is not None:
-            output, scale = "linear", 100.0  # metres -> centimetres
-        else:
-            output, scale = "unitless", 1.0
-        attr = maya_name(name)
+    for j, c in enumerate(curves):
         lines += [
-            f"anim {attr} {attr} {node_name} 0 1 {j};",
+            f"anim {c.attr} {c.leaf} {c.node} 0 1 {j};",
             "animData {",
             "  input time;",
-            f"  output {output};",
+            f"  output {c.output};",
             "  weighted 0;",
             "  preInfinity constant;",
             "  postInfinity constant;",
             "  keys {",
         ]
-        lines += [f"    {f} {_fmt(v * scale)} linear linear 1 1 0;" for f, v in zip(frames, values[:, j], strict=True)]
+        lines += [f"    {f} {_fmt(v * c.scale)} linear linear 1 1 0;"
+                  for f, v in zip(frames, values[:, j], strict=True)]
         lines += ["  }", "}"]
     return "\n".join(lines) + "\n"
 
 
 def write_anim(result: Result, path: str | os.PathLike, rig: Rig | None = None, fps: float = 24.0,
-               node: str = "primitex_rig") -> Path:
+               node: str = "primitex_rig", head_node: str | None = None, linear_unit: str = "cm") -> Path:
     """Write the Maya .anim export."""
-    return write_text_atomic(Path(path), anim_text(result, rig, fps, node))
+    return write_text_atomic(Path(path), anim_text(result, rig, fps, node, head_node, linear_unit))
 
 
 # ---- glTF -----------------------------------------------------------------------------------------------
@@ -371,7 +459,8 @@ def format_for(path: str | os.PathLike, fmt: str | None) -> str:
 
 
 def export(result: Result | str | os.PathLike, fmt: str | None, out: str | os.PathLike, rig: Rig | None = None,
-           fps: float = 24.0, node: str = "primitex_rig") -> Path:
+           fps: float = 24.0, node: str = "primitex_rig", head_node: str | None = None,
+           linear_unit: str = "cm") -> Path:
     """Export a result (object or file) as csv, anim or gltf to `out`; returns the path written."""
     res = result if isinstance(result, Result) else load_result(result)
     fmt = format_for(out, fmt)
@@ -380,7 +469,7 @@ def export(result: Result | str | os.PathLike, fmt: str | None, out: str | os.Pa
     if fmt == "csv":
         return write_csv(res, out, rig)
     if fmt == "anim":
-        return write_anim(res, out, rig, fps, node)
+        return write_anim(res, out, rig, fps, node, head_node, linear_unit)
     if rig is None:
         raise ExportError("--format gltf needs --rig RIG (the .glb/.gltf or rig JSON the result was solved with)")
     return write_gltf(res, rig, out, fps)

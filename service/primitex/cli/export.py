@@ -16,11 +16,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("result", help="result JSON written by primitex track")
     parser.add_argument("--format", choices=("csv", "anim", "gltf"), help="output format (default: from --out's "
                     "extension)")
-    parser.add_argument("--rig", help="the rig the result was solved with (needed for gltf; for anim it marks rigid "
-                    "rotate/translate controls as angular/linear)")
-    parser.add_argument("--fps", type=float, default=24.0, help="frames per second (default 24)")
+    parser.add_argument("--rig", help="the rig the result was solved with (needed for gltf; for anim its head "
+                    "controls drive the node's rotate/translate channels)")
+    parser.add_argument("--fps", type=float, default=24.0, help="frames per second (default 24); for anim one that "
+                    "Maya has a time unit for (24 film, 25 pal, 30 ntsc, 23.976, 29.97, 59.94, 12, 120, ...)")
     parser.add_argument("--node", default="primitex_rig",
-                        help="Maya node the .anim curves drive (default primitex_rig)")
+                        help="Maya node whose attributes the .anim blendshape curves drive, namespaces and DAG "
+                        "paths kept (ns:face, rig|ns:face; default primitex_rig)")
+    parser.add_argument("--head-node", help="Maya transform whose rotate/translate channels the head controls drive "
+                        "(default: --node)")
+    parser.add_argument("--linear-unit", default="cm", choices=("mm", "cm", "m", "km", "in", "ft", "yd", "mi"),
+                        help=".anim linear unit of the head translation (the rig's metres converted; default cm, "
+                        "Maya's default scene unit)")
     parser.add_argument("--out", required=True, help="output file (.csv, .anim, .glb or .gltf)")
 
 
@@ -33,7 +40,8 @@ def run(args: argparse.Namespace) -> int:
     result = load_result(args.result)
     fmt = format_for(args.out, args.format)
     rig = load_rig(args.rig) if args.rig else None
-    path = export(result, fmt, args.out, rig=rig, fps=args.fps, node=args.node)
+    path = export(result, fmt, args.out, rig=rig, fps=args.fps, node=args.node, head_node=args.head_node,
+                  linear_unit=args.linear_unit)
     print(f"wrote {path} ({fmt}, {len(result.frames)} frames, {len(rig.param_names if rig else result.params)} "
           "controls)")
     return 0
