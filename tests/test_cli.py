@@ -113,6 +113,46 @@ def test_project_writes_float_rgba_exr_and_pink_preview(shot, tmp_path) -> None:
     assert pink.mean() < 0.01
 
 
+def _layered_copy(shot, folder: Path) -> str:
+    """The shot's plates as multi-layer EXRs written by OpenImageIO (diffuse.* = the plate, albedo.* = 1 - it)."""
+    import OpenImageIO as oiio
+
+    from primitex.plates import PlateSequence
+
+    plain = PlateSequence(shot.plate_pattern, shot.frames)
+    folder.mkdir(parents=True, exist_ok=True)
+    for f in shot.frames:
+        rgb = plain.read_rgb(f)
+        spec = oiio.ImageSpec(rgb.shape[1], rgb.shape[0], 6, "float")
+        spec.channelnames = ("albedo.R", "albedo.G", "albedo.B", "diffuse.R", "diffuse.G", "diffuse.B")
+        path = str(folder / f"plate.{f:04d}.exr")
+        out = oiio.ImageOutput.create(path)
+        assert out.open(path, spec)
+        assert out.write_image(np.ascontiguousarray(np.concatenate([1 - rgb, rgb], axis=-1))) and out.close()
+    return str(folder / "plate.####.exr")
+
+
+def test_project_and_track_read_the_plate_layer_named(shot, tmp_path) -> None:
+    from primitex.plates import read_image
+
+    pattern = _layered_copy(shot, tmp_path / "layered")
+    layered = Path(pattern.replace("####", f"{shot.first_frame:04d}"))
+    common = ["--rig", shot.rig_path, "--camera", shot.camera_path, "--params", shot.key_path, "--size", 64]
+    rc, _, se = run(["project", *common, "--plate", shot.plates[shot.first_frame], "--out", tmp_path / "plain.exr"])
+    assert rc == 0, se
+    rc, _, se = run(["project", *common, "--plate", layered, "--plate-layer", "diffuse", "--out", tmp_path / "l.exr"])
+    assert rc == 0, se
+    assert np.array_equal(read_image(tmp_path / "l.exr"), read_image(tmp_path / "plain.exr"))  # the same plate
+    rc, _, se = run(["project", *common, "--plate", layered, "--out", tmp_path / "none.exr"])
+    line = one_line_error(se)
+    assert rc == 2 and "no plain R, G, B" in line and "'albedo', 'diffuse'" in line and "--plate-layer" in line
+    rc, _, se = run(track_argv(shot, tmp_path / "r.json")[:5] + ["--plates", pattern]
+                    + track_argv(shot, tmp_path / "r.json")[7:] + ["--plate-layer", "specular"])
+    line = one_line_error(se)
+    assert rc == 2 and "no layer 'specular'" in line and "'albedo', 'diffuse'" in line
+    assert not (tmp_path / "r.json").exists()
+
+
 def test_project_frame_picks_the_camera_override(shot, tmp_path) -> None:
     doc = json.loads(Path(shot.camera_path).read_text())
     away = np.array(doc["world_from_camera"])

@@ -337,3 +337,45 @@ def test_cli_failed_solve_exit_code(server: Server, shot: Any, shared: Path, tmp
     assert p.returncode == 4, (p.stdout, p.stderr)
     assert "solve failed" in p.stderr and p.stderr.count("\n") == 1
     assert "plates: 4 referenced already" in p.stdout and not (tmp_path / "r.json").exists()
+
+
+def _write_layered_plates(folder: Path, shot: Any) -> str:
+    """The shot's plates as multi-layer EXRs written by OpenImageIO: diffuse.* = the plate, albedo.* = its negative."""
+    import numpy as np
+    import OpenImageIO as oiio
+
+    from primitex.plates import PlateSequence
+
+    folder.mkdir(parents=True, exist_ok=True)
+    plain = PlateSequence(shot.plate_pattern, shot.frames)
+    for f in shot.frames:
+        rgb = plain.read_rgb(f)
+        planes = [1 - rgb[..., 0], 1 - rgb[..., 1], 1 - rgb[..., 2], rgb[..., 0], rgb[..., 1], rgb[..., 2]]
+        spec = oiio.ImageSpec(rgb.shape[1], rgb.shape[0], 6, "float")
+        spec.channelnames = ("albedo.R", "albedo.G", "albedo.B", "diffuse.R", "diffuse.G", "diffuse.B")
+        out = oiio.ImageOutput.create(str(folder / f"plate.{f:04d}.exr"))
+        assert out.open(str(folder / f"plate.{f:04d}.exr"), spec)
+        assert out.write_image(np.ascontiguousarray(np.stack(planes, -1), dtype=np.float32)) and out.close()
+    return str(folder / "plate.####.exr")
+
+
+def test_plate_layer_uploaded_and_referenced(client: pc.Client, shot: Any, shared: Path) -> None:
+    """`add_plates(layer=...)` names the layer of multi-layer EXRs for uploads and references alike; without it
+    the server's 400 lists the layers."""
+    pattern = _write_layered_plates(shared / "layered", shot)
+    s = client.create_session(name="layers", rig=shot.rig_path, camera=shot.camera_path)
+    with pytest.raises(pc.BadRequestError, match="'albedo', 'diffuse'"):
+        s.add_plates(pattern, frames=shot.frame_range)
+    info = s.add_plates(pattern, frames=shot.frame_range, layer="diffuse")
+    assert info.plates["count"] == len(shot.frames) and info.plates["layer"] == "diffuse"
+    assert s.plates()["layer"] == "diffuse" and len(s.plates()["sha256"]) == len(shot.frames)
+    seen: list[str] = []
+    s.add_plates(pattern, frames=shot.frame_range, layer="diffuse", on_upload=lambda f, p, what: seen.append(what))
+    assert seen == ["skipped"] * len(shot.frames)  # same bytes, same layer: nothing sent again
+    r = client.create_session(name="layers-ref", rig=shot.rig_path, camera=shot.camera_path)
+    with pytest.raises(pc.BadRequestError, match="no layer 'beauty'"):
+        r.add_plates(pattern, frames=shot.frame_range, reference=True, layer="beauty")
+    info = r.add_plates(pattern, frames=shot.frame_range, reference=True, layer="albedo")
+    assert info.plates["layer"] == "albedo" and r.plates()["source"] == "reference"
+    s.delete()
+    r.delete()

@@ -134,7 +134,7 @@ class Session:
         return self.client.json("GET", self._path("plates"))
 
     def add_plates(self, pattern: str | os.PathLike[str], frames: str | Sequence[int] | int | None = None, *,
-                   reference: bool = False, colorspace: str | None = None,
+                   reference: bool = False, colorspace: str | None = None, layer: str | None = None,
                    on_upload: UploadCallback | None = None, wait_if_busy: bool = True) -> SessionInfo:
         """Upload a plate sequence frame by frame, or with `reference=True` point the server at it.
 
@@ -142,13 +142,16 @@ class Session:
         server already holds with the same SHA-256 (GET .../plates lists them as `sha256`) is skipped, also
         while a solve runs. `on_upload(frame, path, "uploaded"|"skipped")` reports each frame. Other plates
         cannot change while a solve runs (409): with `wait_if_busy` the upload waits for it to end. Returns
-        the session as it is afterwards.
+        the session as it is afterwards. `layer` names the layer of multi-layer EXRs to read (``diffuse`` for
+        ``diffuse.R``...), for uploaded and referenced plates alike.
         """
         if reference:
             pat = str(pattern)
             body: dict[str, Any] = {"pattern": pat if pat.startswith("/") else os.path.abspath(pat),
                                     "frames": None if frames is None else frames_str(frames),
                                     "colorspace": colorspace}
+            if layer is not None:  # sent only when named: a server without layers takes the body as before
+                body["layer"] = layer
             doc = self._when_idle(wait_if_busy, lambda: self.client.json(
                 "POST", self._path("plates"), json=body, context=f"reference plates {pat}"))
             self.info = SessionInfo.from_dict(doc)
@@ -165,13 +168,13 @@ class Session:
         if missing:
             more = f" and {len(missing) - 5} more" if len(missing) > 5 else ""
             raise InputError(f"{len(missing)} plate file(s) missing: {', '.join(missing[:5])}{more}")
-        digests = self._plate_digests()
+        digests = self._plate_digests(layer)
         for f, p in paths.items():
             if f in digests and digests[f] == _sha256(p):
                 if on_upload:
                     on_upload(f, p, "skipped")
                 continue
-            self._when_idle(wait_if_busy, lambda f=f, p=p: self.upload_plate(f, p))
+            self._when_idle(wait_if_busy, lambda f=f, p=p: self.upload_plate(f, p, layer))
             if on_upload:
                 on_upload(f, p, "uploaded")
         return self.refresh()
@@ -195,7 +198,7 @@ class Session:
             for _ in self.events(after=info.last_event_id, until="idle"):
                 pass
 
-    def upload_plate(self, frame: int, path: str | os.PathLike[str]) -> Any:
+    def upload_plate(self, frame: int, path: str | os.PathLike[str], layer: str | None = None) -> Any:
         """PUT one plate file (streamed from disk, retried from the start on connection errors)."""
         p = Path(path)
         ext = p.suffix.lstrip(".").lower()
@@ -207,16 +210,18 @@ class Session:
             return {"content": stack.enter_context(p.open("rb")),
                     "headers": {"Content-Type": "application/octet-stream", "Content-Length": str(size)}}
 
-        return self.client.json("PUT", self._path("plates", int(frame)), params={"ext": ext}, body=body,
+        params = {"ext": ext} if layer is None else {"ext": ext, "layer": layer}
+        return self.client.json("PUT", self._path("plates", int(frame)), params=params, body=body,
                                 timeout=self.client._upload_timeout, context=f"upload plate {p.name}")
 
-    def _plate_digests(self) -> dict[int, str]:
-        """{frame: sha256} of the uploaded plates the server holds (GET .../plates `sha256`; {}: upload everything)."""
+    def _plate_digests(self, layer: str | None = None) -> dict[int, str]:
+        """{frame: sha256} of the uploaded plates the server holds (GET .../plates `sha256`; {}: upload everything,
+        also when they were uploaded to be read with another layer)."""
         try:
             body = self.plates()
         except NotFoundError:
             return {}
-        if not isinstance(body, dict):
+        if not isinstance(body, dict) or body.get("layer") != layer:
             return {}
         raw = body.get("sha256") or {}  # docs/api.md: {"1001": "<hex>", ...} for uploaded plates
         if not isinstance(raw, dict):

@@ -194,12 +194,13 @@ def _ensure_plates(s: Session, args: argparse.Namespace, frames: list[int]) -> N
     if args.reference:
         pattern = os.path.abspath(os.path.expanduser(args.plates))
         real = os.path.join(os.path.realpath(os.path.dirname(pattern)), os.path.basename(pattern))
-        same = info.plates is not None and info.plates.get("pattern") in (pattern, real)
+        same = (info.plates is not None and info.plates.get("pattern") in (pattern, real)
+                and info.plates.get("layer") == args.plate_layer)
         if same and set(frames) <= have:
             say(f"plates: {len(frames)} referenced already ({args.plates})")
             return
         want = sorted(set(frames) | (have if same else set()))
-        s.add_plates(pattern, frames=want, reference=True, colorspace=args.colorspace)
+        s.add_plates(pattern, frames=want, reference=True, colorspace=args.colorspace, layer=args.plate_layer)
         say(f"plates: referenced {len(want)} frame(s) {format_frames(want)} at {pattern}")
         return
     counts = {"uploaded": 0, "skipped": 0}
@@ -209,7 +210,7 @@ def _ensure_plates(s: Session, args: argparse.Namespace, frames: list[int]) -> N
         if what == "uploaded" and not args.quiet:
             say(f"plate {frame} uploaded ({path.name})")
 
-    s.add_plates(args.plates, frames=frames, on_upload=on_upload)
+    s.add_plates(args.plates, frames=frames, on_upload=on_upload, layer=args.plate_layer)
     say(f"plates: {counts['uploaded']} uploaded, {counts['skipped']} unchanged")
 
 
@@ -369,6 +370,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--reference", action="store_true",
                    help="send paths on shared storage (under the server's --allow-root) instead of uploading")
     p.add_argument("--colorspace", default=None, help="plate colourspace (with --reference)")
+    p.add_argument("--plate-layer", default=None, metavar="NAME",
+                   help="the plates' layer in multi-layer EXRs (diffuse for diffuse.R, diffuse.G, diffuse.B)")
     p.add_argument("--rig-file", action="append", default=[], metavar="FILE",
                    help="an extra file the rig refers to (found automatically for rig JSON, OBJ targets, .gltf)")
     p.add_argument("--lock", action="append", metavar="NAMES", help="controls to keep fixed, comma-separated")

@@ -31,10 +31,13 @@ from .errors import PrimitexError
 
 __all__ = [
     "PlateError",
+    "PlateLayerError",
     "PlateSequence",
     "check_plate",
     "convert_colorspace",
+    "colour_channels",
     "format_frames",
+    "layer_names",
     "linear_colorspace",
     "parse_frames",
     "read_image",
@@ -66,6 +69,8 @@ _DTYPE_NAMES = {
 }
 _CHANNEL_NAMES = {1: ("Y",), 2: ("Y", "A"), 3: ("R", "G", "B"), 4: ("R", "G", "B", "A")}
 
+_CHANNEL_ALIASES = {"RED": "R", "GREEN": "G", "BLUE": "B", "ALPHA": "A"}
+
 _FRAME_TOKEN = re.compile(r"^(-?\d+)(?:-(-?\d+)(?:x(-?\d+))?)?$")
 _PATTERN_TOKEN = re.compile(r"#+|@+|%\d*d")
 
@@ -94,6 +99,10 @@ class PlateError(PrimitexError, ValueError):
         self.missing = list(missing)
         self.unreadable = dict(unreadable or {})
         self.mismatched = dict(mismatched or {})
+
+
+class PlateLayerError(PlateError):
+    """A plate without the colour channels asked for: no such layer, or only layers and no layer named."""
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -302,12 +311,14 @@ def _display_size(spec: oiio.ImageSpec) -> tuple[int, int]:
     return w, h
 
 
-def _probe(path: Path, roots: confine.Roots | None = None) -> tuple[int, int]:
-    """Open only the header of a file and return its display (width, height)."""
+def _probe(path: Path, roots: confine.Roots | None = None, layer: str | None = None) -> tuple[int, int]:
+    """Open only the header of a file and return its display (width, height); its channels must hold the colour
+    a plate is read from (`colour_channels`)."""
     with _open(path, roots) as inp:
         spec = inp.spec()
         if spec.deep:
             raise PlateError("deep images are not supported as plates")
+        colour_channels(tuple(spec.channelnames), spec.alpha_channel, spec.nchannels, layer, "the image")
         return _display_size(spec)
 
 
@@ -352,12 +363,13 @@ def _read(path: Path, roots: confine.Roots | None = None) -> tuple[np.ndarray, t
     return np.ascontiguousarray(data, dtype=np.float32), names, alpha, associated
 
 
-def check_plate(path: str | Path) -> tuple[int, int]:
-    """Read a whole plate as the solve will (colour channels, gray replicated) and return its (width, height);
-    PlateError when it cannot be read or holds NaN or infinite pixels (an upload is checked so, not the solve)."""
+def check_plate(path: str | Path, layer: str | None = None) -> tuple[int, int]:
+    """Read a whole plate as the solve will (colour channels of `layer` or the plain ones, gray replicated) and
+    return its (width, height); PlateError when it cannot be read, has no such colour channels or holds NaN or
+    infinite pixels (an upload is checked so, not the solve)."""
     path = Path(path)
     data, names, alpha, _ = _read(path)
-    rgb = _rgb(data, names, alpha)
+    rgb = _rgb(data, names, alpha, layer=layer, where="the image")
     if not all_finite(rgb):
         bad = int((~np.isfinite(rgb)).any(axis=-1).sum())
         raise PlateError(f"{bad} pixel(s) hold NaN or infinite values")
@@ -370,17 +382,63 @@ def _apply_colorspace(data: np.ndarray, colorspace: str | None, alpha: int, asso
     return convert_colorspace(data, colorspace, alpha=alpha, associated=associated)
 
 
-def _rgb(data: np.ndarray, names: Sequence[str], alpha: int) -> np.ndarray:
-    """Three colour channels of an (H, W, C) array: R, G, B by name, else the first three; gray replicated."""
-    c = data.shape[2]
-    upper = [n.upper() for n in names] if len(names) == c else []
+def layer_names(names: Sequence[str]) -> list[str]:
+    """The layers of a multi-layer image's channels, in file order: ``diffuse.R`` is channel R of layer
+    ``diffuse`` (the part before the last dot; ``a.b.R`` is of layer ``a.b``)."""
+    return list(dict.fromkeys(n.rsplit(".", 1)[0] for n in names if "." in n.strip(".")))
+
+
+def _describe_layers(names: Sequence[str]) -> str:
+    layers = layer_names(names)
+    plain = [n for n in names if "." not in n]
+    shown = ", ".join(repr(n) for n in layers) or "none"
+    return f"its layers are {shown}" + (f" (and channels {', '.join(plain)})" if plain else "")
+
+
+def colour_channels(names: Sequence[str], alpha: int, nchannels: int, layer: str | None = None,
+                    where: str = "plate") -> tuple[list[int], int]:
+    """(indices of R, G, B, alpha index or -1) of the channels a plate is read from.
+
+    With `layer`: that layer's R, G, B (or Y, replicated) and A. Without: the plain R, G, B (and A); an image
+    whose colour is only in layers (``albedo.R``, ``diffuse.R``: no plain R, G, B) is a PlateError listing its
+    layers, never a silent pick of one. Images without channel names: the first three non-alpha channels
+    (gray replicated)."""
+    upper = [n.upper() for n in names] if len(names) == nchannels else []
+    if layer is not None:
+        prefix = layer.upper() + "."
+        sub: dict[str, int] = {}
+        for i, n in enumerate(upper):
+            rest = n[len(prefix):]
+            if n.startswith(prefix) and "." not in rest:  # diffuse.R, or diffuse.red as some writers spell it
+                sub.setdefault(_CHANNEL_ALIASES.get(rest, rest), i)
+        a = sub.get("A", -1)
+        if all(k in sub for k in ("R", "G", "B")):
+            return [sub["R"], sub["G"], sub["B"]], a
+        if "Y" in sub:
+            return [sub["Y"]] * 3, a
+        raise PlateLayerError(f"{where} has no layer {layer!r} with R, G, B (or Y) channels: {_describe_layers(names)}")
     if all(k in upper for k in ("R", "G", "B")):
-        idx = [upper.index(k) for k in ("R", "G", "B")]
-    else:
-        colour = [i for i in range(c) if i != alpha and (not upper or upper[i] not in ("A", "ALPHA"))]
-        if not colour:
-            colour = [0]
-        idx = colour[:3] if len(colour) >= 3 else [colour[0]] * 3
+        return [upper.index(k) for k in ("R", "G", "B")], (upper.index("A") if "A" in upper else alpha)
+    if upper and layer_names(names):
+        raise PlateLayerError(f"{where} has no plain R, G, B channels: name the layer to read with --plate-layer "
+                         f"({_describe_layers(names)})")
+    colour = [i for i in range(nchannels) if i != alpha and (not upper or upper[i] not in ("A", "ALPHA"))]
+    if not colour:
+        colour = [0]
+    return (colour[:3] if len(colour) >= 3 else [colour[0]] * 3), alpha
+
+
+def _rgb(data: np.ndarray, names: Sequence[str], alpha: int, associated: bool = False, colorspace: str | None = None,
+         layer: str | None = None, where: str = "plate") -> np.ndarray:
+    """Three colour channels of an (H, W, C) array (`colour_channels`), converted to linear when a colourspace is
+    named (with their alpha, so associated alpha is handled)."""
+    idx, a = colour_channels(names, alpha, data.shape[2], layer, where)
+    if colorspace is not None:
+        picked = list(dict.fromkeys(idx))
+        cols = picked + ([a] if a >= 0 else [])
+        conv = convert_colorspace(data[:, :, cols], colorspace, alpha=len(picked) if a >= 0 else -1,
+                                  associated=associated)
+        return np.ascontiguousarray(conv[:, :, [picked.index(i) for i in idx]], dtype=np.float32)
     return np.ascontiguousarray(data[:, :, idx], dtype=np.float32)
 
 
@@ -404,8 +462,10 @@ class PlateSequence:
         frames: Iterable[int] | str | None = None,
         colorspace: str | None = None,
         roots: Sequence[str | os.PathLike] | None = None,
+        layer: str | None = None,
     ) -> None:
-        """Bind a pattern to frames (discovered on disk when None) and an optional plate colourspace.
+        """Bind a pattern to frames (discovered on disk when None), an optional plate colourspace and, for
+        multi-layer EXRs, the layer whose R, G, B are the plate (``diffuse`` for ``diffuse.R``...).
 
         With `roots` (default: those of an enclosing `confine.confined` block), every plate read is confined
         under them (`primitex.confine`): a frame swapped for a symlink that leads outside is refused by name.
@@ -413,6 +473,9 @@ class PlateSequence:
         self.pattern = Path(os.path.expanduser(str(pattern)))
         self.roots = confine.as_roots(roots) if roots is not None else confine.active_roots()
         self.colorspace = resolve_colorspace(colorspace) if colorspace is not None else None
+        if layer is not None and (not isinstance(layer, str) or not layer.strip() or layer != layer.strip(". ")):
+            raise PlateError(f"plate layer must be a layer name such as 'diffuse', got {layer!r}")
+        self.layer = layer
         name = self.pattern.name
         tokens = _PATTERN_TOKEN.findall(name)
         if len(tokens) > 1:
@@ -478,6 +541,7 @@ class PlateSequence:
 
     def __repr__(self) -> str:
         cs = f", colorspace={self.colorspace!r}" if self.colorspace else ""
+        cs += f", layer={self.layer!r}" if self.layer else ""
         return f"PlateSequence({str(self.pattern)!r}, frames={format_frames(self.frames)!r}{cs})"
 
     def path(self, frame: int) -> Path:
@@ -503,7 +567,7 @@ class PlateSequence:
             try:
                 if not p.is_file():
                     return "not a file"
-                return _probe(p, self.roots)
+                return _probe(p, self.roots, self.layer)
             except PlateError as exc:
                 return str(exc)
 
@@ -557,7 +621,7 @@ class PlateSequence:
             if not first.is_file():
                 raise PlateError(f"plate not found: {first}")
             try:
-                self._resolution = _probe(first, self.roots)
+                self._resolution = _probe(first, self.roots, self.layer)
             except PlateError as exc:
                 raise PlateError(f"cannot read {first}: {exc}") from None
         return self._resolution
@@ -576,7 +640,10 @@ class PlateSequence:
             data, names, alpha, associated = _read(path, self.roots)
         except PlateError as exc:
             raise PlateError(f"plate of frame {frame}: {exc}") from None
-        rgb = _rgb(_apply_colorspace(data, self.colorspace, alpha, associated), names, alpha)
+        try:
+            rgb = _rgb(data, names, alpha, associated, self.colorspace, self.layer, str(path))
+        except PlateError as exc:
+            raise PlateError(f"plate of frame {frame}: {exc}") from None
         if not all_finite(rgb):
             bad = int((~np.isfinite(rgb)).any(axis=-1).sum())
             raise PlateError(f"{path}: {bad} pixel(s) hold NaN or infinite values")

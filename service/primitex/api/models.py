@@ -10,6 +10,9 @@ NAME_PATTERN = r"^[A-Za-z0-9._-]{1,100}$"
 Name = Annotated[str, Field(pattern=NAME_PATTERN, description="unique session name, [A-Za-z0-9._-]{1,100}")]
 Number = StrictFloat | StrictInt
 Params = dict[StrictStr, Number]
+LAYER_PATTERN = r"^[^.\s](.*[^.\s])?$"
+LAYER_HELP = ("the plates' layer in multi-layer EXRs (diffuse for diffuse.R, diffuse.G, diffuse.B); needed when a "
+              "plate has no plain R, G, B")
 
 
 class Strict(BaseModel):
@@ -36,6 +39,8 @@ class PlatesReference(Strict):
                                   "(plate.####.exr) whose folder is under an allowed root")]
     frames: Annotated[str, Field(min_length=1, max_length=10000)]
     colorspace: Annotated[str, Field(min_length=1, max_length=200)] | None = None
+    layer: Annotated[str, Field(min_length=1, max_length=200, pattern=LAYER_PATTERN,
+                                description=LAYER_HELP)] | None = None
 
 
 class SolveRequest(Strict):
@@ -72,6 +77,7 @@ class CameraInfo(BaseModel):
 class PlatesInfo(BaseModel):
     source: str | None = None
     pattern: str | None = None
+    layer: str | None = None
     frames: str | None = None
     count: int = 0
 
@@ -111,6 +117,7 @@ class SessionList(BaseModel):
 class PlatesOut(BaseModel):
     source: str | None = None
     pattern: str | None = None
+    layer: str | None = None
     frames: list[int] = Field(default_factory=list)
     resolution: list[int] | None = None
     sha256: dict[str, str] = Field(default_factory=dict, description="uploaded plates: frame -> SHA-256 hex of its "

@@ -170,7 +170,9 @@ def delete_session(row: Row, request: Request) -> Response:
             openapi_extra={"requestBody": {"required": True, "content": {
                 "application/octet-stream": {"schema": {"type": "string", "format": "binary"}}}}})
 async def put_plate(row: Row, frame: Frame, request: Request,
-                    ext: Annotated[str, Query(pattern=PLATE_EXT.pattern, description="file extension")] = "exr"
+                    ext: Annotated[str, Query(pattern=PLATE_EXT.pattern, description="file extension")] = "exr",
+                    layer: Annotated[str | None, Query(min_length=1, max_length=200, pattern=m.LAYER_PATTERN,
+                                                       description=m.LAYER_HELP)] = None
                     ) -> Any:
     """Upload one frame's plate (streamed to disk, checked, renamed into place); answers the Session.
 
@@ -181,8 +183,8 @@ async def put_plate(row: Row, frame: Frame, request: Request,
     sid = row["id"]
     return await _receive_upload(
         request, sid, s.store.session_dir(sid) / "plates", f"plate.{frame}.{ext}", f"plate {frame}", "plates",
-        lambda cur, sha: s.sessions.plate_unchanged(cur, frame, ext, sha),
-        lambda cur, tmp, sha: s.sessions.put_plate(cur, frame, ext, tmp, sha))
+        lambda cur, sha: s.sessions.plate_unchanged(cur, frame, ext, sha, layer),
+        lambda cur, tmp, sha: s.sessions.put_plate(cur, frame, ext, tmp, sha, layer))
 
 
 async def _receive_upload(request: Request, sid: str, folder: Path, name: str, what: str, things: str,
@@ -222,7 +224,8 @@ def reference_plates(row: Row, body: m.PlatesReference, request: Request) -> Any
     with s.sessions.locked(sid):
         if s.scheduler.active(sid):
             raise ApiError(409, "a solve of this session is queued or running: plates cannot change until it ends")
-        s.sessions.reference_plates(s.sessions.get_row(sid), body.pattern, body.frames, body.colorspace)
+        s.sessions.reference_plates(s.sessions.get_row(sid), body.pattern, body.frames, body.colorspace,
+                                    body.layer)
     return _view(request, sid)
 
 
@@ -231,7 +234,8 @@ def get_plates(row: Row) -> Any:
     """The session's plates: source, pattern, frames, resolution and the SHA-256 of each uploaded frame."""
     p = row["doc"].get("plates") or {}
     sha = (p.get("sha") or {}) if p.get("source") == "upload" else {}
-    return {"source": p.get("source"), "pattern": p.get("pattern"), "frames": p.get("frames") or [],
+    return {"source": p.get("source"), "pattern": p.get("pattern"), "layer": p.get("layer"),
+            "frames": p.get("frames") or [],
             "resolution": p.get("resolution"), "sha256": {str(k): sha[k] for k in sorted(sha, key=int)}}
 
 

@@ -127,7 +127,8 @@ class Scheduler:
         check_settings(merged)
         spec = ShotSpec.from_dict({"rig": doc["rig"]["path"], "camera": doc["camera"]["path"],
                                    "plates": plates["pattern"], "frames": plate_frames,
-                                   "colorspace": plates.get("colorspace"), "mask": doc.get("mask"),
+                                   "colorspace": plates.get("colorspace"), "layer": plates.get("layer"),
+                                   "mask": doc.get("mask"),
                                    "lock": list(lock), "settings": merged})
         try:
             segments = [s.to_dict() for s in split_shot(frames, list(keys))]

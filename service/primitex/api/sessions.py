@@ -197,7 +197,7 @@ class Sessions:
             "state": SOLVE_TO_SESSION.get(latest["state"], "idle") if latest else "idle",
             "rig": {k: doc["rig"][k] for k in ("source", "path", "params")},
             "camera": {k: doc["camera"][k] for k in ("source", "path", "resolution")},
-            "plates": {"source": plates.get("source"), "pattern": plates.get("pattern"),
+            "plates": {"source": plates.get("source"), "pattern": plates.get("pattern"), "layer": plates.get("layer"),
                        "frames": format_frames(frames) if frames else None, "count": len(frames)},
             "keys": sorted(self.store.keys(sid)),
             "mask": bool(doc.get("mask")),
@@ -365,16 +365,20 @@ class Sessions:
         """Where an uploaded plate of `frame` is kept."""
         return self.store.session_dir(sid) / "plates" / f"plate.{frame:04d}.{ext.lower()}"
 
-    def plate_unchanged(self, row: dict[str, Any], frame: int, ext: str, sha: str) -> bool:
-        """Whether the session already holds exactly these bytes (same SHA-256 and extension) as `frame`'s plate."""
+    def plate_unchanged(self, row: dict[str, Any], frame: int, ext: str, sha: str, layer: str | None = None) -> bool:
+        """Whether the session already holds exactly these bytes (same SHA-256, extension and layer) as `frame`'s
+        plate."""
         plates = row["doc"].get("plates") or {}
         return (plates.get("source") == "upload" and plates.get("ext") == ext.lower()
+                and plates.get("layer") == layer
                 and (plates.get("sha") or {}).get(str(frame)) == sha and frame in (plates.get("frames") or [])
                 and self.plate_path(row["id"], frame, ext).is_file())
 
-    def put_plate(self, row: dict[str, Any], frame: int, ext: str, tmp: Path, sha: str) -> bool:
-        """Commit one uploaded plate (a fsynced temp file); True when it changed. Checks format and resolution."""
-        from ..plates import PlateError, check_plate
+    def put_plate(self, row: dict[str, Any], frame: int, ext: str, tmp: Path, sha: str,
+                  layer: str | None = None) -> bool:
+        """Commit one uploaded plate (a fsynced temp file); True when it changed. Checks format, resolution and
+        that it holds the colour channels of `layer` (multi-layer EXRs) or plain R, G, B."""
+        from ..plates import PlateError, PlateLayerError, check_plate
 
         sid, doc = row["id"], row["doc"]
         ext = ext.lower()
@@ -383,10 +387,15 @@ class Sessions:
             raise ApiError(409, "this session's plates are referenced from shared storage; uploads cannot be mixed in")
         if plates is not None and plates.get("ext") not in (None, ext):
             raise ApiError(400, f"plate {frame}: extension .{ext} differs from the session's .{plates['ext']} plates")
+        others = [f for f in (plates or {}).get("frames") or [] if f != frame]
+        if others and (plates or {}).get("layer") != layer:
+            raise ApiError(400, f"plate {frame}: layer {layer!r} differs from the session's other plates' "
+                           f"({plates.get('layer')!r}): upload them all with one layer")
         try:
-            w, h = check_plate(tmp)  # every pixel, as the solve reads it: a NaN is refused now, not at solve time
+            # every pixel, as the solve reads it: a NaN (or a layer that is not there) is refused now, not at solve time
+            w, h = check_plate(tmp, layer)
         except PlateError as exc:
-            if "NaN or infinite" in str(exc):
+            if "NaN or infinite" in str(exc) or isinstance(exc, PlateLayerError):
                 raise ApiError(400, f"plate {frame}: {exc}") from None
             raise ApiError(400, f"plate {frame}: not an image OpenImageIO can read ({_no_tmp(exc, tmp)})") from None
         except (OSError, RuntimeError, ValueError) as exc:
@@ -404,6 +413,7 @@ class Sessions:
             return False
         plates = dict(plates or {"source": "upload", "pattern": str(folder / f"plate.####.{ext}"), "frames": [],
                                  "ext": ext, "sha": {}, "colorspace": None})
+        plates["layer"] = layer
         plates["frames"] = sorted(set(plates["frames"]) | {frame})
         plates["sha"] = {**plates.get("sha", {}), str(frame): sha}
         plates["resolution"] = res
@@ -429,7 +439,8 @@ class Sessions:
                 backup.unlink(missing_ok=True)
         return True
 
-    def reference_plates(self, row: dict[str, Any], pattern: str, frames_spec: str, colorspace: str | None) -> None:
+    def reference_plates(self, row: dict[str, Any], pattern: str, frames_spec: str, colorspace: str | None,
+                         layer: str | None = None) -> None:
         """Point the session at a plate pattern on shared storage; every frame must exist and be readable."""
         from ..plates import PlateError, PlateSequence, parse_frames
 
@@ -445,7 +456,7 @@ class Sessions:
         if not folder.is_dir():
             raise ApiError(400, f"pattern folder {str(pat.parent)!r} is not a folder")
         try:
-            seq = PlateSequence(folder / pat.name, frames, colorspace, roots=self.roots.roots)
+            seq = PlateSequence(folder / pat.name, frames, colorspace, roots=self.roots.roots, layer=layer)
         except PlateError as exc:
             raise ApiError(400, f"pattern: {exc}") from None
         if seq.literal:
@@ -463,7 +474,8 @@ class Sessions:
         if [w, h] != list(cam):
             raise ApiError(400, f"plates are {w}x{h} but the camera says {cam[0]}x{cam[1]}")
         plates = {"source": "reference", "pattern": str(folder / pat.name), "frames": frames,
-                  "ext": pat.suffix.lstrip(".").lower(), "resolution": [w, h], "colorspace": colorspace, "sha": {}}
+                  "ext": pat.suffix.lstrip(".").lower(), "resolution": [w, h], "colorspace": colorspace, "sha": {},
+                  "layer": layer}
         with self.store.transaction() as tx:
             tx.update_session_doc(sid, {**doc, "plates": plates})
             tx.event(sid, "session.updated", {"what": "plates"})

@@ -26,6 +26,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frame", type=int, help="frame of the camera file's per-frame overrides (default: the plate "
                     "name's trailing frame number when the camera overrides it, else the base camera)")
     parser.add_argument("--plate-colorspace", help="convert the plate from this colourspace to linear (OCIO name)")
+    parser.add_argument("--plate-layer", metavar="NAME", help="read layer NAME of a multi-layer EXR (diffuse for "
+                    "diffuse.R, diffuse.G, diffuse.B); needed when the plate has no plain R, G, B")
     parser.add_argument("--size", type=int, default=1024, help="texture size, a power of two 64..4096 (default 1024)")
     parser.add_argument("--out", required=True, help="output texture, float RGBA .exr")
     parser.add_argument("--preview", help="8-bit preview (.png) with invalid texels pink")
@@ -60,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
     theta = read_params(args.params, rig, "--params") if args.params else rig.defaults()
 
     plate_arg = Path(args.plate)
-    seq = PlateSequence(plate_arg, colorspace=args.plate_colorspace,
+    seq = PlateSequence(plate_arg, colorspace=args.plate_colorspace, layer=args.plate_layer,
                         frames=None if args.frame is None else [args.frame])
     if seq.literal:
         plate_frame = seq.frames[0]

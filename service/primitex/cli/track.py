@@ -66,6 +66,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                     help="robust texel weights 1/sqrt(1 + r^2/C^2) (off by default; 0.5 for lit rigs whose shading "
                     "changes on moving lips: docs/accuracy.md)")
     parser.add_argument("--plate-colorspace", help="convert plates from this colourspace to linear (OCIO name)")
+    parser.add_argument("--plate-layer", metavar="NAME", help="read the plates' layer NAME of multi-layer EXRs "
+                    "(diffuse for diffuse.R, diffuse.G, diffuse.B); needed when a plate has no plain R, G, B")
     parser.add_argument("--refine-keys", action="store_true",
                     help="line the keys up with their plates first: refine the camera (position, rotation, focal "
                          "length) from the keys' outlines and eye and mouth openings against the plates' edges, "
@@ -89,6 +91,7 @@ def run(args: argparse.Namespace) -> int:
         mask=Path(args.mask) if args.mask else None,
         lock=tuple(n.strip() for n in (args.lock or "").split(",") if n.strip()),
         jacobian=args.jacobian, solver=args.solver, robust=args.robust, colorspace=args.plate_colorspace,
+        layer=args.plate_layer,
         progress=not args.no_progress, refine_keys=args.refine_keys,
     )
     summary = run_track(req)
@@ -113,6 +116,7 @@ class TrackRequest:
     solver: str | None = None
     robust: float | None = None
     colorspace: str | None = None
+    layer: str | None = None
     settings: SolveSettings | None = None
     progress: bool = True
     refine_keys: bool = False
@@ -225,7 +229,7 @@ def validate(req: TrackRequest) -> TrackInputs:
 
     # camera, plates (all checked before any solve)
     cameras = WatchedCameras.watch(CameraFile.load(req.camera))
-    plates = PlateSequence(req.plates, frames, req.colorspace)
+    plates = PlateSequence(req.plates, frames, req.colorspace, layer=req.layer)
     plates.check()
     w, h = plates.resolution
     for f in frames:

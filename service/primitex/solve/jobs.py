@@ -139,6 +139,7 @@ class ShotSpec:
     lock: tuple[str, ...] = ()
     settings: tuple[tuple[str, Any], ...] = field(default_factory=tuple)  # SolveSettings overrides
     roots: tuple[str, ...] = ()  # every file is opened confined under these (primitex.confine); () = unconfined
+    layer: str | None = None  # the plates' layer (multi-layer EXRs: "diffuse" for diffuse.R...), None = plain RGB
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON data."""
@@ -157,7 +158,7 @@ class ShotSpec:
         return cls(str(d["rig"]), str(d["camera"]), str(d["plates"]), tuple(int(f) for f in d["frames"]),
                    d.get("colorspace"), d.get("mask"), tuple(d.get("lock") or ()),
                    tuple(sorted((k, tuple(v) if isinstance(v, list) else v) for k, v in settings.items())),
-                   tuple(str(r) for r in d.get("roots") or ()))
+                   tuple(str(r) for r in d.get("roots") or ()), d.get("layer"))
 
     def solve_settings(self) -> SolveSettings:
         """The SolveSettings this spec names."""
@@ -234,7 +235,7 @@ def _make_tracker(spec: ShotSpec) -> ShotTracker:
     with confine.confined(spec.roots or None):
         rig = load_rig(spec.rig)
         cameras = CameraFile.load(spec.camera)
-        plates = PlateSequence(spec.plates, list(spec.frames), spec.colorspace)
+        plates = PlateSequence(spec.plates, list(spec.frames), spec.colorspace, layer=spec.layer)
         mask = mask_function(Path(spec.mask), rig, lambda: holder["t"]) if spec.mask else None
     tracker = ShotTracker(rig, cameras, plates, spec.solve_settings(), mask=mask, locked=tuple(spec.lock))
     holder["t"] = tracker
