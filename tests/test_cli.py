@@ -153,6 +153,46 @@ def test_project_and_track_read_the_plate_layer_named(shot, tmp_path) -> None:
     assert not (tmp_path / "r.json").exists()
 
 
+def test_project_tracks_the_rig_primitives_named(shot, tmp_path) -> None:
+    """A rig with an extra primitive whose UVs lie over the face's (eyes, say) is refused; tracking only the skin
+    (rig JSON 'track' or --rig-primitives) projects exactly as the rig without it."""
+    from primitex.plates import read_image
+    from primitex.rig import load_rig, rig_json_dict, save_gltf
+    from primitex.rig.model import Rig
+
+    head = load_rig(shot.rig_path)
+    n = 5
+    s = np.linspace(0.0, 1.0, n)
+    uu, vv = (a.ravel() for a in np.meshgrid(s, s))
+    extra_v = np.c_[uu * 0.02, vv * 0.02, np.full(n * n, 0.2)]
+    extra_uv = np.c_[0.4 + 0.2 * uu, 0.4 + 0.2 * vv]
+    a = (np.arange(n - 1)[:, None] * n + np.arange(n - 1)[None, :]).ravel()
+    extra_f = np.r_[np.c_[a, a + 1, a + n + 1], np.c_[a, a + n + 1, a + n]] + len(head.vertices)
+    k = len(head.target_names)
+    both = Rig(np.r_[head.vertices, extra_v], np.r_[head.uvs, extra_uv], np.r_[head.faces, extra_f],
+               head.target_names, np.concatenate([head.deltas, np.zeros((k, n * n, 3), np.float32)], axis=1),
+               head.params, head.pivot, {"skin": np.arange(len(head.faces)),
+                                         "eyes": np.arange(len(extra_f)) + len(head.faces)}, head.name)
+    save_gltf(both, tmp_path / "both.glb")
+    doc = rig_json_dict(head, "both.glb")
+    (tmp_path / "both.json").write_text(json.dumps(doc))
+    common = ["--camera", shot.camera_path, "--plate", shot.plates[shot.first_frame], "--params", shot.key_path,
+              "--size", 64]
+    rc, _, se = run(["project", "--rig", shot.rig_path, *common, "--out", tmp_path / "plain.exr"])
+    assert rc == 0, se
+    rc, _, se = run(["project", "--rig", tmp_path / "both.json", *common, "--out", tmp_path / "x.exr"])
+    assert rc == 2 and "not one-to-one" in one_line_error(se) and "eyes" in se
+    rc, _, se = run(["project", "--rig", tmp_path / "both.json", "--rig-primitives", "skin", *common,
+                     "--out", tmp_path / "cli.exr"])
+    assert rc == 0, se
+    (tmp_path / "both.json").write_text(json.dumps({**doc, "track": ["skin"]}))
+    rc, _, se = run(["project", "--rig", tmp_path / "both.json", *common, "--out", tmp_path / "json.exr"])
+    assert rc == 0, se
+    plain = read_image(tmp_path / "plain.exr")
+    for name in ("cli.exr", "json.exr"):
+        np.testing.assert_allclose(read_image(tmp_path / name), plain, atol=1e-6)
+
+
 def test_project_frame_picks_the_camera_override(shot, tmp_path) -> None:
     doc = json.loads(Path(shot.camera_path).read_text())
     away = np.array(doc["world_from_camera"])

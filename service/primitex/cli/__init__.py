@@ -23,6 +23,7 @@ from .common import (
     parse_key,
     parse_levels,
     parse_size,
+    plain_warnings,
     read_params,
     user_errors,
     write_json_atomic,
@@ -80,7 +81,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     name = f"primitex {args.command}"
     try:
-        return int(args.func(args) or 0)
+        with plain_warnings(name):
+            return int(args.func(args) or 0)
     except KeyboardInterrupt:
         err(f"{name}: interrupted")
         return 130

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
-from collections.abc import Sequence
+import warnings
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TextIO
 
@@ -34,7 +36,23 @@ class Parser(argparse.ArgumentParser):
 def add_rig_and_camera(parser: argparse.ArgumentParser, camera_help: str) -> None:
     """The --rig and --camera arguments of the commands that look at a rig through a camera."""
     parser.add_argument("--rig", required=True, help="rig file: .glb/.gltf, rig JSON or .obj")
+    add_rig_primitives(parser)
     parser.add_argument("--camera", required=True, help=camera_help)
+
+
+def add_rig_primitives(parser: argparse.ArgumentParser) -> None:
+    """The --rig-primitives argument: the rig's primitives or materials to track (the rest are left out)."""
+    parser.add_argument("--rig-primitives", metavar="NAMES", type=rig_primitives,
+                        help="comma-separated materials or primitives (primitive:MESH/INDEX) of the rig to track; "
+                        "the others are left out (default: the rig JSON's 'track', else all)")
+
+
+def rig_primitives(text: str) -> list[str]:
+    """The names of a --rig-primitives list."""
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    if not names:
+        raise argparse.ArgumentTypeError("name at least one material or primitive, e.g. skin or primitive:head/0")
+    return names
 
 
 def user_errors() -> tuple[type[BaseException], ...]:
@@ -51,6 +69,25 @@ def one_line(msg: object) -> str:
 def err(msg: str, stream: TextIO | None = None) -> None:
     """Print `msg` as one line on `stream` (default stderr)."""
     print(one_line(msg), file=stream or sys.stderr)
+
+
+@contextlib.contextmanager
+def plain_warnings(name: str) -> Iterator[None]:
+    """Within the block, every Python warning prints as one plain line, ``<name>: warning: <message>``
+    (not Python's ``file:line: UserWarning:`` form); each message once."""
+    seen: set[str] = set()
+
+    def show(message: Warning | str, category: type[Warning], filename: str, lineno: int,
+             file: TextIO | None = None, line: str | None = None) -> None:
+        text = one_line(str(message))
+        if text not in seen:
+            seen.add(text)
+            err(f"{name}: warning: {text}", file)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("always", UserWarning)  # `seen` keeps each message once, whatever line warned it
+        warnings.showwarning = show
+        yield
 
 
 def read_json(path: str | os.PathLike, what: str) -> Any:

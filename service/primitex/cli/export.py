@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from .common import check_out
+from .common import add_rig_primitives, check_out
 
 HELP = "export a result JSON as CSV, Maya .anim or an animated glTF"
 DESCRIPTION = ("Export a result JSON: csv (frame,<param>...), anim (Maya animImport curves) "
@@ -18,6 +18,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                     "extension)")
     parser.add_argument("--rig", help="the rig the result was solved with (needed for gltf; for anim its head "
                     "controls drive the node's rotate/translate channels)")
+    add_rig_primitives(parser)
     parser.add_argument("--fps", type=float, default=24.0, help="frames per second (default 24); for anim one that "
                     "Maya has a time unit for (24 film, 25 pal, 30 ntsc, 23.976, 29.97, 59.94, 12, 120, ...)")
     parser.add_argument("--node", default="primitex_rig",
@@ -39,7 +40,7 @@ def run(args: argparse.Namespace) -> int:
     check_out(args.out)
     result = load_result(args.result)
     fmt = format_for(args.out, args.format)
-    rig = load_rig(args.rig) if args.rig else None
+    rig = load_rig(args.rig, track=args.rig_primitives) if args.rig else None
     path = export(result, fmt, args.out, rig=rig, fps=args.fps, node=args.node, head_node=args.head_node,
                   linear_unit=args.linear_unit)
     print(f"wrote {path} ({fmt}, {len(result.frames)} frames, {len(rig.param_names if rig else result.params)} "

@@ -91,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
         mask=Path(args.mask) if args.mask else None,
         lock=tuple(n.strip() for n in (args.lock or "").split(",") if n.strip()),
         jacobian=args.jacobian, solver=args.solver, robust=args.robust, colorspace=args.plate_colorspace,
-        layer=args.plate_layer,
+        layer=args.plate_layer, rig_primitives=args.rig_primitives,
         progress=not args.no_progress, refine_keys=args.refine_keys,
     )
     summary = run_track(req)
@@ -117,6 +117,7 @@ class TrackRequest:
     robust: float | None = None
     colorspace: str | None = None
     layer: str | None = None
+    rig_primitives: list[str] | None = None
     settings: SolveSettings | None = None
     progress: bool = True
     refine_keys: bool = False
@@ -215,7 +216,7 @@ def validate(req: TrackRequest) -> TrackInputs:
     frames = sorted(set(req.frames))
     if not frames:
         raise CLIError("--frames is empty")
-    rig = load_rig(req.rig)
+    rig = load_rig(req.rig, track=req.rig_primitives)
 
     # keys, locks
     check_keys(frames, req.keys, {f: str(p) for f, p in req.keys.items()})

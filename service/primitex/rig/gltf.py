@@ -252,9 +252,10 @@ def read_gltf(path: PathLike, mesh: int | str | None = None) -> Rig:
     names = (m.get("extras") or {}).get("targetNames") or (prims[0].get("extras") or {}).get("targetNames")
     usable = isinstance(names, list) and len(names) == n_targets and all(isinstance(s, str) for s in names)
     if n_targets and not usable:
+        naming = "naming it target_0" if n_targets == 1 else f"naming them target_0..target_{n_targets - 1}"
         warnings.warn(
-            f"{doc.src}: mesh {mesh_name!r} has {n_targets} morph targets but no usable mesh.extras.targetNames "
-            f"({'missing' if names is None else f'{len(names)} names'}); naming them target_0..target_{n_targets - 1}",
+            f"{doc.src}: mesh {mesh_name!r} has {n_targets} morph target{'s' if n_targets != 1 else ''} but no "
+            f"usable mesh.extras.targetNames ({'missing' if names is None else f'{len(names)} names'}); {naming}",
             stacklevel=3,
         )
         names = [f"target_{k}" for k in range(n_targets)]
@@ -381,7 +382,9 @@ def load_gltf(path: PathLike, mesh: int | str | None = None) -> Rig:
     transform (parents included) is applied to the positions and the deltas (winding kept outward).
     `mesh` picks a mesh by name or index when the file holds several.
     """
-    rig = read_gltf(path, mesh)
+    from .select import fit_uv_tiles
+
+    rig = fit_uv_tiles(read_gltf(path, mesh), str(path))
     validate_rig(rig, str(path))
     return rig
 

@@ -26,11 +26,12 @@ from .. import confine
 from .gltf import read_gltf, save_gltf
 from .model import RIGID_KINDS, Param, Rig, RigError
 from .obj import load_obj_set, save_obj_set
+from .select import prepare_faces
 from .validate import validate_rig
 
 PathLike = str | os.PathLike
 _PARAM_KEYS = {"name", "min", "max", "default", "targets", "rigid"}
-_TOP_KEYS = {"mesh", "targets_dir", "params", "pivot", "name"}
+_TOP_KEYS = {"mesh", "targets_dir", "params", "pivot", "name", "track"}
 
 
 def _number(value: Any, what: str, src: str) -> float:
@@ -94,8 +95,16 @@ def _load_obj_auto(obj: Path, targets_dir: Path | None, src: str) -> Rig:
     return load_obj_set(obj, targets_dir, validate=False)
 
 
-def load_rig_json(path: PathLike) -> Rig:
-    """Load and validate a rig JSON: mesh (.glb/.gltf, or .obj + targets_dir), params, pivot."""
+def _track_list(value: Any, src: str) -> list[str]:
+    if not isinstance(value, list) or not value or not all(isinstance(n, str) and n.strip() for n in value):
+        raise RigError(f"{src}: 'track' must be a list of the primitives or materials to track, e.g. "
+                       "[\"skin\", \"primitive:head/0\"]")
+    return list(value)
+
+
+def load_rig_json(path: PathLike, track: list[str] | None = None) -> Rig:
+    """Load and validate a rig JSON: mesh (.glb/.gltf, or .obj + targets_dir), params, pivot, and `track`, the
+    face groups (primitives or materials) to track (`track` given here overrides it; the rest are left out)."""
     path = Path(path)
     src = str(path)
     try:
@@ -153,11 +162,14 @@ def load_rig_json(path: PathLike) -> Rig:
         raise RigError(f"{src}: 'pivot' must be [x, y, z] in metres, got {pivot!r}")
     pivot = [_number(x, "pivot coordinate", src) for x in pivot]
     name = doc.get("name", path.stem)
+    if track is None and "track" in doc:
+        track = _track_list(doc["track"], src)
     try:
         rig = Rig(base.vertices, base.uvs, base.faces, base.target_names, base.deltas, params, np.array(pivot),
                   base.face_groups, str(name))
     except RigError as exc:
         raise RigError(f"{src}: {exc}") from exc
+    rig = prepare_faces(rig, track, src)
     validate_rig(rig, src)
     return rig
 
@@ -222,10 +234,12 @@ def save_rig_json(
     return path
 
 
-def load_rig(path: PathLike) -> Rig:
+def load_rig(path: PathLike, track: list[str] | None = None) -> Rig:
     """Load and validate a rig by extension: .glb/.gltf (glTF), .json (rig JSON), .obj (+ targets folder).
 
-    An .obj alone takes its targets from a sibling folder `<stem>_targets/`, else `targets/`.
+    An .obj alone takes its targets from a sibling folder `<stem>_targets/`, else `targets/`. `track` names the
+    primitives or materials to track (the rest are left out; `primitex.rig.select`); UVs over several tiles are
+    mapped into [0, 1].
     """
     path = Path(path)
     ext = path.suffix.lower()
@@ -234,10 +248,11 @@ def load_rig(path: PathLike) -> Rig:
     if ext in (".glb", ".gltf"):
         rig = read_gltf(path)
     elif ext == ".json":
-        return load_rig_json(path)
+        return load_rig_json(path, track)
     elif ext == ".obj":
         rig = _load_obj_auto(path, None, str(path))
     else:
         raise RigError(f"{path}: unknown rig file type {ext!r} (use .glb, .gltf, .json or .obj)")
+    rig = prepare_faces(rig, track, str(path))
     validate_rig(rig, str(path))
     return rig
