@@ -5,9 +5,11 @@
   numbers, linear tangents, the time unit Maya's own name for the fps. Blendshape controls are ``unitless``
   attributes of one node; rigid head controls drive that (or another) node's ``rotate.rotateX``... (degrees)
   and ``translate.translateX``... (in the file's linearUnit, centimetres by default).
-* glTF: the rig's mesh and morph targets (`save_gltf`) with a LINEAR morph-weights animation whose weights are
-  ``rig.target_weights(theta)`` (so controls that mix targets are converted), time = (frame - first) / fps.
-  Rigid head controls become a translation + rotation animation of the mesh's node (about the rig's pivot).
+* glTF: the rig's own glTF file (nodes, materials, textures and images kept: `export_gltf`), or for an OBJ rig
+  (or `bare`) a copy of its mesh and morph targets (`save_gltf`), with a LINEAR morph-weights animation whose
+  weights are ``rig.target_weights(theta)`` (so controls that mix targets are converted), time = (frame - first)
+  / fps, the first frame and fps in the animation's ``extras.primitex``. Rigid head controls become a
+  translation + rotation animation of the mesh's node (about the rig's pivot).
 """
 
 from __future__ import annotations
@@ -411,6 +413,14 @@ def _add_node_animation(path: Path, translations: np.ndarray, rotations: np.ndar
     _write_gltf_doc(path, doc, blob, bin_path)
 
 
+def _add_frame_extras(path: Path, first_frame: int, fps: float) -> None:
+    """Record the first frame and fps in the first animation's extras (glTF time starts at 0)."""
+    doc, blob, bin_path = _read_gltf_doc(path)
+    doc["animations"][0]["extras"] = {"primitex": {"first_frame": int(first_frame), "fps": float(fps),
+                                                   "time": "(frame - first_frame) / fps"}}
+    _write_gltf_doc(path, doc, blob, bin_path)
+
+
 def gltf_animation(result: Result, rig: Rig, fps: float = 24.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Times (T,), morph-target weights (T, K) and control values (T, P) of the glTF export."""
     _check_nonempty(result)
@@ -421,8 +431,10 @@ def gltf_animation(result: Result, rig: Rig, fps: float = 24.0) -> tuple[np.ndar
     return times, weights, thetas
 
 
-def write_gltf(result: Result, rig: Rig, path: str | os.PathLike, fps: float = 24.0) -> Path:
-    """Write a glTF copy of the rig (.glb, or .gltf + .bin) animated by the result."""
+def write_gltf(result: Result, rig: Rig, path: str | os.PathLike, fps: float = 24.0,
+               source: str | os.PathLike | None = None) -> Path:
+    """Write the rig animated by the result (.glb, or .gltf + .bin): a copy of `source`, the rig's own glTF file,
+    with every node, material, texture and image kept (`export_gltf`), or without one a copy of its mesh."""
     path = Path(path)
     if not rig.target_names:
         raise ExportError("the rig has no morph targets: a glTF export animates morph-target weights")
@@ -433,10 +445,16 @@ def write_gltf(result: Result, rig: Rig, path: str | os.PathLike, fps: float = 2
     glb = path.suffix.lower() != ".gltf"
     target = path.with_name(f".{path.stem}.tmp{os.getpid()}.glb") if glb else path
     try:
-        save_gltf(rig, target, animation=(times, weights))
-        if rig.rigid_index():
-            trans, quats = rigid_tracks(rig, thetas)
-            _add_node_animation(target, trans, quats)
+        if source is not None:
+            from .export_gltf import write_onto_source
+
+            write_onto_source(Path(source), target, rig, times, weights, thetas, result.frame_numbers[0], fps)
+        else:
+            save_gltf(rig, target, animation=(times, weights))
+            _add_frame_extras(target, result.frame_numbers[0], fps)
+            if rig.rigid_index():
+                trans, quats = rigid_tracks(rig, thetas)
+                _add_node_animation(target, trans, quats)
         if glb:
             os.replace(target, path)
     finally:
@@ -460,7 +478,7 @@ def format_for(path: str | os.PathLike, fmt: str | None) -> str:
 
 def export(result: Result | str | os.PathLike, fmt: str | None, out: str | os.PathLike, rig: Rig | None = None,
            fps: float = 24.0, node: str = "primitex_rig", head_node: str | None = None,
-           linear_unit: str = "cm") -> Path:
+           linear_unit: str = "cm", source: str | os.PathLike | None = None) -> Path:
     """Export a result (object or file) as csv, anim or gltf to `out`; returns the path written."""
     res = result if isinstance(result, Result) else load_result(result)
     fmt = format_for(out, fmt)
@@ -472,4 +490,4 @@ def export(result: Result | str | os.PathLike, fmt: str | None, out: str | os.Pa
         return write_anim(res, out, rig, fps, node, head_node, linear_unit)
     if rig is None:
         raise ExportError("--format gltf needs --rig RIG (the .glb/.gltf or rig JSON the result was solved with)")
-    return write_gltf(res, rig, out, fps)
+    return write_gltf(res, rig, out, fps, source)

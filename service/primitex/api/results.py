@@ -42,9 +42,11 @@ def result_doc(store: Store, sid: str, rig: Rig) -> dict[str, Any]:
     return out
 
 
-def export_bytes(doc: dict[str, Any], fmt: str, rig: Rig, scratch: Path) -> bytes:
-    """The CSV, .anim or glTF (.glb) export of a result doc."""
+def export_bytes(doc: dict[str, Any], fmt: str, rig: Rig, scratch: Path, source: Path | None = None) -> bytes:
+    """The CSV, .anim or glTF (.glb) export of a result doc; the glTF onto `source`, the rig's own glTF file,
+    when given."""
     from ..export import ExportError, anim_text, csv_text, result_from_dict, write_gltf
+    from ..rig.model import RigError
 
     res = result_from_dict(doc, "result")
     try:
@@ -55,9 +57,9 @@ def export_bytes(doc: dict[str, Any], fmt: str, rig: Rig, scratch: Path) -> byte
         scratch.mkdir(parents=True, exist_ok=True)
         path = scratch / f"result-{os.getpid()}-{secrets.token_hex(4)}.glb"
         try:
-            write_gltf(res, rig, path)
+            write_gltf(res, rig, path, source=source)
             return path.read_bytes()
         finally:
             path.unlink(missing_ok=True)
-    except ExportError as exc:
+    except (ExportError, RigError) as exc:  # RigError: the rig's own glTF file could not be read again
         raise ApiError(400, f"export {fmt}: {exc}") from None

@@ -370,7 +370,12 @@ def get_result(row: Row, request: Request,
     doc = result_doc(s.store, row["id"], rig)
     if format == "json":
         return JSONResponse(doc)
-    data = export_bytes(doc, format, rig, s.store.session_dir(row["id"]) / "exports")
+    from .. import confine
+    from ..export_gltf import gltf_source
+
+    with confine.confined(s.sessions.read_roots(row["id"])):  # the rig's own file, read as the rig was
+        source = gltf_source(row["doc"]["rig"]["path"]) if format == "gltf" else None
+        data = export_bytes(doc, format, rig, s.store.session_dir(row["id"]) / "exports", source)
     name = f"{row['name']}.{SUFFIX[format]}"
     return Response(data, media_type=MEDIA[format], headers={"Content-Disposition": f'attachment; filename="{name}"'})
 

@@ -19,6 +19,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rig", help="the rig the result was solved with (needed for gltf; for anim its head "
                     "controls drive the node's rotate/translate channels)")
     add_rig_primitives(parser)
+    parser.add_argument("--bare", action="store_true", help="gltf: write a bare copy of the rig's mesh, not the "
+                        "rig's own glTF file (whose nodes, materials, textures and images are kept by default)")
     parser.add_argument("--fps", type=float, default=24.0, help="frames per second (default 24); for anim one that "
                     "Maya has a time unit for (24 film, 25 pal, 30 ntsc, 23.976, 29.97, 59.94, 12, 120, ...)")
     parser.add_argument("--node", default="primitex_rig",
@@ -41,8 +43,11 @@ def run(args: argparse.Namespace) -> int:
     result = load_result(args.result)
     fmt = format_for(args.out, args.format)
     rig = load_rig(args.rig, track=args.rig_primitives) if args.rig else None
+    from ..export_gltf import gltf_source
+
+    source = gltf_source(args.rig) if args.rig and not args.bare else None
     path = export(result, fmt, args.out, rig=rig, fps=args.fps, node=args.node, head_node=args.head_node,
-                  linear_unit=args.linear_unit)
+                  linear_unit=args.linear_unit, source=source)
     print(f"wrote {path} ({fmt}, {len(result.frames)} frames, {len(rig.param_names if rig else result.params)} "
           "controls)")
     return 0
