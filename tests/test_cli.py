@@ -154,43 +154,78 @@ def test_project_and_track_read_the_plate_layer_named(shot, tmp_path) -> None:
 
 
 def test_project_tracks_the_rig_primitives_named(shot, tmp_path) -> None:
-    """A rig with an extra primitive whose UVs lie over the face's (eyes, say) is refused; tracking only the skin
-    (rig JSON 'track' or --rig-primitives) projects exactly as the rig without it."""
+    """A rig with an extra primitive (a card between the camera and the face) whose UVs lie over the face's is
+    refused; tracking only the skin (--rig-primitives or the rig JSON's 'track') with the card left out projects
+    exactly as the rig without it, and with the card drawn for visibility only hides the texels a ray cast says
+    it hides."""
     from primitex.plates import read_image
     from primitex.rig import load_rig, rig_json_dict, save_gltf
     from primitex.rig.model import Rig
+    from raycast import occluded, texel_surface_points
 
     head = load_rig(shot.rig_path)
+    cam = CameraFile.load(shot.camera_path).camera(shot.first_frame)
+    centre = head.vertices.mean(axis=0)
+    ahead = centre + 0.3 * (cam.position - centre)  # a card part way to the camera, facing it
+    r = cam.world_from_camera[:3, :3]
     n = 5
-    s = np.linspace(0.0, 1.0, n)
+    s = np.linspace(-1.0, 1.0, n)
     uu, vv = (a.ravel() for a in np.meshgrid(s, s))
-    extra_v = np.c_[uu * 0.02, vv * 0.02, np.full(n * n, 0.2)]
-    extra_uv = np.c_[0.4 + 0.2 * uu, 0.4 + 0.2 * vv]
+    card_v = ahead + 0.02 * (uu[:, None] * r[:, 0] + vv[:, None] * r[:, 1])
+    card_uv = np.c_[0.45 + 0.05 * uu, 0.45 + 0.05 * vv]
     a = (np.arange(n - 1)[:, None] * n + np.arange(n - 1)[None, :]).ravel()
-    extra_f = np.r_[np.c_[a, a + 1, a + n + 1], np.c_[a, a + n + 1, a + n]] + len(head.vertices)
+    card_f = np.r_[np.c_[a, a + 1, a + n + 1], np.c_[a, a + n + 1, a + n]] + len(head.vertices)
     k = len(head.target_names)
-    both = Rig(np.r_[head.vertices, extra_v], np.r_[head.uvs, extra_uv], np.r_[head.faces, extra_f],
+    both = Rig(np.r_[head.vertices, card_v], np.r_[head.uvs, card_uv], np.r_[head.faces, card_f],
                head.target_names, np.concatenate([head.deltas, np.zeros((k, n * n, 3), np.float32)], axis=1),
                head.params, head.pivot, {"skin": np.arange(len(head.faces)),
-                                         "eyes": np.arange(len(extra_f)) + len(head.faces)}, head.name)
+                                         "card": np.arange(len(card_f)) + len(head.faces)}, head.name)
     save_gltf(both, tmp_path / "both.glb")
     doc = rig_json_dict(head, "both.glb")
     (tmp_path / "both.json").write_text(json.dumps(doc))
+    size = 128
     common = ["--camera", shot.camera_path, "--plate", shot.plates[shot.first_frame], "--params", shot.key_path,
-              "--size", 64]
+              "--size", size]
     rc, _, se = run(["project", "--rig", shot.rig_path, *common, "--out", tmp_path / "plain.exr"])
     assert rc == 0, se
     rc, _, se = run(["project", "--rig", tmp_path / "both.json", *common, "--out", tmp_path / "x.exr"])
-    assert rc == 2 and "not one-to-one" in one_line_error(se) and "eyes" in se
-    rc, _, se = run(["project", "--rig", tmp_path / "both.json", "--rig-primitives", "skin", *common,
-                     "--out", tmp_path / "cli.exr"])
+    assert rc == 2 and "not one-to-one" in one_line_error(se) and "card" in se
+    rc, _, se = run(["project", "--rig", tmp_path / "both.json", "--rig-primitives", "skin", "--rig-untracked", "omit",
+                     *common, "--out", tmp_path / "cli.exr"])
     assert rc == 0, se
-    (tmp_path / "both.json").write_text(json.dumps({**doc, "track": ["skin"]}))
+    (tmp_path / "both.json").write_text(json.dumps({**doc, "track": ["skin"], "untracked": "omit"}))
     rc, _, se = run(["project", "--rig", tmp_path / "both.json", *common, "--out", tmp_path / "json.exr"])
     assert rc == 0, se
     plain = read_image(tmp_path / "plain.exr")
     for name in ("cli.exr", "json.exr"):
         np.testing.assert_allclose(read_image(tmp_path / name), plain, atol=1e-6)
+
+    # the card drawn for visibility only (the default): it hides what a ray cast from the camera says it hides
+    rc, _, se = run(["project", "--rig", tmp_path / "both.json", "--rig-untracked", "occlude", *common,
+                     "--out", tmp_path / "occ.exr"])
+    assert rc == 0, se
+    occ = read_image(tmp_path / "occ.exr")
+    theta = head.params_from_dict(json.loads(Path(shot.key_path).read_text()))
+    moved = both.deform(theta)
+    tri, pts, _ = texel_surface_points(head.uvs, head.faces, moved[:len(head.vertices)], size)
+    was = plain[:, :, 3] == 1.0
+    hidden = np.zeros_like(was)
+    hidden[was] = occluded(pts[was], moved, card_f, cam.position)
+    now = occ[:, :, 3] == 1.0
+    assert hidden.sum() > 50  # the card is in front of a good part of the face
+    assert not (now & ~was).any()  # it only ever hides
+    # away from the card's outline on the plate (where the projector's edge guard drops texels near a depth
+    # step, 1.5 px) the projector and the ray cast agree texel for texel
+    corners, _ = cam.project(moved[len(head.vertices) + np.array([0, n - 1, n * n - 1, n * (n - 1)])])
+    px, _ = cam.project(pts.reshape(-1, 3))
+    dist = np.full(len(px), np.inf)
+    for c0, c1 in zip(corners, np.roll(corners, -1, axis=0), strict=True):
+        t = np.clip(((px - c0) @ (c1 - c0)) / ((c1 - c0) @ (c1 - c0)), 0.0, 1.0)
+        dist = np.minimum(dist, np.linalg.norm(px - (c0 + t[:, None] * (c1 - c0)), axis=1))
+    far = was & (dist.reshape(was.shape) > 3.0)
+    assert (now[far] == ~hidden[far]).all(), int((now[far] != ~hidden[far]).sum())
+    assert (far & hidden).sum() > 0.5 * hidden.sum()
+    np.testing.assert_allclose(occ[now], plain[now], atol=1e-6)  # what is still seen is as before
 
 
 def test_project_frame_picks_the_camera_override(shot, tmp_path) -> None:

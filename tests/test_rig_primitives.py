@@ -89,30 +89,41 @@ def test_uvs_far_outside_are_still_refused(tmp_path) -> None:
         load_rig(path)
 
 
-def test_track_picks_the_primitives_and_leaves_the_rest_out(tmp_path) -> None:
+def test_track_picks_the_primitives_and_the_rest_occlude_or_are_left_out(tmp_path) -> None:
     rig = two_part_rig((0.05, 0.05, 0.95, 0.95), (0.4, 0.4, 0.6, 0.6))  # the eyes' UVs lie over the skin's
     glb = save_gltf(rig, tmp_path / "face.glb")
     with pytest.raises(RigError, match="not one-to-one.*eyes"):
         load_rig(glb)
-    skin = rig.face_groups["skin"]
+    skin, eyes = rig.face_groups["skin"], rig.face_groups["eyes"]
     for track in (["skin"], ["primitive:face/0"]):
-        got = load_rig(glb, track=track)
-        assert len(got.faces) == len(skin)
+        # left out: only the skin's triangles and the vertices they use
+        got = load_rig(glb, track=track, untracked="omit")
+        assert len(got.faces) == len(skin) and len(got.occluders) == 0
         used = np.unique(rig.faces[skin])
         np.testing.assert_allclose(got.vertices, rig.vertices[used], atol=1e-7)
         np.testing.assert_allclose(got.deltas, rig.deltas[:, used], atol=1e-7)
         np.testing.assert_array_equal(got.vertices[got.faces], rig.vertices[rig.faces[skin]].astype(np.float32))
         assert set(got.face_groups) == {"skin", "primitive:face/0"} and got.target_names == ["blink"]
+        # drawn for visibility only (the default): every vertex kept, the eyes' triangles occluders
+        got = load_rig(glb, track=track)
+        np.testing.assert_allclose(got.vertices, rig.vertices, atol=1e-7)
+        np.testing.assert_array_equal(got.faces, rig.faces[skin])
+        np.testing.assert_array_equal(got.occluders, rig.faces[eyes])
+        np.testing.assert_allclose(got.uvs[np.unique(got.faces)], rig.uvs[np.unique(rig.faces[skin])], atol=1e-7)
+        assert set(got.face_groups) == {"skin", "primitive:face/0"}
     doc = {"mesh": "face.glb", "params": [{"name": "blink", "targets": {"blink": 1}}], "track": ["skin"]}
     (tmp_path / "rig.json").write_text(json.dumps(doc))
     assert len(load_rig(tmp_path / "rig.json").faces) == len(skin)
-    assert len(load_rig(tmp_path / "rig.json", track=["eyes"]).faces) == len(rig.face_groups["eyes"])  # overrides
+    assert len(load_rig(tmp_path / "rig.json").occluders) == len(eyes)
+    assert len(load_rig(tmp_path / "rig.json", track=["eyes"]).faces) == len(eyes)  # overrides the file's
+    (tmp_path / "rig.json").write_text(json.dumps({**doc, "untracked": "omit"}))
+    assert len(load_rig(tmp_path / "rig.json").occluders) == 0
     with pytest.raises(RigError, match=r"no primitive or material 'teeth'.*'primitive:face/0', 'skin'"):
         load_rig(glb, track=["teeth"])
-    doc["track"] = "skin"
-    (tmp_path / "rig.json").write_text(json.dumps(doc))
-    with pytest.raises(RigError, match="'track' must be a list"):
-        load_rig(tmp_path / "rig.json")
+    for bad, what in (({"track": "skin"}, "'track' must be a list"), ({"untracked": "hide"}, "'occlude' or 'omit'")):
+        (tmp_path / "rig.json").write_text(json.dumps({**doc, **bad}))
+        with pytest.raises(RigError, match=what):
+            load_rig(tmp_path / "rig.json")
 
 
 def run(argv: list) -> tuple[int, str, str]:
@@ -158,6 +169,52 @@ def test_rig_primitives_on_the_command_line(tmp_path) -> None:
     out = tmp_path / "r.glb"
     rc, _, se = run(["export", result, "--rig", glb, "--out", out])
     assert rc == 2 and "not one-to-one" in se and len(se.strip().splitlines()) == 1, se
+    rc, _, se = run(["export", result, "--rig", glb, "--rig-primitives", "skin", "--rig-untracked", "omit",
+                     "--out", out, "--bare"])
+    assert rc == 0, se
+    assert len(load_rig(out).faces) == len(rig.face_groups["skin"])  # the bare copy of the tracked mesh
     rc, _, se = run(["export", result, "--rig", glb, "--rig-primitives", "skin", "--out", out])
     assert rc == 0, se
-    assert len(load_rig(out).faces) == len(rig.face_groups["skin"])
+    assert len(load_rig(out, track=["skin"]).occluders) == len(rig.face_groups["eyes"])  # the rig's own file
+
+
+@pytest.mark.parametrize("mode", ["raster", "compute"])
+def test_occluders_hide_the_face_in_either_shadow_pass(gl_ctx, mode) -> None:
+    """A card drawn for visibility only hides the texels behind it in the graphics pipeline's shadow pass and in
+    the compute shaders' (datacenter GPUs), alike; the texels' triangles are the tracked ones."""
+    from primitex.camera import Camera, look_at
+    from primitex.gl.projector import Projector, ProjectorSettings
+    from primitex.synth.head import make_head
+    from raycast import occluded, texel_surface_points
+
+    head = make_head(n_expressions=4, resolution=64)
+    eye = np.array([0.05, 0.02, 0.45])
+    cam = Camera(320, 240, 350.0, 350.0, 160.0, 120.0, look_at(eye, np.zeros(3)))
+    centre = head.vertices.mean(axis=0)
+    ahead = centre + 0.4 * (eye - centre)
+    r = cam.world_from_camera[:3, :3]
+    card_v = ahead + 0.015 * np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]]) @ r.T
+    nv = len(head.vertices)
+    card_f = np.array([[0, 1, 2], [0, 2, 3]]) + nv
+    k = len(head.target_names)
+    with_card = Rig(np.r_[head.vertices, card_v], np.r_[head.uvs, np.zeros((4, 2))], head.faces, head.target_names,
+                    np.concatenate([head.deltas, np.zeros((k, 4, 3), np.float32)], axis=1), head.params, head.pivot,
+                    dict(head.face_groups), head.name, occluders=card_f)
+    plate = np.random.default_rng(1).uniform(0.2, 0.8, (240, 320, 3)).astype(np.float32)
+    valid = {}
+    for name, rig in (("plain", head), ("card", with_card)):
+        p = Projector(rig, gl_ctx, ProjectorSettings(plate_format="f32", shadow_pass=mode))
+        try:
+            p.set_plate(plate, cam)
+            p.update_on_gpu(rig.defaults())
+            assert p.shadow_on_compute == (mode == "compute")
+            tex = p.render(64)
+            valid[name] = tex[:, :, 3] > 0.5
+        finally:
+            p.release()
+    tri, pts, _ = texel_surface_points(head.uvs, head.faces, head.deform(head.defaults()), 64)
+    hidden = np.zeros_like(valid["plain"])
+    hidden[valid["plain"]] = occluded(pts[valid["plain"]], with_card.vertices, card_f, cam.position)
+    assert hidden.sum() > 20
+    assert not (valid["card"] & ~valid["plain"]).any() and not (valid["card"] & hidden).any()
+    assert (valid["plain"] & ~valid["card"]).sum() <= 2 * hidden.sum() + 20  # the card's outline besides

@@ -43,8 +43,11 @@ def add_rig_and_camera(parser: argparse.ArgumentParser, camera_help: str) -> Non
 def add_rig_primitives(parser: argparse.ArgumentParser) -> None:
     """The --rig-primitives argument: the rig's primitives or materials to track (the rest are left out)."""
     parser.add_argument("--rig-primitives", metavar="NAMES", type=rig_primitives,
-                        help="comma-separated materials or primitives (primitive:MESH/INDEX) of the rig to track; "
-                        "the others are left out (default: the rig JSON's 'track', else all)")
+                        help="comma-separated materials or primitives (primitive:MESH/INDEX) of the rig to track "
+                        "(default: the rig JSON's 'track', else all)")
+    parser.add_argument("--rig-untracked", choices=("occlude", "omit"),
+                        help="the primitives not tracked: drawn for visibility only, hiding the face where they are "
+                        "in front of it (occlude, the default), or left out (omit)")
 
 
 def rig_primitives(text: str) -> list[str]:

@@ -42,7 +42,7 @@ def run(args: argparse.Namespace) -> int:
     check_out(args.out)
     result = load_result(args.result)
     fmt = format_for(args.out, args.format)
-    rig = load_rig(args.rig, track=args.rig_primitives) if args.rig else None
+    rig = load_rig(args.rig, track=args.rig_primitives, untracked=args.rig_untracked) if args.rig else None
     from ..export_gltf import gltf_source
 
     source = gltf_source(args.rig) if args.rig and not args.bare else None

@@ -57,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
         size = check_size(args.size)
     except SizeError as exc:
         raise CLIError(f"--size: {exc}") from None
-    rig = load_rig(args.rig, track=args.rig_primitives)
+    rig = load_rig(args.rig, track=args.rig_primitives, untracked=args.rig_untracked)
     cameras = CameraFile.load(args.camera)
     theta = read_params(args.params, rig, "--params") if args.params else rig.defaults()
 

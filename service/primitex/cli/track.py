@@ -91,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
         mask=Path(args.mask) if args.mask else None,
         lock=tuple(n.strip() for n in (args.lock or "").split(",") if n.strip()),
         jacobian=args.jacobian, solver=args.solver, robust=args.robust, colorspace=args.plate_colorspace,
-        layer=args.plate_layer, rig_primitives=args.rig_primitives,
+        layer=args.plate_layer, rig_primitives=args.rig_primitives, rig_untracked=args.rig_untracked,
         progress=not args.no_progress, refine_keys=args.refine_keys,
     )
     summary = run_track(req)
@@ -118,6 +118,7 @@ class TrackRequest:
     colorspace: str | None = None
     layer: str | None = None
     rig_primitives: list[str] | None = None
+    rig_untracked: str | None = None
     settings: SolveSettings | None = None
     progress: bool = True
     refine_keys: bool = False
@@ -216,7 +217,7 @@ def validate(req: TrackRequest) -> TrackInputs:
     frames = sorted(set(req.frames))
     if not frames:
         raise CLIError("--frames is empty")
-    rig = load_rig(req.rig, track=req.rig_primitives)
+    rig = load_rig(req.rig, track=req.rig_primitives, untracked=req.rig_untracked)
 
     # keys, locks
     check_keys(frames, req.keys, {f: str(p) for f, p in req.keys.items()})

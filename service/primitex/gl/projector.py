@@ -198,10 +198,13 @@ class Projector:
         self._pos = self.ctx.buffer(reserve=rig.vertices.size * 4, dynamic=True)
         self.pose = self.ctx.buffer(reserve=4 * pose.n_floats(len(rig.target_names)))  # pose.glsl
         self._uvs = self.ctx.buffer(rig.uvs.astype(np.float32).tobytes())
-        self._idx = self.ctx.buffer(rig.faces.astype(np.uint32).tobytes())
+        # the tracked triangles, then those drawn for visibility only (rig.occluders): the UV pass draws the first
+        # ones, the shadow pass all, so triangle ids of texels are the tracked triangles' own
+        self._idx = self.ctx.buffer(np.concatenate([rig.faces, rig.occluders]).astype(np.uint32).tobytes())
         self._vao_depth = self.ctx.vertex_array(self._depth_prog, [])
         self._vao_uv = self.ctx.vertex_array(self._uv_prog, [])
         self._n_vertices = 3 * len(rig.faces)
+        self._n_shadow_vertices = 3 * (len(rig.faces) + len(rig.occluders))
         self._dirty_shadow = True
         self._uploaded = False
         self._rasters: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
@@ -429,7 +432,7 @@ class Projector:
         fbo.clear(FAR_AWAY, FAR_AWAY, FAR_AWAY, FAR_AWAY, depth=1.0)
         self.ctx.enable_only(moderngl.DEPTH_TEST)
         if indirect is None:
-            self._vao_depth.render(moderngl.TRIANGLES, vertices=self._n_vertices)
+            self._vao_depth.render(moderngl.TRIANGLES, vertices=self._n_shadow_vertices)
         else:
             self._vao_depth.render_indirect(indirect, moderngl.TRIANGLES, count=1, first=offset // 20)
         self._dirty_shadow = False
@@ -454,7 +457,7 @@ class Projector:
             self._nearest.write(np.full((h, w), 0xFFFFFFFF, dtype=np.uint32))
         raster, resolve = compute(self.ctx, "shadow_raster.comp"), compute(self.ctx, "shadow_resolve.comp")
         if not uniforms_hold(raster, "view", self._view_key):
-            raster["n_triangles"].value = len(self.rig.faces)
+            raster["n_triangles"].value = len(self.rig.faces) + len(self.rig.occluders)
             raster["camera_from_world"].write(cam.camera_from_world.T.astype("f4").tobytes())
             raster["intrinsics"].value = (cam.fx, cam.fy, cam.cx, cam.cy)
             raster["plate_size"].value = (w, h)
@@ -504,7 +507,7 @@ class Projector:
     @property
     def raster_groups(self) -> int:
         """shadow_raster.comp's workgroups (a thread per triangle)."""
-        return -(-len(self.rig.faces) // 64)
+        return -(-(len(self.rig.faces) + len(self.rig.occluders)) // 64)
 
     @property
     def resolve_groups(self) -> tuple[int, int]:
@@ -689,8 +692,9 @@ class Projector:
 
     @property
     def n_draw_vertices(self) -> int:
-        """Vertices of one draw of the mesh (3 per triangle, pulled from the SSBOs)."""
-        return self._n_vertices
+        """Vertices of one shadow-pass draw of the mesh (3 per triangle, occluders included, pulled from the
+        SSBOs)."""
+        return self._n_shadow_vertices
 
     def shadow_depth(self) -> np.ndarray:
         """The current shadow map (H, W) of linear depths (FAR_AWAY where no surface), row 0 = top.

@@ -54,11 +54,15 @@ class Rig:
     pivot: np.ndarray = field(default_factory=lambda: np.zeros(3))
     face_groups: dict[str, np.ndarray] = field(default_factory=dict)  # material/primitive -> face ids
     name: str = "rig"
+    # (O, 3) int32: triangles of primitives that are not tracked but hide the face (drawn for visibility only:
+    # they deform with the rig, have no texels, and their UVs mean nothing)
+    occluders: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.int32))
 
     def __post_init__(self) -> None:
         self.vertices = np.ascontiguousarray(self.vertices, dtype=np.float64)
         self.uvs = np.ascontiguousarray(self.uvs, dtype=np.float64)
         self.faces = np.ascontiguousarray(self.faces, dtype=np.int32)
+        self.occluders = np.ascontiguousarray(self.occluders, dtype=np.int32).reshape(-1, 3)
         self.deltas = np.ascontiguousarray(self.deltas, dtype=np.float32).reshape(
             len(self.target_names), len(self.vertices), 3
         )
@@ -228,7 +232,7 @@ class Rig:
     def with_params(self, params: list[Param]) -> Rig:
         """A copy of this rig with a different control list (targets and mesh shared)."""
         return Rig(self.vertices, self.uvs, self.faces, list(self.target_names), self.deltas, params,
-                   self.pivot, dict(self.face_groups), self.name)
+                   self.pivot, dict(self.face_groups), self.name, self.occluders)
 
 
 def _rx(a: float) -> np.ndarray:

@@ -31,7 +31,7 @@ from .validate import validate_rig
 
 PathLike = str | os.PathLike
 _PARAM_KEYS = {"name", "min", "max", "default", "targets", "rigid"}
-_TOP_KEYS = {"mesh", "targets_dir", "params", "pivot", "name", "track"}
+_TOP_KEYS = {"mesh", "targets_dir", "params", "pivot", "name", "track", "untracked"}
 
 
 def _number(value: Any, what: str, src: str) -> float:
@@ -102,9 +102,10 @@ def _track_list(value: Any, src: str) -> list[str]:
     return list(value)
 
 
-def load_rig_json(path: PathLike, track: list[str] | None = None) -> Rig:
-    """Load and validate a rig JSON: mesh (.glb/.gltf, or .obj + targets_dir), params, pivot, and `track`, the
-    face groups (primitives or materials) to track (`track` given here overrides it; the rest are left out)."""
+def load_rig_json(path: PathLike, track: list[str] | None = None, untracked: str | None = None) -> Rig:
+    """Load and validate a rig JSON: mesh (.glb/.gltf, or .obj + targets_dir), params, pivot, `track` (the face
+    groups, primitives or materials, to track) and `untracked` ("occlude": the others are drawn for visibility
+    only, the default; "omit": left out). `track` and `untracked` given here override the file's."""
     path = Path(path)
     src = str(path)
     try:
@@ -164,12 +165,14 @@ def load_rig_json(path: PathLike, track: list[str] | None = None) -> Rig:
     name = doc.get("name", path.stem)
     if track is None and "track" in doc:
         track = _track_list(doc["track"], src)
+    if untracked is None:
+        untracked = doc.get("untracked", "occlude")
     try:
         rig = Rig(base.vertices, base.uvs, base.faces, base.target_names, base.deltas, params, np.array(pivot),
                   base.face_groups, str(name))
     except RigError as exc:
         raise RigError(f"{src}: {exc}") from exc
-    rig = prepare_faces(rig, track, src)
+    rig = prepare_faces(rig, track, src, untracked)
     validate_rig(rig, src)
     return rig
 
@@ -234,12 +237,12 @@ def save_rig_json(
     return path
 
 
-def load_rig(path: PathLike, track: list[str] | None = None) -> Rig:
+def load_rig(path: PathLike, track: list[str] | None = None, untracked: str | None = None) -> Rig:
     """Load and validate a rig by extension: .glb/.gltf (glTF), .json (rig JSON), .obj (+ targets folder).
 
     An .obj alone takes its targets from a sibling folder `<stem>_targets/`, else `targets/`. `track` names the
-    primitives or materials to track (the rest are left out; `primitex.rig.select`); UVs over several tiles are
-    mapped into [0, 1].
+    primitives or materials to track, `untracked` what becomes of the rest ("occlude", the default: drawn for
+    visibility only; "omit": left out; `primitex.rig.select`); UVs over several tiles are mapped into [0, 1].
     """
     path = Path(path)
     ext = path.suffix.lower()
@@ -248,11 +251,11 @@ def load_rig(path: PathLike, track: list[str] | None = None) -> Rig:
     if ext in (".glb", ".gltf"):
         rig = read_gltf(path)
     elif ext == ".json":
-        return load_rig_json(path, track)
+        return load_rig_json(path, track, untracked)
     elif ext == ".obj":
         rig = _load_obj_auto(path, None, str(path))
     else:
         raise RigError(f"{path}: unknown rig file type {ext!r} (use .glb, .gltf, .json or .obj)")
-    rig = prepare_faces(rig, track, str(path))
+    rig = prepare_faces(rig, track, str(path), untracked or "occlude")
     validate_rig(rig, str(path))
     return rig

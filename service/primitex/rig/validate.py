@@ -72,6 +72,9 @@ def validate_rig(
         raise RigError(f"{source}: the pivot {rig.pivot.tolist()} is not finite")
 
     # ---- faces ----
+    occ = rig.occluders
+    if len(occ) and ((occ < 0) | (occ >= nv)).any():
+        raise RigError(f"{source}: occluding triangles index vertices out of range [0, {nv})")
     out = np.flatnonzero(((f < 0) | (f >= nv)).any(axis=1))
     if out.size:
         raise RigError(
@@ -118,9 +121,13 @@ def validate_rig(
                 f"{source}: control {p.name!r} names unknown target(s) {', '.join(map(repr, unknown))}"
             )
 
-    # ---- UV range ----
+    # ---- UV range (of the vertices the tracked triangles use) ----
     lo, hi = uv.min(axis=0), uv.max(axis=0)
     excess = np.maximum(-uv, uv - 1.0).max(axis=1)
+    if len(occ):  # vertices only occluders use have no texels: their UVs mean nothing
+        tracked = np.zeros(nv, dtype=bool)
+        tracked[f.ravel()] = True
+        excess = np.where(tracked, excess, 0.0)
     outside = np.flatnonzero(excess > UV_TOLERANCE)
     if outside.size:
         raise RigError(
