@@ -305,7 +305,7 @@ def _with_rigid(rig: Rig) -> Rig:
         lo, hi = rig.vertices.min(0), rig.vertices.max(0)
         pivot = np.array([(lo[0] + hi[0]) / 2, lo[1] + 0.1 * (hi[1] - lo[1]), lo[2] + 0.25 * (hi[2] - lo[2])])
     return Rig(rig.vertices, rig.uvs, rig.faces, list(rig.target_names), rig.deltas, list(rig.params) + extra,
-               pivot, dict(rig.face_groups), rig.name)
+               pivot, dict(rig.face_groups), rig.name, rig.occluders)
 
 
 def _shot_camera(rig: Rig, resolution: tuple[int, int], rng: np.random.Generator) -> Camera:
