@@ -105,3 +105,47 @@ def test_a_bad_layer_name_is_an_error(tmp_path: Path, bad: str) -> None:
     layered(tmp_path, 1001)
     with pytest.raises(PlateError, match="plate layer"):
         PlateSequence(tmp_path / "plate.####.exr", [1001], layer=bad)
+
+
+def write_parts(path: Path, parts: dict[str, dict[str, np.ndarray]]) -> Path:
+    """A multi-part EXR written by OpenImageIO: one part per entry, named so, with its own channels."""
+    specs = []
+    for name, ch in parts.items():
+        spec = oiio.ImageSpec(W, H, len(ch), "float")
+        spec.channelnames = tuple(ch)
+        spec.attribute("name", name)
+        specs.append(spec)
+    out = oiio.ImageOutput.create(str(path))
+    assert out is not None and out.supports("multiimage") and out.open(str(path), tuple(specs)), oiio.geterror()
+    for i, ch in enumerate(parts.values()):
+        if i:
+            assert out.open(str(path), specs[i], "AppendSubimage"), out.geterror()
+        assert out.write_image(np.ascontiguousarray(np.stack(list(ch.values()), -1), dtype=np.float32))
+    assert out.close()
+    inp = oiio.ImageInput.open(str(path))  # read the parts' names back with OIIO itself
+    names = []
+    while inp.seek_subimage(len(names), 0):
+        names.append(inp.spec().getattribute("name"))
+    inp.close()
+    assert names == list(parts)
+    return path
+
+
+def test_multi_part_exrs_by_part_name(tmp_path: Path) -> None:
+    rgb = {n: {c: plane(10 * k + i) for i, c in enumerate("RGB")} for k, n in enumerate(("albedo", "diffuse"))}
+    write_parts(tmp_path / "parts.exr", rgb)
+    for name in ("albedo", "diffuse"):
+        seq = PlateSequence(tmp_path / "parts.exr", layer=name)
+        seq.check()
+        assert np.array_equal(seq.read_rgb(0), rgb_of(rgb[name], ""))
+    with pytest.raises(PlateError, match=r"2 parts and none is the main one.*'albedo', 'diffuse'"):
+        PlateSequence(tmp_path / "parts.exr").check()
+    with pytest.raises(PlateError, match=r"no layer 'specular': its layers are 'albedo', 'diffuse'"):
+        PlateSequence(tmp_path / "parts.exr", layer="specular").read_rgb(0)
+    # Nuke's layout: the main part "rgba" first (read by default), other layers in parts of their own
+    main = {c: plane(50 + i) for i, c in enumerate("RGBA")}
+    spec = {"specular.R": plane(60), "specular.G": plane(61), "specular.B": plane(62)}
+    write_parts(tmp_path / "nuke.exr", {"rgba": main, "specular": spec})
+    assert np.array_equal(PlateSequence(tmp_path / "nuke.exr").read_rgb(0), rgb_of(main, ""))
+    assert np.array_equal(PlateSequence(tmp_path / "nuke.exr", layer="specular").read_rgb(0),
+                          rgb_of(spec, "specular."))

@@ -311,19 +311,61 @@ def _display_size(spec: oiio.ImageSpec) -> tuple[int, int]:
     return w, h
 
 
+#: Part names of a multi-part EXR whose first part is the plate when no layer is named (Nuke's main part: rgba).
+DEFAULT_PARTS = ("", "rgba", "rgb", "beauty")
+
+
+def _choose_part(inp: oiio.ImageInput, layer: str | None, where: str) -> tuple[int, oiio.ImageSpec, tuple[str, ...]]:
+    """(subimage, its spec, its channel names) of the part a plate is read from.
+
+    A single-part image: part 0. A multi-part EXR: with `layer`, the part holding ``layer.R``... or the part
+    named `layer` (its channels then read as ``layer.R``...); without, part 0 when it is unnamed or the main
+    part (DEFAULT_PARTS), else a PlateLayerError listing the parts, never a silent pick of one."""
+    specs = []
+    while inp.seek_subimage(len(specs), 0):
+        specs.append(inp.spec())
+    inp.seek_subimage(0, 0)
+    if not specs:
+        raise PlateError(f"{where} has no image")
+    names = [tuple(s.channelnames) for s in specs]
+    if len(specs) == 1:
+        return 0, specs[0], names[0]
+    parts = [str(s.getattribute("name") or "") for s in specs]
+    if layer is None:
+        if parts[0].lower() in DEFAULT_PARTS:
+            return 0, specs[0], names[0]
+        raise PlateLayerError(f"{where} has {len(specs)} parts and none is the main one: name the layer to read "
+                              f"with --plate-layer (its layers are {_all_layers(parts, names)})")
+    prefix = layer.upper() + "."
+    for i, ns in enumerate(names):
+        if any(n.upper().startswith(prefix) for n in ns):
+            return i, specs[i], ns
+    for i, part in enumerate(parts):
+        if part.lower() == layer.lower():
+            return i, specs[i], tuple(f"{layer}.{n}" for n in names[i])
+    raise PlateLayerError(f"{where} has no layer {layer!r}: its layers are {_all_layers(parts, names)}")
+
+
+def _all_layers(parts: Sequence[str], names: Sequence[Sequence[str]]) -> str:
+    found = [p for p in parts if p] + [lay for ns in names for lay in layer_names(ns)]
+    return ", ".join(repr(x) for x in dict.fromkeys(found)) or "none"
+
+
 def _probe(path: Path, roots: confine.Roots | None = None, layer: str | None = None) -> tuple[int, int]:
     """Open only the header of a file and return its display (width, height); its channels must hold the colour
-    a plate is read from (`colour_channels`)."""
+    a plate is read from (`colour_channels`, of the part `_choose_part` picks)."""
     with _open(path, roots) as inp:
-        spec = inp.spec()
+        _, spec, names = _choose_part(inp, layer, "the image")
         if spec.deep:
             raise PlateError("deep images are not supported as plates")
-        colour_channels(tuple(spec.channelnames), spec.alpha_channel, spec.nchannels, layer, "the image")
+        colour_channels(names, spec.alpha_channel, spec.nchannels, layer, "the image")
         return _display_size(spec)
 
 
-def _read(path: Path, roots: confine.Roots | None = None) -> tuple[np.ndarray, tuple[str, ...], int, bool]:
-    """Read subimage 0 as float32 (H, W, C), top row first; also channel names, alpha index, alpha associated."""
+def _read(path: Path, roots: confine.Roots | None = None, layer: str | None = None
+          ) -> tuple[np.ndarray, tuple[str, ...], int, bool]:
+    """Read a part (subimage 0, or the one of `layer` in a multi-part EXR: `_choose_part`) as float32 (H, W, C),
+    top row first; also channel names, alpha index, alpha associated."""
     if not path.is_file():
         raise PlateError(f"plate not found: {path}" if not path.exists() else f"not a file: {path}")
     with contextlib.ExitStack() as stack:
@@ -331,13 +373,12 @@ def _read(path: Path, roots: confine.Roots | None = None) -> tuple[np.ndarray, t
             inp = stack.enter_context(_open(path, roots))
         except PlateError as exc:
             raise PlateError(f"cannot read {path}: {exc}") from None
-        spec = inp.spec()
+        part, spec, names = _choose_part(inp, layer, str(path))
         if spec.deep or spec.depth > 1:
             raise PlateError(f"cannot read {path}: deep and volume images are not supported")
-        data = inp.read_image(0, 0, 0, spec.nchannels, "float")
+        data = inp.read_image(part, 0, 0, spec.nchannels, "float")
         if data is None:
             raise PlateError(f"cannot read {path}: {inp.geterror() or oiio.geterror() or 'read failed'}")
-        names = tuple(spec.channelnames)
         alpha = spec.alpha_channel
         associated = not spec.get_int_attribute("oiio:UnassociatedAlpha", 0)
         orientation = spec.get_int_attribute("Orientation", 1)
@@ -368,7 +409,7 @@ def check_plate(path: str | Path, layer: str | None = None) -> tuple[int, int]:
     return its (width, height); PlateError when it cannot be read, has no such colour channels or holds NaN or
     infinite pixels (an upload is checked so, not the solve)."""
     path = Path(path)
-    data, names, alpha, _ = _read(path)
+    data, names, alpha, _ = _read(path, None, layer)
     rgb = _rgb(data, names, alpha, layer=layer, where="the image")
     if not all_finite(rgb):
         bad = int((~np.isfinite(rgb)).any(axis=-1).sum())
@@ -637,7 +678,7 @@ class PlateSequence:
         solve need not check again)."""
         path = self.path(frame)
         try:
-            data, names, alpha, associated = _read(path, self.roots)
+            data, names, alpha, associated = _read(path, self.roots, self.layer)
         except PlateError as exc:
             raise PlateError(f"plate of frame {frame}: {exc}") from None
         try:
