@@ -23,9 +23,10 @@ COPY pyproject.toml README.md setup.sh ./
 COPY service/ service/
 COPY shaders/ shaders/
 
-# The README's install command; then the optional extras (default: ray, for `--backend ray` and Ray nodes;
+# The README's install command; then the optional extras (default: ray, for `--backend ray` and Ray nodes, and usd,
+# for the service's ?format=usd;
 # build with --build-arg PRIMITEX_EXTRAS= for the service alone).
-ARG PRIMITEX_EXTRAS=ray
+ARG PRIMITEX_EXTRAS=ray,usd
 ENV PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1
 RUN ./setup.sh \

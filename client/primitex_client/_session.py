@@ -22,7 +22,7 @@ from ._stream import EventStream
 if TYPE_CHECKING:
     from ._client import Client
 
-RESULT_FORMATS = ("json", "csv", "anim", "gltf")
+RESULT_FORMATS = ("json", "csv", "anim", "gltf", "usd")
 UploadCallback = Callable[[int, Path, str], None]
 
 
@@ -316,7 +316,7 @@ class Session:
 
     # ---- results -----------------------------------------------------------------------------------------------
     def result(self, format: str = "json") -> Any:
-        """The result: DESIGN.md's result JSON as a dict, or the csv/anim/gltf export as bytes (404 if none)."""
+        """The result: DESIGN.md's result JSON as a dict, or the csv/anim/gltf/usd export as bytes (404 if none)."""
         if format not in RESULT_FORMATS:
             raise InputError(f"result format must be one of {', '.join(RESULT_FORMATS)}, got {format!r}")
         resp = self.client.request("GET", self._path("result"), params={"format": format},

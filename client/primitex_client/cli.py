@@ -309,7 +309,7 @@ def cmd_status(args: argparse.Namespace) -> int:
 
 
 def cmd_result(args: argparse.Namespace) -> int:
-    """Download the result JSON or an export (csv, anim, gltf) to a file or stdout."""
+    """Download the result JSON or an export (csv, anim, gltf, usd) to a file or stdout."""
     frames = parse_frames(args.frames) if args.frames else None
     if frames is not None and args.format != "json":
         raise UsageError("--frames applies to --format json only")
@@ -390,7 +390,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("result", parents=[common], help="download the result JSON or an export",
                        epilog=EXIT_CODES_HELP, formatter_class=fmt)
     p.add_argument("name", metavar="NAME", help="session name or id")
-    p.add_argument("--format", choices=RESULT_FORMATS, default="json", help="json (default), csv, anim or gltf")
+    p.add_argument("--format", choices=RESULT_FORMATS, default="json",
+                   help="json (default), csv, anim, gltf or usd (.usdc)")
     p.add_argument("--out", required=True, help="output file ('-' for stdout)")
     p.add_argument("--frames", default=None, help="only these frames (json)")
     p.set_defaults(func=cmd_result)

@@ -4,6 +4,8 @@
 * Maya `.anim` (animImport/animExport ASCII, version 1.1): one curve per control on one node, keys at the
   result's frame numbers, linear tangents. Blendshape controls are ``unitless``; rigid rotate controls are
   ``angular`` (degrees) and rigid translate controls ``linear`` (centimetres, as the header says).
+* USD (`.usda`/`.usdc`, export_usd.py; usd-core, the `usd` extra): the rig as a UsdSkel SkelRoot with one
+  BlendShape per target and a SkelAnimation sampled at time codes equal to the frame numbers; the camera too.
 * glTF: the rig's mesh and morph targets (`save_gltf`) with a LINEAR morph-weights animation whose weights are
   ``rig.target_weights(theta)`` (so controls that mix targets are converted), time = (frame - first) / fps.
   Rigid head controls become a translation + rotation animation of the mesh's node (about the rig's pivot).
@@ -27,8 +29,9 @@ import numpy as np
 from .errors import PrimitexError
 from .rig.model import Rig, RigError
 
-FORMATS = ("csv", "anim", "gltf")
-_EXT_FORMAT = {".csv": "csv", ".anim": "anim", ".glb": "gltf", ".gltf": "gltf"}
+FORMATS = ("csv", "anim", "gltf", "usd")
+_EXT_FORMAT = {".csv": "csv", ".anim": "anim", ".glb": "gltf", ".gltf": "gltf", ".usda": "usd", ".usdc": "usd",
+               ".usd": "usd"}
 # Maya timeUnit names for the common frame rates
 _MAYA_TIME_UNITS = {15.0: "game", 24.0: "film", 25.0: "pal", 30.0: "ntsc", 48.0: "show", 50.0: "palf",
                     60.0: "ntscf"}
@@ -46,6 +49,7 @@ class Result:
     frames: dict[int, dict[str, float]]
     stats: dict[int, Any] = field(default_factory=dict)
     source: str = "<result>"
+    camera: dict[str, Any] | None = None  # the result's refined camera (camera JSON), when it has one
 
     @property
     def frame_numbers(self) -> list[int]:
@@ -124,7 +128,8 @@ def result_from_dict(doc: Any, source: str = "<result>") -> Result:
                 stats[int(k)] = v
             except (TypeError, ValueError):
                 continue
-    return Result(list(params), frames, stats, source)
+    camera = doc.get("camera")
+    return Result(list(params), frames, stats, source, camera if isinstance(camera, dict) else None)
 
 
 def load_result(path: str | os.PathLike) -> Result:
@@ -371,8 +376,11 @@ def format_for(path: str | os.PathLike, fmt: str | None) -> str:
 
 
 def export(result: Result | str | os.PathLike, fmt: str | None, out: str | os.PathLike, rig: Rig | None = None,
-           fps: float = 24.0, node: str = "primitex_rig") -> Path:
-    """Export a result (object or file) as csv, anim or gltf to `out`; returns the path written."""
+           fps: float = 24.0, node: str = "primitex_rig", camera: Any | None = None) -> Path:
+    """Export a result (object or file) as csv, anim, gltf or usd to `out`; returns the path written.
+
+    `camera` (a CameraFile) goes into a USD export; without it a USD export carries the result's own camera
+    (a refined one) when it has one."""
     res = result if isinstance(result, Result) else load_result(result)
     fmt = format_for(out, fmt)
     if not (math.isfinite(fps) and fps > 0):
@@ -381,6 +389,16 @@ def export(result: Result | str | os.PathLike, fmt: str | None, out: str | os.Pa
         return write_csv(res, out, rig)
     if fmt == "anim":
         return write_anim(res, out, rig, fps, node)
+    if camera is not None and fmt != "usd":
+        raise ExportError(f"only a USD export carries a camera, not --format {fmt}")
     if rig is None:
-        raise ExportError("--format gltf needs --rig RIG (the .glb/.gltf or rig JSON the result was solved with)")
+        raise ExportError(f"--format {fmt} needs --rig RIG (the .glb/.gltf or rig JSON the result was solved with)")
+    if fmt == "usd":
+        from .export_usd import write_usd
+
+        if camera is None and res.camera is not None:
+            from .camera import CameraFile
+
+            camera = CameraFile.from_dict(res.camera, f"{res.source}: camera")
+        return write_usd(res, rig, out, fps, camera)
     return write_gltf(res, rig, out, fps)

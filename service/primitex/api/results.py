@@ -1,4 +1,4 @@
-"""Results assembled from the stored frames: DESIGN.md's result JSON and its CSV, Maya .anim and glTF exports."""
+"""Results assembled from the stored frames: DESIGN.md's result JSON and its CSV, Maya .anim, glTF and USD exports."""
 
 from __future__ import annotations
 
@@ -11,8 +11,9 @@ from ..rig.model import Rig
 from .security import ApiError
 from .store import Store
 
-MEDIA = {"json": "application/json", "csv": "text/csv", "anim": "text/plain", "gltf": "model/gltf-binary"}
-SUFFIX = {"json": "json", "csv": "csv", "anim": "anim", "gltf": "glb"}
+MEDIA = {"json": "application/json", "csv": "text/csv", "anim": "text/plain", "gltf": "model/gltf-binary",
+         "usd": "application/octet-stream"}  # usd: binary crate (.usdc), which has no registered media type
+SUFFIX = {"json": "json", "csv": "csv", "anim": "anim", "gltf": "glb", "usd": "usdc"}
 
 
 def result_doc(store: Store, sid: str, rig: Rig) -> dict[str, Any]:
@@ -42,9 +43,14 @@ def result_doc(store: Store, sid: str, rig: Rig) -> dict[str, Any]:
     return out
 
 
-def export_bytes(doc: dict[str, Any], fmt: str, rig: Rig, scratch: Path) -> bytes:
-    """The CSV, .anim or glTF (.glb) export of a result doc."""
+def export_bytes(doc: dict[str, Any], fmt: str, rig: Rig, scratch: Path, camera: Any | None = None) -> bytes:
+    """The CSV, .anim, glTF (.glb) or USD (.usdc) export of a result doc.
+
+    The USD export carries the camera: the result's refined one when it has one, else `camera` (a CameraFile).
+    """
+    from ..camera import CameraError, CameraFile
     from ..export import ExportError, anim_text, csv_text, result_from_dict, write_gltf
+    from ..export_usd import write_usd
 
     res = result_from_dict(doc, "result")
     try:
@@ -53,11 +59,16 @@ def export_bytes(doc: dict[str, Any], fmt: str, rig: Rig, scratch: Path) -> byte
         if fmt == "anim":
             return anim_text(res, rig).encode("utf-8")
         scratch.mkdir(parents=True, exist_ok=True)
-        path = scratch / f"result-{os.getpid()}-{secrets.token_hex(4)}.glb"
+        path = scratch / f"result-{os.getpid()}-{secrets.token_hex(4)}.{SUFFIX[fmt]}"
         try:
-            write_gltf(res, rig, path)
+            if fmt == "usd":
+                if res.camera is not None:
+                    camera = CameraFile.from_dict(res.camera, "the result's camera")
+                write_usd(res, rig, path, camera=camera)
+            else:
+                write_gltf(res, rig, path)
             return path.read_bytes()
         finally:
             path.unlink(missing_ok=True)
-    except ExportError as exc:
+    except (ExportError, CameraError) as exc:
         raise ApiError(400, f"export {fmt}: {exc}") from None

@@ -359,14 +359,15 @@ async def events_jsonl(row: Row, request: Request, start: Annotated[int, Depends
 # ---- results and previews -------------------------------------------------------------------------------
 @router.get("/sessions/{sid}/result", responses={200: {"content": {v: {} for v in MEDIA.values()}}, **ERRORS})
 def get_result(row: Row, request: Request,
-               format: Annotated[Literal["json", "csv", "anim", "gltf"], Query()] = "json") -> Response:  # noqa: A002
-    """The result JSON (keys and every solved frame) or its CSV / Maya .anim / glTF export."""
+               format: Annotated[Literal["json", "csv", "anim", "gltf", "usd"], Query()] = "json") -> Response:  # noqa: A002
+    """The result JSON (keys and every solved frame) or its CSV / Maya .anim / glTF / USD (.usdc) export."""
     s = svc(request)
     rig = s.sessions.rig(row["id"], row["doc"])
     doc = result_doc(s.store, row["id"], rig)
     if format == "json":
         return JSONResponse(doc)
-    data = export_bytes(doc, format, rig, s.store.session_dir(row["id"]) / "exports")
+    camera = s.sessions.camera(row["id"], row["doc"]) if format == "usd" else None
+    data = export_bytes(doc, format, rig, s.store.session_dir(row["id"]) / "exports", camera)
     name = f"{row['name']}.{SUFFIX[format]}"
     return Response(data, media_type=MEDIA[format], headers={"Content-Disposition": f'attachment; filename="{name}"'})
 

@@ -177,6 +177,17 @@ class Sessions:
                 self._rigs[sid] = rig
         return rig
 
+    def camera(self, sid: str, doc: dict[str, Any] | None = None) -> Any:
+        """The session's camera file (a CameraFile), read under the session's roots."""
+        from ..camera import CameraError, CameraFile
+
+        doc = doc or self.get_row(sid)["doc"]
+        try:
+            with confine.confined(self.read_roots(sid)):
+                return CameraFile.load(doc["camera"]["path"])
+        except (CameraError, ValueError, OSError, KeyError) as exc:
+            raise ApiError(_status_of(exc), f"the session's camera cannot be loaded: {exc}") from None
+
     def forget(self, sid: str) -> None:
         """Drop the cached rig of a deleted session."""
         with self._rig_lock:

@@ -1,4 +1,4 @@
-"""The `primitex` command: project, track, export, demo and serve, one module each.
+"""The `primitex` command: project, track, export, camera, demo and serve, one module each.
 
 Every bad input is one line on stderr naming the file, frame or control at fault and exit status 2;
 an unexpected failure prints a one-line hint (PRIMITEX_DEBUG=1 shows the traceback) and exits with 1.
@@ -15,7 +15,7 @@ import traceback
 from collections.abc import Sequence
 from pathlib import Path
 
-from . import demo, export, project, serve, track
+from . import camera, demo, export, project, serve, track
 from .common import (
     CLIError,
     Parser,
@@ -29,7 +29,7 @@ from .common import (
 )
 from .track import TrackRequest, TrackSummary, run_track
 
-COMMANDS = (project, track, export, demo, serve)  # in `primitex --help`'s order
+COMMANDS = (project, track, export, camera, demo, serve)  # in `primitex --help`'s order
 _SOURCES = Path(__file__).resolve().parents[2]  # the folder holding the primitex package: tracebacks name files from it
 
 
