@@ -385,12 +385,12 @@ def export(result: Result | str | os.PathLike, fmt: str | None, out: str | os.Pa
     fmt = format_for(out, fmt)
     if not (math.isfinite(fps) and fps > 0):
         raise ExportError(f"--fps must be a positive number, got {fps}")
+    if camera is not None and fmt != "usd":
+        raise ExportError(f"only a USD export carries a camera, not --format {fmt}")
     if fmt == "csv":
         return write_csv(res, out, rig)
     if fmt == "anim":
         return write_anim(res, out, rig, fps, node)
-    if camera is not None and fmt != "usd":
-        raise ExportError(f"only a USD export carries a camera, not --format {fmt}")
     if rig is None:
         raise ExportError(f"--format {fmt} needs --rig RIG (the .glb/.gltf or rig JSON the result was solved with)")
     if fmt == "usd":
