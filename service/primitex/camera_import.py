@@ -231,6 +231,13 @@ def _frame_of(time: float, scale: float, where: str) -> int:
     return int(round(f))
 
 
+def _pxr_message(exc: BaseException) -> str:
+    """The message of a pxr error without its C++ function and source location."""
+    text = " ".join(str(exc).split())
+    m = re.search(r" : '(.+?)'(?= Error in|$)", text)
+    return (m.group(1) if m else text)[:300]
+
+
 def camera_from_usd(path: str | Path, camera_path: str | None = None, resolution: tuple[int, int] | None = None,
                     frames: Sequence[int] | None = None) -> dict[str, Any]:
     """The camera JSON of a UsdGeomCamera: per-frame overrides at its authored time codes (or at `frames`)."""
@@ -245,7 +252,7 @@ def camera_from_usd(path: str | Path, camera_path: str | None = None, resolution
     try:
         stage = Usd.Stage.Open(str(path), Usd.Stage.LoadAll)
     except Exception as exc:  # noqa: BLE001 - pxr raises Tf.ErrorException for any unreadable layer
-        raise CameraError(f"{where}: not a readable USD file ({' '.join(str(exc).split())[:300]})") from None
+        raise CameraError(f"{where}: not a readable USD file ({_pxr_message(exc)})") from None
     cam = usd.find_camera(stage, camera_path, where)
     where = f"{where}: {cam.GetPath()}"
     res = resolution or usd.render_resolution(stage, cam)
