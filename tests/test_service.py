@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import httpx
+import numpy as np
 import pytest
 
 from service_helpers import Server, inprocess_client, make_session, read_sse, wait_idle
@@ -53,7 +54,33 @@ def test_health_and_docs(server):
         assert "/v1/sessions/{sid}/events" in paths and "/v1/sessions/{sid}/solves" in paths
 
 
-def test_upload_life_cycle(server, shots):
+def _check_usd_export(resp: httpx.Response, tmp_path: Path, frames: list[int], camera_path: Path) -> None:
+    """?format=usd: a binary USD whose animation is sampled at the solved frames and which carries the camera."""
+    try:
+        import pxr  # noqa: F401
+    except ImportError:  # a server without usd-core says how to get it
+        assert resp.status_code == 400 and "usd-core" in resp.json()["detail"]
+        return
+    from pxr import Usd, UsdSkel
+
+    from primitex.camera import CameraFile
+    from primitex.camera_import import camera_from_usd
+
+    assert resp.status_code == 200 and resp.content[:8] == b"PXR-USDC"
+    assert resp.headers["content-disposition"].endswith('.usdc"')
+    path = tmp_path / "result.usdc"
+    path.write_bytes(resp.content)
+    stage = Usd.Stage.Open(str(path))
+    anims = [UsdSkel.Animation(p) for p in stage.Traverse() if p.IsA(UsdSkel.Animation)]
+    assert len(anims) == 1 and anims[0].GetBlendShapeWeightsAttr().GetTimeSamples() == frames
+    got = CameraFile.from_dict(camera_from_usd(path)).camera()
+    want = CameraFile.load(camera_path).camera()
+    assert (got.width, got.height) == (want.width, want.height)
+    assert np.allclose(got.world_from_camera, want.world_from_camera, atol=1e-9)
+    assert np.allclose([got.fx, got.fy, got.cx, got.cy], [want.fx, want.fy, want.cx, want.cy], rtol=1e-6)
+
+
+def test_upload_life_cycle(server, shots, tmp_path):
     """Create by upload (idempotent, 409 on other inputs), plates, key, solve, events, results, re-solve, delete."""
     _, shot, _ = shots
     rig_dir = shot.rig_path.parent
@@ -108,6 +135,8 @@ def test_upload_life_cycle(server, shots):
         assert csv.startswith("frame,jawOpen") and len(csv.strip().splitlines()) == len(shot.frames) + 1
         assert "animVersion" in c.get(f"/v1/sessions/{sid}/result", params={"format": "anim"}).text
         assert c.get(f"/v1/sessions/{sid}/result", params={"format": "gltf"}).content[:4] == b"glTF"
+        _check_usd_export(c.get(f"/v1/sessions/{sid}/result", params={"format": "usd"}), tmp_path, shot.frames,
+                          shot.camera_path)
         if _has_previews():
             png = c.get(f"/v1/sessions/{sid}/preview/pyramid.png")
             assert png.status_code == 200 and png.content[:4] == b"\x89PNG"
