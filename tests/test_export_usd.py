@@ -84,14 +84,22 @@ def validation_errors(stage: Usd.Stage) -> list[str]:
         from pxr import UsdValidation
     except ImportError:
         UsdValidation = None  # noqa: N806
+    from pxr import Tf, UsdUtils
+
+    checked = hasattr(UsdUtils, "ComplianceChecker")
     if UsdValidation is not None:
-        validators = UsdValidation.ValidationRegistry().GetOrLoadAllValidators()
-        assert validators
+        registry, validators = UsdValidation.ValidationRegistry(), []
+        for meta in registry.GetAllValidatorMetadata():
+            try:  # some usd-core wheels (25.5) list validator plugins they do not ship
+                validators.append(registry.GetOrLoadValidatorByName(meta.name))
+            except Tf.ErrorException:
+                continue
+        validators = [v for v in validators if v]
+        checked = checked or bool(validators)
         for e in UsdValidation.ValidationContext(validators).Validate(stage):
             if e.GetType() == UsdValidation.ValidationErrorType.Error:
                 out.append(f"{e.GetName()}: {e.GetMessage()}")
-    from pxr import UsdUtils
-
+    assert checked, "this usd-core has neither validators nor the ComplianceChecker"
     if hasattr(UsdUtils, "ComplianceChecker"):
         checker = UsdUtils.ComplianceChecker()
         checker.CheckCompliance(stage.GetRootLayer().realPath)
@@ -270,3 +278,21 @@ def test_bad_usd_export_input_is_one_clear_line(rigs, tmp_path, monkeypatch) -> 
     line = err(["export", res, "--format", "usd", "--rig", rigs["json"], "--out", tmp_path / "a.usda"])
     assert "usd-core" in line and "primitex[usd]" in line
     assert not list(tmp_path.glob("*.usd*")) and not list(tmp_path.glob(".*tmp*"))
+
+
+def test_usd_export_keeps_the_cameras_distortion(rigs, tmp_path) -> None:
+    """USD has no lens-distortion schema: the coefficients travel as custom attributes and come back on import."""
+    rig = rigs["glb_rig"]
+    res, _ = _result(rig, tmp_path / "result.json", seed=6)
+    cam = json.loads(_moving_camera(tmp_path / "camera.json").read_text())
+    cam.pop("frames")
+    cam["distortion"] = {"model": "opencv", "k1": -0.1, "k2": 0.02, "p1": 0.001, "p2": -0.0005, "k3": 0.0}
+    (tmp_path / "camera.json").write_text(json.dumps(cam))
+    out = tmp_path / "shot.usda"
+    assert run(["export", res, "--rig", rigs["glb"], "--camera", tmp_path / "camera.json", "--out", out])[0] == 0
+    stage = Usd.Stage.Open(str(out))
+    assert validation_errors(stage) == []
+    assert stage.GetPrimAtPath("/Camera").GetAttribute("primitex:distortion:k1").Get() == pytest.approx(-0.1)
+    back = tmp_path / "back.json"
+    assert run(["camera", "import", out, "--out", back])[0] == 0
+    assert json.loads(back.read_text())["distortion"] == cam["distortion"]
