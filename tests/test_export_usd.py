@@ -296,3 +296,16 @@ def test_usd_export_keeps_the_cameras_distortion(rigs, tmp_path) -> None:
     back = tmp_path / "back.json"
     assert run(["camera", "import", out, "--out", back])[0] == 0
     assert json.loads(back.read_text())["distortion"] == cam["distortion"]
+
+
+def test_usd_export_of_the_ict_face(ict_path, tmp_path) -> None:
+    """The ICT rig (53 targets, sparse ones among them): usd-core's skinning gives its deformation on every frame."""
+    rig = load_rig(ict_path)
+    res, thetas = _result(rig, tmp_path / "result.json", seed=7)
+    out = tmp_path / "ict.usdc"
+    assert run(["export", res, "--rig", ict_path, "--out", out])[0] == 0
+    stage = Usd.Stage.Open(str(out))
+    assert validation_errors(stage) == []
+    baked = _baked_world_points(stage)
+    for f in FRAMES:
+        assert np.abs(baked[f] - rig.deform(thetas[f])).max() < 1e-6

@@ -112,7 +112,10 @@ def build_stage(stage: Any, result: Result, rig: Rig, fps: float, camera: Any | 
     skel.CreateBindTransformsAttr(Vt.Matrix4dArray([pivot]))
     skel.CreateRestTransformsAttr(Vt.Matrix4dArray([pivot]))
     shape_names = _identifiers(list(rig.target_names))
-    _define_mesh(stage, f"{ROOT}/{_identifiers([rig.name or 'Face'])[0]}", rig, shape_names)
+    mesh_name = _identifiers([rig.name or "Face"])[0]
+    if f"{ROOT}/{mesh_name}" == SKEL:
+        mesh_name = f"{mesh_name}_mesh"
+    _define_mesh(stage, f"{ROOT}/{mesh_name}", rig, shape_names)
 
     anim = UsdSkel.Animation.Define(stage, ANIM)
     UsdSkel.BindingAPI.Apply(skel.GetPrim()).CreateAnimationSourceRel().SetTargets([Sdf.Path(ANIM)])
