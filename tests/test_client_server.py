@@ -107,8 +107,9 @@ def test_life_cycle(client: pc.Client, shot: Any, tmp_path: Path) -> None:
     assert s.frame(1003).params == got[1].params
     again = s.solve(frames="1001-1004", levels=LEVELS)
     assert list(again) == [] and again.kept == 3  # nothing solved twice
-    for fmt in ("csv", "anim", "gltf"):
+    for fmt in ("csv", "anim", "gltf", "usd"):
         assert len(s.result(fmt)) > 100
+    assert s.result("usd")[:8] == b"PXR-USDC"
     out = s.save_result(tmp_path / "r.json", frames="1003-1004")
     assert sorted(json.loads(out.read_text())["frames"]) == ["1003", "1004"]
     assert s.refresh().state == "done" and s.info.keys == [1001]
