@@ -125,11 +125,22 @@ def test_opencv_json_calibration_and_extrinsic_file_in_mm(tmp_path) -> None:
     assert np.abs(_design_pixels(doc, pts) - (_opencv_pixels(pts, RVEC, TVEC, dist4) + 0.5)).max() < 1e-6
 
 
-def test_opencv_without_an_extrinsic_sits_at_the_origin(tmp_path) -> None:
-    out = tmp_path / "cam.json"
-    assert run(["camera", "import", _write_yaml(tmp_path / "c.yaml"), "--resolution", "640x360", "--out", out])[0] == 0
-    doc = json.loads(out.read_text())
+def test_opencv_without_an_extrinsic_and_at_half_resolution(tmp_path) -> None:
+    calib = _write_yaml(tmp_path / "c.yaml")
+    full, half = tmp_path / "full.json", tmp_path / "half.json"
+    assert run(["camera", "import", calib, "--out", full])[0] == 0
+    assert run(["camera", "import", calib, "--resolution", "640x360", "--out", half])[0] == 0
+    doc = json.loads(half.read_text())
     assert doc["world_from_camera"] == np.eye(4).tolist() and doc["resolution"] == [640, 360]
+    pts = _points() - [0, 0, 0.6]  # in front of a camera at the origin looking down -Z
+    a, _ = CameraFile.load(full).camera().project(pts)
+    b, _ = CameraFile.load(half).camera().project(pts)
+    assert np.abs(b - a / 2).max() < 1e-9  # the same image at half the pixels (pixel corners at integers)
+    sizeless = tmp_path / "sizeless.yml"
+    sizeless.write_text("%YAML:1.0\n---\n" + _yaml_matrix("K", _k()))
+    assert "--resolution" in err_line(["camera", "import", sizeless, "--out", tmp_path / "s.json"])
+    assert run(["camera", "import", sizeless, "--resolution", "1280x720", "--out", tmp_path / "s.json"])[0] == 0
+    assert "distortion" not in json.loads((tmp_path / "s.json").read_text())
 
 
 def test_bad_opencv_input_is_one_clear_line(tmp_path) -> None:

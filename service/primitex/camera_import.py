@@ -112,11 +112,14 @@ def _pick(doc: dict[str, Any], keys: Sequence[str]) -> tuple[str, Any] | None:
     return None
 
 
-def _image_size(doc: dict[str, Any], where: str) -> tuple[int, int]:
+def _image_size(doc: dict[str, Any], where: str, required: bool = True) -> tuple[int, int] | None:
+    """The calibration's image size (width, height); None when it has none and it is not `required`."""
     if "image_width" in doc and "image_height" in doc:
         raw: Any = [doc["image_width"], doc["image_height"]]
     else:
         got = _pick(doc, SIZE_KEYS)
+        if got is None and not required:
+            return None
         if got is None:
             raise CameraError(f"{where}: no image size (image_width and image_height, or one of "
                               f"{', '.join(SIZE_KEYS)}); give it with --resolution WxH")
@@ -163,7 +166,8 @@ def camera_from_opencv(path: str | Path, world_from_camera: np.ndarray, sensor_w
     """The camera JSON of an OpenCV calibration file, placed by `world_from_camera` (ours, metres).
 
     The filmback is `sensor_width_mm` wide and as high as the pixel aspect needs; the focal length follows
-    from fx. Skew must be zero (the camera JSON has none).
+    from fx. Skew must be zero (the camera JSON has none). A `resolution` other than the calibration's scales
+    the camera matrix to it (the same sensor area at another resolution).
     """
     where = str(path)
     doc = read_filestorage(path)
@@ -181,7 +185,12 @@ def camera_from_opencv(path: str | Path, world_from_camera: np.ndarray, sensor_w
                           "positive fx, fy")
     if abs(skew) > 1e-9 * fx:
         raise CameraError(f"{where}: {key} has skew {skew:g}; the camera JSON has no skew")
-    w, h = resolution if resolution is not None else _image_size(doc, where)
+    calibrated = _image_size(doc, where, required=resolution is None)
+    w, h = resolution if resolution is not None else calibrated
+    if calibrated is not None and (w, h) != calibrated:
+        # the same sensor area imaged at another resolution (proxies): K scales about the image's corner
+        sx, sy = w / calibrated[0], h / calibrated[1]
+        fx, fy, cx, cy = fx * sx, fy * sy, (cx + 0.5) * sx - 0.5, (cy + 0.5) * sy - 0.5
     if not (math.isfinite(sensor_width_mm) and sensor_width_mm > 0):
         raise CameraError(f"--sensor-width-mm must be a positive number, got {sensor_width_mm}")
     focal = fx / w * sensor_width_mm

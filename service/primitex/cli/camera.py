@@ -41,7 +41,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("source", help="USD file (.usd, .usda, .usdc, .usdz) or OpenCV FileStorage (.yml, .yaml, .json)")
     p.add_argument("--out", required=True, help="camera JSON to write")
     p.add_argument("--resolution", help="image size WIDTHxHEIGHT (USD: when no render settings give it; OpenCV: "
-                   "instead of the file's image_width/image_height)")
+                   "the plates' size when it is not the calibration's image_width/image_height, which scales the "
+                   "camera matrix to it, or when the file has none)")
     usd = p.add_argument_group("USD")
     usd.add_argument("--camera-path", help="prim path of the camera (default: the stage's only camera)")
     usd.add_argument("--frames", help="sample the camera at these frames (e.g. 1001-1100) instead of at its "
