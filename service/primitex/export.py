@@ -10,6 +10,8 @@
   weights are ``rig.target_weights(theta)`` (so controls that mix targets are converted), time = (frame - first)
   / fps, the first frame and fps in the animation's ``extras.primitex``. Rigid head controls become a
   translation + rotation animation of the mesh's node (about the rig's pivot).
+* USD (`.usda`/`.usdc`, export_usd.py; usd-core, the `usd` extra): the rig as a UsdSkel SkelRoot with one
+  BlendShape per target and a SkelAnimation sampled at time codes equal to the frame numbers; the camera too.
 """
 
 from __future__ import annotations
@@ -30,8 +32,9 @@ import numpy as np
 from .errors import PrimitexError
 from .rig.model import Rig, RigError
 
-FORMATS = ("csv", "anim", "gltf")
-_EXT_FORMAT = {".csv": "csv", ".anim": "anim", ".glb": "gltf", ".gltf": "gltf"}
+FORMATS = ("csv", "anim", "gltf", "usd")
+_EXT_FORMAT = {".csv": "csv", ".anim": "anim", ".glb": "gltf", ".gltf": "gltf", ".usda": "usd", ".usdc": "usd",
+               ".usd": "usd"}
 
 
 class ExportError(PrimitexError, ValueError):
@@ -46,6 +49,7 @@ class Result:
     frames: dict[int, dict[str, float]]
     stats: dict[int, Any] = field(default_factory=dict)
     source: str = "<result>"
+    camera: dict[str, Any] | None = None  # the result's refined camera (camera JSON), when it has one
 
     @property
     def frame_numbers(self) -> list[int]:
@@ -124,7 +128,8 @@ def result_from_dict(doc: Any, source: str = "<result>") -> Result:
                 stats[int(k)] = v
             except (TypeError, ValueError):
                 continue
-    return Result(list(params), frames, stats, source)
+    camera = doc.get("camera")
+    return Result(list(params), frames, stats, source, camera if isinstance(camera, dict) else None)
 
 
 def load_result(path: str | os.PathLike) -> Result:
@@ -478,16 +483,29 @@ def format_for(path: str | os.PathLike, fmt: str | None) -> str:
 
 def export(result: Result | str | os.PathLike, fmt: str | None, out: str | os.PathLike, rig: Rig | None = None,
            fps: float = 24.0, node: str = "primitex_rig", head_node: str | None = None,
-           linear_unit: str = "cm", source: str | os.PathLike | None = None) -> Path:
-    """Export a result (object or file) as csv, anim or gltf to `out`; returns the path written."""
+           linear_unit: str = "cm", camera: Any | None = None, source: str | os.PathLike | None = None) -> Path:
+    """Export a result (object or file) as csv, anim, gltf or usd to `out`; returns the path written.
+
+    `camera` (a CameraFile) goes into a USD export; without it a USD export carries the result's own camera
+    (a refined one) when it has one. `source` is the rig's own glTF file, which a glTF export is made onto."""
     res = result if isinstance(result, Result) else load_result(result)
     fmt = format_for(out, fmt)
     if not (math.isfinite(fps) and fps > 0):
         raise ExportError(f"--fps must be a positive number, got {fps}")
+    if camera is not None and fmt != "usd":
+        raise ExportError(f"only a USD export carries a camera, not --format {fmt}")
     if fmt == "csv":
         return write_csv(res, out, rig)
     if fmt == "anim":
         return write_anim(res, out, rig, fps, node, head_node, linear_unit)
     if rig is None:
-        raise ExportError("--format gltf needs --rig RIG (the .glb/.gltf or rig JSON the result was solved with)")
+        raise ExportError(f"--format {fmt} needs --rig RIG (the .glb/.gltf or rig JSON the result was solved with)")
+    if fmt == "usd":
+        from .export_usd import write_usd
+
+        if camera is None and res.camera is not None:
+            from .camera import CameraFile
+
+            camera = CameraFile.from_dict(res.camera, f"{res.source}: camera")
+        return write_usd(res, rig, out, fps, camera)
     return write_gltf(res, rig, out, fps, source)

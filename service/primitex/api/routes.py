@@ -363,8 +363,8 @@ async def events_jsonl(row: Row, request: Request, start: Annotated[int, Depends
 # ---- results and previews -------------------------------------------------------------------------------
 @router.get("/sessions/{sid}/result", responses={200: {"content": {v: {} for v in MEDIA.values()}}, **ERRORS})
 def get_result(row: Row, request: Request,
-               format: Annotated[Literal["json", "csv", "anim", "gltf"], Query()] = "json") -> Response:  # noqa: A002
-    """The result JSON (keys and every solved frame) or its CSV / Maya .anim / glTF export."""
+               format: Annotated[Literal["json", "csv", "anim", "gltf", "usd"], Query()] = "json") -> Response:  # noqa: A002
+    """The result JSON (keys and every solved frame) or its CSV / Maya .anim / glTF / USD (.usdc) export."""
     s = svc(request)
     rig = s.sessions.rig(row["id"], row["doc"])
     doc = result_doc(s.store, row["id"], rig)
@@ -373,9 +373,10 @@ def get_result(row: Row, request: Request,
     from .. import confine
     from ..export_gltf import gltf_source
 
+    camera = s.sessions.camera(row["id"], row["doc"]) if format == "usd" else None
     with confine.confined(s.sessions.read_roots(row["id"])):  # the rig's own file, read as the rig was
         source = gltf_source(row["doc"]["rig"]["path"]) if format == "gltf" else None
-        data = export_bytes(doc, format, rig, s.store.session_dir(row["id"]) / "exports", source)
+        data = export_bytes(doc, format, rig, s.store.session_dir(row["id"]) / "exports", camera, source)
     name = f"{row['name']}.{SUFFIX[format]}"
     return Response(data, media_type=MEDIA[format], headers={"Content-Disposition": f'attachment; filename="{name}"'})
 
