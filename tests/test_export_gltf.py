@@ -195,3 +195,37 @@ def test_the_service_exports_onto_the_sessions_own_rig(studio, tmp_path, monkeyp
     assert [n.get("name") for n in doc["nodes"]] == ["rig_root", "face_geo", "jaw_locator"]
     assert doc["materials"][0]["name"] == "face_skin_MAT" and len(doc["images"]) == 1
     assert doc["animations"][0]["extras"]["primitex"]["first_frame"] == FRAMES[0]
+
+
+def test_a_mesh_node_with_a_matrix_is_animated_as_trs(studio, tmp_path) -> None:
+    """glTF forbids `matrix` on an animated node: the copy gives the node the same transform as TRS."""
+    import shutil
+
+    d, rig, thetas = studio["dir"], studio["rig"], studio["thetas"]
+    src = tmp_path / "src"
+    shutil.copytree(d, src)
+    doc = json.loads((src / "face.gltf").read_text())
+    node = doc["nodes"][1]
+    m = trs_matrix({"translation": node["translation"],
+                    "rotation": Rotation.from_euler("x", 10, degrees=True).as_quat().tolist()})
+    doc["nodes"][1] = {"name": "face_geo", "mesh": 0, "matrix": m.T.ravel().tolist()}  # column-major
+    (src / "face.gltf").write_text(json.dumps(doc))
+    rig = load_rig(src / "rig.json")  # the same rig with the face turned 10 degrees under its parent
+    out = tmp_path / "anim.glb"
+    rc, _, se = run(["export", src / "result.json", "--rig", src / "rig.json", "--out", out])
+    assert rc == 0, se
+    got, blob = read_gltf_file(out)
+    face = got["nodes"][1]
+    assert "matrix" not in face and np.allclose(trs_matrix(face), m, atol=1e-9)
+    anim = got["animations"][0]
+    paths = {ch["target"]["path"]: anim["samplers"][ch["sampler"]] for ch in anim["channels"]}
+    trans = accessor(got, blob, paths["translation"]["output"])
+    rot = accessor(got, blob, paths["rotation"]["output"])
+    prim = got["meshes"][0]["primitives"][0]
+    pos = accessor(got, blob, prim["attributes"]["POSITION"])
+    deltas = np.array([accessor(got, blob, t["POSITION"]) for t in prim["targets"]])
+    weights = accessor(got, blob, paths["weights"]["output"]).reshape(len(FRAMES), -1)
+    for i, f in enumerate(FRAMES):
+        world = trs_matrix(got["nodes"][0]) @ trs_matrix({**face, "translation": trans[i], "rotation": rot[i]})
+        v = pos + np.tensordot(weights[i], deltas, axes=1)
+        np.testing.assert_allclose(v @ world[:3, :3].T + world[:3, 3], rig.deform(thetas[f]), atol=2e-5)

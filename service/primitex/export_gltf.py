@@ -120,8 +120,9 @@ def _trs(m: np.ndarray, where: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]
         raise ExportError(f"{where}: a transform with a zero scale cannot be animated")
     rot = lin / scale
     if not np.allclose(rot.T @ rot, np.eye(3), atol=1e-6) or not np.allclose(m[3], [0, 0, 0, 1], atol=1e-9):
-        raise ExportError(f"{where}: the head motion is not a translation, rotation and scale there (a parent with "
-                          "non-uniform scale shears it); export onto a rig without one")
+        raise ExportError(f"{where}: its transform would not be a translation, rotation and scale (a shear, or "
+                          "the head motion under a parent with non-uniform scale), which glTF cannot animate; "
+                          "export with --bare")
     return m[:3, 3].copy(), Rotation.from_matrix(rot).as_quat(), scale
 
 
@@ -164,6 +165,11 @@ def write_onto_source(source: Path, out: Path, rig: Rig, times: np.ndarray, weig
         samplers.append({"input": t_acc, "output": blob.accessor(data, kind), "interpolation": "LINEAR"})
         channels.append({"sampler": len(samplers) - 1, "target": {"node": node, "path": path}})
 
+    for node in users:  # an animated node must use TRS, not matrix (glTF 2.0, 3.7.3.1)
+        if "matrix" in nodes[node]:
+            t0, q0, s0 = _trs(_node_matrix(nodes[node]), f"{source}: node {nodes[node].get('name', node)!r}")
+            del nodes[node]["matrix"]
+            nodes[node].update(translation=t0.tolist(), rotation=q0.tolist(), scale=s0.tolist())
     w_flat = np.asarray(weights, dtype=np.float64).reshape(-1)
     for node in users:
         channel(w_flat, "SCALAR", node, "weights")
@@ -185,9 +191,6 @@ def write_onto_source(source: Path, out: Path, rig: Rig, times: np.ndarray, weig
             for i in range(1, len(quats)):  # one hemisphere: LINEAR (slerp) takes the short way
                 if np.dot(quats[i], quats[i - 1]) < 0:
                     quats[i] = -quats[i]
-            if "matrix" in nodes[node]:  # an animated node must use TRS (glTF 2.0, 5.25)
-                del nodes[node]["matrix"]
-                nodes[node].update(translation=t0.tolist(), rotation=q0.tolist(), scale=s0.tolist())
             channel(np.array([t for t, _, _ in trs]), "VEC3", node, "translation")
             channel(quats, "VEC4", node, "rotation")
             scales = np.array([s for _, _, s in trs])
