@@ -149,3 +149,9 @@ def test_multi_part_exrs_by_part_name(tmp_path: Path) -> None:
     assert np.array_equal(PlateSequence(tmp_path / "nuke.exr").read_rgb(0), rgb_of(main, ""))
     assert np.array_equal(PlateSequence(tmp_path / "nuke.exr", layer="specular").read_rgb(0),
                           rgb_of(spec, "specular."))
+
+
+def test_a_gray_plate_beside_a_layer_reads_its_gray(tmp_path: Path) -> None:
+    ch = {"Y": plane(1), "depth.Z": plane(2)}
+    write_layers(tmp_path / "g.exr", ch)
+    assert np.array_equal(PlateSequence(tmp_path / "g.exr").read_rgb(0), np.stack([ch["Y"]] * 3, -1))

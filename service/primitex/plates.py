@@ -440,7 +440,7 @@ def colour_channels(names: Sequence[str], alpha: int, nchannels: int, layer: str
                     where: str = "plate") -> tuple[list[int], int]:
     """(indices of R, G, B, alpha index or -1) of the channels a plate is read from.
 
-    With `layer`: that layer's R, G, B (or Y, replicated) and A. Without: the plain R, G, B (and A); an image
+    With `layer`: that layer's R, G, B (or Y, replicated) and A. Without: the plain R, G, B (or Y) and A; an image
     whose colour is only in layers (``albedo.R``, ``diffuse.R``: no plain R, G, B) is a PlateError listing its
     layers, never a silent pick of one. Images without channel names: the first three non-alpha channels
     (gray replicated)."""
@@ -460,6 +460,8 @@ def colour_channels(names: Sequence[str], alpha: int, nchannels: int, layer: str
         raise PlateLayerError(f"{where} has no layer {layer!r} with R, G, B (or Y) channels: {_describe_layers(names)}")
     if all(k in upper for k in ("R", "G", "B")):
         return [upper.index(k) for k in ("R", "G", "B")], (upper.index("A") if "A" in upper else alpha)
+    if "Y" in upper:  # a gray plate (beside layers of its own, a depth.Z say)
+        return [upper.index("Y")] * 3, (upper.index("A") if "A" in upper else alpha)
     if upper and layer_names(names):
         raise PlateLayerError(f"{where} has no plain R, G, B channels: name the layer to read with --plate-layer "
                          f"({_describe_layers(names)})")
