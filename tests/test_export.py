@@ -150,7 +150,7 @@ def test_anim_head_on_its_own_node_in_another_linear_unit(rigs, tmp_path) -> Non
 # Maya's time units for frame rates: the animImport format's names (Maya help, "ANIM file format") and
 # OpenMaya.MTime's "<rate>fps" units (the NTSC ones from Maya 2017)
 MAYA_UNITS = {15: "game", 24: "film", 25: "pal", 30: "ntsc", 48: "show", 50: "palf", 60: "ntscf",
-              23.976: "23.976fps", 24000 / 1001: "23.976fps", 29.97: "29.97fps", 59.94: "59.94fps",
+              23.976: "23.976fps", 24000 / 1001: "23.976fps", 23.98: "23.976fps", 29.97: "29.97fps", 59.94: "59.94fps",
               47.952: "47.952fps", 12: "12fps", 120: "120fps", 100: "100fps", 2: "2fps"}
 
 
@@ -163,7 +163,7 @@ def test_anim_time_unit_is_the_maya_name(rigs, tmp_path, fps) -> None:
     assert _parse_anim(out.read_text())[0][2] == f"timeUnit {MAYA_UNITS[fps]};"
 
 
-@pytest.mark.parametrize("fps", [23.5, 7, 14.985, 1000])
+@pytest.mark.parametrize("fps", [23.5, 23.99, 7, 14.985, 1000])
 def test_anim_frame_rate_without_a_maya_unit_is_an_error(rigs, tmp_path, fps) -> None:
     res, _ = _result(rigs["glb_rig"], tmp_path / "result.json")
     rc, _, se = run(["export", res, "--out", tmp_path / "result.anim", "--fps", fps])

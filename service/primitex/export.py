@@ -217,11 +217,11 @@ _MAYA_CHANNELS = {"rotate_x": ("rotate.rotateX", "rotateX"), "rotate_y": ("rotat
 def maya_time_unit(fps: float) -> str:
     """Maya's timeUnit name for a frame rate (film = 24, pal = 25, ntsc = 30, 23.976fps, 120fps, ...).
 
-    An NTSC rate may be given rounded (23.976, 29.97, 59.94) or exactly (24000/1001); a rate Maya has no unit for
-    is an ExportError listing the ones it has."""
+    An NTSC rate may be given rounded (23.976 or 23.98, 29.97, 59.94) or exactly (24000/1001); a rate Maya has no
+    unit for is an ExportError listing the ones it has."""
     fps = float(fps)
     for name, rate in MAYA_TIME_UNITS.items():
-        tol = 1e-6 * rate if name not in _MAYA_NTSC_FPS else 6e-4 * rate / 24.0  # 23.976 vs 24000/1001
+        tol = 1e-6 * rate if name not in _MAYA_NTSC_FPS else 0.005  # 23.976 or 23.98 for 24000/1001
         if abs(fps - rate) <= tol:
             return name
     named = ", ".join(f"{r:g} ({n})" for n, r in MAYA_NAMED_TIME_UNITS.items())
