@@ -31,10 +31,13 @@ from .errors import PrimitexError
 
 __all__ = [
     "PlateError",
+    "PlateLayerError",
     "PlateSequence",
     "check_plate",
     "convert_colorspace",
+    "colour_channels",
     "format_frames",
+    "layer_names",
     "linear_colorspace",
     "parse_frames",
     "read_image",
@@ -66,6 +69,8 @@ _DTYPE_NAMES = {
 }
 _CHANNEL_NAMES = {1: ("Y",), 2: ("Y", "A"), 3: ("R", "G", "B"), 4: ("R", "G", "B", "A")}
 
+_CHANNEL_ALIASES = {"RED": "R", "GREEN": "G", "BLUE": "B", "ALPHA": "A"}
+
 _FRAME_TOKEN = re.compile(r"^(-?\d+)(?:-(-?\d+)(?:x(-?\d+))?)?$")
 _PATTERN_TOKEN = re.compile(r"#+|@+|%\d*d")
 
@@ -94,6 +99,10 @@ class PlateError(PrimitexError, ValueError):
         self.missing = list(missing)
         self.unreadable = dict(unreadable or {})
         self.mismatched = dict(mismatched or {})
+
+
+class PlateLayerError(PlateError):
+    """A plate without the colour channels asked for: no such layer, or only layers and no layer named."""
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -302,17 +311,61 @@ def _display_size(spec: oiio.ImageSpec) -> tuple[int, int]:
     return w, h
 
 
-def _probe(path: Path, roots: confine.Roots | None = None) -> tuple[int, int]:
-    """Open only the header of a file and return its display (width, height)."""
+#: Part names of a multi-part EXR whose first part is the plate when no layer is named (Nuke's main part: rgba).
+DEFAULT_PARTS = ("", "rgba", "rgb", "beauty")
+
+
+def _choose_part(inp: oiio.ImageInput, layer: str | None, where: str) -> tuple[int, oiio.ImageSpec, tuple[str, ...]]:
+    """(subimage, its spec, its channel names) of the part a plate is read from.
+
+    A single-part image: part 0. A multi-part EXR: with `layer`, the part holding ``layer.R``... or the part
+    named `layer` (its channels then read as ``layer.R``...); without, part 0 when it is unnamed or the main
+    part (DEFAULT_PARTS), else a PlateLayerError listing the parts, never a silent pick of one."""
+    specs = []
+    while inp.seek_subimage(len(specs), 0):
+        specs.append(inp.spec())
+    inp.seek_subimage(0, 0)
+    if not specs:
+        raise PlateError(f"{where} has no image")
+    names = [tuple(s.channelnames) for s in specs]
+    if len(specs) == 1:
+        return 0, specs[0], names[0]
+    parts = [str(s.getattribute("name") or "") for s in specs]
+    if layer is None:
+        if parts[0].lower() in DEFAULT_PARTS:
+            return 0, specs[0], names[0]
+        raise PlateLayerError(f"{where} has {len(specs)} parts and none is the main one: name the layer to read "
+                              f"with --plate-layer (its layers are {_all_layers(parts, names)})")
+    prefix = layer.upper() + "."
+    for i, ns in enumerate(names):
+        if any(n.upper().startswith(prefix) for n in ns):
+            return i, specs[i], ns
+    for i, part in enumerate(parts):
+        if part.lower() == layer.lower():
+            return i, specs[i], tuple(f"{layer}.{n}" for n in names[i])
+    raise PlateLayerError(f"{where} has no layer {layer!r}: its layers are {_all_layers(parts, names)}")
+
+
+def _all_layers(parts: Sequence[str], names: Sequence[Sequence[str]]) -> str:
+    found = [p for p in parts if p] + [lay for ns in names for lay in layer_names(ns)]
+    return ", ".join(repr(x) for x in dict.fromkeys(found)) or "none"
+
+
+def _probe(path: Path, roots: confine.Roots | None = None, layer: str | None = None) -> tuple[int, int]:
+    """Open only the header of a file and return its display (width, height); its channels must hold the colour
+    a plate is read from (`colour_channels`, of the part `_choose_part` picks)."""
     with _open(path, roots) as inp:
-        spec = inp.spec()
+        _, spec, names = _choose_part(inp, layer, "the image")
         if spec.deep:
             raise PlateError("deep images are not supported as plates")
+        colour_channels(names, spec.alpha_channel, spec.nchannels, layer, "the image")
         return _display_size(spec)
 
 
-def _read(path: Path, roots: confine.Roots | None = None) -> tuple[np.ndarray, tuple[str, ...], int, bool]:
-    """Read subimage 0 as float32 (H, W, C), top row first; also channel names, alpha index, alpha associated."""
+def _read(path: Path, roots: confine.Roots | None = None, layer: str | None = None
+          ) -> tuple[np.ndarray, tuple[str, ...], int, bool]:
+    """Read a part (subimage 0, or the one of `layer` in a multi-part EXR: `_choose_part`) as float32 (H, W, C),
+    top row first; also channel names, alpha index, alpha associated."""
     if not path.is_file():
         raise PlateError(f"plate not found: {path}" if not path.exists() else f"not a file: {path}")
     with contextlib.ExitStack() as stack:
@@ -320,13 +373,12 @@ def _read(path: Path, roots: confine.Roots | None = None) -> tuple[np.ndarray, t
             inp = stack.enter_context(_open(path, roots))
         except PlateError as exc:
             raise PlateError(f"cannot read {path}: {exc}") from None
-        spec = inp.spec()
+        part, spec, names = _choose_part(inp, layer, str(path))
         if spec.deep or spec.depth > 1:
             raise PlateError(f"cannot read {path}: deep and volume images are not supported")
-        data = inp.read_image(0, 0, 0, spec.nchannels, "float")
+        data = inp.read_image(part, 0, 0, spec.nchannels, "float")
         if data is None:
             raise PlateError(f"cannot read {path}: {inp.geterror() or oiio.geterror() or 'read failed'}")
-        names = tuple(spec.channelnames)
         alpha = spec.alpha_channel
         associated = not spec.get_int_attribute("oiio:UnassociatedAlpha", 0)
         orientation = spec.get_int_attribute("Orientation", 1)
@@ -352,12 +404,13 @@ def _read(path: Path, roots: confine.Roots | None = None) -> tuple[np.ndarray, t
     return np.ascontiguousarray(data, dtype=np.float32), names, alpha, associated
 
 
-def check_plate(path: str | Path) -> tuple[int, int]:
-    """Read a whole plate as the solve will (colour channels, gray replicated) and return its (width, height);
-    PlateError when it cannot be read or holds NaN or infinite pixels (an upload is checked so, not the solve)."""
+def check_plate(path: str | Path, layer: str | None = None) -> tuple[int, int]:
+    """Read a whole plate as the solve will (colour channels of `layer` or the plain ones, gray replicated) and
+    return its (width, height); PlateError when it cannot be read, has no such colour channels or holds NaN or
+    infinite pixels (an upload is checked so, not the solve)."""
     path = Path(path)
-    data, names, alpha, _ = _read(path)
-    rgb = _rgb(data, names, alpha)
+    data, names, alpha, _ = _read(path, None, layer)
+    rgb = _rgb(data, names, alpha, layer=layer, where="the image")
     if not all_finite(rgb):
         bad = int((~np.isfinite(rgb)).any(axis=-1).sum())
         raise PlateError(f"{bad} pixel(s) hold NaN or infinite values")
@@ -370,17 +423,65 @@ def _apply_colorspace(data: np.ndarray, colorspace: str | None, alpha: int, asso
     return convert_colorspace(data, colorspace, alpha=alpha, associated=associated)
 
 
-def _rgb(data: np.ndarray, names: Sequence[str], alpha: int) -> np.ndarray:
-    """Three colour channels of an (H, W, C) array: R, G, B by name, else the first three; gray replicated."""
-    c = data.shape[2]
-    upper = [n.upper() for n in names] if len(names) == c else []
+def layer_names(names: Sequence[str]) -> list[str]:
+    """The layers of a multi-layer image's channels, in file order: ``diffuse.R`` is channel R of layer
+    ``diffuse`` (the part before the last dot; ``a.b.R`` is of layer ``a.b``)."""
+    return list(dict.fromkeys(n.rsplit(".", 1)[0] for n in names if "." in n.strip(".")))
+
+
+def _describe_layers(names: Sequence[str]) -> str:
+    layers = layer_names(names)
+    plain = [n for n in names if "." not in n]
+    shown = ", ".join(repr(n) for n in layers) or "none"
+    return f"its layers are {shown}" + (f" (and channels {', '.join(plain)})" if plain else "")
+
+
+def colour_channels(names: Sequence[str], alpha: int, nchannels: int, layer: str | None = None,
+                    where: str = "plate") -> tuple[list[int], int]:
+    """(indices of R, G, B, alpha index or -1) of the channels a plate is read from.
+
+    With `layer`: that layer's R, G, B (or Y, replicated) and A. Without: the plain R, G, B (or Y) and A; an image
+    whose colour is only in layers (``albedo.R``, ``diffuse.R``: no plain R, G, B) is a PlateError listing its
+    layers, never a silent pick of one. Images without channel names: the first three non-alpha channels
+    (gray replicated)."""
+    upper = [n.upper() for n in names] if len(names) == nchannels else []
+    if layer is not None:
+        prefix = layer.upper() + "."
+        sub: dict[str, int] = {}
+        for i, n in enumerate(upper):
+            rest = n[len(prefix):]
+            if n.startswith(prefix) and "." not in rest:  # diffuse.R, or diffuse.red as some writers spell it
+                sub.setdefault(_CHANNEL_ALIASES.get(rest, rest), i)
+        a = sub.get("A", -1)
+        if all(k in sub for k in ("R", "G", "B")):
+            return [sub["R"], sub["G"], sub["B"]], a
+        if "Y" in sub:
+            return [sub["Y"]] * 3, a
+        raise PlateLayerError(f"{where} has no layer {layer!r} with R, G, B (or Y) channels: {_describe_layers(names)}")
     if all(k in upper for k in ("R", "G", "B")):
-        idx = [upper.index(k) for k in ("R", "G", "B")]
-    else:
-        colour = [i for i in range(c) if i != alpha and (not upper or upper[i] not in ("A", "ALPHA"))]
-        if not colour:
-            colour = [0]
-        idx = colour[:3] if len(colour) >= 3 else [colour[0]] * 3
+        return [upper.index(k) for k in ("R", "G", "B")], (upper.index("A") if "A" in upper else alpha)
+    if "Y" in upper:  # a gray plate (beside layers of its own, a depth.Z say)
+        return [upper.index("Y")] * 3, (upper.index("A") if "A" in upper else alpha)
+    if upper and layer_names(names):
+        raise PlateLayerError(f"{where} has no plain R, G, B channels: name the layer to read with --plate-layer "
+                         f"({_describe_layers(names)})")
+    colour = [i for i in range(nchannels) if i != alpha and (not upper or upper[i] not in ("A", "ALPHA"))]
+    if not colour:
+        colour = [0]
+    return (colour[:3] if len(colour) >= 3 else [colour[0]] * 3), alpha
+
+
+def _rgb(data: np.ndarray, names: Sequence[str], alpha: int, associated: bool = False, colorspace: str | None = None,
+         layer: str | None = None, where: str = "plate") -> np.ndarray:
+    """Three colour channels of an (H, W, C) array (`colour_channels`), converted to linear when a colourspace is
+    named (with their alpha, so associated alpha is handled)."""
+    idx, a = colour_channels(names, alpha, data.shape[2], layer, where)
+    if colorspace is not None:
+        picked = list(dict.fromkeys(idx))
+        cols = picked + ([a] if a >= 0 else [])
+        conv = convert_colorspace(data[:, :, cols], colorspace, alpha=len(picked) if a >= 0 else -1,
+                                  associated=associated)
+        return np.ascontiguousarray(conv[:, :, [picked.index(i) for i in idx]], dtype=np.float32)
     return np.ascontiguousarray(data[:, :, idx], dtype=np.float32)
 
 
@@ -404,8 +505,10 @@ class PlateSequence:
         frames: Iterable[int] | str | None = None,
         colorspace: str | None = None,
         roots: Sequence[str | os.PathLike] | None = None,
+        layer: str | None = None,
     ) -> None:
-        """Bind a pattern to frames (discovered on disk when None) and an optional plate colourspace.
+        """Bind a pattern to frames (discovered on disk when None), an optional plate colourspace and, for
+        multi-layer EXRs, the layer whose R, G, B are the plate (``diffuse`` for ``diffuse.R``...).
 
         With `roots` (default: those of an enclosing `confine.confined` block), every plate read is confined
         under them (`primitex.confine`): a frame swapped for a symlink that leads outside is refused by name.
@@ -413,6 +516,9 @@ class PlateSequence:
         self.pattern = Path(os.path.expanduser(str(pattern)))
         self.roots = confine.as_roots(roots) if roots is not None else confine.active_roots()
         self.colorspace = resolve_colorspace(colorspace) if colorspace is not None else None
+        if layer is not None and (not isinstance(layer, str) or not layer.strip() or layer != layer.strip(". ")):
+            raise PlateError(f"plate layer must be a layer name such as 'diffuse', got {layer!r}")
+        self.layer = layer
         name = self.pattern.name
         tokens = _PATTERN_TOKEN.findall(name)
         if len(tokens) > 1:
@@ -478,6 +584,7 @@ class PlateSequence:
 
     def __repr__(self) -> str:
         cs = f", colorspace={self.colorspace!r}" if self.colorspace else ""
+        cs += f", layer={self.layer!r}" if self.layer else ""
         return f"PlateSequence({str(self.pattern)!r}, frames={format_frames(self.frames)!r}{cs})"
 
     def path(self, frame: int) -> Path:
@@ -503,7 +610,7 @@ class PlateSequence:
             try:
                 if not p.is_file():
                     return "not a file"
-                return _probe(p, self.roots)
+                return _probe(p, self.roots, self.layer)
             except PlateError as exc:
                 return str(exc)
 
@@ -557,7 +664,7 @@ class PlateSequence:
             if not first.is_file():
                 raise PlateError(f"plate not found: {first}")
             try:
-                self._resolution = _probe(first, self.roots)
+                self._resolution = _probe(first, self.roots, self.layer)
             except PlateError as exc:
                 raise PlateError(f"cannot read {first}: {exc}") from None
         return self._resolution
@@ -573,10 +680,13 @@ class PlateSequence:
         solve need not check again)."""
         path = self.path(frame)
         try:
-            data, names, alpha, associated = _read(path, self.roots)
+            data, names, alpha, associated = _read(path, self.roots, self.layer)
         except PlateError as exc:
             raise PlateError(f"plate of frame {frame}: {exc}") from None
-        rgb = _rgb(_apply_colorspace(data, self.colorspace, alpha, associated), names, alpha)
+        try:
+            rgb = _rgb(data, names, alpha, associated, self.colorspace, self.layer, str(path))
+        except PlateError as exc:
+            raise PlateError(f"plate of frame {frame}: {exc}") from None
         if not all_finite(rgb):
             bad = int((~np.isfinite(rgb)).any(axis=-1).sum())
             raise PlateError(f"{path}: {bad} pixel(s) hold NaN or infinite values")

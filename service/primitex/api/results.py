@@ -43,14 +43,17 @@ def result_doc(store: Store, sid: str, rig: Rig) -> dict[str, Any]:
     return out
 
 
-def export_bytes(doc: dict[str, Any], fmt: str, rig: Rig, scratch: Path, camera: Any | None = None) -> bytes:
+def export_bytes(doc: dict[str, Any], fmt: str, rig: Rig, scratch: Path, camera: Any | None = None,
+                 source: Path | None = None) -> bytes:
     """The CSV, .anim, glTF (.glb) or USD (.usdc) export of a result doc.
 
     The USD export carries the camera: the result's refined one when it has one, else `camera` (a CameraFile).
+    The glTF export is made onto `source`, the rig's own glTF file, when given.
     """
     from ..camera import CameraError, CameraFile
     from ..export import ExportError, anim_text, csv_text, result_from_dict, write_gltf
     from ..export_usd import write_usd
+    from ..rig.model import RigError
 
     res = result_from_dict(doc, "result")
     try:
@@ -66,9 +69,9 @@ def export_bytes(doc: dict[str, Any], fmt: str, rig: Rig, scratch: Path, camera:
                     camera = CameraFile.from_dict(res.camera, "the result's camera")
                 write_usd(res, rig, path, camera=camera)
             else:
-                write_gltf(res, rig, path)
+                write_gltf(res, rig, path, source=source)
             return path.read_bytes()
         finally:
             path.unlink(missing_ok=True)
-    except (ExportError, CameraError) as exc:
+    except (ExportError, CameraError, RigError) as exc:  # RigError: the rig's own glTF file could not be read again
         raise ApiError(400, f"export {fmt}: {exc}") from None
