@@ -8,6 +8,7 @@
 layout(local_size_x = 64) in;
 
 #include "mesh_common.glsl"
+#include "lens.glsl"
 
 layout(r32ui, binding = 0) uniform coherent uimage2D nearest;   // float bits of the depth, 0xFFFFFFFF: none
 
@@ -26,7 +27,8 @@ void main() {
         vec3 c = (camera_from_world * vec4(vertex_position(corner_vertex(tri, k)), 1.0)).xyz;
         float d = -c.z;
         if (d <= near) return;
-        p[k] = vec2(intrinsics.z + intrinsics.x * c.x / d, intrinsics.w - intrinsics.y * c.y / d);
+        p[k] = camera_to_pixel(c, intrinsics);  // the plate's (distorted) pixels: a lens bends long edges,
+                                                 // a mesh's short ones stay straight to well under a pixel
         inv_d[k] = 1.0 / d;
     }
     vec2 e1 = p[1] - p[0], e2 = p[2] - p[0];

@@ -14,16 +14,12 @@ layout(std430, binding = 4) writeonly buffer Samples { float samples[]; };
 
 uniform sampler2D plate;
 #include "visibility.glsl"
+#include "lens.glsl"
 uniform float plate_scale;
 uniform float tex_size;         // T of the pyramid level the texels belong to
 uniform uint n_texels;
 uniform bool with_gradient;
 uniform float grad_step;        // central-difference half step, in texels of the sampled mip level
-
-vec2 to_pixel(vec3 pc) {
-    float d = -pc.z;
-    return vec2(intrinsics.z + intrinsics.x * pc.x / d, intrinsics.w - intrinsics.y * pc.y / d);
-}
 
 void main() {
     uint i = gl_GlobalInvocationID.x;
@@ -44,10 +40,12 @@ void main() {
     mat3 r = mat3(camera_from_world);
     vec3 pc = (camera_from_world * vec4(x, 1.0)).xyz;
     float d = -pc.z;
-    vec2 px = to_pixel(pc);
-    // d(pixel)/d(world): rows jx, jy
-    vec3 jx = transpose(r) * vec3(intrinsics.x / d, 0.0, intrinsics.x * pc.x / (d * d));
-    vec3 jy = transpose(r) * vec3(0.0, -intrinsics.y / d, -intrinsics.y * pc.y / (d * d));
+    vec2 px = camera_to_pixel(pc, intrinsics);
+    // d(pixel)/d(world) through the lens: rows jx, jy
+    vec3 jcx, jcy;
+    pixel_jacobian(pc, intrinsics, jcx, jcy);
+    vec3 jx = transpose(r) * jcx;
+    vec3 jy = transpose(r) * jcy;
     vec2 du = vec2(dot(jx, dxdu), dot(jy, dxdu)) / tex_size;  // plate pixels per texel step in u
     vec2 dv = vec2(dot(jx, dxdv), dot(jy, dxdv)) / tex_size;
     vec2 st = px / plate_size;

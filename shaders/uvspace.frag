@@ -10,6 +10,7 @@ flat in uint tri_id;
 
 uniform sampler2D plate;        // RGB, mipmapped, row 0 = top of the image
 #include "visibility.glsl"
+#include "lens.glsl"
 uniform bool jacobian_mode;
 uniform float plate_scale;      // the plate texture holds values / plate_scale
 
@@ -22,7 +23,7 @@ layout(location = 4) out vec4 raster_out;
 void main() {
     vec3 pc = (camera_from_world * vec4(world_pos, 1.0)).xyz;
     float d = -pc.z;
-    vec2 px = vec2(intrinsics.z + intrinsics.x * pc.x / d, intrinsics.w - intrinsics.y * pc.y / d);
+    vec2 px = camera_to_pixel(pc, intrinsics);
     vec2 st = px / plate_size;
     // sample before any branch so the implicit derivatives (mip footprint) are defined everywhere
     vec3 rgb = texture(plate, st).rgb * plate_scale;
@@ -41,10 +42,10 @@ void main() {
                    - textureLod(plate, st - vec2(hs.x, 0.0), lod).rgb) * (k / (2.0 * h.x));
         vec3 gy = (textureLod(plate, st + vec2(0.0, hs.y), lod).rgb
                    - textureLod(plate, st - vec2(0.0, hs.y), lod).rgb) * (k / (2.0 * h.y));
-        // d(pixel)/d(camera point), then to world: J = Jc * R
+        // d(pixel)/d(camera point) (through the lens), then to world: J = Jc * R
         mat3 r = mat3(camera_from_world);
-        vec3 jx = vec3(intrinsics.x / d, 0.0, intrinsics.x * pc.x / (d * d));
-        vec3 jy = vec3(0.0, -intrinsics.y / d, -intrinsics.y * pc.y / (d * d));
+        vec3 jx, jy;
+        pixel_jacobian(pc, intrinsics, jx, jy);
         vec3 wx = transpose(r) * jx;
         vec3 wy = transpose(r) * jy;
         grad_r = vec4(gx.r * wx + gy.r * wy, 0.0);

@@ -30,6 +30,7 @@ FAR_AWAY = 1.0e30
 # the shadow pass's depth range: the mesh's nearest depth x NEAR_FRACTION (at least MIN_NEAR metres) to its
 # farthest x FAR_FACTOR + FAR_PAD: generous on both sides, so no texel of the mesh is ever clipped
 NEAR_FRACTION, MIN_NEAR, FAR_FACTOR, FAR_PAD = 0.5, 1e-4, 2.0, 1e-3
+LENS_NO_FOLD = 1.0e30  # lens_fold_r2 for a distortion that never turns back (GLSL has no inf literal)
 MIN_PLATE_SCALE = 1e-6  # an all-black plate still gets a positive scale for its 8-bit encoding
 _owners = itertools.count(1)  # tokens naming whose uniforms a shared program holds
 
@@ -38,6 +39,17 @@ GL_SRGB8_ALPHA8 = 0x8C43
 # plate_format -> (components, moderngl dtype, GL internal format or None)
 PLATE_FORMATS: dict[str, tuple[int, str, int | None]] = {
     "srgb8": (4, "f1", GL_SRGB8_ALPHA8), "f16": (3, "f2", None), "f32": (3, "f4", None)}
+
+
+def write_lens(p: moderngl.Program | moderngl.ComputeShader, cam: Camera) -> None:
+    """The lens.glsl uniforms of `p` for `cam`: its distortion, or lens_on false (the pinhole expressions)."""
+    lens = cam.lens
+    p["lens_on"].value = lens is not None
+    coefficients = lens.coefficients if lens is not None else (0.0,) * 5
+    for name, v in zip(("lens_k1", "lens_k2", "lens_p1", "lens_p2", "lens_k3"), coefficients, strict=True):
+        p[name].value = float(v)
+    fold = lens.fold_r2 if lens is not None else np.inf
+    p["lens_fold_r2"].value = float(min(fold, LENS_NO_FOLD))
 
 
 def _srgb_lut() -> np.ndarray:
@@ -423,6 +435,9 @@ class Projector:
         p = self._depth_prog
         if not uniforms_hold(p, "view", self._view_key):
             p["camera_from_world"].write(cam.camera_from_world.T.astype("f4").tobytes())
+            p["intrinsics"].value = (cam.fx, cam.fy, cam.cx, cam.cy)
+            p["plate_size"].value = (float(cam.width), float(cam.height))
+            write_lens(p, cam)
             mark_uniforms(p, "view", self._view_key)
         fbo = self._shadow[2]
         fbo.use()
@@ -459,6 +474,7 @@ class Projector:
             raster["intrinsics"].value = (cam.fx, cam.fy, cam.cx, cam.cy)
             raster["plate_size"].value = (w, h)
             raster["near"].value = MIN_NEAR
+            write_lens(raster, cam)
             mark_uniforms(raster, "view", self._view_key)
         if not uniforms_hold(resolve, "view", self._view_key):
             resolve["plate_size"].value = (w, h)
@@ -538,6 +554,7 @@ class Projector:
             p["bias_slope"].value = s.bias_slope
             p["edge_margin"].value = s.edge_margin
             p["edge_guard"].value = s.edge_guard
+            write_lens(p, cam)
             p["plate_scale"].value = self._plate_scale
             p["plate"].value = 0
             p["shadow_map"].value = 1

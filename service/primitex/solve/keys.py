@@ -28,7 +28,7 @@ correction to all keys at once and returns the camera file with it applied (`--r
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -79,8 +79,8 @@ class CameraCorrection:
     def apply(self, cam: Camera) -> Camera:
         """`cam` with the correction: moved and turned in its own frame, focal length scaled."""
         s = float(np.exp(self.params[6]))
-        return Camera(cam.width, cam.height, cam.fx * s, cam.fy * s, cam.cx, cam.cy,
-                      np.asarray(cam.world_from_camera) @ self.matrix())
+        return replace(cam, fx=cam.fx * s, fy=cam.fy * s,
+                       world_from_camera=np.asarray(cam.world_from_camera) @ self.matrix())
 
     def apply_file(self, cameras: CameraFile) -> CameraFile:
         """The camera file with the correction applied to its base and to every per-frame override."""

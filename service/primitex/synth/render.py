@@ -88,12 +88,13 @@ class PlateRenderer:
     """Renders plates of `rig` deformed by theta, textured with `albedo` through the rig's UVs, with pyrender.
 
     `albedo` is (H, W, 3) linear float in the glTF UV layout; `camera_resolution` is (width, height).
+    A camera with a lens distortion gets distorted plates (synth/lens.py: rendered `supersample` times finer).
     `device`: EGL device index (default PRIMITEX_EGL_DEVICE, else pyrender's EGL_DEVICE_ID / 0).
     """
 
     def __init__(self, rig: Rig, albedo: np.ndarray, camera_resolution: tuple[int, int],
                  background: float = BACKGROUND, msaa: bool = True, shadows: bool = False,
-                 device: int | None = None) -> None:
+                 device: int | None = None, supersample: int = 2) -> None:
         albedo = np.asarray(albedo, dtype=np.float32)
         if albedo.ndim != 3 or albedo.shape[2] not in (3, 4):
             raise ValueError(f"albedo must be (H, W, 3) float, got shape {albedo.shape}")
@@ -103,6 +104,8 @@ class PlateRenderer:
         self.msaa = bool(msaa)
         self.shadows = bool(shadows)
         self.last_coverage: np.ndarray | None = None
+        self.supersample = int(supersample)  # pinhole pixels per plate pixel (each way) of distorted plates
+        self._warp: tuple | None = None  # (the distorted camera's intrinsics, lens.sample_positions for them)
         self._albedo = np.ascontiguousarray(albedo[..., :3])
         self._tex_uv = np.stack([rig.uvs[:, 0], 1.0 - rig.uvs[:, 1]], 1).astype(np.float32)
         if device is None and "EGL_DEVICE_ID" not in os.environ:
@@ -194,16 +197,45 @@ class PlateRenderer:
     def render(self, theta: np.ndarray, camera: Camera, light: Light | None = None, flat: bool = False,
                noise: float = 0.0, rng: np.random.Generator | None = None,
                return_mask: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
-        """The plate (H, W, 3) float32 linear; with return_mask also the face coverage (H, W) in [0, 1]."""
+        """The plate (H, W, 3) float32 linear; with return_mask also the face coverage (H, W) in [0, 1].
+
+        A camera with a lens distortion gets a distorted plate: a pinhole render `supersample` times finer
+        resampled through the lens (synth/lens.py)."""
         if (camera.width, camera.height) != (self.width, self.height):
             raise ValueError(f"camera is {camera.width}x{camera.height}, the renderer {self.width}x{self.height}")
         light = light or Light()
         verts = self.rig.deform(np.asarray(theta, dtype=np.float64))
         normals = self.rig.vertex_normals(verts)
+        if camera.lens is None:
+            img, alpha = self._render_pinhole(verts, normals, camera, light, flat)
+        else:
+            from primitex.synth import lens
+
+            source = lens.source_camera(camera, self.supersample)
+            key = (camera.width, camera.height, camera.fx, camera.fy, camera.cx, camera.cy, camera.lens)
+            if self._warp is None or self._warp[0] != key:  # the sample positions depend on the intrinsics only
+                self._warp = (key, lens.sample_positions(camera, source, self.supersample))
+            img, alpha = self._render_pinhole(verts, normals, source, light, flat)
+            both = lens.warp_to_distorted(np.concatenate([img, alpha[..., None]], axis=2), camera, source,
+                                          self.supersample, self._warp[1])
+            img, alpha = np.ascontiguousarray(both[..., :3]), np.ascontiguousarray(both[..., 3])
+        if noise > 0:
+            rng = rng if rng is not None else np.random.default_rng()
+            img += rng.standard_normal(img.shape, np.float32) * np.float32(noise)
+        self.last_coverage = alpha
+        if return_mask:
+            return img, self.last_coverage
+        return img
+
+    def _render_pinhole(self, verts: np.ndarray, normals: np.ndarray, camera: Camera, light: Light, flat: bool
+                        ) -> tuple[np.ndarray, np.ndarray]:
+        """pyrender's image (H, W, 3) linear with the background, and the coverage (H, W), of a pinhole camera
+        of any resolution."""
         with _KeepCurrentContext():
             if self._renderer is None:
                 self._build()
             assert self._renderer is not None and self._scene is not None
+            self._renderer.viewport_width, self._renderer.viewport_height = camera.width, camera.height
             self._renderer._platform.make_current()  # the vertex upload below needs pyrender's context
             self._set_geometry(verts, normals)
             self._set_camera(camera, verts)
@@ -227,14 +259,7 @@ class PlateRenderer:
                 np.power(sub, np.float32(2.2), out=sub)
                 sub *= a
         img += (1.0 - alpha) * np.float32(self.background)
-        if noise > 0:
-            rng = rng if rng is not None else np.random.default_rng()
-            img += rng.standard_normal(img.shape, np.float32) * np.float32(noise)
-        alpha = alpha[..., 0]
-        self.last_coverage = np.ascontiguousarray(alpha)
-        if return_mask:
-            return img, self.last_coverage
-        return img
+        return img, np.ascontiguousarray(alpha[..., 0])
 
     def _set_geometry(self, verts: np.ndarray, normals: np.ndarray) -> None:
         p = self._prim

@@ -23,14 +23,14 @@ import json
 import time
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from primitex.camera import Camera, CameraFile, camera_to_dict, look_at
+from primitex.camera import Camera, CameraFile, Distortion, camera_to_dict, look_at
 from primitex.plates import PlateSequence, read_image, write_image
 from primitex.rig import load_rig, save_gltf, save_rig_json
 from primitex.rig.model import Param, Rig
@@ -94,7 +94,8 @@ def make_shot(out_dir: str | Path, rig: Rig | str | Path | None = None, n_frames
               light_drift: float = 0.2, noise_sigma: float = 0.01, seed: int = 0, plate_ext: str = "exr",
               albedo_size: int = 2048, progress: bool | Progress | None = None,
               flat: bool = False, plate_dtype: str | None = None, head_speed_deg: float | None = None,
-              lighting: str = "drift", plate_bits: int | None = None, jaw_open: float | None = None) -> Shot:
+              lighting: str = "drift", plate_bits: int | None = None, jaw_open: float | None = None,
+              distortion: Distortion | dict[str, Any] | None = None) -> Shot:
     """Render a synthetic shot into `out_dir` (see the module docstring for the files) and return it.
 
     `progress`: a callable (frames done, total), or True for a tqdm bar. `flat`: unlit plates (the albedo
@@ -107,6 +108,10 @@ def make_shot(out_dir: str | Path, rig: Rig | str | Path | None = None, n_frames
     (a side light fixed in the world plus a second light that travels around the face); `plate_bits` 8
     quantises the plates as an 8-bit sRGB file would; `jaw_open` makes a `jawOpen` control (when the rig
     has one) open to that value during the shot.
+
+    `distortion` (a camera.Distortion or a camera JSON "distortion" object, e.g. {"k1": -0.2}) renders
+    distorted plates through that lens (synth/lens.py) and writes it into both camera files; the random
+    draws do not depend on it, so a shot with and one without are the same shot through two lenses.
     """
     if lighting not in LIGHTINGS:
         raise ValueError(f"lighting must be one of {', '.join(LIGHTINGS)}, got {lighting!r}")
@@ -126,6 +131,9 @@ def make_shot(out_dir: str | Path, rig: Rig | str | Path | None = None, n_frames
     albedo = skin_albedo(albedo_size, seed=seed)
     albedo_path = write_image(root / "albedo.exr", albedo)
     cam_true = _shot_camera(rig_obj, resolution, rng)
+    if distortion is not None:
+        lens = distortion if isinstance(distortion, Distortion) else Distortion.from_dict(distortion, "distortion")
+        cam_true = replace(cam_true, distortion=lens)
     true_file = CameraFile(camera_to_dict(cam_true, (36.0, 36.0 * resolution[1] / resolution[0])))
     cam_file, calib = _perturb_camera(true_file, focal_error, position_error_m, rotation_error_deg, rng)
     moving, truth = _motion(rig_obj, n_frames, n_moving, rigid_motion, rng, head_speed_deg, jaw_open)
@@ -194,7 +202,8 @@ def make_shot(out_dir: str | Path, rig: Rig | str | Path | None = None, n_frames
                      "rotation_error_deg": rotation_error_deg, "light_drift": light_drift,
                      "noise_sigma": noise_sigma, "seed": seed, "albedo_size": albedo_size, "flat": bool(flat),
                      "plate_dtype": plate_dtype or "float32", "head_speed_deg": head_speed_deg,
-                     "lighting": lighting, "plate_bits": plate_bits, "jaw_open": jaw_open},
+                     "lighting": lighting, "plate_bits": plate_bits, "jaw_open": jaw_open,
+                     "distortion": cam_true.distortion.to_dict() if cam_true.distortion is not None else None},
         "timing_s": {"total": time.perf_counter() - t_start, "render": t_render},
     }
     manifest_path = root / "shot.json"
