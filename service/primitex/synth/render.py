@@ -200,19 +200,20 @@ class PlateRenderer:
         """The plate (H, W, 3) float32 linear; with return_mask also the face coverage (H, W) in [0, 1].
 
         A camera with a lens distortion gets a distorted plate: a pinhole render `supersample` times finer
-        resampled through the lens (synth/lens.py)."""
+        resampled through the lens (synth/lens.py). An all-zero distortion takes the same path (the same
+        supersampling and filter with an identity lens: the baseline a distorted plate compares with)."""
         if (camera.width, camera.height) != (self.width, self.height):
             raise ValueError(f"camera is {camera.width}x{camera.height}, the renderer {self.width}x{self.height}")
         light = light or Light()
         verts = self.rig.deform(np.asarray(theta, dtype=np.float64))
         normals = self.rig.vertex_normals(verts)
-        if camera.lens is None:
+        if camera.distortion is None:
             img, alpha = self._render_pinhole(verts, normals, camera, light, flat)
         else:
             from primitex.synth import lens
 
             source = lens.source_camera(camera, self.supersample)
-            key = (camera.width, camera.height, camera.fx, camera.fy, camera.cx, camera.cy, camera.lens)
+            key = (camera.width, camera.height, camera.fx, camera.fy, camera.cx, camera.cy, camera.distortion)
             if self._warp is None or self._warp[0] != key:  # the sample positions depend on the intrinsics only
                 self._warp = (key, lens.sample_positions(camera, source, self.supersample))
             img, alpha = self._render_pinhole(verts, normals, source, light, flat)
