@@ -4,11 +4,12 @@ For every seed two shots of the procedural head are made that differ only in the
 draws do not depend on it): plates rendered through OpenCV's Brown-Conrady model with k1 = 0 and with
 k1 = -0.2 (synth/lens.py: a pinhole render twice as fine, warped with scipy's map_coordinates; k1 = 0 takes
 the same path with an identity lens, so both plates are filtered alike). Both camera files carry the shot's
-lens, so the tracker sees the distortion as a studio's calibrated camera gives it; the tracker's camera is off as in bench_track.py (3% focal length, 5 mm, 0.5 degrees). Each shot is tracked twice
-with the default settings: through the true camera from the true key (the lens handling alone, no calibration
-error on top), and through the tracker's camera from the key set through it (key_camera.json, what a studio
-gets; the plate error is its measure). Accuracy is measured through the true (distorted) camera: control RMSE,
-vertex error and the error on the plate, per seed and on average. The target (issue 16): the distorted shot's
+lens, so the tracker sees the distortion as a studio's calibrated camera gives it; the tracker's camera is
+off as in bench_track.py (3% focal length, 5 mm, 0.5 degrees). Each shot is tracked twice with the default
+settings: through the true camera from the true key (the lens handling alone, no calibration error on top),
+and through the tracker's camera from the key set through it (key_camera.json, what a studio gets; the
+plate error is its measure). Accuracy is measured through the true (distorted) camera: control RMSE, vertex
+error and the error on the plate, per seed and on average. The target (issue 16): the distorted shot's
 accuracy within 10% of the undistorted one's.
 
     python benchmarks/bench_distortion.py [--seeds 0 1 2] [--frames 8] [--resolution 1280 720] [--k1 -0.2]

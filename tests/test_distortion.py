@@ -90,6 +90,17 @@ def test_distortion_round_trips_and_per_frame_overrides_keep_it(tmp_path):
     assert camera_from_dict(BASE).distortion is None and "distortion" not in camera_to_dict(camera_from_dict(BASE))
 
 
+def test_camera_corrections_keep_the_lens():
+    """The key refinement's corrected cameras (solve/keys.py) and a scaled camera keep the distortion."""
+    from primitex.solve.keys import CameraCorrection
+
+    cf = CameraFile.from_dict({**BASE, "distortion": LENS})
+    fix = CameraCorrection(np.array([0.01, -0.02, 0.005, 0.003, 0.0, -0.002, 0.02]))
+    assert fix.apply(cf.camera()).distortion == cf.camera().distortion
+    assert fix.apply_file(cf).camera().distortion == cf.camera().distortion
+    assert cf.camera().scaled(1.1).distortion == cf.camera().distortion
+
+
 def test_projection_is_the_design_formula():
     pts = np.random.default_rng(2).normal(scale=0.05, size=(200, 3))
     doc = {**BASE, "distortion": LENS}
