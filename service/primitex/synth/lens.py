@@ -4,8 +4,8 @@ pyrender draws pinhole images only. A distorted plate is made from a pinhole ren
 (`source_camera`: the same centre of projection, `supersample` times the focal length in pixels, a frame wide
 enough for every ray the distorted frame sees), by inverse mapping: each plate pixel's sub-pixel samples are
 undistorted (camera.Distortion.undistort, Newton's method on the forward model) to the rays they see, those
-rays' pixels in the pinhole render are sampled bilinearly (scipy.ndimage.map_coordinates) and the samples of a
-pixel are averaged (a box filter, as the supersampled render needs). This is a separate code path from the
+rays' pixels in the pinhole render are sampled by cubic splines (scipy.ndimage.map_coordinates) and the
+samples of a pixel are averaged (a box filter, as the supersampled render needs). This is a separate code path from the
 projector's: the projector applies the forward model per texel on the GPU; here the model is inverted on the
 CPU and the image warped.
 """
@@ -21,6 +21,11 @@ from primitex.camera import Camera
 
 SOURCE_MARGIN_PX = 4  # pinhole pixels beyond the farthest ray on every side (bilinear taps stay inside)
 BORDER_SAMPLES = 256  # points per side of the plate's border whose rays bound the pinhole frame
+# map_coordinates' spline order: cubic. Bilinear taps between the render's pixels blur it (a tent of 1/supersample
+# plate pixels on top of the box filter), unlike the identity lens's taps, which fall on pixel centres: the distorted
+# plates came out softer than the undistorted ones and tracked worse (bench_distortion.py, seeds 0 and 1, plate error
+# 0.172 and 0.240 px bilinear, 0.161 and 0.227 px cubic, against 0.128 and 0.206 px through the identity lens)
+ORDER = 3
 
 
 def source_camera(camera: Camera, supersample: int = 2) -> Camera:
@@ -63,10 +68,11 @@ def sample_positions(camera: Camera, source: Camera, supersample: int) -> tuple[
 
 
 def warp_to_distorted(image: np.ndarray, camera: Camera, source: Camera, supersample: int = 2,
-                      positions: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+                      positions: tuple[np.ndarray, np.ndarray] | None = None, order: int = ORDER) -> np.ndarray:
     """The plate (h, w[, C]) of the distorted `camera` from `image`, a render through `source` (source_camera).
 
-    `positions` (sample_positions' output) may be passed to warp several images of the same cameras.
+    `positions` (sample_positions' output) may be passed to warp several images of the same cameras. `order`
+    is map_coordinates' spline order (1: bilinear).
     """
     s = int(supersample)
     img = np.asarray(image, dtype=np.float32)
@@ -77,6 +83,6 @@ def warp_to_distorted(image: np.ndarray, camera: Camera, source: Camera, supersa
     h, w = camera.height, camera.width
     out = np.empty((h, w, chans.shape[2]), np.float32)
     for c in range(chans.shape[2]):
-        samples = map_coordinates(chans[..., c], [row, col], order=1, mode="nearest")
+        samples = map_coordinates(chans[..., c], [row, col], order=order, mode="nearest")
         out[..., c] = samples.reshape(h, s, w, s).mean(axis=(1, 3))
     return out[..., 0] if img.ndim == 2 else out

@@ -219,7 +219,9 @@ class PlateRenderer:
             img, alpha = self._render_pinhole(verts, normals, source, light, flat)
             both = lens.warp_to_distorted(np.concatenate([img, alpha[..., None]], axis=2), camera, source,
                                           self.supersample, self._warp[1])
-            img, alpha = np.ascontiguousarray(both[..., :3]), np.ascontiguousarray(both[..., 3])
+            # the cubic warp overshoots a little at the silhouette: keep light and coverage in range
+            img = np.ascontiguousarray(np.maximum(both[..., :3], 0.0))
+            alpha = np.ascontiguousarray(np.clip(both[..., 3], 0.0, 1.0))
         if noise > 0:
             rng = rng if rng is not None else np.random.default_rng()
             img += rng.standard_normal(img.shape, np.float32) * np.float32(noise)

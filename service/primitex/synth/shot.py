@@ -95,7 +95,7 @@ def make_shot(out_dir: str | Path, rig: Rig | str | Path | None = None, n_frames
               albedo_size: int = 2048, progress: bool | Progress | None = None,
               flat: bool = False, plate_dtype: str | None = None, head_speed_deg: float | None = None,
               lighting: str = "drift", plate_bits: int | None = None, jaw_open: float | None = None,
-              distortion: Distortion | dict[str, Any] | None = None) -> Shot:
+              distortion: Distortion | dict[str, Any] | None = None, lens_supersample: int = 2) -> Shot:
     """Render a synthetic shot into `out_dir` (see the module docstring for the files) and return it.
 
     `progress`: a callable (frames done, total), or True for a tqdm bar. `flat`: unlit plates (the albedo
@@ -110,8 +110,9 @@ def make_shot(out_dir: str | Path, rig: Rig | str | Path | None = None, n_frames
     has one) open to that value during the shot.
 
     `distortion` (a camera.Distortion or a camera JSON "distortion" object, e.g. {"k1": -0.2}) renders
-    distorted plates through that lens (synth/lens.py) and writes it into both camera files; the random
-    draws do not depend on it, so a shot with and one without are the same shot through two lenses.
+    distorted plates through that lens (synth/lens.py: a pinhole render `lens_supersample` times finer,
+    warped) and writes it into both camera files; the random draws do not depend on it, so a shot with and
+    one without are the same shot through two lenses.
     """
     if lighting not in LIGHTINGS:
         raise ValueError(f"lighting must be one of {', '.join(LIGHTINGS)}, got {lighting!r}")
@@ -157,7 +158,7 @@ def make_shot(out_dir: str | Path, rig: Rig | str | Path | None = None, n_frames
     pattern = str(root / PLATE_PATTERN.format(ext=ext))
     seq = PlateSequence(pattern, frames)
     plates = {f: seq.path(f) for f in frames}
-    renderer = PlateRenderer(rig_obj, albedo, resolution)
+    renderer = PlateRenderer(rig_obj, albedo, resolution, supersample=lens_supersample)
     noise_rng = np.random.default_rng(rng.integers(2**63))
     report = _progress(progress, n_frames)
     t_render = 0.0
@@ -203,7 +204,8 @@ def make_shot(out_dir: str | Path, rig: Rig | str | Path | None = None, n_frames
                      "noise_sigma": noise_sigma, "seed": seed, "albedo_size": albedo_size, "flat": bool(flat),
                      "plate_dtype": plate_dtype or "float32", "head_speed_deg": head_speed_deg,
                      "lighting": lighting, "plate_bits": plate_bits, "jaw_open": jaw_open,
-                     "distortion": cam_true.distortion.to_dict() if cam_true.distortion is not None else None},
+                     "distortion": cam_true.distortion.to_dict() if cam_true.distortion is not None else None,
+                     "lens_supersample": lens_supersample},
         "timing_s": {"total": time.perf_counter() - t_start, "render": t_render},
     }
     manifest_path = root / "shot.json"
