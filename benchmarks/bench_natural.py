@@ -58,7 +58,9 @@ def parse_variant(text: str) -> tuple[str, dict[str, Any]]:
         if key not in types:
             raise SystemExit(f"--variant {text!r}: no setting {key!r}")
         kind = types[key]
-        if kind is bool:
+        if key == "pose_first":  # true, false or "first"
+            out[key] = {"true": True, "1": True, "false": False, "0": False}.get(value.lower(), value)
+        elif kind is bool:
             out[key] = value.lower() in ("1", "true", "yes")
         elif kind is tuple:
             out[key] = tuple(int(v) for v in value.split("/"))

@@ -99,9 +99,10 @@ def test_opencv_yaml_calibration_with_rvec_tvec(tmp_path) -> None:
     pts = _points()
     # OpenCV's pixel centres are integers, ours half-integers: the same point is half a pixel further on
     assert np.abs(_design_pixels(doc, pts) - (_opencv_pixels(pts, RVEC, TVEC, DIST) + 0.5)).max() < 1e-6
-    undistorted, depth = CameraFile.from_dict(doc).camera().project(pts)  # our loader's pinhole, no distortion
+    # our loader projects through the lens too (camera.py's Distortion): the same pixels as OpenCV's model
+    projected, depth = CameraFile.from_dict(doc).camera().project(pts)
     assert np.all(depth > 0)
-    assert np.abs(undistorted - (_opencv_pixels(pts, RVEC, TVEC, [0] * 5) + 0.5)).max() < 1e-6
+    assert np.abs(projected - (_opencv_pixels(pts, RVEC, TVEC, DIST) + 0.5)).max() < 1e-6
 
 
 def test_opencv_json_calibration_and_extrinsic_file_in_mm(tmp_path) -> None:

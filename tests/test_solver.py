@@ -517,6 +517,46 @@ def test_a_direction_the_plate_cannot_see_is_held_at_the_key(shot, weak_weight):
         assert abs(diff - (start[jaw] - start[-1])) < 0.03, (diff, start[jaw] - start[-1])
 
 
+@pytest.mark.parametrize("smooth_weight", [0.0, 100.0])
+def test_the_smooth_pull_holds_expressions_at_the_frame_before_and_lets_the_head_move(shot, smooth_weight):
+    """smooth_weight pulls the expression controls (not the rigid ones) towards the frame before's, in units of
+    the level's median information: off, the frame's expressions are solved; very strong, they stay at the frame
+    before's while the head's pose is still solved (the rigid controls are not pulled)."""
+    f, key = shot.frames[3], shot.frames[0]
+    tr = tracker(shot, smooth_weight=smooth_weight, weak_weight=0.0, temporal_weight=0.0)
+    tr._show(key, shot.truth[key])
+    refs = tr.references(shot.truth[key])
+    tr._show(f, shot.truth[key])
+    before = shot.truth[key]
+    out = tr.solve_frame(f, before.copy(), refs, None, before, predicted=True)
+    rigid = shot.rig.is_rigid()
+    blend = np.flatnonzero(~rigid)
+    moved = np.abs(shot.truth[f][blend] - before[blend])
+    assert moved.max() > 0.1, "the test needs expressions that change between the two frames"
+    err_truth = np.abs(out.theta[blend] - shot.truth[f][blend])
+    err_before = np.abs(out.theta[blend] - before[blend])
+    if smooth_weight > 0:
+        assert err_before.max() < 0.02, err_before.max()
+    else:
+        assert np.sqrt(np.mean(err_truth**2)) < 0.5 * np.sqrt(np.mean(moved**2)), (err_truth, moved)
+    head = np.flatnonzero(rigid)
+    head_moved = np.abs(shot.truth[f][head] - before[head])
+    # the pull leaves the rigid controls free: the head goes (most of) the way to the frame's pose either way
+    assert np.sum(np.abs(out.theta[head] - shot.truth[f][head])) < 0.5 * np.sum(head_moved)
+
+
+def test_a_runs_first_frame_solves_the_pose_first_and_the_others_do_not(shot):
+    """pose_first "first" (the default): the first frame after a key has no motion to predict from, so the
+    head's pose is solved alone before the levels; the frames after it start from the prediction and skip it."""
+    key = shot.frames[0]
+    tr = tracker(shot, pose_first="first")
+    out = dict(tr.iter_run(key, shot.truth[key], shot.frames[1:4]))
+    assert "pose_first" in out[shot.frames[1]].stats
+    assert all("pose_first" not in out[f].stats for f in shot.frames[2:4])
+    with pytest.raises(ValueError, match="pose_first"):
+        SolveSettings(pose_first="always")
+
+
 def test_the_solve_runs_on_one_blas_thread_and_gives_the_callers_back(shot, monkeypatch):
     """OpenBLAS's threads spin on the solve's skinny products when other jobs load the machine (41 s a frame
     against 2.2 s): a run limits BLAS to one thread, and the caller's setting is back once it ends."""
@@ -555,14 +595,14 @@ def test_with_anchor_keys_both_a_segment_matches_both_of_its_keys(shot, monkeypa
         real_init(self, rig, projector, data, references, *args, **kwargs)
 
     monkeypatch.setattr(Solver, "__init__", spy)
-    tr = tracker(shot, anchor_keys="both")
+    tr = tracker(shot, anchor_keys="both", pose_first=False)  # the pose-first solve has its own references
     res = tr.track(frames, keys)
     n_levels = len(tr.levels)
     # per run: the first frame's reference is its key, and the far key; then the frame before, the key, the far key
     run = [2] * n_levels + [3] * ((len(frames) - 3) * n_levels)
     assert counts == run + run
     counts.clear()
-    one = tracker(shot, anchor_keys="both").track(frames[:3], {frames[0]: shot.truth[frames[0]]})
+    one = tracker(shot, anchor_keys="both", pose_first=False).track(frames[:3], {frames[0]: shot.truth[frames[0]]})
     assert counts == [1] * n_levels + [2] * n_levels  # the key, then the frame before and the key
     from primitex.solve.evaluate import accuracy
 

@@ -45,6 +45,7 @@ _RANGES: dict[str, tuple[str, float, float, str]] = {
     "robust_c": ("float", 0, math.inf, "a number >= 0 (0 = off)"),
     "weak_weight": ("float", 0, math.inf, "a number >= 0 (0 = off)"),
     "weak_ratio": ("float", 0, 1, "a number from 0 to 1"),
+    "smooth_weight": ("float", 0, math.inf, "a number >= 0 (0 = off)"),
     "predict": ("float", 0, 10, "a number from 0 to 10"),
     "min_texel_px": ("float", 0, 100, "a number from 0 (every level) to 100 (plate pixels)"),
     "fd_step": ("float", 1e-9, 1, "a number above 0, at most 1"),
@@ -99,7 +100,11 @@ def check_setting(name: str, v: Any) -> Any:
                 raise TrackError(f"max_texels: expected a positive integer, got {_show(v)}")
             return int(v)
         return _int_list(name, v, 1, _INT_MAX, "positive integers (one per level)")
-    if name in ("relevance", "gpu_lm", "pose_first", "refine_keys"):
+    if name == "pose_first":
+        if not (isinstance(v, bool) or v == "first"):
+            raise TrackError(f"pose_first: expected true, false or \"first\", got {_show(v)}")
+        return v
+    if name in ("relevance", "gpu_lm", "refine_keys"):
         if not isinstance(v, bool):
             raise TrackError(f"{name}: expected true or false, got {_show(v)}")
         return v

@@ -164,7 +164,8 @@ def uses_gpu(settings: SolveSettings, n_cols: int) -> bool:
     fd Jacobians and relevance regions need the per-texel Jacobian on the host, so they reduce with numpy.
     """
     if (resolve_solver(settings) != "gpu" or settings.jacobian != "analytic" or settings.relevance
-            or settings.robust_c > 0 or settings.plate_filter == "log-shading" or settings.weak_weight > 0):
+            or settings.robust_c > 0 or settings.plate_filter == "log-shading" or settings.weak_weight > 0
+            or settings.smooth_weight > 0):
         return False
     if GPU_HEALTH.reduction_failed and settings.solver == "auto":
         return False
@@ -223,6 +224,8 @@ class LevelSolver:
         # where the directions the plate hardly constrains are held (the segment's key); None: the prior
         self.hold = hold
         self._weak: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # (cols, R in theta units, target)
+        # the relative temporal pull on the expression controls: (cols, diagonal in theta units, target)
+        self._smooth: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self.span = np.maximum(rig.upper - rig.lower, MIN_SPAN)
         self.weights = data.weights  # the texel weights of the cost: the mask's, times the robust weights if on
         self.sigma: list[np.ndarray] = []
@@ -367,8 +370,19 @@ class LevelSolver:
             ne.jtj[np.diag_indices(len(cols))] += weight * inv2
             ne.jtr += weight * d * inv2
             ne.cost += float(weight * np.sum(d * d * inv2))
+        if self._smooth is not None and np.array_equal(self._smooth[0], cols):
+            self._add_smooth_prior(ne, theta)
         if self._weak is not None and np.array_equal(self._weak[0], cols):
             self._add_weak_prior(ne, theta)
+
+    def _add_smooth_prior(self, ne: NormalEquations, theta: np.ndarray) -> None:
+        """The relative temporal pull's cost, J^T J and J^T r terms at theta (set by hold_weak_directions)."""
+        assert self._smooth is not None
+        cols, diag, target = self._smooth
+        d = np.asarray(theta, dtype=np.float64)[cols] - target
+        ne.jtj[np.diag_indices(len(cols))] += diag
+        ne.jtr += diag * d
+        ne.cost += float(np.sum(diag * d * d))
 
     def _add_weak_prior(self, ne: NormalEquations, theta: np.ndarray) -> None:
         """The weak-direction prior's cost, J^T J and J^T r terms at theta (set by hold_weak_directions)."""
@@ -392,8 +406,9 @@ class LevelSolver:
         is the plate's alone (the temporal and default pulls taken out of J^T J)."""
         s = self.settings
         target_src = self.hold if self.hold is not None else self.prior
-        self._weak = None
-        if s.weak_weight <= 0 or target_src is None or ne.jtj.shape != (len(cols), len(cols)):
+        self._weak = self._smooth = None
+        smooth = s.smooth_weight > 0 and self.prior is not None
+        if (s.weak_weight <= 0 or target_src is None) and not smooth or ne.jtj.shape != (len(cols), len(cols)):
             return
         blend = np.flatnonzero(~self.rig.is_rigid()[cols])
         if blend.size == 0:
@@ -404,6 +419,14 @@ class LevelSolver:
         h[np.diag_indices(len(blend))] -= (s.temporal_weight if self.prior is not None else 0.0) + s.default_weight
         ref = float(np.median(np.diag(h)))
         if not np.isfinite(ref) or ref <= 0:
+            return
+        if smooth:
+            assert self.prior is not None
+            diag = np.zeros(len(cols))
+            diag[blend] = s.smooth_weight * ref / scale**2
+            self._smooth = (np.asarray(cols).copy(), diag, np.asarray(self.prior, dtype=np.float64)[cols].copy())
+            self._add_smooth_prior(ne, theta)
+        if s.weak_weight <= 0 or target_src is None:
             return
         evals, evecs = np.linalg.eigh(0.5 * (h + h.T))
         weak = evals < s.weak_ratio * ref

@@ -40,9 +40,14 @@ class SolveSettings:
     # frames between two keys: "blend" solves each from both keys (forward and backward) and blends the two by
     # the frame's place between them; "nearest" solves each once, from the nearer key (half the solves)
     between_keys: str = "blend"
-    # solve the head's rigid controls alone at the coarsest level before every level solves all controls
-    pose_first: bool = False
+    # solve the head's rigid controls alone at the coarsest level before every level solves all controls: at
+    # every frame (True), or only at a run's first frame, which has no motion to predict from ("first")
+    pose_first: bool | str = "first"
     weak_ratio: float = 0.01
+    # a pull of the expression controls towards the previous frame's, smooth_weight x the level's median
+    # information (the same median as the weak directions'): the directions the plate sees well move as it
+    # says, those it sees weakly move slowly instead of jumping between the trades the rig allows. 0 = off.
+    smooth_weight: float = 0.15
     # start each frame at prev + predict * (prev - the one before): constant velocity
     predict: float = 1.0
     # weight of the key frame's texture as a second reference (against drift)
@@ -98,6 +103,8 @@ class SolveSettings:
             value = getattr(self, name)
             if value not in allowed:
                 raise ValueError(f"{name} must be one of {', '.join(allowed)}, got {value!r}")
+        if self.pose_first not in (True, False, "first"):
+            raise ValueError(f"pose_first must be true, false or 'first', got {self.pose_first!r}")
         if not self.robust_c >= 0:
             raise ValueError(f"robust_c must be 0 (off) or positive, got {self.robust_c!r}")
 

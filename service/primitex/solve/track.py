@@ -273,11 +273,12 @@ class ShotTracker:
     # ---- one frame ------------------------------------------------------------------------------------
     def solve_frame(self, frame: int, init: np.ndarray, previous: dict[int, Reference],
                     anchor: dict[int, Reference] | None, prior: np.ndarray | None,
-                    hold: np.ndarray | None = None, far_anchors: list[dict[int, Reference]] | None = None
-                    ) -> FrameOutcome:
+                    hold: np.ndarray | None = None, far_anchors: list[dict[int, Reference]] | None = None,
+                    predicted: bool = True) -> FrameOutcome:
         """Solve `frame` (its plate must be shown) from `init`, coarse to fine; `hold`: where the directions
         the plate hardly constrains are kept (the key's controls); `far_anchors`: more key textures to match
-        (a between-keys segment's far key)."""
+        (a between-keys segment's far key); `predicted`: whether `init` comes from a motion prediction (with
+        pose_first "first", the pose is solved alone first where it does not)."""
         t0 = time.perf_counter()
         s = self.settings
         theta = init.copy()
@@ -293,7 +294,8 @@ class ShotTracker:
                 refs += [replace(k[size], weight=s.anchor_weight) for k in keyed]
             solvers.append(LevelSolver(self.rig, self.projector, self._level(size), refs, s, prior, hold))
         rigid_free = np.array([i for i in self.free if self.rig.params[i].rigid is not None], dtype=np.int64)
-        if s.pose_first and rigid_free.size and len(rigid_free) < len(self.free):
+        pose_first = s.pose_first is True or (s.pose_first == "first" and not predicted)
+        if pose_first and rigid_free.size and len(rigid_free) < len(self.free):
             # the head's pose alone at the coarsest level first: six controls the whole face sees
             size = self.levels[0]
             refs = [previous[size]]
@@ -385,12 +387,13 @@ class ShotTracker:
                 previous = self.references(prev_theta)
             self._show(f, prev_theta)
             init = prev_theta
-            if older is not None and self.settings.predict > 0:
+            predicted = older is not None and self.settings.predict > 0
+            if predicted:
                 # start where the controls would be at constant velocity (damped), inside their ranges
                 guess = prev_theta + self.settings.predict * (prev_theta - older)
                 init = np.clip(guess, self.rig.lower, self.rig.upper)
                 init[list(self.locked)] = prev_theta[list(self.locked)]
-            o = self.solve_frame(f, init, previous, anchor, prev_theta, key_theta, far_anchors=far)
+            o = self.solve_frame(f, init, previous, anchor, prev_theta, key_theta, far_anchors=far, predicted=predicted)
             o.stats["from_key"] = key_frame
             previous = self.references(o.theta)
             older, prev_theta, prev_frame = prev_theta, o.theta, f
