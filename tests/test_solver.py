@@ -547,12 +547,17 @@ def test_the_smooth_pull_holds_expressions_at_the_frame_before_and_lets_the_head
 
 def test_a_runs_first_frame_solves_the_pose_first_and_the_others_do_not(shot):
     """pose_first "first" (the default): the first frame after a key has no motion to predict from, so the
-    head's pose is solved alone before the levels; the frames after it start from the prediction and skip it."""
+    head's pose is solved alone before the levels, with first_frame_nfev times the evaluations; the frames
+    after it start from the prediction and have neither."""
     key = shot.frames[0]
-    tr = tracker(shot, pose_first="first")
+    tr = tracker(shot, pose_first="first", max_nfev=2, ftol=1e-12, xtol=1e-12, first_frame_nfev=3)
     out = dict(tr.iter_run(key, shot.truth[key], shot.frames[1:4]))
-    assert "pose_first" in out[shot.frames[1]].stats
+    first = out[shot.frames[1]].stats
+    assert "pose_first" in first
     assert all("pose_first" not in out[f].stats for f in shot.frames[2:4])
+    # LM's evaluations of a level: its budget plus the one it starts with
+    assert max(first["iterations"].values()) > 3 and max(first["iterations"].values()) <= 7, first["iterations"]
+    assert all(max(out[f].stats["iterations"].values()) <= 3 for f in shot.frames[2:4])
     with pytest.raises(ValueError, match="pose_first"):
         SolveSettings(pose_first="always")
 

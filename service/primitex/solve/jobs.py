@@ -36,6 +36,7 @@ _LEVEL_MIN, _LEVEL_MAX = 64, 4096  # gl.projector's texture sizes (not imported 
 # name -> (kind, low, high, what): the range every setting that comes as JSON (service, ShotSpec) must be in
 _RANGES: dict[str, tuple[str, float, float, str]] = {
     "max_nfev": ("int", 1, 1000, "an integer from 1 to 1000"),
+    "first_frame_nfev": ("int", 1, 100, "an integer from 1 to 100"),
     "seed": ("int", 0, _INT_MAX, "a non-negative integer"),
     "hidden_cost": ("float", 0, math.inf, "a number >= 0"),
     "temporal_weight": ("float", 0, math.inf, "a number >= 0"),

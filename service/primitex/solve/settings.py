@@ -29,6 +29,8 @@ class SolveSettings:
     # one per level, coarse to fine
     max_texels: int | tuple[int, ...] = 24576
     max_nfev: int = 6  # LM evaluations per level (later active-set rounds get half)
+    # a run's first frame (no motion to predict from: it starts at the key) gets this many times max_nfev
+    first_frame_nfev: int = 2
     hidden_cost: float = 1.0  # valid-set shrinkage penalty (normalised units); 0 = the paper's metric
     temporal_weight: float = 0.01  # pull towards the previous frame's controls
     default_weight: float = 0.0  # pull towards the rig defaults

@@ -281,6 +281,10 @@ class ShotTracker:
         pose_first "first", the pose is solved alone first where it does not)."""
         t0 = time.perf_counter()
         s = self.settings
+        if not predicted and s.first_frame_nfev > 1:
+            # a run's first frame starts at the key, as far from its pose as the head moves in a frame: more
+            # evaluations (the frames after it start from the prediction)
+            s = replace(s, max_nfev=s.first_frame_nfev * s.max_nfev)
         theta = init.copy()
         stats: dict[str, Any] = {"cost": {}, "initial_cost": {}, "iterations": {}, "valid_fraction": {},
                                  "warnings": []}
