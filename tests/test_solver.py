@@ -528,7 +528,7 @@ def test_the_smooth_pull_holds_expressions_at_the_frame_before_and_lets_the_head
     refs = tr.references(shot.truth[key])
     tr._show(f, shot.truth[key])
     before = shot.truth[key]
-    out = tr.solve_frame(f, before.copy(), refs, None, before, predicted=True)
+    out = tr.solve_frame(f, before.copy(), refs, None, before)
     rigid = shot.rig.is_rigid()
     blend = np.flatnonzero(~rigid)
     moved = np.abs(shot.truth[f][blend] - before[blend])

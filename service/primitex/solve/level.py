@@ -403,7 +403,10 @@ class LevelSolver:
         control the data cannot see alone stays put, and so does a pair that cancels (jawLeft + jawRight
         moves nothing: that sum is a weak direction while their difference is not). `ne` (theta's own
         evaluation) gets the prior's terms too. Rigid controls are always seen, and are left out. The information
-        is the plate's alone (the temporal and default pulls taken out of J^T J)."""
+        is the plate's alone (the temporal and default pulls taken out of J^T J).
+
+        The same median sets the smooth pull (`smooth_weight`): a diagonal prior on the expression controls
+        towards the previous frame's (the prior), smooth_weight x that median in scaled units."""
         s = self.settings
         target_src = self.hold if self.hold is not None else self.prior
         self._weak = self._smooth = None

@@ -274,14 +274,14 @@ class ShotTracker:
     def solve_frame(self, frame: int, init: np.ndarray, previous: dict[int, Reference],
                     anchor: dict[int, Reference] | None, prior: np.ndarray | None,
                     hold: np.ndarray | None = None, far_anchors: list[dict[int, Reference]] | None = None,
-                    predicted: bool = True) -> FrameOutcome:
+                    first_of_run: bool = False) -> FrameOutcome:
         """Solve `frame` (its plate must be shown) from `init`, coarse to fine; `hold`: where the directions
         the plate hardly constrains are kept (the key's controls); `far_anchors`: more key textures to match
-        (a between-keys segment's far key); `predicted`: whether `init` comes from a motion prediction (with
-        pose_first "first", the pose is solved alone first where it does not)."""
+        (a between-keys segment's far key); `first_of_run`: the first frame solved from a key, which has no motion
+        to predict from (with pose_first "first" its pose is solved alone first; first_frame_nfev)."""
         t0 = time.perf_counter()
         s = self.settings
-        if not predicted and s.first_frame_nfev > 1:
+        if first_of_run and s.first_frame_nfev > 1:
             # a run's first frame starts at the key, as far from its pose as the head moves in a frame: more
             # evaluations (the frames after it start from the prediction)
             s = replace(s, max_nfev=s.first_frame_nfev * s.max_nfev)
@@ -298,7 +298,7 @@ class ShotTracker:
                 refs += [replace(k[size], weight=s.anchor_weight) for k in keyed]
             solvers.append(LevelSolver(self.rig, self.projector, self._level(size), refs, s, prior, hold))
         rigid_free = np.array([i for i in self.free if self.rig.params[i].rigid is not None], dtype=np.int64)
-        pose_first = s.pose_first is True or (s.pose_first == "first" and not predicted)
+        pose_first = s.pose_first is True or (s.pose_first == "first" and first_of_run)
         if pose_first and rigid_free.size and len(rigid_free) < len(self.free):
             # the head's pose alone at the coarsest level first: six controls the whole face sees
             size = self.levels[0]
@@ -391,13 +391,13 @@ class ShotTracker:
                 previous = self.references(prev_theta)
             self._show(f, prev_theta)
             init = prev_theta
-            predicted = older is not None and self.settings.predict > 0
-            if predicted:
+            if older is not None and self.settings.predict > 0:
                 # start where the controls would be at constant velocity (damped), inside their ranges
                 guess = prev_theta + self.settings.predict * (prev_theta - older)
                 init = np.clip(guess, self.rig.lower, self.rig.upper)
                 init[list(self.locked)] = prev_theta[list(self.locked)]
-            o = self.solve_frame(f, init, previous, anchor, prev_theta, key_theta, far_anchors=far, predicted=predicted)
+            o = self.solve_frame(f, init, previous, anchor, prev_theta, key_theta, far_anchors=far,
+                                 first_of_run=older is None)
             o.stats["from_key"] = key_frame
             previous = self.references(o.theta)
             older, prev_theta, prev_frame = prev_theta, o.theta, f
