@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 from pathlib import Path
 
@@ -11,8 +9,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from cli_helpers import run
 from primitex.camera import CameraFile
-from primitex.cli import main
 
 W, H = 1280, 720
 FX, FY, CX, CY = 1100.0, 1090.0, 652.3, 351.8
@@ -20,12 +18,6 @@ DIST = [-0.12, 0.031, 0.0012, -0.0021, 0.0045]  # k1 k2 p1 p2 k3, OpenCV's order
 RVEC = np.array([0.1, -0.25, 0.05])
 TVEC = np.array([0.02, -0.01, 0.6])  # metres: the world origin 0.6 m in front of the camera
 
-
-def run(argv: list) -> tuple[int, str, str]:
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        rc = main([str(a) for a in argv])
-    return rc, out.getvalue(), err.getvalue()
 
 
 def err_line(argv: list) -> str:

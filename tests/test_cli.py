@@ -5,8 +5,6 @@ Real files and real GL on llvmpipe, at small sizes (a 4-frame 320x180 synthetic 
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import os
 import shutil
@@ -17,8 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from cli_helpers import run
 from primitex.camera import CameraFile
-from primitex.cli import main
 
 LEVELS = "64,128"
 REPO = Path(__file__).resolve().parents[1]
@@ -30,13 +28,6 @@ def shot(gl_ctx, tmp_path_factory):
 
     return make_shot(tmp_path_factory.mktemp("cli_shot"), n_frames=4, resolution=(320, 180), albedo_size=256)
 
-
-def run(argv: list[str]) -> tuple[int, str, str]:
-    """main(argv) in-process with stdout and stderr captured."""
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        rc = main([str(a) for a in argv])
-    return rc, out.getvalue(), err.getvalue()
 
 
 def track_argv(shot, out: Path, *extra: str, frames: str | None = None, camera: Path | None = None,

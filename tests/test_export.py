@@ -2,28 +2,20 @@
 
 from __future__ import annotations
 
-import contextlib
 import csv
-import io
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from primitex.cli import main
+from cli_helpers import run
 from primitex.rig import load_gltf_animation, load_rig, save_gltf, save_rig_json
 from primitex.rig.model import Param, Rig
 from primitex.synth import make_head
 
 FRAMES = [1001, 1002, 1003, 1005, 1008]  # with holes: keys at the frame numbers, not at row indices
 
-
-def run(argv: list) -> tuple[int, str, str]:
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        rc = main([str(a) for a in argv])
-    return rc, out.getvalue(), err.getvalue()
 
 
 @pytest.fixture(scope="module")

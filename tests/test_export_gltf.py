@@ -3,8 +3,6 @@ animation added, the first frame and fps recorded. Read back with trimesh and wi
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import struct
 from pathlib import Path
@@ -13,7 +11,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from primitex.cli import main
+from cli_helpers import run
 from primitex.rig import load_rig, save_gltf
 from primitex.rig.model import Param
 from primitex.synth import make_head
@@ -21,12 +19,6 @@ from primitex.synth import make_head
 FRAMES = [1001, 1002, 1004, 1007]
 FPS = 25.0
 
-
-def run(argv: list) -> tuple[int, str, str]:
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        rc = main([str(a) for a in argv])
-    return rc, out.getvalue(), err.getvalue()
 
 
 def read_gltf_file(path: Path) -> tuple[dict, bytes]:

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import sys
 from pathlib import Path
@@ -11,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from cli_helpers import run
 from primitex.camera import CameraFile, look_at
-from primitex.cli import main
 from primitex.rig import load_rig, save_gltf, save_rig_json
 from primitex.rig.model import Param, Rig
 from primitex.synth import make_head
@@ -22,12 +20,6 @@ from pxr import Gf, Usd, UsdGeom, UsdSkel  # noqa: E402
 
 FRAMES = [1001, 1002, 1003, 1005, 1008]  # with holes: samples at the frame numbers
 
-
-def run(argv: list) -> tuple[int, str, str]:
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        rc = main([str(a) for a in argv])
-    return rc, out.getvalue(), err.getvalue()
 
 
 @pytest.fixture(scope="module")
