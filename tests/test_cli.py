@@ -260,6 +260,30 @@ def test_track_end_to_end_writes_every_frame_with_stats(shot, tracked) -> None:
     assert "track" in se and "cost=" in se and "valid=" in se  # the progress bar, on stderr
 
 
+def test_track_solves_the_levels_named_even_those_the_level_rule_leaves_out(shot, tmp_path) -> None:
+    """--levels names the levels to solve, all of them: the level rule (min_texel_px) only prunes the defaults.
+    At 320x180, 512² texels span under half a plate pixel, so the rule alone would leave 512 out."""
+    from primitex.camera import CameraFile
+    from primitex.plates import PlateSequence
+    from primitex.solve.settings import SolveSettings
+    from primitex.solve.track import ShotTracker
+
+    levels = (64, 128, 512)
+    tr = ShotTracker(shot.rig, CameraFile.load(shot.camera_path), PlateSequence(shot.plate_pattern, shot.frames),
+                     SolveSettings(levels=levels))
+    key = shot.truth[shot.first_frame]
+    tr._show(shot.first_frame, key)
+    assert tr.levels_for(shot.first_frame, key) == (64, 128)  # what the rule alone keeps
+    tr.release()
+    out = tmp_path / "result.json"
+    argv = track_argv(shot, out, frames=f"{shot.first_frame}-{shot.first_frame + 1}")
+    argv[argv.index("--levels") + 1] = ",".join(map(str, levels))
+    rc, _, se = run(argv)
+    assert rc == 0, se
+    stats = json.loads(out.read_text())["stats"][str(shot.first_frame + 1)]
+    assert set(stats["cost"]) == {"64", "128", "512"}
+
+
 def test_track_rerun_keeps_every_frame(shot, tracked, tmp_path) -> None:
     src = tracked[0]
     out = tmp_path / "result.json"

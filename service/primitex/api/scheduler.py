@@ -124,6 +124,9 @@ class Scheduler:
             except ValueError as exc:
                 raise ApiError(400, f"levels {lv}: {exc}") from None
             merged["levels"] = lv
+            # levels asked for by name are solved as given (as `primitex track --levels`), unless the settings
+            # set the level rule themselves
+            merged.setdefault("min_texel_px", 0.0)
         check_settings(merged)
         spec = ShotSpec.from_dict({"rig": doc["rig"]["path"], "camera": doc["camera"]["path"],
                                    "plates": plates["pattern"], "frames": plate_frames,

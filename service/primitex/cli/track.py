@@ -269,7 +269,8 @@ def _settings(req: TrackRequest) -> SolveSettings:
 
     settings = req.settings or SolveSettings()
     if req.levels is not None:
-        settings = replace(settings, levels=parse_levels(req.levels))
+        # levels asked for by name are solved as given: the level rule (min_texel_px) leaves out only defaults
+        settings = replace(settings, levels=parse_levels(req.levels), min_texel_px=0.0)
     if req.jacobian is not None:
         if req.jacobian not in ("analytic", "fd"):
             raise CLIError(f"--jacobian {req.jacobian!r}: use analytic or fd")
