@@ -33,11 +33,12 @@ class Parser(argparse.ArgumentParser):
         raise CLIError(f"{self.prog}: error: {message} (see {self.prog} --help)")
 
 
-def add_rig_and_camera(parser: argparse.ArgumentParser, camera_help: str) -> None:
-    """The --rig and --camera arguments of the commands that look at a rig through a camera."""
+def add_rig_and_camera(parser: argparse.ArgumentParser, camera_help: str, repeat: bool = False) -> None:
+    """The --rig and --camera arguments of the commands that look at a rig through a camera (`repeat`: --camera
+    may be given once per view)."""
     parser.add_argument("--rig", required=True, help="rig file: .glb/.gltf, rig JSON or .obj")
     add_rig_primitives(parser)
-    parser.add_argument("--camera", required=True, help=camera_help)
+    parser.add_argument("--camera", required=True, help=camera_help, action="append" if repeat else "store")
 
 
 def add_rig_primitives(parser: argparse.ArgumentParser) -> None:

@@ -49,8 +49,13 @@ DESCRIPTION = ("Solve every frame's rig controls from one or more keyed frames; 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The `track` command's arguments."""
-    add_rig_and_camera(parser, "camera JSON (per-frame overrides for moving cameras)")
-    parser.add_argument("--plates", required=True, help="plate pattern, e.g. 'DIR/plate.####.exr'")
+    add_rig_and_camera(parser, "camera JSON (per-frame overrides for moving cameras); repeat it with --plates for "
+                       "several views (stereo head-mounted or witness cameras), in the same order", repeat=True)
+    parser.add_argument("--plates", required=True, action="append",
+                        help="plate pattern, e.g. 'DIR/plate.####.exr' (one per --camera, in the same order)")
+    parser.add_argument("--view-weight", type=float, action="append", metavar="W",
+                        help="each view's weight in the cost, once per --camera in the same order (default 1 each; "
+                        "0 leaves a view out of the solve)")
     parser.add_argument("--frames", required=True, help="frame range, e.g. 1001-1100, 1001-1100x2, 1001,1005,1010-1020")
     parser.add_argument("--key", action="append", metavar="FRAME=KEY.json",
                     help="a keyed frame and its params JSON (repeat for several keys)")
@@ -85,14 +90,23 @@ def run(args: argparse.Namespace) -> int:
         if f in keys:
             raise CLIError(f"--key: frame {f} is keyed twice ({keys[f]} and {p})")
         keys[f] = p
+    cameras, plates = list(args.camera), list(args.plates)
+    if len(cameras) != len(plates):
+        raise CLIError(f"--camera is given {len(cameras)} time(s) but --plates {len(plates)}: give one --plates per "
+                       "--camera, in the same order (one pair per view)")
+    weights = list(args.view_weight) if args.view_weight else None
+    if weights is not None and len(weights) != len(cameras):
+        raise CLIError(f"--view-weight is given {len(weights)} time(s) for {len(cameras)} view(s): give one per "
+                       "--camera, in the same order, or none")
     req = TrackRequest(
-        rig=Path(args.rig), camera=Path(args.camera), plates=args.plates, frames=parse_frames(args.frames), keys=keys,
+        rig=Path(args.rig), camera=Path(cameras[0]), plates=plates[0], frames=parse_frames(args.frames), keys=keys,
         out=Path(args.out), levels=parse_levels(args.levels) if args.levels is not None else None,
         mask=Path(args.mask) if args.mask else None,
         lock=tuple(n.strip() for n in (args.lock or "").split(",") if n.strip()),
         jacobian=args.jacobian, solver=args.solver, robust=args.robust, colorspace=args.plate_colorspace,
         layer=args.plate_layer, rig_primitives=args.rig_primitives, rig_untracked=args.rig_untracked,
         progress=not args.no_progress, refine_keys=args.refine_keys,
+        views=[(Path(c), pl) for c, pl in zip(cameras[1:], plates[1:], strict=True)], view_weights=weights,
     )
     summary = run_track(req)
     report(summary, sys.stdout, sys.stderr)
@@ -122,6 +136,8 @@ class TrackRequest:
     settings: SolveSettings | None = None
     progress: bool = True
     refine_keys: bool = False
+    views: list[tuple[Path, str]] = field(default_factory=list)  # more views: (camera JSON, plate pattern) each
+    view_weights: list[float] | None = None  # every view's weight, the first's first (None: 1 each)
 
 
 @dataclass
@@ -203,16 +219,18 @@ class TrackInputs:
     settings: SolveSettings
     mask: Callable[[int], np.ndarray] | None
     slot: TrackerSlot
+    views: list[Any] = field(default_factory=list)  # the other views (solve.views.View), checked
+    weight: float = 1.0  # the first view's weight
 
 
 def validate(req: TrackRequest) -> TrackInputs:
-    """Load and check the rig, keys, locks, camera, plates and settings of a request, before any solve."""
-    from ..camera import CameraError
-    from ..plates import PlateSequence, format_frames
+    """Load and check the rig, keys, locks, cameras, plates (every view's) and settings of a request, before
+    any solve."""
     from ..rig import load_rig
     from ..solve.errors import TrackError
     from ..solve.jobs import mask_function
     from ..solve.segments import check_keys
+    from ..solve.views import View
 
     frames = sorted(set(req.frames))
     if not frames:
@@ -229,21 +247,50 @@ def validate(req: TrackRequest) -> TrackInputs:
     if req.lock and set(req.lock) >= set(rig.param_names):
         raise TrackError("--lock locks every control: nothing is left to solve")
 
-    # camera, plates (all checked before any solve)
-    cameras = WatchedCameras.watch(CameraFile.load(req.camera))
-    plates = PlateSequence(req.plates, frames, req.colorspace, layer=req.layer)
+    # camera, plates (all checked before any solve), the first view's and then the others'
+    cameras, plates = _view_inputs(req, req.camera, req.plates, frames, rig, keys)
+    weights = list(req.view_weights) if req.view_weights is not None else [1.0] * (1 + len(req.views))
+    if len(weights) != 1 + len(req.views):
+        raise CLIError(f"--view-weight is given {len(weights)} time(s) for {1 + len(req.views)} view(s)")
+    for i, wt in enumerate(weights):
+        if not np.isfinite(wt) or wt < 0 or (i == 0 and wt == 0):
+            raise CLIError(f"--view-weight {wt!r} (view {i + 1}): use a weight >= 0 (above 0 for the first view)")
+    if req.views and req.refine_keys:
+        raise CLIError("--refine-keys refines one camera: it does not take several --camera/--plates views yet")
+    views = []
+    for i, ((cam_path, pattern), wt) in enumerate(zip(req.views, weights[1:], strict=True)):
+        vcam, vplates = _view_inputs(req, cam_path, pattern, frames, rig, keys)
+        views.append(View(f"view{i + 2}", vcam, vplates, wt))
+
+    settings = _settings(req)
+    slot = TrackerSlot()
+    mask = mask_function(req.mask, rig, slot.get) if req.mask is not None else None
+    for v in views:
+        v.mask = mask  # the texture-space mask is the rig's: the same for every view
+    return TrackInputs(req, frames, rig, keys, cameras, plates, settings, mask, slot, views, weights[0])
+
+
+def _view_inputs(req: TrackRequest, camera: Path, pattern: str, frames: list[int], rig: Rig,
+                 keys: dict[int, np.ndarray]) -> tuple[WatchedCameras, PlateSequence]:
+    """One view's camera file and plates, checked: every frame's plate there, the camera's size the plates',
+    and the rig (posed as the keys) in its view at the keys and at every frame."""
+    from ..camera import CameraError
+    from ..plates import PlateSequence, format_frames
+
+    cameras = WatchedCameras.watch(CameraFile.load(camera))
+    plates = PlateSequence(pattern, frames, req.colorspace, layer=req.layer)
     plates.check()
     w, h = plates.resolution
     for f in frames:
         cam = cameras.camera(f)
         if cam.resolution != (w, h):
-            raise CLIError(f"camera {req.camera} (frame {f}) is {cam.width}x{cam.height} but the plates "
+            raise CLIError(f"camera {camera} (frame {f}) is {cam.width}x{cam.height} but the plates "
                            f"{plates.pattern.name} are {w}x{h}")
     for f, th in keys.items():
         try:
             cameras.camera(f).check_sees(rig.deform(th), f"the rig at key frame {f}")
         except CameraError as exc:
-            raise CameraError(f"camera {req.camera} (frame {f}): {exc}") from None
+            raise CameraError(f"camera {camera} (frame {f}): {exc}") from None
     # a frame whose camera sees nothing of the rig (posed as its nearest key) cannot be solved: say so now
     blind = []
     posed = {k: rig.deform(th) for k, th in keys.items()}
@@ -254,13 +301,9 @@ def validate(req: TrackRequest) -> TrackInputs:
         except CameraError:
             blind.append(f)
     if blind:
-        raise CameraError(f"camera {req.camera} sees none of the rig at frame(s) {format_frames(blind)} (posed as "
+        raise CameraError(f"camera {camera} sees none of the rig at frame(s) {format_frames(blind)} (posed as "
                           "the nearest key): check the per-frame world_from_camera overrides")
-
-    settings = _settings(req)
-    slot = TrackerSlot()
-    mask = mask_function(req.mask, rig, slot.get) if req.mask is not None else None
-    return TrackInputs(req, frames, rig, keys, cameras, plates, settings, mask, slot)
+    return cameras, plates
 
 
 def _settings(req: TrackRequest) -> SolveSettings:
@@ -401,7 +444,8 @@ class ShotRun:
         self.bar = tqdm(total=plan.n_solves, desc="track", unit="frame", file=err_s,
                         disable=not inputs.req.progress or plan.n_solves == 0, dynamic_ncols=True)
         self.tracker = RecordingTracker(inputs.rig, inputs.cameras, inputs.plates, inputs.settings, mask=inputs.mask,
-                                        locked=tuple(inputs.req.lock), progress=self.on_progress)
+                                        locked=tuple(inputs.req.lock), progress=self.on_progress,
+                                        extra_views=inputs.views, weight=inputs.weight)
         inputs.slot.tracker = self.tracker
 
     def current(self) -> TrackResult:
@@ -462,6 +506,8 @@ def solve_and_write(inputs: TrackInputs, plan: TrackPlan, out_s: TextIO, err_s: 
         seconds = time.perf_counter() - t0
         try:
             tracker.projector.release()
+            for other in tracker.other_views:
+                other.projector.release()
         except Exception:  # noqa: BLE001 - releasing GL objects must not mask the real error
             pass
     if result is None:

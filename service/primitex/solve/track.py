@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from functools import cache
@@ -26,7 +26,7 @@ from ..plates import PlateSequence
 from ..rig.model import Rig
 from .errors import TrackError
 from .footprint import resolvable_levels, texel_footprint_px
-from .level import LevelResult, LevelSolver, solve_levels_on_gpu, uses_gpu
+from .level import LevelResult, LevelSolver, resolve_solver, solve_levels_on_gpu, uses_gpu
 from .level_data import LevelData
 from .metric import Reference
 from .prefilter import EPS as PLATE_EPS
@@ -34,6 +34,7 @@ from .prefilter import log_highpass
 from .segments import check_keys, solve_segment, split_shot
 from .settings import SolveSettings
 from .threads import single_blas_thread
+from .views import MAIN, View, ViewsLevelSolver, ViewsReference, check_views
 
 log = logging.getLogger("primitex.solve")
 
@@ -88,15 +89,33 @@ ProgressFn = Callable[[int, dict[str, Any]], None]
 
 
 class ShotTracker:
-    """Tracks a plate sequence with one rig, one camera file and one GL projector."""
+    """Tracks a plate sequence with one rig, one camera file and one GL projector; with `extra_views`, more
+    cameras' plates of the same frames are solved with it (solve/views.py), each with its own projector.
+
+    The main view (`cameras`, `plates`, `mask`) is the view "main" of weight `weight`; a view of weight 0
+    takes no part in the solve (its plates' frames are still checked). With one view of weight 1 the solve
+    is the single-view one exactly."""
 
     def __init__(self, rig: Rig, cameras: CameraFile, plates: PlateSequence, settings: SolveSettings | None = None,
                  mask: np.ndarray | Callable[[int], np.ndarray] | None = None, locked: tuple[str, ...] = (),
-                 projector_settings: ProjectorSettings | None = None, progress: ProgressFn | None = None):
+                 projector_settings: ProjectorSettings | None = None, progress: ProgressFn | None = None,
+                 extra_views: Sequence[View] = (), weight: float = 1.0):
         self.rig, self.plates = rig, plates
         self.cameras = cameras
         self.base_cameras = cameras  # the camera file as given (self.cameras may become the refined one)
-        self.settings = settings or SolveSettings()
+        settings = settings or SolveSettings()
+        self.views = [View(MAIN, cameras, plates, weight, mask), *extra_views]
+        check_views(self.views)
+        solved = [v for v in extra_views if v.weight > 0]
+        # several views sum their numpy sums (solve/views.py): the GPU reduction holds one view's references
+        self.several_views = bool(solved) or weight != 1.0
+        if self.several_views and resolve_solver(settings) == "gpu":
+            if settings.solver == "gpu":
+                log.warning("several views are solved with numpy's sums: --solver gpu holds one view; using cpu")
+            settings = replace(settings, solver="cpu")
+        if self.several_views and settings.refine_keys:
+            raise TrackError("--refine-keys refines one camera; it does not take several views yet")
+        self.settings = settings
         self.mask = mask
         unknown = [n for n in locked if n not in rig.param_names]
         if unknown:
@@ -116,6 +135,25 @@ class ShotTracker:
         self._prepared: tuple[tuple[int, bytes], ...] | None = None
         # the levels the current run solves: settings.levels up to what the plate resolves (levels_for)
         self.levels: tuple[int, ...] = tuple(settings.levels)
+        # the other solved views: a tracker each (its projector, plates, texel sets), driven by this one
+        self._others = [ShotTracker(rig, v.cameras, v.plates, settings, v.mask, locked, projector_settings)
+                        for v in solved]
+        self._weights = [weight] + [v.weight for v in solved]
+
+    @property
+    def other_views(self) -> list[ShotTracker]:
+        """The trackers of the other solved views (none for a single view)."""
+        return list(self._others)
+
+    @classmethod
+    def from_views(cls, rig: Rig, views: Sequence[View], settings: SolveSettings | None = None,
+                   locked: tuple[str, ...] = (), projector_settings: ProjectorSettings | None = None,
+                   progress: ProgressFn | None = None) -> ShotTracker:
+        """A tracker of several views (the first is the main one: its keys, levels and previews)."""
+        check_views(views)
+        first, rest = views[0], list(views[1:])
+        return cls(rig, first.cameras, first.plates, settings, first.mask, locked, projector_settings, progress,
+                   extra_views=rest, weight=first.weight)
 
     def release(self) -> None:
         """Free the GPU objects (levels, projector) now: moderngl frees nothing at garbage collection."""
@@ -126,6 +164,8 @@ class ShotTracker:
             self._highpass.release()
             self._highpass = None
         self.projector.release()
+        for other in self._others:
+            other.release()
 
     # ---- plumbing -----------------------------------------------------------------------------------
     def _plate(self, frame: int) -> np.ndarray:
@@ -143,6 +183,8 @@ class ShotTracker:
         if len(self._prefetched) > 2:
             self._prefetched.pop(next(iter(self._prefetched))).cancel()
         self._prefetched[frame] = _reader().submit(self.plates.read_rgb, frame)
+        for other in self._others:
+            other.prefetch(frame)
 
     def filtered_plate(self, frame: int, theta: np.ndarray) -> np.ndarray:
         """`frame`'s plate as the solve sees it (pre-filtered as the settings say; the face region for the
@@ -166,7 +208,10 @@ class ShotTracker:
 
         On the gpu solver path the high-pass runs on the GPU (gl/highpass.py: the same filter, and the face
         mask is the shadow map already there), so no plate-sized image goes through numpy each frame.
+        The other views' plates are shown in their own projectors.
         """
+        for other in self._others:
+            other._show(frame, theta)
         cam = self.cameras.camera(frame)
         if self._filter_on_gpu():
             try:
@@ -196,8 +241,20 @@ class ShotTracker:
                                            self.free if s.relevance else None, s.relevance_min_m)
         return self._levels[size]
 
-    def references(self, theta: np.ndarray) -> dict[int, Reference]:
-        """The current plate's texture at every level for controls theta (after _show)."""
+    def references(self, theta: np.ndarray) -> dict[int, Reference] | dict[int, ViewsReference]:
+        """The current plate's texture at every level for controls theta (after _show); with several views,
+        every solved view's texture (ViewsReference, the main view's first)."""
+        if self.several_views:
+            own = self._references(theta)
+            others = []
+            for other in self._others:
+                other.levels = self.levels
+                others.append(other._references(theta))
+            return {size: ViewsReference((own[size], *(o[size] for o in others))) for size in self.levels}
+        return self._references(theta)
+
+    def _references(self, theta: np.ndarray) -> dict[int, Reference]:
+        """This tracker's own view's texture at every level for controls theta."""
         if uses_gpu(self.settings, len(self.free)):
             self.projector.update_on_gpu(theta)  # the solve deforms there too: no CPU deformation per frame
         else:
@@ -292,14 +349,14 @@ class ShotTracker:
             refs = [previous[size]]
             if s.anchor_weight > 0:
                 refs += [replace(k[size], weight=s.anchor_weight) for k in keyed]
-            solvers.append(LevelSolver(self.rig, self.projector, self._level(size), refs, s, prior, hold))
+            solvers.append(self._level_solver(size, refs, prior, hold))
         rigid_free = np.array([i for i in self.free if self.rig.params[i].rigid is not None], dtype=np.int64)
         pose_first = s.pose_first is True or (s.pose_first == "first" and not predicted)
         if pose_first and rigid_free.size and len(rigid_free) < len(self.free):
             # the head's pose alone at the coarsest level first: six controls the whole face sees
             size = self.levels[0]
             refs = [previous[size]]
-            pose = LevelSolver(self.rig, self.projector, self._level(size), refs, s, prior, hold)
+            pose = self._level_solver(size, refs, prior, hold)
             res = pose.solve(theta, rigid_free, min_valid=MIN_VALID_FRACTION, min_texels=MIN_VALID_TEXELS)
             if not res.skipped:
                 theta = res.theta
@@ -331,6 +388,15 @@ class ShotTracker:
                 stats.setdefault("weak_directions", {})[key] = solver.weak_directions
         stats["time_s"] = time.perf_counter() - t0
         return FrameOutcome(theta, stats)
+
+    def _level_solver(self, size: int, refs: list[Any], prior: np.ndarray | None, hold: np.ndarray | None
+                      ) -> LevelSolver:
+        """The level's solver: against the main view alone, or (several views) against every solved view."""
+        if not self.several_views:
+            return LevelSolver(self.rig, self.projector, self._level(size), refs, self.settings, prior, hold)
+        parts = [(self.projector, self._level(size), self._weights[0])]
+        parts += [(o.projector, o._level(size), w) for o, w in zip(self._others, self._weights[1:], strict=True)]
+        return ViewsLevelSolver(self.rig, parts, refs, self.settings, prior, hold)
 
     def run(self, key_frame: int, key_theta: np.ndarray, frames: list[int],
             known: Mapping[int, np.ndarray] | None = None, sequence: list[int] | None = None

@@ -15,13 +15,15 @@ A shot folder holds::
                             manifest names the file)
     albedo.exr              the texture the plates were rendered with (glTF UV layout)
     shot.json               manifest: files, frames, moving controls, lights, calibration error, settings
+    views/NAME/             with `views`: another camera's view of the same performance under the same lights
+                            (plates/, camera.json, camera_true.json as above)
 """
 
 from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -40,7 +42,22 @@ from primitex.synth.head import RIGID_CONTROLS, make_head
 FPS = 24.0
 LIGHTINGS = ("drift", "world-key", "side-moving")
 PLATE_PATTERN = "plates/plate.####.{ext}"
+MAIN_VIEW = "main"  # the shot's own camera (the root folder's files)
 Progress = Callable[[int, int], None]
+
+
+@dataclass
+class ShotView:
+    """Another camera's view of a shot: its plates and cameras (true and perturbed), `yaw_deg` around the head."""
+
+    name: str
+    yaw_deg: float
+    plate_pattern: str
+    plates: dict[int, Path]
+    camera: CameraFile
+    camera_true: CameraFile
+    camera_path: Path
+    camera_true_path: Path
 
 
 @dataclass
@@ -67,6 +84,7 @@ class Shot:
     calibration_error: dict[str, Any] = field(default_factory=dict)
     key_camera_path: Path | None = None  # the first frame keyed through `camera` (key_through_camera)
     key_camera: np.ndarray | None = None
+    views: dict[str, ShotView] = field(default_factory=dict)  # the other cameras' views (make_shot's `views`)
 
     @property
     def first_frame(self) -> int:
@@ -95,7 +113,8 @@ def make_shot(out_dir: str | Path, rig: Rig | str | Path | None = None, n_frames
               albedo_size: int = 2048, progress: bool | Progress | None = None,
               flat: bool = False, plate_dtype: str | None = None, head_speed_deg: float | None = None,
               lighting: str = "drift", plate_bits: int | None = None, jaw_open: float | None = None,
-              distortion: Distortion | dict[str, Any] | None = None, lens_supersample: int = 2) -> Shot:
+              distortion: Distortion | dict[str, Any] | None = None, lens_supersample: int = 2,
+              views: Sequence[tuple[str, float]] | None = None) -> Shot:
     """Render a synthetic shot into `out_dir` (see the module docstring for the files) and return it.
 
     `progress`: a callable (frames done, total), or True for a tqdm bar. `flat`: unlit plates (the albedo
@@ -113,7 +132,13 @@ def make_shot(out_dir: str | Path, rig: Rig | str | Path | None = None, n_frames
     distorted plates through that lens (synth/lens.py: a pinhole render `lens_supersample` times finer,
     warped) and writes it into both camera files; the random draws do not depend on it, so a shot with and
     one without are the same shot through two lenses.
+
+    `views`: more cameras of the same performance under the same lights, as (name, yaw in degrees): each is
+    the shot's true camera turned that far about the vertical through the face, with its own calibration
+    error, and goes into views/NAME/ (an entry ("main", 0) stands for the shot's own camera). The main
+    view's files and random draws do not depend on it.
     """
+    extra = _extra_views(views)
     if lighting not in LIGHTINGS:
         raise ValueError(f"lighting must be one of {', '.join(LIGHTINGS)}, got {lighting!r}")
     t_start = time.perf_counter()
@@ -139,6 +164,8 @@ def make_shot(out_dir: str | Path, rig: Rig | str | Path | None = None, n_frames
     cam_file, calib = _perturb_camera(true_file, focal_error, position_error_m, rotation_error_deg, rng)
     moving, truth = _motion(rig_obj, n_frames, n_moving, rigid_motion, rng, head_speed_deg, jaw_open)
     lights = _lights(cam_true, n_frames, light_drift, rng, lighting)
+    shot_views, view_cams, view_calib = _make_views(root, rig_obj, cam_true, true_file, extra, ext, frames,
+                                                    focal_error, position_error_m, rotation_error_deg, seed)
 
     camera_path, camera_true_path = root / "camera.json", root / "camera_true.json"
     cam_file.save(camera_path)
@@ -160,6 +187,7 @@ def make_shot(out_dir: str | Path, rig: Rig | str | Path | None = None, n_frames
     plates = {f: seq.path(f) for f in frames}
     renderer = PlateRenderer(rig_obj, albedo, resolution, supersample=lens_supersample)
     noise_rng = np.random.default_rng(rng.integers(2**63))
+    view_noise = [np.random.default_rng([seed, 1000 + i]) for i in range(len(extra))]
     report = _progress(progress, n_frames)
     t_render = 0.0
     # EXR encoding (OpenImageIO, outside the GIL) overlaps the next render; at most two plates wait
@@ -182,6 +210,12 @@ def make_shot(out_dir: str | Path, rig: Rig | str | Path | None = None, n_frames
                     img = quantise_srgb(img, plate_bits)
                 t_render += time.perf_counter() - t0
                 pending.append(pool.submit(write_image, plates[f], img, plate_dtype))
+                for j, view in enumerate(shot_views.values()):
+                    vimg = renderer.render(truth[i], view_cams[j], light=lights[i], flat=flat, noise=noise_sigma,
+                                           rng=view_noise[j])
+                    if plate_bits:
+                        vimg = quantise_srgb(vimg, plate_bits)
+                    write_image(view.plates[f], vimg, plate_dtype)
                 while len(pending) > 2 or (pending and pending[0].done()):
                     finish_one()
             while pending:
@@ -208,11 +242,76 @@ def make_shot(out_dir: str | Path, rig: Rig | str | Path | None = None, n_frames
                      "lens_supersample": lens_supersample},
         "timing_s": {"total": time.perf_counter() - t_start, "render": t_render},
     }
+    if shot_views:
+        manifest["views"] = [{"name": v.name, "yaw_deg": v.yaw_deg, "plates": _rel(Path(v.plate_pattern), root),
+                              "camera": _rel(v.camera_path, root), "camera_true": _rel(v.camera_true_path, root),
+                              "calibration_error": view_calib[v.name]} for v in shot_views.values()]
     manifest_path = root / "shot.json"
     _write_json(manifest_path, manifest)
     return Shot(root, frames, rig_obj, rig_path, pattern, plates, cam_file, true_file, camera_path, camera_true_path,
                 truth_path, key_path, albedo_path, manifest_path, truth_by_frame, moving,
-                {f: lights[i] for i, f in enumerate(frames)}, calib, root / "key_camera.json", key_camera)
+                {f: lights[i] for i, f in enumerate(frames)}, calib, root / "key_camera.json", key_camera,
+                shot_views)
+
+
+def _extra_views(views: Sequence[tuple[str, float]] | None) -> list[tuple[str, float]]:
+    """make_shot's `views` less the main one, checked: names usable as folder names, once each."""
+    out: list[tuple[str, float]] = []
+    for entry in views or ():
+        name, yaw = entry
+        if name == MAIN_VIEW:
+            if float(yaw) != 0.0:
+                raise ValueError(f"the view {MAIN_VIEW!r} is the shot's own camera (yaw 0), got yaw {yaw}")
+            continue
+        if not isinstance(name, str) or not name or not all(c.isalnum() or c in "-_" for c in name):
+            raise ValueError(f"view names are letters, digits, '-' and '_', got {name!r}")
+        if any(name == n for n, _ in out):
+            raise ValueError(f"view {name!r} given twice")
+        out.append((name, float(yaw)))
+    return out
+
+
+def _make_views(root: Path, rig: Rig, cam_true: Camera, true_file: CameraFile, extra: list[tuple[str, float]],
+                ext: str, frames: list[int], focal_error: float, position_error_m: float,
+                rotation_error_deg: float, seed: int
+                ) -> tuple[dict[str, ShotView], list[Camera], dict[str, dict[str, Any]]]:
+    """The other views' cameras (true and perturbed, saved under views/NAME/) and plate paths."""
+    out: dict[str, ShotView] = {}
+    cams: list[Camera] = []
+    calibs: dict[str, dict[str, Any]] = {}
+    pivot = _face_pivot(rig, cam_true)
+    for i, (name, yaw) in enumerate(extra):
+        folder = root / "views" / name
+        folder.mkdir(parents=True, exist_ok=True)
+        turn = np.eye(4)
+        turn[:3, :3] = _axis_angle(np.array([0.0, 1.0, 0.0]), np.radians(yaw))
+        turn[:3, 3] = pivot - turn[:3, :3] @ pivot
+        m = turn @ np.asarray(cam_true.world_from_camera, dtype=np.float64)
+        d = dict(true_file.base)
+        d["world_from_camera"] = m.tolist()
+        vtrue = CameraFile(d)
+        vcam, calib = _perturb_camera(vtrue, focal_error, position_error_m, rotation_error_deg,
+                                      np.random.default_rng([seed, i + 1]))
+        cam_path, true_path = folder / "camera.json", folder / "camera_true.json"
+        vcam.save(cam_path)
+        vtrue.save(true_path)
+        pattern = str(folder / PLATE_PATTERN.format(ext=ext))
+        seq = PlateSequence(pattern, frames)
+        out[name] = ShotView(name, yaw, pattern, {f: seq.path(f) for f in frames}, vcam, vtrue, cam_path, true_path)
+        cams.append(vtrue.camera())
+        calibs[name] = calib
+        (folder / "plates").mkdir(exist_ok=True)
+    return out, cams, calibs
+
+
+def _face_pivot(rig: Rig, cam: Camera) -> np.ndarray:
+    """The point on the camera's axis at the depth of the face's centre: the other views turn about it."""
+    v = rig.deform(rig.defaults())
+    lo, hi = v.min(0), v.max(0)
+    face = v[v[:, 2] >= lo[2] + 0.5 * (hi[2] - lo[2])]
+    m = np.asarray(cam.world_from_camera, dtype=np.float64)
+    pos, fwd = m[:3, 3], -m[:3, 2]
+    return pos + fwd * float(np.dot(face.mean(0) - pos, fwd))
 
 
 def load_shot(out_dir: str | Path) -> Shot:
@@ -236,7 +335,19 @@ def load_shot(out_dir: str | Path) -> Shot:
                 CameraFile.load(root / m["camera"]), CameraFile.load(root / m["camera_true"]), root / m["camera"],
                 root / m["camera_true"], root / m["truth"], root / m["key"], root / m["albedo"], manifest_path, truth,
                 list(m.get("moving", [])), {int(f): Light.from_dict(d) for f, d in m.get("lights", {}).items()},
-                dict(m.get("calibration_error", {})), *_key_camera(root, m, rig))
+                dict(m.get("calibration_error", {})), *_key_camera(root, m, rig), _load_views(root, m, frames))
+
+
+def _load_views(root: Path, manifest: dict[str, Any], frames: list[int]) -> dict[str, ShotView]:
+    """The other views a shot's manifest lists (none for a single-view shot)."""
+    out = {}
+    for v in manifest.get("views", []):
+        pattern = str(root / v["plates"])
+        plates = dict(zip(frames, PlateSequence(pattern, frames).paths(), strict=True))
+        out[v["name"]] = ShotView(v["name"], float(v["yaw_deg"]), pattern, plates, CameraFile.load(root / v["camera"]),
+                                  CameraFile.load(root / v["camera_true"]), root / v["camera"],
+                                  root / v["camera_true"])
+    return out
 
 
 def _key_camera(root: Path, manifest: dict[str, Any], rig: Rig) -> tuple[Path | None, np.ndarray | None]:

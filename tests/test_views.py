@@ -1,0 +1,188 @@
+"""Several views in one solve: synthetic views of one performance, the summed metric and bad view inputs."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from primitex.plates import PlateSequence
+from primitex.solve.level import SolveSettings
+from primitex.solve.track import ShotTracker, TrackError
+from primitex.solve.views import View
+
+LEVELS = (128, 256)
+
+
+@pytest.fixture(scope="module")
+def shot(tmp_path_factory, gl_ctx):
+    from primitex.synth.shot import make_shot
+
+    return make_shot(tmp_path_factory.mktemp("views"), n_frames=4, resolution=(480, 270), albedo_size=512,
+                     noise_sigma=0.005, light_drift=0.1, seed=3, views=[("main", 0.0), ("left", 40.0)])
+
+
+def settings(**kw) -> SolveSettings:
+    return replace(SolveSettings(levels=LEVELS, max_texels=20000, ftol=1e-4, xtol=1e-4, max_nfev=30,
+                                 solver="cpu"), **kw)
+
+
+def plates(pattern: str, frames: list[int]) -> PlateSequence:
+    return PlateSequence(pattern, frames)
+
+
+def main_tracker(shot, **kw) -> ShotTracker:
+    return ShotTracker(shot.rig, shot.camera_true, plates(shot.plate_pattern, shot.frames), settings(), **kw)
+
+
+def left_view(shot, weight: float = 1.0) -> View:
+    v = shot.views["left"]
+    return View("left", v.camera_true, plates(v.plate_pattern, shot.frames), weight)
+
+
+def track(tr: ShotTracker, shot) -> dict[int, np.ndarray]:
+    try:
+        return tr.track(shot.frames, {shot.frames[0]: shot.truth[shot.frames[0]]}).frames
+    finally:
+        tr.release()
+
+
+# ---- synthetic views -----------------------------------------------------------------------------------
+def test_a_view_is_the_same_performance_from_a_camera_turned_about_the_head(shot):
+    from primitex.synth.shot import load_shot
+
+    main, left = shot.camera_true.camera(), shot.views["left"].camera_true.camera()
+    # the optical axes seen from above (the turn is about the vertical; the camera may look a little down)
+    axis = [-np.asarray(c.world_from_camera)[[0, 2], 2] for c in (main, left)]
+    angle = np.degrees(np.arctan2(axis[0][0], axis[0][1]) - np.arctan2(axis[1][0], axis[1][1]))
+    assert abs(angle) == pytest.approx(40.0, abs=0.01)
+    # the face's centre projects near the middle of both views' frames
+    v = shot.rig.deform(shot.truth[shot.frames[0]])
+    for cam in (main, left):
+        px, _ = cam.project(v.mean(0, keepdims=True))
+        assert abs(px[0, 0] - cam.width / 2) < 0.25 * cam.width and abs(px[0, 1] - cam.height / 2) < 0.25 * cam.height
+    again = load_shot(shot.root)
+    assert list(again.views) == ["left"] and again.views["left"].yaw_deg == 40.0
+    assert again.views["left"].plates == shot.views["left"].plates
+    a = PlateSequence(shot.plate_pattern, shot.frames).read_rgb(shot.frames[0])
+    b = PlateSequence(shot.views["left"].plate_pattern, shot.frames).read_rgb(shot.frames[0])
+    assert a.shape == b.shape and float(np.abs(a - b).mean()) > 0.01  # another picture of the face
+
+
+# ---- the summed metric -----------------------------------------------------------------------------------
+def test_a_second_view_of_weight_zero_gives_the_single_view_answers(shot):
+    single = track(main_tracker(shot), shot)
+    both = track(main_tracker(shot, extra_views=[left_view(shot, weight=0.0)]), shot)
+    for f in shot.frames:
+        np.testing.assert_array_equal(both[f], single[f])
+
+
+def test_two_identical_views_of_half_weight_give_the_single_view_answers(shot):
+    single = track(main_tracker(shot), shot)
+    same = View("copy", shot.camera_true, plates(shot.plate_pattern, shot.frames), 0.5)
+    tr = main_tracker(shot, extra_views=[same], weight=0.5)
+    assert tr.several_views
+    halves = track(tr, shot)
+    span = shot.rig.upper - shot.rig.lower
+    for f in shot.frames:
+        assert float(np.max(np.abs(halves[f] - single[f]) / span)) < 1e-5, f
+
+
+def test_two_views_forty_degrees_apart_track_the_shot(shot):
+    """Two views: as accurate as one, and the head's depth (translate_z), which one view sees weakly, better."""
+    from primitex.solve.evaluate import accuracy
+
+    tr = ShotTracker.from_views(shot.rig, [View("main", shot.camera_true, plates(shot.plate_pattern, shot.frames)),
+                                           left_view(shot)], settings())
+    res = tr.track(shot.frames, {shot.frames[0]: shot.truth[shot.frames[0]]})
+    tr.release()
+    acc = accuracy(shot.rig, res.frames, shot.truth, shot.camera_true, skip={shot.frames[0]})
+    assert acc["control_rmse"] < 0.05 and acc["vertex_error_px_mean"] < 0.5, acc
+    for f in shot.frames[1:]:
+        assert set(res.stats[f]["cost"]) == {"128", "256"} and not res.stats[f]["warnings"]
+    one = accuracy(shot.rig, track(main_tracker(shot), shot), shot.truth, shot.camera_true, skip={shot.frames[0]})
+    depth = "translate_z (mm)"
+    assert acc["rigid_rmse"][depth] < 0.5 * one["rigid_rmse"][depth], (acc["rigid_rmse"], one["rigid_rmse"])
+
+
+# ---- bad input -------------------------------------------------------------------------------------------
+def test_views_that_cannot_be_solved_together_are_named(shot):
+    v = shot.views["left"]
+    short = View("left", v.camera_true, plates(v.plate_pattern, shot.frames[:-1]))
+    with pytest.raises(TrackError, match=r"view 'left'.*frame numbers differ.*missing 1004"):
+        main_tracker(shot, extra_views=[short])
+    with pytest.raises(TrackError, match="used more than once: main"):
+        main_tracker(shot, extra_views=[replace(left_view(shot), name="main")])
+    with pytest.raises(TrackError, match=r"view 'left': the weight must be a finite number >= 0"):
+        main_tracker(shot, extra_views=[left_view(shot, weight=-1.0)])
+    with pytest.raises(TrackError, match="first view's weight must be above 0"):
+        main_tracker(shot, weight=0.0)
+    with pytest.raises(TrackError, match="refine-keys"):
+        ShotTracker(shot.rig, shot.camera_true, plates(shot.plate_pattern, shot.frames),
+                    settings(refine_keys=True), extra_views=[left_view(shot)])
+
+
+# ---- command line ----------------------------------------------------------------------------------------
+def run_cli(argv: list) -> tuple[int, str, str]:
+    """`primitex` in-process with stdout and stderr captured."""
+    import contextlib
+    import io
+
+    from primitex.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        rc = main([str(a) for a in argv])
+    return rc, out.getvalue(), err.getvalue()
+
+
+def cli_argv(shot, out, *views) -> list:
+    argv = ["track", "--rig", shot.rig_path, "--frames", shot.frame_range, "--levels", "128,256", "--out", out,
+            "--key", f"{shot.first_frame}={shot.key_path}", "--no-progress"]
+    for cam, pattern in views:
+        argv += ["--camera", cam, "--plates", pattern]
+    return argv
+
+
+def test_track_takes_repeated_camera_and_plates_as_views(shot, tmp_path):
+    import json
+
+    from primitex.solve.evaluate import accuracy
+
+    left = shot.views["left"]
+    views = [(shot.camera_true_path, shot.plate_pattern), (left.camera_true_path, left.plate_pattern)]
+    out = tmp_path / "two.json"
+    rc, so, se = run_cli(cli_argv(shot, out, *views))
+    assert rc == 0, se
+    doc = json.loads(out.read_text())
+    frames = {int(f): shot.rig.params_from_dict(v) for f, v in doc["frames"].items()}
+    assert sorted(frames) == shot.frames
+    acc = accuracy(shot.rig, frames, shot.truth, shot.camera_true, skip={shot.frames[0]})
+    assert acc["control_rmse"] < 0.05 and acc["vertex_error_px_mean"] < 0.5, acc
+    # the second view at weight 0 is the first view alone
+    one, zero = tmp_path / "one.json", tmp_path / "zero.json"
+    assert run_cli(cli_argv(shot, one, views[0]))[0] == 0
+    assert run_cli([*cli_argv(shot, zero, *views), "--view-weight", "1", "--view-weight", "0"])[0] == 0
+    assert json.loads(one.read_text())["frames"] == json.loads(zero.read_text())["frames"]
+
+
+def test_track_names_views_it_cannot_pair(shot, tmp_path):
+    left = shot.views["left"]
+    argv = cli_argv(shot, tmp_path / "r.json", (shot.camera_true_path, shot.plate_pattern))
+    rc, _, se = run_cli([*argv, "--camera", left.camera_true_path])
+    assert rc == 2 and "--camera is given 2 time(s) but --plates 1" in se, se
+    two = cli_argv(shot, tmp_path / "r.json", (shot.camera_true_path, shot.plate_pattern),
+                   (left.camera_true_path, left.plate_pattern))
+    rc, _, se = run_cli([*two, "--view-weight", "1"])
+    assert rc == 2 and "--view-weight is given 1 time(s) for 2 view(s)" in se, se
+    rc, _, se = run_cli([*two, "--view-weight", "1", "--view-weight", "-1"])
+    assert rc == 2 and "--view-weight -1.0 (view 2)" in se, se
+    rc, _, se = run_cli([*two, "--refine-keys"])
+    assert rc == 2 and "--refine-keys" in se and "several" in se, se
+    # a view whose plates miss a frame of --frames is named before any solve
+    missing = cli_argv(shot, tmp_path / "r.json", (shot.camera_true_path, shot.plate_pattern),
+                       (left.camera_true_path, str(tmp_path / "nothing.####.exr")))
+    rc, _, se = run_cli(missing)
+    assert rc == 2 and "nothing." in se, se
+    assert not (tmp_path / "r.json").exists()
