@@ -70,6 +70,19 @@ def test_a_view_is_the_same_performance_from_a_camera_turned_about_the_head(shot
     assert a.shape == b.shape and float(np.abs(a - b).mean()) > 0.01  # another picture of the face
 
 
+def test_the_main_view_does_not_depend_on_the_other_views(shot, tmp_path):
+    from primitex.synth.shot import make_shot
+
+    alone = make_shot(tmp_path / "alone", n_frames=4, resolution=(480, 270), albedo_size=512, noise_sigma=0.005,
+                      light_drift=0.1, seed=3)
+    assert not alone.views and not (alone.root / "views").exists()
+    assert alone.camera.to_dict() == shot.camera.to_dict() and alone.camera_true.to_dict() == shot.camera_true.to_dict()
+    for f in alone.frames:
+        a = PlateSequence(alone.plate_pattern, alone.frames).read_rgb(f)
+        b = PlateSequence(shot.plate_pattern, shot.frames).read_rgb(f)
+        np.testing.assert_array_equal(a, b)
+
+
 # ---- the summed metric -----------------------------------------------------------------------------------
 def test_a_second_view_of_weight_zero_gives_the_single_view_answers(shot):
     single = track(main_tracker(shot), shot)

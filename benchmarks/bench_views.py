@@ -1,0 +1,135 @@
+"""Several views benchmark (issue 17): one natural shot seen by two cameras 40 degrees apart against one camera.
+
+Every seed is a natural shot made with `primitex.synth` (as bench_natural.py makes them: the head turning,
+a key light fixed in the world, 12 animated expression controls and the jaw opening to 0.8, 8-bit sRGB
+plates with noise 0.005, each camera file off by 3% in focal length, 5 mm and 0.5 degrees), rendered from
+the main camera and from a second one turned 40 degrees about the head (its own calibration error). The
+keys (first and last frame) are posed through the main camera. Each seed is tracked from the main view
+alone and from both views, and scored against the truth:
+
+- RMSE of the controls one view sees weakly in depth (jawForward, mouthPucker, mouthFunnel, cheekPuff_L/R,
+  or those of them the rig has);
+- head_tz: RMSE of the head's depth translation (mm);
+- RMSE of the other expression controls;
+- seconds a frame (the shot's set-up excluded).
+
+    python benchmarks/bench_views.py [--seeds 0 1] [--frames 8] [--yaw 40] [--rig auto|head|ict]
+        [--speed 1.5] [--resolution 1280x720] [--true-camera] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from primitex.gl.context import renderer_name
+from primitex.plates import PlateSequence
+from primitex.solve.evaluate import accuracy
+from primitex.solve.settings import SolveSettings
+from primitex.solve.track import ShotTracker
+from primitex.solve.views import View
+from primitex.synth.shot import Shot, key_through_camera, make_shot
+
+ICT = Path(__file__).resolve().parents[1].parent / "shared" / "assets" / "ict-face" / "ict_face.glb"
+DEPTH_WEAK = ("jawForward", "mouthPucker", "mouthFunnel", "cheekPuff_L", "cheekPuff_R", "cheekPuff")
+DEPTH = "translate_z (mm)"
+
+
+def views_of(shot: Shot, n: int, true_camera: bool) -> list[View]:
+    """The shot's first `n` views (main first), through the tracker's cameras or the true ones."""
+    main = shot.camera_true if true_camera else shot.camera
+    out = [View("main", main, PlateSequence(shot.plate_pattern, shot.frames))]
+    for v in list(shot.views.values())[: n - 1]:
+        cam = v.camera_true if true_camera else v.camera
+        out.append(View(v.name, cam, PlateSequence(v.plate_pattern, shot.frames)))
+    return out
+
+
+def track_case(shot: Shot, views: list[View], keys: dict[int, np.ndarray], settings: SolveSettings
+               ) -> dict[str, Any]:
+    """Track the shot from its keys through `views`; the scores against the truth."""
+    tracker = ShotTracker.from_views(shot.rig, views, settings)
+    t0 = time.perf_counter()
+    try:
+        result = tracker.track(shot.frames, keys)
+    finally:
+        tracker.release()
+    elapsed = time.perf_counter() - t0
+    solved = [f for f in shot.frames if f not in keys]
+    acc = accuracy(shot.rig, result.frames, shot.truth, shot.camera_true, skip=set(keys))
+    names = shot.rig.param_names
+    blend = [names[j] for j in np.flatnonzero(~shot.rig.is_rigid())]
+    weak = [n for n in DEPTH_WEAK if n in names]
+    other = [n for n in blend if n not in weak]
+
+    def rmse(ctrls: list[str]) -> float:
+        idx = [names.index(n) for n in ctrls]
+        err = np.array([result.frames[f][idx] - shot.truth[f][idx] for f in solved])
+        return float(np.sqrt(np.mean(err**2))) if err.size else float("nan")
+
+    return {"weak_rmse": rmse(weak), "head_tz_mm": float(acc["rigid_rmse"].get(DEPTH, float("nan"))),
+            "other_rmse": rmse(other), "control_rmse": float(acc["control_rmse"]),
+            "s_per_frame": elapsed / max(len(solved), 1), "weak_controls": weak,
+            "weak_moving": [n for n in weak if n in shot.moving]}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    ap.add_argument("--frames", type=int, default=8)
+    ap.add_argument("--yaw", type=float, default=40.0, help="the second camera's turn about the head (degrees)")
+    ap.add_argument("--speed", type=float, default=1.5, help="the head's turn, degrees a frame")
+    ap.add_argument("--resolution", default="1280x720")
+    ap.add_argument("--rig", choices=("auto", "head", "ict"), default="auto")
+    ap.add_argument("--true-camera", action="store_true", help="track through the true cameras and keys")
+    ap.add_argument("--json", type=Path)
+    args = ap.parse_args()
+    rig_arg: Any = None
+    rig_name = "head"
+    if args.rig in ("auto", "ict") and ICT.exists():
+        rig_arg, rig_name = ICT, "ict"
+    elif args.rig == "ict":
+        print(f"no ICT rig at {ICT}", file=sys.stderr)
+        return 2
+    w, h = (int(v) for v in args.resolution.split("x"))
+    print(f"renderer: {renderer_name()}; rig: {rig_name}; {args.frames} frames at {w}x{h}; second view at "
+          f"{args.yaw:g} deg{'; TRUE cameras and keys' if args.true_camera else ''}", flush=True)
+    rows: list[dict[str, Any]] = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for seed in args.seeds:
+            shot = make_shot(Path(tmp) / f"seed{seed}", rig=rig_arg, n_frames=args.frames, resolution=(w, h),
+                             n_moving=12, head_speed_deg=args.speed, lighting="world-key", light_drift=0.0,
+                             noise_sigma=0.005, plate_bits=8, jaw_open=0.8, focal_error=0.03,
+                             position_error_m=0.005, rotation_error_deg=0.5, seed=seed,
+                             views=[("main", 0.0), ("side", args.yaw)])
+            ends = [shot.frames[0], shot.frames[-1]]
+            if args.true_camera:
+                keys = {f: shot.truth[f] for f in ends}
+            else:
+                keys = {f: key_through_camera(shot.rig, shot.truth[f], shot.camera, shot.camera_true, f) for f in ends}
+            for n in (1, 2):
+                r = track_case(shot, views_of(shot, n, args.true_camera), keys, SolveSettings())
+                r.update(seed=seed, views=n, rig=rig_name)
+                rows.append(r)
+                print(f"seed {seed} views {n}: depth-weak RMSE {r['weak_rmse']:.4f} head_tz {r['head_tz_mm']:.3f} mm "
+                      f"other RMSE {r['other_rmse']:.4f} {r['s_per_frame']:.2f} s/f (depth-weak moving: "
+                      f"{', '.join(r['weak_moving']) or 'none'})", flush=True)
+    print("\n| seed | views | depth-weak RMSE | head_tz (mm) | other controls' RMSE | s/frame |")
+    print("|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['seed']} | {r['views']} | {r['weak_rmse']:.4f} | {r['head_tz_mm']:.3f} | {r['other_rmse']:.4f} | "
+              f"{r['s_per_frame']:.2f} |")
+    if args.json:
+        args.json.write_text(json.dumps({"renderer": renderer_name(), "rows": rows}, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
