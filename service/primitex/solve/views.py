@@ -84,10 +84,20 @@ def _some(frames: list[int], n: int = 5) -> str:
 
 class _ViewPart(LevelSolver):
     """One view's data term of a several-view level: a LevelSolver without its regularisation (the
-    several-view solver adds that once)."""
+    several-view solver adds that once), whose mesh at the evaluated controls is deformed once for all views."""
+
+    shared: tuple[bytes, np.ndarray] | None = None  # (theta's bytes, the mesh there), set by ViewsLevelSolver
 
     def _regularise(self, ne: NormalEquations, theta: np.ndarray, cols: np.ndarray) -> None:
         return None
+
+    def sample(self, theta: np.ndarray, gradient: bool) -> np.ndarray:
+        """LevelSolver.sample, with the shared mesh when it is theta's."""
+        theta = np.asarray(theta)
+        if self.shared is not None and self.shared[0] == theta.tobytes():
+            self.projector.update(vertices=self.shared[1])
+            return self.projector.sample(self.data.texels, gradient=gradient)
+        return super().sample(theta, gradient)
 
 
 class ViewsLevelSolver(LevelSolver):
@@ -115,6 +125,10 @@ class ViewsLevelSolver(LevelSolver):
         """The views' evaluations at theta summed, the regularisation added once; the Jacobian sums of each
         view are made when `complete()` asks for them (before the next evaluation)."""
         self.nfev += 1
+        theta = np.asarray(theta)
+        shared = (theta.tobytes(), self.rig.deform(theta))
+        for part in self.parts:
+            part.shared = shared
         evs = [part.evaluate(theta, cols, jacobian) for part in self.parts]
         reg = NormalEquations.zeros(len(cols))
         self._regularise(reg, theta, cols)
