@@ -1,7 +1,8 @@
 """Several views benchmark (issue 17): one natural shot seen by two cameras 40 degrees apart against one camera.
 
 Every seed is a natural shot made with `primitex.synth` (as bench_natural.py makes them: the head turning,
-a key light fixed in the world, 12 animated expression controls and the jaw opening to 0.8, 8-bit sRGB
+a key light fixed in the world, 12 animated expression controls and the jaw opening to 0.8, the depth-weak
+controls below animated too, 8-bit sRGB
 plates with noise 0.005, each camera file off by 3% in focal length, 5 mm and 0.5 degrees), rendered from
 the main camera and from a second one turned 40 degrees about the head (its own calibration error). The
 keys (first and last frame) are posed through the main camera. Each seed is tracked from the main view
@@ -40,6 +41,15 @@ from primitex.synth.shot import Shot, key_through_camera, make_shot
 ICT = Path(__file__).resolve().parents[1].parent / "shared" / "assets" / "ict-face" / "ict_face.glb"
 DEPTH_WEAK = ("jawForward", "mouthPucker", "mouthFunnel", "cheekPuff_L", "cheekPuff_R", "cheekPuff")
 DEPTH = "translate_z (mm)"
+
+
+def weak_of(rig: Any) -> list[str]:
+    """The depth-weak controls the rig (a path, or None for the procedural head) has: the shots animate them."""
+    from primitex.rig import load_rig
+    from primitex.synth.head import make_head
+
+    names = load_rig(rig).param_names if rig is not None else make_head().param_names
+    return [n for n in DEPTH_WEAK if n in names]
 
 
 def views_of(shot: Shot, n: int, true_camera: bool) -> list[View]:
@@ -108,7 +118,7 @@ def main() -> int:
                              n_moving=12, head_speed_deg=args.speed, lighting="world-key", light_drift=0.0,
                              noise_sigma=0.005, plate_bits=8, jaw_open=0.8, focal_error=0.03,
                              position_error_m=0.005, rotation_error_deg=0.5, seed=seed,
-                             views=[("main", 0.0), ("side", args.yaw)])
+                             views=[("main", 0.0), ("side", args.yaw)], animate=weak_of(rig_arg))
             ends = [shot.frames[0], shot.frames[-1]]
             if args.true_camera:
                 keys = {f: shot.truth[f] for f in ends}

@@ -7,6 +7,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from primitex.camera import CameraFile
 from primitex.plates import PlateSequence
 from primitex.solve.level import SolveSettings
 from primitex.solve.track import ShotTracker, TrackError
@@ -83,6 +84,23 @@ def test_the_main_view_does_not_depend_on_the_other_views(shot, tmp_path):
         np.testing.assert_array_equal(a, b)
 
 
+def test_animate_moves_the_controls_named_and_leaves_the_rest_of_the_shot(shot, tmp_path):
+    from primitex.synth.shot import make_shot
+
+    names = [n for n in ("mouthPucker", "cheekPuff") if n not in shot.moving]
+    assert names, "the fixture's shot moves both already"
+    moved = make_shot(tmp_path / "moved", n_frames=4, resolution=(160, 90), albedo_size=128, noise_sigma=0.005,
+                      light_drift=0.1, seed=3, animate=names)
+    idx = [shot.rig.param_names.index(n) for n in names]
+    rest = [j for j in range(shot.rig.n_params) if j not in idx]
+    for f in shot.frames:
+        np.testing.assert_array_equal(moved.truth[f][rest], shot.truth[f][rest])
+    span = np.ptp(np.array([moved.truth[f][idx] for f in shot.frames]), axis=0)
+    assert np.all(span > 0.01) and set(names) <= set(moved.moving)
+    with pytest.raises(ValueError, match="no control 'nope'"):
+        make_shot(tmp_path / "bad", n_frames=1, resolution=(160, 90), albedo_size=128, animate=["nope"])
+
+
 # ---- the summed metric -----------------------------------------------------------------------------------
 def test_a_second_view_of_weight_zero_gives_the_single_view_answers(shot):
     single = track(main_tracker(shot), shot)
@@ -117,6 +135,30 @@ def test_two_views_forty_degrees_apart_track_the_shot(shot):
     one = accuracy(shot.rig, track(main_tracker(shot), shot), shot.truth, shot.camera_true, skip={shot.frames[0]})
     depth = "translate_z (mm)"
     assert acc["rigid_rmse"][depth] < 0.5 * one["rigid_rmse"][depth], (acc["rigid_rmse"], one["rigid_rmse"])
+
+
+def test_every_view_checks_the_keys_against_its_plates(shot):
+    key = {shot.frames[0]: shot.truth[shot.frames[0]]}
+    tr = main_tracker(shot, extra_views=[left_view(shot)])
+    try:
+        checks = tr.prepare_keys(key)
+        assert checks[shot.frames[0]]["ok"] and not tr.key_warnings, tr.key_warnings
+    finally:
+        tr.release()
+    # the left camera 2 cm off to its side: the key lands off the face in that view only
+    v = shot.views["left"]
+    moved = v.camera_true.to_dict()
+    m = np.array(moved["world_from_camera"], dtype=np.float64)
+    m[:3, 3] += 0.02 * m[:3, 0]
+    moved["world_from_camera"] = m.tolist()
+    off = View("left", CameraFile.from_dict(moved), plates(v.plate_pattern, shot.frames))
+    tr = main_tracker(shot, extra_views=[off])
+    try:
+        checks = tr.prepare_keys(key)
+        assert checks[shot.frames[0]]["ok"]  # the result's key check is the main view's
+        assert len(tr.key_warnings) == 1 and tr.key_warnings[0].startswith(f"view 'left': key {shot.frames[0]}")
+    finally:
+        tr.release()
 
 
 # ---- bad input -------------------------------------------------------------------------------------------

@@ -139,6 +139,7 @@ class ShotTracker:
         self._others = [ShotTracker(rig, v.cameras, v.plates, settings, v.mask, locked, projector_settings)
                         for v in solved]
         self._weights = [weight] + [v.weight for v in solved]
+        self._other_names = [v.name for v in solved]
 
     @property
     def other_views(self) -> list[ShotTracker]:
@@ -284,6 +285,8 @@ class ShotTracker:
     def prepare_keys(self, keys: Mapping[int, np.ndarray]) -> dict[int, dict[str, Any]]:
         """Check every key against its plate (solve/keys.py) and, with `refine_keys`, first refine the camera
         from all of them; the frames are then solved through the refined camera. Done once per set of keys.
+        With several views every solved view's plates are checked: the result's `keys` are the main view's,
+        the other views' warnings name their view.
 
         Returns the result JSON's `keys` entries; the warnings are in `key_warnings` (and the log, at info).
         """
@@ -321,6 +324,9 @@ class ShotTracker:
             checks[f] = kc.to_json()
             if not kc.ok:
                 self.key_warnings.append(kc.warning(aligner.threshold_px))
+        for name, other in zip(self._other_names, self._others, strict=True):  # every view's key check too
+            other._prepare_keys(keys, token)
+            self.key_warnings += [f"view {name!r}: {w}" for w in other.key_warnings]
         for w in self.key_warnings:  # at info: the CLI prints them, the service streams them as events
             log.info("%s", w)
         self.key_checks = checks

@@ -114,7 +114,7 @@ def make_shot(out_dir: str | Path, rig: Rig | str | Path | None = None, n_frames
               flat: bool = False, plate_dtype: str | None = None, head_speed_deg: float | None = None,
               lighting: str = "drift", plate_bits: int | None = None, jaw_open: float | None = None,
               distortion: Distortion | dict[str, Any] | None = None, lens_supersample: int = 2,
-              views: Sequence[tuple[str, float]] | None = None) -> Shot:
+              views: Sequence[tuple[str, float]] | None = None, animate: Sequence[str] = ()) -> Shot:
     """Render a synthetic shot into `out_dir` (see the module docstring for the files) and return it.
 
     `progress`: a callable (frames done, total), or True for a tqdm bar. `flat`: unlit plates (the albedo
@@ -137,6 +137,9 @@ def make_shot(out_dir: str | Path, rig: Rig | str | Path | None = None, n_frames
     the shot's true camera turned that far about the vertical through the face, with its own calibration
     error, and goes into views/NAME/ (an entry ("main", 0) stands for the shot's own camera). The main
     view's files and random draws do not depend on it.
+
+    `animate`: expression controls that move in any case, besides the `n_moving` drawn ones (their curves
+    drawn apart, so the rest of the shot is the one without them).
     """
     extra = _extra_views(views)
     if lighting not in LIGHTINGS:
@@ -162,7 +165,8 @@ def make_shot(out_dir: str | Path, rig: Rig | str | Path | None = None, n_frames
         cam_true = replace(cam_true, distortion=lens)
     true_file = CameraFile(camera_to_dict(cam_true, (36.0, 36.0 * resolution[1] / resolution[0])))
     cam_file, calib = _perturb_camera(true_file, focal_error, position_error_m, rotation_error_deg, rng)
-    moving, truth = _motion(rig_obj, n_frames, n_moving, rigid_motion, rng, head_speed_deg, jaw_open)
+    moving, truth = _motion(rig_obj, n_frames, n_moving, rigid_motion, rng, head_speed_deg, jaw_open,
+                            _animate_index(rig_obj, animate), seed)
     lights = _lights(cam_true, n_frames, light_drift, rng, lighting)
     shot_views, view_cams, view_calib = _make_views(root, rig_obj, cam_true, true_file, extra, ext, frames,
                                                     focal_error, position_error_m, rotation_error_deg, seed)
@@ -239,7 +243,7 @@ def make_shot(out_dir: str | Path, rig: Rig | str | Path | None = None, n_frames
                      "plate_dtype": plate_dtype or "float32", "head_speed_deg": head_speed_deg,
                      "lighting": lighting, "plate_bits": plate_bits, "jaw_open": jaw_open,
                      "distortion": cam_true.distortion.to_dict() if cam_true.distortion is not None else None,
-                     "lens_supersample": lens_supersample},
+                     "lens_supersample": lens_supersample, "animate": list(animate)},
         "timing_s": {"total": time.perf_counter() - t_start, "render": t_render},
     }
     if shot_views:
@@ -508,24 +512,35 @@ def _head_turn(rig: Rig, theta: np.ndarray, n_frames: int, speed_deg: float, rng
             theta[:, idx[kind]] = np.clip(p.default + a * np.sin(w * k + rng.uniform(0, 2 * np.pi)), p.min, p.max)
 
 
+def _animate_index(rig: Rig, names: Sequence[str]) -> list[int]:
+    """make_shot's `animate` as control indices (expression controls of the rig only)."""
+    out = []
+    for name in names:
+        if name not in rig.param_names:
+            raise ValueError(f"animate: the rig has no control {name!r}")
+        j = rig.param_names.index(name)
+        if rig.params[j].rigid is not None:
+            raise ValueError(f"animate: {name!r} is a head control (rigid_motion moves those)")
+        out.append(j)
+    return out
+
+
 def _motion(rig: Rig, n_frames: int, n_moving: int, rigid_motion: bool, rng: np.random.Generator,
-            head_speed_deg: float | None = None, jaw_open: float | None = None) -> tuple[list[str], np.ndarray]:
+            head_speed_deg: float | None = None, jaw_open: float | None = None, animate: Sequence[int] = (),
+            seed: int = 0) -> tuple[list[str], np.ndarray]:
     """Smooth control curves (T, P): n_moving expression controls as sums of low-frequency sinusoids; the
-    head sways gently, or turns at `head_speed_deg` (see `_head_turn`); `jawOpen` opens to `jaw_open`."""
+    head sways gently, or turns at `head_speed_deg` (see `_head_turn`); `jawOpen` opens to `jaw_open`;
+    the controls `animate` (indices) move too, drawn from their own generator."""
     t = np.arange(n_frames) / FPS
     theta = np.tile(rig.defaults(), (n_frames, 1))
     expr = [j for j, p in enumerate(rig.params) if p.rigid is None]
     pick = sorted(rng.choice(expr, size=min(n_moving, len(expr)), replace=False).tolist()) if expr else []
     for j in pick:
-        p = rig.params[j]
-        lo, span = p.min, p.span
-        centre = rng.uniform(0.2, 0.5)
-        amp = min(rng.uniform(0.15, 0.35), centre - 0.03, 0.85 - centre)
-        f1, f2 = rng.uniform(0.3, 1.0), rng.uniform(0.8, 2.0)  # Hz
-        w2 = rng.uniform(0.2, 0.5)
-        ph1, ph2 = rng.uniform(0, 2 * np.pi, 2)
-        g = (np.sin(2 * np.pi * f1 * t + ph1) + w2 * np.sin(2 * np.pi * f2 * t + ph2)) / (1 + w2)
-        theta[:, j] = np.clip(lo + span * (centre + amp * g), p.min, p.max)
+        _curve(rig, theta, j, t, rng)
+    extra = [j for j in dict.fromkeys(animate) if j not in pick]
+    for j in extra:
+        _curve(rig, theta, j, t, np.random.default_rng([seed, 77, j]))
+    pick = sorted(pick + extra)
     if jaw_open is not None and "jawOpen" in rig.param_names:
         j = rig.param_names.index("jawOpen")
         if j not in pick:
@@ -549,6 +564,19 @@ def _motion(rig: Rig, n_frames: int, n_moving: int, rigid_motion: bool, rng: np.
     if rigid_motion:
         names += [rig.params[j].name for j in sorted(rig.rigid_index().values())]
     return names, theta
+
+
+def _curve(rig: Rig, theta: np.ndarray, j: int, t: np.ndarray, rng: np.random.Generator) -> None:
+    """Control j's curve over the times t: a sum of two low-frequency sinusoids inside its range."""
+    p = rig.params[j]
+    lo, span = p.min, p.span
+    centre = rng.uniform(0.2, 0.5)
+    amp = min(rng.uniform(0.15, 0.35), centre - 0.03, 0.85 - centre)
+    f1, f2 = rng.uniform(0.3, 1.0), rng.uniform(0.8, 2.0)  # Hz
+    w2 = rng.uniform(0.2, 0.5)
+    ph1, ph2 = rng.uniform(0, 2 * np.pi, 2)
+    g = (np.sin(2 * np.pi * f1 * t + ph1) + w2 * np.sin(2 * np.pi * f2 * t + ph2)) / (1 + w2)
+    theta[:, j] = np.clip(lo + span * (centre + amp * g), p.min, p.max)
 
 
 def _lights(cam: Camera, n_frames: int, drift: float, rng: np.random.Generator, lighting: str = "drift"
