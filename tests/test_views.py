@@ -241,3 +241,18 @@ def test_track_names_views_it_cannot_pair(shot, tmp_path):
     rc, _, se = run_cli(missing)
     assert rc == 2 and "nothing." in se, se
     assert not (tmp_path / "r.json").exists()
+
+
+def test_demo_tracks_two_views(gl_ctx, tmp_path):
+    import json
+
+    out = tmp_path / "demo"
+    rc, so, se = run_cli(["demo", "--quick", "--views", "2", "--out", out, "--frames", 3, "--size", "320x180",
+                          "--levels", "64,128"])
+    assert rc == 0, se
+    assert "2 views" in so and "control RMSE" in so
+    assert (out / "shot" / "views" / "left" / "camera.json").is_file()
+    doc = json.loads((out / "result.json").read_text())
+    assert sorted(map(int, doc["frames"])) == [1001, 1002, 1003]
+    rc, _, se = run_cli(["demo", "--quick", "--views", "5", "--out", tmp_path / "no"])
+    assert rc == 2 and "--views 5" in se

@@ -30,6 +30,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--size", help="plate size WxH (default 1280x720; --quick 640x360)")
     parser.add_argument("--levels", help="pyramid sizes (default 256,512,1024,2048; --quick 256,512)")
     parser.add_argument("--quick", action="store_true", help="a small, fast run (smoke test)")
+    parser.add_argument("--views", type=int, default=1,
+                        help="cameras seeing the shot, 1 to 3 (default 1; the others turned 40 degrees about the "
+                        "head to the left and to the right), all tracked together")
 
 
 def _demo_table(summary: TrackSummary, acc: dict[str, Any], n_moving: int) -> str:
@@ -58,17 +61,21 @@ def run(args: argparse.Namespace) -> int:
     levels = parse_levels(args.levels) if args.levels is not None else ((256, 512) if args.quick else None)
     if n_frames < 2:
         raise CLIError(f"--frames {n_frames}: the demo needs at least 2 frames (a key and one to solve)")
+    if not 1 <= args.views <= 3:
+        raise CLIError(f"--views {args.views}: the demo makes 1 to 3 views")
+    views = [("main", 0.0), ("left", 40.0), ("right", -40.0)][: args.views]
     from ..solve.settings import SolveSettings
 
     levels = levels or SolveSettings().levels
     albedo = 512 if args.quick else 2048
     t_all = time.perf_counter()
     print(f"primitex demo: a synthetic shot of {n_frames} frames at {size[0]}x{size[1]}, pyramid "
-          f"{','.join(map(str, levels))}, into {out}", flush=True)
+          f"{','.join(map(str, levels))}{f', {args.views} views' if args.views > 1 else ''}, into {out}", flush=True)
     from ..synth.shot import FPS, make_shot
 
     t0 = time.perf_counter()
-    shot = make_shot(out / "shot", n_frames=n_frames, resolution=size, albedo_size=albedo, progress=True)
+    shot = make_shot(out / "shot", n_frames=n_frames, resolution=size, albedo_size=albedo, progress=True,
+                     views=views)
     t_shot = time.perf_counter() - t0
     err = shot.calibration_error
     print(f"made the shot in {t_shot:.1f} s ({len(shot.rig.param_names)} controls, {len(shot.moving)} moving; "
@@ -81,7 +88,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"key: frame {shot.first_frame} from {key_path.name} (the true expressions, the head lined up with the "
           "plate through the tracker's camera)", flush=True)
     req = TrackRequest(rig=shot.rig_path, camera=shot.camera_path, plates=shot.plate_pattern, frames=shot.frames,
-                       keys={shot.first_frame: key_path}, out=result_path, levels=levels)
+                       keys={shot.first_frame: key_path}, out=result_path, levels=levels,
+                       views=[(v.camera_path, v.plate_pattern) for v in shot.views.values()])
     summary = run_track(req)
     report(summary, sys.stdout, sys.stderr)
 
