@@ -2,11 +2,11 @@
 
 Every seed is a natural shot made with `primitex.synth` (as bench_natural.py makes them: the head turning,
 a key light fixed in the world, 12 animated expression controls and the jaw opening to 0.8, the depth-weak
-controls below animated too, 8-bit sRGB
-plates with noise 0.005, each camera file off by 3% in focal length, 5 mm and 0.5 degrees), rendered from
-the main camera and from a second one turned 40 degrees about the head (its own calibration error). The
-keys (first and last frame) are posed through the main camera. Each seed is tracked from the main view
-alone and from both views, and scored against the truth:
+controls below animated too, 8-bit sRGB plates with noise 0.005, the camera files off by 3% in focal
+length, 5 mm and 0.5 degrees), rendered from the main camera and from a second one turned 40 degrees about
+the head. The camera files are off together, as a calibrated rig's are (--view-calibration independent:
+each on its own). The keys (first and last frame) are posed through the main camera. Each seed is tracked
+from the main view alone and from both views, and scored against the truth:
 
 - RMSE of the controls one view sees weakly in depth (jawForward, mouthPucker, mouthFunnel, cheekPuff_L/R,
   or those of them the rig has);
@@ -15,7 +15,8 @@ alone and from both views, and scored against the truth:
 - seconds a frame (the shot's set-up excluded).
 
     python benchmarks/bench_views.py [--seeds 0 1] [--frames 8] [--yaw 40] [--rig auto|head|ict]
-        [--speed 1.5] [--resolution 1280x720] [--true-camera] [--json out.json]
+        [--speed 1.5] [--resolution 1280x720] [--true-camera] [--view-calibration rig|independent]
+        [--json out.json]
 """
 
 from __future__ import annotations
@@ -99,6 +100,8 @@ def main() -> int:
     ap.add_argument("--resolution", default="1280x720")
     ap.add_argument("--rig", choices=("auto", "head", "ict"), default="auto")
     ap.add_argument("--true-camera", action="store_true", help="track through the true cameras and keys")
+    ap.add_argument("--view-calibration", choices=("rig", "independent"), default="rig",
+                    help="the camera files off together as a calibrated rig's (default) or each on its own")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
     rig_arg: Any = None
@@ -109,8 +112,9 @@ def main() -> int:
         print(f"no ICT rig at {ICT}", file=sys.stderr)
         return 2
     w, h = (int(v) for v in args.resolution.split("x"))
+    cal = "TRUE cameras and keys" if args.true_camera else f"camera files off ({args.view_calibration})"
     print(f"renderer: {renderer_name()}; rig: {rig_name}; {args.frames} frames at {w}x{h}; second view at "
-          f"{args.yaw:g} deg{'; TRUE cameras and keys' if args.true_camera else ''}", flush=True)
+          f"{args.yaw:g} deg; {cal}", flush=True)
     rows: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory() as tmp:
         for seed in args.seeds:
@@ -118,7 +122,8 @@ def main() -> int:
                              n_moving=12, head_speed_deg=args.speed, lighting="world-key", light_drift=0.0,
                              noise_sigma=0.005, plate_bits=8, jaw_open=0.8, focal_error=0.03,
                              position_error_m=0.005, rotation_error_deg=0.5, seed=seed,
-                             views=[("main", 0.0), ("side", args.yaw)], animate=weak_of(rig_arg))
+                             views=[("main", 0.0), ("side", args.yaw)], animate=weak_of(rig_arg),
+                             view_calibration=args.view_calibration)
             ends = [shot.frames[0], shot.frames[-1]]
             if args.true_camera:
                 keys = {f: shot.truth[f] for f in ends}

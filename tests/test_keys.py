@@ -140,16 +140,17 @@ def test_a_key_far_off_its_plate_is_not_checked_rather_than_given_a_false_figure
     camera = tmp_path / "far_camera.json"
     camera.write_text(json.dumps(cams.to_dict(), default=lambda x: np.asarray(x).tolist()))
     out = tmp_path / "result.json"
-    rc, _, err = _track(s, out, "--frames", f"{f}-{f + 1}", "--levels", "256", "--camera", camera)
+    rc, _, err = _track(s, out, "--frames", f"{f}-{f + 1}", "--levels", "256", camera=camera)
     assert rc == 0, err
     assert json.loads(out.read_text())["keys"][str(f)] == {"misalignment_px": None, "ok": False}
     assert f"warning: key {f}: not checked" in err and "could not be checked" in err
 
 
-def _track(shot, out, *extra) -> tuple[int, str, str]:
+def _track(shot, out, *extra, camera=None) -> tuple[int, str, str]:
+    """`primitex track` on the shot (through `camera`, default the shot's file; a repeated --camera is a view)."""
     key = out.parent / "key.json"
     key.write_text(json.dumps(shot.truth_dict(shot.first_frame)))
-    argv = ["track", "--rig", shot.rig_path, "--camera", shot.camera_path, "--plates", shot.plate_pattern,
+    argv = ["track", "--rig", shot.rig_path, "--camera", camera or shot.camera_path, "--plates", shot.plate_pattern,
             "--frames", shot.frame_range, "--key", f"{shot.first_frame}={key}", "--levels", LEVELS, "--no-progress",
             "--out", out, *extra]
     so, se = io.StringIO(), io.StringIO()

@@ -71,6 +71,19 @@ def test_a_view_is_the_same_performance_from_a_camera_turned_about_the_head(shot
     assert a.shape == b.shape and float(np.abs(a - b).mean()) > 0.01  # another picture of the face
 
 
+def test_the_views_camera_files_are_off_together_as_a_rig(shot):
+    """view_calibration "rig" (the default): the camera files are wrong, but the views' relative pose is true."""
+    def pose(cf: CameraFile) -> np.ndarray:
+        return np.asarray(cf.base["world_from_camera"], dtype=np.float64)
+
+    v = shot.views["left"]
+    true_rel = np.linalg.inv(pose(shot.camera_true)) @ pose(v.camera_true)
+    file_rel = np.linalg.inv(pose(shot.camera)) @ pose(v.camera)
+    np.testing.assert_allclose(file_rel, true_rel, atol=1e-9)
+    assert np.abs(pose(v.camera) - pose(v.camera_true)).max() > 1e-3  # but the files are off
+    assert v.camera.base["focal_length_mm"] == shot.camera.base["focal_length_mm"]
+
+
 def test_the_main_view_does_not_depend_on_the_other_views(shot, tmp_path):
     from primitex.synth.shot import make_shot
 

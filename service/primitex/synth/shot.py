@@ -114,7 +114,8 @@ def make_shot(out_dir: str | Path, rig: Rig | str | Path | None = None, n_frames
               flat: bool = False, plate_dtype: str | None = None, head_speed_deg: float | None = None,
               lighting: str = "drift", plate_bits: int | None = None, jaw_open: float | None = None,
               distortion: Distortion | dict[str, Any] | None = None, lens_supersample: int = 2,
-              views: Sequence[tuple[str, float]] | None = None, animate: Sequence[str] = ()) -> Shot:
+              views: Sequence[tuple[str, float]] | None = None, animate: Sequence[str] = (),
+              view_calibration: str = "rig") -> Shot:
     """Render a synthetic shot into `out_dir` (see the module docstring for the files) and return it.
 
     `progress`: a callable (frames done, total), or True for a tqdm bar. `flat`: unlit plates (the albedo
@@ -134,9 +135,11 @@ def make_shot(out_dir: str | Path, rig: Rig | str | Path | None = None, n_frames
     one without are the same shot through two lenses.
 
     `views`: more cameras of the same performance under the same lights, as (name, yaw in degrees): each is
-    the shot's true camera turned that far about the vertical through the face, with its own calibration
-    error, and goes into views/NAME/ (an entry ("main", 0) stands for the shot's own camera). The main
-    view's files and random draws do not depend on it.
+    the shot's true camera turned that far about the vertical through the face and goes into views/NAME/
+    (an entry ("main", 0) stands for the shot's own camera). `view_calibration` "rig": the views' camera
+    files are off together, as a calibrated rig's are (the main camera's error moves the whole rig, the
+    focal error is the same); "independent": each view's file has its own error. The main view's files and
+    random draws do not depend on either.
 
     `animate`: expression controls that move in any case, besides the `n_moving` drawn ones (their curves
     drawn apart, so the rest of the shot is the one without them).
@@ -168,8 +171,11 @@ def make_shot(out_dir: str | Path, rig: Rig | str | Path | None = None, n_frames
     moving, truth = _motion(rig_obj, n_frames, n_moving, rigid_motion, rng, head_speed_deg, jaw_open,
                             _animate_index(rig_obj, animate), seed)
     lights = _lights(cam_true, n_frames, light_drift, rng, lighting)
+    if view_calibration not in ("rig", "independent"):
+        raise ValueError(f"view_calibration must be 'rig' or 'independent', got {view_calibration!r}")
     shot_views, view_cams, view_calib = _make_views(root, rig_obj, cam_true, true_file, extra, ext, frames,
-                                                    focal_error, position_error_m, rotation_error_deg, seed)
+                                                    focal_error, position_error_m, rotation_error_deg, seed,
+                                                    (cam_file, calib) if view_calibration == "rig" else None)
 
     camera_path, camera_true_path = root / "camera.json", root / "camera_true.json"
     cam_file.save(camera_path)
@@ -243,7 +249,8 @@ def make_shot(out_dir: str | Path, rig: Rig | str | Path | None = None, n_frames
                      "plate_dtype": plate_dtype or "float32", "head_speed_deg": head_speed_deg,
                      "lighting": lighting, "plate_bits": plate_bits, "jaw_open": jaw_open,
                      "distortion": cam_true.distortion.to_dict() if cam_true.distortion is not None else None,
-                     "lens_supersample": lens_supersample, "animate": list(animate)},
+                     "lens_supersample": lens_supersample, "animate": list(animate),
+                     "view_calibration": view_calibration},
         "timing_s": {"total": time.perf_counter() - t_start, "render": t_render},
     }
     if shot_views:
@@ -277,9 +284,10 @@ def _extra_views(views: Sequence[tuple[str, float]] | None) -> list[tuple[str, f
 
 def _make_views(root: Path, rig: Rig, cam_true: Camera, true_file: CameraFile, extra: list[tuple[str, float]],
                 ext: str, frames: list[int], focal_error: float, position_error_m: float,
-                rotation_error_deg: float, seed: int
+                rotation_error_deg: float, seed: int, rig_error: tuple[CameraFile, dict[str, Any]] | None = None
                 ) -> tuple[dict[str, ShotView], list[Camera], dict[str, dict[str, Any]]]:
-    """The other views' cameras (true and perturbed, saved under views/NAME/) and plate paths."""
+    """The other views' cameras (true and perturbed, saved under views/NAME/) and plate paths; `rig_error`
+    (the main camera's file and error): the views' files are off as the main one is, moved with it."""
     out: dict[str, ShotView] = {}
     cams: list[Camera] = []
     calibs: dict[str, dict[str, Any]] = {}
@@ -294,8 +302,16 @@ def _make_views(root: Path, rig: Rig, cam_true: Camera, true_file: CameraFile, e
         d = dict(true_file.base)
         d["world_from_camera"] = m.tolist()
         vtrue = CameraFile(d)
-        vcam, calib = _perturb_camera(vtrue, focal_error, position_error_m, rotation_error_deg,
-                                      np.random.default_rng([seed, i + 1]))
+        if rig_error is not None:  # the main camera's error moves the whole rig: D = perturbed @ true^-1
+            main_file, main_calib = rig_error
+            moved = np.asarray(main_file.base["world_from_camera"], dtype=np.float64)
+            delta = moved @ np.linalg.inv(np.asarray(true_file.base["world_from_camera"], dtype=np.float64))
+            dv = dict(main_file.base)
+            dv["world_from_camera"] = (delta @ m).tolist()
+            vcam, calib = CameraFile(dv), {**main_calib, "with_rig": True}
+        else:
+            vcam, calib = _perturb_camera(vtrue, focal_error, position_error_m, rotation_error_deg,
+                                          np.random.default_rng([seed, i + 1]))
         cam_path, true_path = folder / "camera.json", folder / "camera_true.json"
         vcam.save(cam_path)
         vtrue.save(true_path)
