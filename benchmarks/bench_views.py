@@ -16,6 +16,7 @@ from the main view alone and from both views, and scored against the truth:
 
     python benchmarks/bench_views.py [--seeds 0 1] [--frames 8] [--yaw 40] [--rig auto|head|ict]
         [--speed 1.5] [--resolution 1280x720] [--true-camera] [--view-calibration rig|independent]
+        [--focal-error 0.03] [--position-error-mm 5] [--rotation-error-deg 0.5]
         [--json out.json]
 """
 
@@ -102,6 +103,9 @@ def main() -> int:
     ap.add_argument("--true-camera", action="store_true", help="track through the true cameras and keys")
     ap.add_argument("--view-calibration", choices=("rig", "independent"), default="rig",
                     help="the camera files off together as a calibrated rig's (default) or each on its own")
+    ap.add_argument("--focal-error", type=float, default=0.03, help="the camera files' focal error (0.03: 3%%)")
+    ap.add_argument("--position-error-mm", type=float, default=5.0)
+    ap.add_argument("--rotation-error-deg", type=float, default=0.5)
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
     rig_arg: Any = None
@@ -112,7 +116,9 @@ def main() -> int:
         print(f"no ICT rig at {ICT}", file=sys.stderr)
         return 2
     w, h = (int(v) for v in args.resolution.split("x"))
-    cal = "TRUE cameras and keys" if args.true_camera else f"camera files off ({args.view_calibration})"
+    cal = "TRUE cameras and keys" if args.true_camera else (
+        f"camera files off ({args.view_calibration}: {100 * args.focal_error:g}%, {args.position_error_mm:g} mm, "
+        f"{args.rotation_error_deg:g} deg)")
     print(f"renderer: {renderer_name()}; rig: {rig_name}; {args.frames} frames at {w}x{h}; second view at "
           f"{args.yaw:g} deg; {cal}", flush=True)
     rows: list[dict[str, Any]] = []
@@ -120,8 +126,9 @@ def main() -> int:
         for seed in args.seeds:
             shot = make_shot(Path(tmp) / f"seed{seed}", rig=rig_arg, n_frames=args.frames, resolution=(w, h),
                              n_moving=12, head_speed_deg=args.speed, lighting="world-key", light_drift=0.0,
-                             noise_sigma=0.005, plate_bits=8, jaw_open=0.8, focal_error=0.03,
-                             position_error_m=0.005, rotation_error_deg=0.5, seed=seed,
+                             noise_sigma=0.005, plate_bits=8, jaw_open=0.8, focal_error=args.focal_error,
+                             position_error_m=args.position_error_mm / 1000.0,
+                             rotation_error_deg=args.rotation_error_deg, seed=seed,
                              views=[("main", 0.0), ("side", args.yaw)], animate=weak_of(rig_arg),
                              view_calibration=args.view_calibration)
             ends = [shot.frames[0], shot.frames[-1]]
