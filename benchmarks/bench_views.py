@@ -5,8 +5,9 @@ a key light fixed in the world, 12 animated expression controls and the jaw open
 controls below animated too, 8-bit sRGB plates with noise 0.005, the camera files off by 3% in focal
 length, 5 mm and 0.5 degrees), rendered from the main camera and from a second one turned 40 degrees about
 the head. The camera files are off together, as a calibrated rig's are (--view-calibration independent:
-each on its own). The keys (first and last frame) are posed through the main camera. Each seed is tracked
-from the main view alone and from both views, and scored against the truth:
+each on its own). The keys (first and last frame) are posed through the main camera (with two views:
+lined up best through both). Each seed is tracked from the main view alone and from both views, and scored
+against the truth:
 
 - RMSE of the controls one view sees weakly in depth (jawForward, mouthPucker, mouthFunnel, cheekPuff_L/R,
   or those of them the rig has);
@@ -38,7 +39,7 @@ from primitex.solve.evaluate import accuracy
 from primitex.solve.settings import SolveSettings
 from primitex.solve.track import ShotTracker
 from primitex.solve.views import View
-from primitex.synth.shot import Shot, key_through_camera, make_shot
+from primitex.synth.shot import Shot, key_through_camera, key_through_cameras, make_shot
 
 ICT = Path(__file__).resolve().parents[1].parent / "shared" / "assets" / "ict-face" / "ict_face.glb"
 DEPTH_WEAK = ("jawForward", "mouthPucker", "mouthFunnel", "cheekPuff_L", "cheekPuff_R", "cheekPuff")
@@ -132,11 +133,16 @@ def main() -> int:
                              views=[("main", 0.0), ("side", args.yaw)], animate=weak_of(rig_arg),
                              view_calibration=args.view_calibration)
             ends = [shot.frames[0], shot.frames[-1]]
-            if args.true_camera:
-                keys = {f: shot.truth[f] for f in ends}
-            else:
-                keys = {f: key_through_camera(shot.rig, shot.truth[f], shot.camera, shot.camera_true, f) for f in ends}
+            side = shot.views["side"]
+            pairs = [(shot.camera, shot.camera_true), (side.camera, side.camera_true)]
             for n in (1, 2):
+                if args.true_camera:
+                    keys = {f: shot.truth[f] for f in ends}
+                elif n == 1:
+                    keys = {f: key_through_camera(shot.rig, shot.truth[f], shot.camera, shot.camera_true, f)
+                            for f in ends}
+                else:  # keyed with both views in sight: the head lined up best in both
+                    keys = {f: key_through_cameras(shot.rig, shot.truth[f], pairs, f) for f in ends}
                 r = track_case(shot, views_of(shot, n, args.true_camera), keys, SolveSettings())
                 r.update(seed=seed, views=n, rig=rig_name)
                 rows.append(r)

@@ -84,6 +84,24 @@ def test_the_views_camera_files_are_off_together_as_a_rig(shot):
     assert v.camera.base["focal_length_mm"] == shot.camera.base["focal_length_mm"]
 
 
+def test_a_key_through_several_cameras_lines_up_best_in_all_of_them(shot):
+    from primitex.synth.shot import key_through_camera, key_through_cameras
+
+    f, th = shot.frames[0], shot.truth[shot.frames[0]]
+    v = shot.views["left"]
+    pairs = [(shot.camera, shot.camera_true), (v.camera, v.camera_true)]
+
+    def misfit(key: np.ndarray) -> float:  # mean pixel distance over both views
+        return float(np.mean([np.linalg.norm(cam.camera(f).project(shot.rig.deform(key))[0]
+                                             - true.camera(f).project(shot.rig.deform(th))[0], axis=1).mean()
+                              for cam, true in pairs]))
+
+    np.testing.assert_allclose(key_through_cameras(shot.rig, th, [(c, c) for _, c in pairs], f), th, atol=1e-6)
+    both = key_through_cameras(shot.rig, th, pairs, f)
+    main = key_through_camera(shot.rig, th, shot.camera, shot.camera_true, f)
+    assert misfit(both) < misfit(main) and misfit(both) < misfit(th)
+
+
 def test_the_main_view_does_not_depend_on_the_other_views(shot, tmp_path):
     from primitex.synth.shot import make_shot
 

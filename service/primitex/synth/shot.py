@@ -407,6 +407,32 @@ def key_through_camera(rig: Rig, theta: np.ndarray, camera: CameraFile, camera_t
     return out
 
 
+def key_through_cameras(rig: Rig, theta: np.ndarray, pairs: Sequence[tuple[CameraFile, CameraFile]],
+                        frame: int | None = None) -> np.ndarray:
+    """`key_through_camera` for several views at once: the rigid controls that line the mesh up best (least
+    squares over every view's pixels) through each (camera, camera_true) pair, as an artist keys with all
+    the views in sight."""
+    from scipy.optimize import least_squares
+
+    rigid = np.flatnonzero(rig.is_rigid())
+    if rigid.size == 0:
+        return np.asarray(theta, dtype=np.float64).copy()
+    mesh = rig.deform(theta)
+    targets = [true.camera(frame).project(mesh)[0] for _, true in pairs]
+    cams = [cam.camera(frame) for cam, _ in pairs]
+
+    def residual(x: np.ndarray) -> np.ndarray:
+        th = np.array(theta, dtype=np.float64)
+        th[rigid] = x
+        v = rig.deform(th)
+        return np.concatenate([(cam.project(v)[0] - t).ravel() for cam, t in zip(cams, targets, strict=True)])
+
+    sol = least_squares(residual, np.asarray(theta, dtype=np.float64)[rigid], method="lm", x_scale="jac")
+    out = np.array(theta, dtype=np.float64)
+    out[rigid] = sol.x
+    return out
+
+
 def load_albedo(shot: Shot) -> np.ndarray:
     """The albedo a shot was rendered with, (H, W, 3) float32."""
     return read_image(shot.albedo_path)[..., :3]
