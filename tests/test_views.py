@@ -1,0 +1,289 @@
+"""Several views in one solve: synthetic views of one performance, the summed metric and bad view inputs."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from primitex.camera import CameraFile
+from primitex.plates import PlateSequence
+from primitex.solve.level import SolveSettings
+from primitex.solve.track import ShotTracker, TrackError
+from primitex.solve.views import View
+
+LEVELS = (128, 256)
+
+
+@pytest.fixture(scope="module")
+def shot(tmp_path_factory, gl_ctx):
+    from primitex.synth.shot import make_shot
+
+    return make_shot(tmp_path_factory.mktemp("views"), n_frames=4, resolution=(480, 270), albedo_size=512,
+                     noise_sigma=0.005, light_drift=0.1, seed=3, views=[("main", 0.0), ("left", 40.0)])
+
+
+def settings(**kw) -> SolveSettings:
+    return replace(SolveSettings(levels=LEVELS, max_texels=20000, ftol=1e-4, xtol=1e-4, max_nfev=30,
+                                 solver="cpu"), **kw)
+
+
+def plates(pattern: str, frames: list[int]) -> PlateSequence:
+    return PlateSequence(pattern, frames)
+
+
+def main_tracker(shot, **kw) -> ShotTracker:
+    return ShotTracker(shot.rig, shot.camera_true, plates(shot.plate_pattern, shot.frames), settings(), **kw)
+
+
+def left_view(shot, weight: float = 1.0) -> View:
+    v = shot.views["left"]
+    return View("left", v.camera_true, plates(v.plate_pattern, shot.frames), weight)
+
+
+def track(tr: ShotTracker, shot) -> dict[int, np.ndarray]:
+    try:
+        return tr.track(shot.frames, {shot.frames[0]: shot.truth[shot.frames[0]]}).frames
+    finally:
+        tr.release()
+
+
+# ---- synthetic views -----------------------------------------------------------------------------------
+def test_a_view_is_the_same_performance_from_a_camera_turned_about_the_head(shot):
+    from primitex.synth.shot import load_shot
+
+    main, left = shot.camera_true.camera(), shot.views["left"].camera_true.camera()
+    # the optical axes seen from above (the turn is about the vertical; the camera may look a little down)
+    axis = [-np.asarray(c.world_from_camera)[[0, 2], 2] for c in (main, left)]
+    angle = np.degrees(np.arctan2(axis[0][0], axis[0][1]) - np.arctan2(axis[1][0], axis[1][1]))
+    assert abs(angle) == pytest.approx(40.0, abs=0.01)
+    # the face's centre projects near the middle of both views' frames
+    v = shot.rig.deform(shot.truth[shot.frames[0]])
+    for cam in (main, left):
+        px, _ = cam.project(v.mean(0, keepdims=True))
+        assert abs(px[0, 0] - cam.width / 2) < 0.25 * cam.width and abs(px[0, 1] - cam.height / 2) < 0.25 * cam.height
+    again = load_shot(shot.root)
+    assert list(again.views) == ["left"] and again.views["left"].yaw_deg == 40.0
+    assert again.views["left"].plates == shot.views["left"].plates
+    a = PlateSequence(shot.plate_pattern, shot.frames).read_rgb(shot.frames[0])
+    b = PlateSequence(shot.views["left"].plate_pattern, shot.frames).read_rgb(shot.frames[0])
+    assert a.shape == b.shape and float(np.abs(a - b).mean()) > 0.01  # another picture of the face
+
+
+def test_the_views_camera_files_are_off_together_as_a_rig(shot):
+    """view_calibration "rig" (the default): the camera files are wrong, but the views' relative pose is true."""
+    def pose(cf: CameraFile) -> np.ndarray:
+        return np.asarray(cf.base["world_from_camera"], dtype=np.float64)
+
+    v = shot.views["left"]
+    true_rel = np.linalg.inv(pose(shot.camera_true)) @ pose(v.camera_true)
+    file_rel = np.linalg.inv(pose(shot.camera)) @ pose(v.camera)
+    np.testing.assert_allclose(file_rel, true_rel, atol=1e-9)
+    assert np.abs(pose(v.camera) - pose(v.camera_true)).max() > 1e-3  # but the files are off
+    assert v.camera.base["focal_length_mm"] == shot.camera.base["focal_length_mm"]
+
+
+def test_a_key_through_several_cameras_lines_up_best_in_all_of_them(shot):
+    from primitex.synth.shot import key_through_camera, key_through_cameras
+
+    f, th = shot.frames[0], shot.truth[shot.frames[0]]
+    v = shot.views["left"]
+    pairs = [(shot.camera, shot.camera_true), (v.camera, v.camera_true)]
+
+    def misfit(key: np.ndarray) -> float:  # mean pixel distance over both views
+        return float(np.mean([np.linalg.norm(cam.camera(f).project(shot.rig.deform(key))[0]
+                                             - true.camera(f).project(shot.rig.deform(th))[0], axis=1).mean()
+                              for cam, true in pairs]))
+
+    np.testing.assert_allclose(key_through_cameras(shot.rig, th, [(c, c) for _, c in pairs], f), th, atol=1e-6)
+    both = key_through_cameras(shot.rig, th, pairs, f)
+    main = key_through_camera(shot.rig, th, shot.camera, shot.camera_true, f)
+    assert misfit(both) < misfit(main) and misfit(both) < misfit(th)
+
+
+def test_the_main_view_does_not_depend_on_the_other_views(shot, tmp_path):
+    from primitex.synth.shot import make_shot
+
+    alone = make_shot(tmp_path / "alone", n_frames=4, resolution=(480, 270), albedo_size=512, noise_sigma=0.005,
+                      light_drift=0.1, seed=3)
+    assert not alone.views and not (alone.root / "views").exists()
+    assert alone.camera.to_dict() == shot.camera.to_dict() and alone.camera_true.to_dict() == shot.camera_true.to_dict()
+    for f in alone.frames:
+        a = PlateSequence(alone.plate_pattern, alone.frames).read_rgb(f)
+        b = PlateSequence(shot.plate_pattern, shot.frames).read_rgb(f)
+        np.testing.assert_array_equal(a, b)
+
+
+def test_animate_moves_the_controls_named_and_leaves_the_rest_of_the_shot(shot, tmp_path):
+    from primitex.synth.shot import make_shot
+
+    names = [n for n in ("mouthPucker", "cheekPuff") if n not in shot.moving]
+    assert names, "the fixture's shot moves both already"
+    moved = make_shot(tmp_path / "moved", n_frames=4, resolution=(160, 90), albedo_size=128, noise_sigma=0.005,
+                      light_drift=0.1, seed=3, animate=names)
+    idx = [shot.rig.param_names.index(n) for n in names]
+    rest = [j for j in range(shot.rig.n_params) if j not in idx]
+    for f in shot.frames:
+        np.testing.assert_array_equal(moved.truth[f][rest], shot.truth[f][rest])
+    span = np.ptp(np.array([moved.truth[f][idx] for f in shot.frames]), axis=0)
+    assert np.all(span > 0.01) and set(names) <= set(moved.moving)
+    with pytest.raises(ValueError, match="no control 'nope'"):
+        make_shot(tmp_path / "bad", n_frames=1, resolution=(160, 90), albedo_size=128, animate=["nope"])
+
+
+# ---- the summed metric -----------------------------------------------------------------------------------
+def test_a_second_view_of_weight_zero_gives_the_single_view_answers(shot):
+    single = track(main_tracker(shot), shot)
+    both = track(main_tracker(shot, extra_views=[left_view(shot, weight=0.0)]), shot)
+    for f in shot.frames:
+        np.testing.assert_array_equal(both[f], single[f])
+
+
+def test_two_identical_views_of_half_weight_give_the_single_view_answers(shot):
+    single = track(main_tracker(shot), shot)
+    same = View("copy", shot.camera_true, plates(shot.plate_pattern, shot.frames), 0.5)
+    tr = main_tracker(shot, extra_views=[same], weight=0.5)
+    assert tr.several_views
+    halves = track(tr, shot)
+    span = shot.rig.upper - shot.rig.lower
+    for f in shot.frames:
+        assert float(np.max(np.abs(halves[f] - single[f]) / span)) < 1e-5, f
+
+
+def test_two_views_forty_degrees_apart_track_the_shot(shot):
+    """Two views: as accurate as one, and the head's depth (translate_z), which one view sees weakly, better."""
+    from primitex.solve.evaluate import accuracy
+
+    tr = ShotTracker.from_views(shot.rig, [View("main", shot.camera_true, plates(shot.plate_pattern, shot.frames)),
+                                           left_view(shot)], settings())
+    res = tr.track(shot.frames, {shot.frames[0]: shot.truth[shot.frames[0]]})
+    tr.release()
+    acc = accuracy(shot.rig, res.frames, shot.truth, shot.camera_true, skip={shot.frames[0]})
+    assert acc["control_rmse"] < 0.05 and acc["vertex_error_px_mean"] < 0.5, acc
+    for f in shot.frames[1:]:
+        assert set(res.stats[f]["cost"]) == {"128", "256"} and not res.stats[f]["warnings"]
+    one = accuracy(shot.rig, track(main_tracker(shot), shot), shot.truth, shot.camera_true, skip={shot.frames[0]})
+    depth = "translate_z (mm)"
+    assert acc["rigid_rmse"][depth] < 0.5 * one["rigid_rmse"][depth], (acc["rigid_rmse"], one["rigid_rmse"])
+
+
+def test_every_view_checks_the_keys_against_its_plates(shot):
+    key = {shot.frames[0]: shot.truth[shot.frames[0]]}
+    tr = main_tracker(shot, extra_views=[left_view(shot)])
+    try:
+        checks = tr.prepare_keys(key)
+        assert checks[shot.frames[0]]["ok"] and not tr.key_warnings, tr.key_warnings
+    finally:
+        tr.release()
+    # the left camera 2 cm off to its side: the key lands off the face in that view only
+    v = shot.views["left"]
+    moved = v.camera_true.to_dict()
+    m = np.array(moved["world_from_camera"], dtype=np.float64)
+    m[:3, 3] += 0.02 * m[:3, 0]
+    moved["world_from_camera"] = m.tolist()
+    off = View("left", CameraFile.from_dict(moved), plates(v.plate_pattern, shot.frames))
+    tr = main_tracker(shot, extra_views=[off])
+    try:
+        checks = tr.prepare_keys(key)
+        assert checks[shot.frames[0]]["ok"]  # the result's key check is the main view's
+        assert len(tr.key_warnings) == 1 and tr.key_warnings[0].startswith(f"view 'left': key {shot.frames[0]}")
+    finally:
+        tr.release()
+
+
+# ---- bad input -------------------------------------------------------------------------------------------
+def test_views_that_cannot_be_solved_together_are_named(shot):
+    v = shot.views["left"]
+    short = View("left", v.camera_true, plates(v.plate_pattern, shot.frames[:-1]))
+    with pytest.raises(TrackError, match=r"view 'left'.*frame numbers differ.*missing 1004"):
+        main_tracker(shot, extra_views=[short])
+    with pytest.raises(TrackError, match="used more than once: main"):
+        main_tracker(shot, extra_views=[replace(left_view(shot), name="main")])
+    with pytest.raises(TrackError, match=r"view 'left': the weight must be a finite number >= 0"):
+        main_tracker(shot, extra_views=[left_view(shot, weight=-1.0)])
+    with pytest.raises(TrackError, match="first view's weight must be above 0"):
+        main_tracker(shot, weight=0.0)
+    with pytest.raises(TrackError, match="refine-keys"):
+        ShotTracker(shot.rig, shot.camera_true, plates(shot.plate_pattern, shot.frames),
+                    settings(refine_keys=True), extra_views=[left_view(shot)])
+
+
+# ---- command line ----------------------------------------------------------------------------------------
+def run_cli(argv: list) -> tuple[int, str, str]:
+    """`primitex` in-process with stdout and stderr captured."""
+    import contextlib
+    import io
+
+    from primitex.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        rc = main([str(a) for a in argv])
+    return rc, out.getvalue(), err.getvalue()
+
+
+def cli_argv(shot, out, *views) -> list:
+    argv = ["track", "--rig", shot.rig_path, "--frames", shot.frame_range, "--levels", "128,256", "--out", out,
+            "--key", f"{shot.first_frame}={shot.key_path}", "--no-progress"]
+    for cam, pattern in views:
+        argv += ["--camera", cam, "--plates", pattern]
+    return argv
+
+
+def test_track_takes_repeated_camera_and_plates_as_views(shot, tmp_path):
+    import json
+
+    from primitex.solve.evaluate import accuracy
+
+    left = shot.views["left"]
+    views = [(shot.camera_true_path, shot.plate_pattern), (left.camera_true_path, left.plate_pattern)]
+    out = tmp_path / "two.json"
+    rc, so, se = run_cli(cli_argv(shot, out, *views))
+    assert rc == 0, se
+    doc = json.loads(out.read_text())
+    frames = {int(f): shot.rig.params_from_dict(v) for f, v in doc["frames"].items()}
+    assert sorted(frames) == shot.frames
+    acc = accuracy(shot.rig, frames, shot.truth, shot.camera_true, skip={shot.frames[0]})
+    assert acc["control_rmse"] < 0.05 and acc["vertex_error_px_mean"] < 0.5, acc
+    # the second view at weight 0 is the first view alone
+    one, zero = tmp_path / "one.json", tmp_path / "zero.json"
+    assert run_cli(cli_argv(shot, one, views[0]))[0] == 0
+    assert run_cli([*cli_argv(shot, zero, *views), "--view-weight", "1", "--view-weight", "0"])[0] == 0
+    assert json.loads(one.read_text())["frames"] == json.loads(zero.read_text())["frames"]
+
+
+def test_track_names_views_it_cannot_pair(shot, tmp_path):
+    left = shot.views["left"]
+    argv = cli_argv(shot, tmp_path / "r.json", (shot.camera_true_path, shot.plate_pattern))
+    rc, _, se = run_cli([*argv, "--camera", left.camera_true_path])
+    assert rc == 2 and "--camera is given 2 time(s) but --plates 1" in se, se
+    two = cli_argv(shot, tmp_path / "r.json", (shot.camera_true_path, shot.plate_pattern),
+                   (left.camera_true_path, left.plate_pattern))
+    rc, _, se = run_cli([*two, "--view-weight", "1"])
+    assert rc == 2 and "--view-weight is given 1 time(s) for 2 view(s)" in se, se
+    rc, _, se = run_cli([*two, "--view-weight", "1", "--view-weight", "-1"])
+    assert rc == 2 and "--view-weight -1.0 (view 2)" in se, se
+    rc, _, se = run_cli([*two, "--refine-keys"])
+    assert rc == 2 and "--refine-keys" in se and "several" in se, se
+    # a view whose plates miss a frame of --frames is named before any solve
+    missing = cli_argv(shot, tmp_path / "r.json", (shot.camera_true_path, shot.plate_pattern),
+                       (left.camera_true_path, str(tmp_path / "nothing.####.exr")))
+    rc, _, se = run_cli(missing)
+    assert rc == 2 and "nothing." in se, se
+    assert not (tmp_path / "r.json").exists()
+
+
+def test_demo_tracks_two_views(gl_ctx, tmp_path):
+    import json
+
+    out = tmp_path / "demo"
+    rc, so, se = run_cli(["demo", "--quick", "--views", "2", "--out", out, "--frames", 3, "--size", "320x180",
+                          "--levels", "64,128"])
+    assert rc == 0, se
+    assert "2 views" in so and "control RMSE" in so
+    assert (out / "shot" / "views" / "left" / "camera.json").is_file()
+    doc = json.loads((out / "result.json").read_text())
+    assert sorted(map(int, doc["frames"])) == [1001, 1002, 1003]
+    rc, _, se = run_cli(["demo", "--quick", "--views", "5", "--out", tmp_path / "no"])
+    assert rc == 2 and "--views 5" in se
