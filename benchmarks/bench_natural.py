@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import tempfile
 import time
 from dataclasses import fields, replace
@@ -37,6 +36,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from rigs import pick_rig
 
 from primitex.gl.context import renderer_name
 from primitex.plates import PlateSequence
@@ -44,8 +44,6 @@ from primitex.solve.evaluate import accuracy
 from primitex.solve.settings import SolveSettings
 from primitex.solve.track import ShotTracker
 from primitex.synth.shot import Shot, key_through_camera, load_shot, make_shot
-
-ICT = Path(__file__).resolve().parents[1].parent / "shared" / "assets" / "ict-face" / "ict_face.glb"
 
 
 def parse_variant(text: str) -> tuple[str, dict[str, Any]]:
@@ -134,13 +132,10 @@ def main() -> int:
     ap.add_argument("--json", type=Path)
     ap.add_argument("--keep", type=Path, help="keep the shots in this folder (default: a temporary one)")
     args = ap.parse_args()
-    rig_arg: Any = None
-    rig_name = "head"
-    if args.rig in ("auto", "ict") and ICT.exists():
-        rig_arg, rig_name = ICT, "ict"
-    elif args.rig == "ict":
-        print(f"no ICT rig at {ICT}", file=sys.stderr)
+    picked = pick_rig(args.rig)
+    if picked is None:
         return 2
+    rig_arg, rig_name = picked
     w, h = (int(v) for v in args.resolution.split("x"))
     variants = [] if args.no_default else [("default", {})]
     variants += [parse_variant(v) for v in args.variant]

@@ -25,13 +25,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from rigs import pick_rig
 
 from primitex.gl.context import renderer_name
 from primitex.plates import PlateSequence
@@ -41,7 +41,6 @@ from primitex.solve.track import ShotTracker
 from primitex.solve.views import View
 from primitex.synth.shot import Shot, key_through_camera, key_through_cameras, make_shot
 
-ICT = Path(__file__).resolve().parents[1].parent / "shared" / "assets" / "ict-face" / "ict_face.glb"
 DEPTH_WEAK = ("jawForward", "mouthPucker", "mouthFunnel", "cheekPuff_L", "cheekPuff_R", "cheekPuff")
 DEPTH = "translate_z (mm)"
 
@@ -109,13 +108,10 @@ def main() -> int:
     ap.add_argument("--rotation-error-deg", type=float, default=0.5)
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
-    rig_arg: Any = None
-    rig_name = "head"
-    if args.rig in ("auto", "ict") and ICT.exists():
-        rig_arg, rig_name = ICT, "ict"
-    elif args.rig == "ict":
-        print(f"no ICT rig at {ICT}", file=sys.stderr)
+    picked = pick_rig(args.rig)
+    if picked is None:
         return 2
+    rig_arg, rig_name = picked
     w, h = (int(v) for v in args.resolution.split("x"))
     cal = "TRUE cameras and keys" if args.true_camera else (
         f"camera files off ({args.view_calibration}: {100 * args.focal_error:g}%, {args.position_error_mm:g} mm, "
