@@ -223,9 +223,9 @@ class LevelSolver:
         self.prior = prior
         # where the directions the plate hardly constrains are held (the segment's key); None: the prior
         self.hold = hold
-        self._weak: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # (cols, R in theta units, target)
-        # the relative temporal pull on the expression controls: (cols, diagonal in theta units, target)
-        self._smooth: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        # the quadratic pulls set at the level's first evaluation (hold_weak_directions): the smooth pull and the
+        # weak-direction prior, each (cols, R in theta units, target); cost (theta - target)^T R (theta - target)
+        self._pulls: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
         self.span = np.maximum(rig.upper - rig.lower, MIN_SPAN)
         self.weights = data.weights  # the texel weights of the cost: the mask's, times the robust weights if on
         self.sigma: list[np.ndarray] = []
@@ -370,24 +370,14 @@ class LevelSolver:
             ne.jtj[np.diag_indices(len(cols))] += weight * inv2
             ne.jtr += weight * d * inv2
             ne.cost += float(weight * np.sum(d * d * inv2))
-        if self._smooth is not None and np.array_equal(self._smooth[0], cols):
-            self._add_smooth_prior(ne, theta)
-        if self._weak is not None and np.array_equal(self._weak[0], cols):
-            self._add_weak_prior(ne, theta)
+        for pull in self._pulls:
+            if np.array_equal(pull[0], cols):
+                self._add_pull(ne, theta, pull)
 
-    def _add_smooth_prior(self, ne: NormalEquations, theta: np.ndarray) -> None:
-        """The relative temporal pull's cost, J^T J and J^T r terms at theta (set by hold_weak_directions)."""
-        assert self._smooth is not None
-        cols, diag, target = self._smooth
-        d = np.asarray(theta, dtype=np.float64)[cols] - target
-        ne.jtj[np.diag_indices(len(cols))] += diag
-        ne.jtr += diag * d
-        ne.cost += float(np.sum(diag * d * d))
-
-    def _add_weak_prior(self, ne: NormalEquations, theta: np.ndarray) -> None:
-        """The weak-direction prior's cost, J^T J and J^T r terms at theta (set by hold_weak_directions)."""
-        assert self._weak is not None
-        cols, r, target = self._weak
+    @staticmethod
+    def _add_pull(ne: NormalEquations, theta: np.ndarray, pull: tuple[np.ndarray, np.ndarray, np.ndarray]) -> None:
+        """A quadratic pull's cost, J^T J and J^T r terms at theta (the pulls hold_weak_directions sets)."""
+        cols, r, target = pull
         d = np.asarray(theta, dtype=np.float64)[cols] - target
         ne.jtj += r
         ne.jtr += r @ d
@@ -409,7 +399,7 @@ class LevelSolver:
         towards the previous frame's (the prior), smooth_weight x that median in scaled units."""
         s = self.settings
         target_src = self.hold if self.hold is not None else self.prior
-        self._weak = self._smooth = None
+        self._pulls = []
         smooth = s.smooth_weight > 0 and self.prior is not None
         if (s.weak_weight <= 0 or target_src is None) and not smooth or ne.jtj.shape != (len(cols), len(cols)):
             return
@@ -427,8 +417,9 @@ class LevelSolver:
             assert self.prior is not None
             diag = np.zeros(len(cols))
             diag[blend] = s.smooth_weight * ref / scale**2
-            self._smooth = (np.asarray(cols).copy(), diag, np.asarray(self.prior, dtype=np.float64)[cols].copy())
-            self._add_smooth_prior(ne, theta)
+            self._pulls.append((np.asarray(cols).copy(), np.diag(diag),
+                                np.asarray(self.prior, dtype=np.float64)[cols].copy()))
+            self._add_pull(ne, theta, self._pulls[-1])
         if s.weak_weight <= 0 or target_src is None:
             return
         evals, evecs = np.linalg.eigh(0.5 * (h + h.T))
@@ -441,8 +432,8 @@ class LevelSolver:
         r[np.ix_(blend, blend)] = r_x / np.outer(scale, scale)
         target = np.asarray(theta, dtype=np.float64)[cols].copy()
         target[blend] = np.asarray(target_src, dtype=np.float64)[cols][blend]
-        self._weak = (np.asarray(cols).copy(), r, target)
-        self._add_weak_prior(ne, theta)
+        self._pulls.append((np.asarray(cols).copy(), r, target))
+        self._add_pull(ne, theta, self._pulls[-1])
         self.weak_directions = int(weak.sum())
 
     # ---- LM ------------------------------------------------------------------------------------------
