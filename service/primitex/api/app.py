@@ -35,6 +35,7 @@ from .scheduler import Scheduler
 from .security import ApiError, BodyLimitMiddleware, Roots, TokenMiddleware, short_error
 from .sessions import Sessions
 from .store import Store
+from .view_routes import router as view_router
 
 log = logging.getLogger("primitex.api")
 
@@ -157,6 +158,7 @@ def create_app(config: ServiceConfig | None = None) -> FastAPI:
         return get_swagger_ui_html(openapi_url=url, title=f"{app.title} - Swagger UI")
 
     app.include_router(router)
+    app.include_router(view_router)
     from .. import web
 
     if hasattr(web, "install"):

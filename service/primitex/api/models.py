@@ -167,3 +167,28 @@ class FrameOut(BaseModel):
 
 class ErrorOut(BaseModel):
     detail: str
+
+
+# ---- views (several cameras) ----------------------------------------------------------------------------
+class ViewPut(Strict):
+    """PUT /v1/sessions/{sid}/views/{view} as JSON: a view's camera and plates by reference, and its weight."""
+
+    camera_path: Annotated[str, Field(min_length=1, max_length=4096, description="absolute path of the view's "
+                                      "camera JSON, under an allowed root")] | None = None
+    plates: PlatesReference | None = None
+    weight: Number | None = Field(default=None, description="the view's weight in the cost (>= 0; default 1; "
+                                  "0 leaves it out of the solve)")
+
+
+class ViewOut(BaseModel):
+    """One view of a session (main is the session's own camera and plates)."""
+
+    name: str
+    weight: float
+    camera: CameraInfo | None = None
+    plates: PlatesInfo
+    mask: bool
+
+
+class ViewList(BaseModel):
+    views: list[ViewOut]

@@ -21,6 +21,7 @@ from .files import sha256_text
 from .security import ApiError
 from .sessions import Sessions, canonical, check_settings
 from .store import Store, iso_of, now_iso
+from .views import solve_views
 
 log = logging.getLogger("primitex.api.scheduler")
 MAX_RETRIES = 2  # a segment whose worker dies (kill -9, OOM) is sent again this often, from its committed frames
@@ -33,11 +34,15 @@ def public_solve(doc: dict[str, Any]) -> dict[str, Any]:
     return {k: doc.get(k) for k in PUBLIC_SOLVE}
 
 
-def segment_basis(seg: dict[str, Any], keys: dict[int, dict[str, float]]) -> str:
-    """Fingerprint of what a segment's frames are solved from: its kind and its keys' frames and values."""
-    return sha256_text([canonical({"left": seg.get("left"), "right": seg.get("right"),
-                                   "keys": {str(k): keys[k] for k in (seg.get("left"), seg.get("right"))
-                                            if k is not None}})])[:16]
+def segment_basis(seg: dict[str, Any], keys: dict[int, dict[str, float]],
+                  views: dict[str, Any] | None = None) -> str:
+    """Fingerprint of what a segment's frames are solved from: its kind and its keys' frames and values, and
+    with several views their cameras, plates and weights (frames solved from other views are solved again)."""
+    what = {"left": seg.get("left"), "right": seg.get("right"),
+            "keys": {str(k): keys[k] for k in (seg.get("left"), seg.get("right")) if k is not None}}
+    if views:
+        what["views"] = views
+    return sha256_text([canonical(what)])[:16]
 
 
 def kept_frames(seg: dict[str, Any], known: dict[int, Any]) -> list[int]:
@@ -128,17 +133,23 @@ class Scheduler:
             # set the level rule themselves
             merged.setdefault("min_texel_px", 0.0)
         check_settings(merged)
+        main_weight, views = solve_views(doc)  # every view's plates have main's frames (400 naming one that differs)
+        if merged.get("refine_keys") and (main_weight != 1.0 or any(v["weight"] > 0 for v in views)):
+            raise ApiError(400, "refine_keys refines one camera: it does not take several views yet (remove the "
+                           "other views or set refine_keys false)")
         spec = ShotSpec.from_dict({"rig": doc["rig"]["path"], "camera": doc["camera"]["path"],
                                    "plates": plates["pattern"], "frames": plate_frames,
                                    "colorspace": plates.get("colorspace"), "layer": plates.get("layer"),
-                                   "mask": doc.get("mask"),
+                                   "mask": doc.get("mask"), "weight": main_weight, "views": views,
                                    "lock": list(lock), "settings": merged})
+        # a single-view session's basis is what it always was (its frames stay kept)
+        views_basis = {"weight": main_weight, "views": views} if views or main_weight != 1.0 else None
         try:
             segments = [s.to_dict() for s in split_shot(frames, list(keys))]
         except TrackError as exc:
             raise ApiError(400, str(exc)) from None
         plan = [{"segment": s, "keys": {str(k): keys[k] for k in (s["left"], s["right"]) if k is not None},
-                 "basis": segment_basis(s, keys)} for s in segments]
+                 "basis": segment_basis(s, keys, views_basis)} for s in segments]
         total = sum(len(s["frames"]) for s in segments)
         with self.sessions.locked(sid), self._lock:
             active = [s for s in self.store.solves(sid) if s["state"] in ("queued", "running")]

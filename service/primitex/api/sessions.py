@@ -21,6 +21,8 @@ from ..rig.model import Rig
 from .files import UploadTooLarge, commit_temp, copy_stream_atomic, fsync_dir, remove_tree, sha256_file, sha256_text
 from .security import ApiError, Roots, check_rig_refs
 from .store import Store, now_iso
+from .view_inputs import MAIN, need_inputs, with_inputs
+from .view_inputs import what as in_view
 
 RIG_EXTS = (".glb", ".gltf", ".json", ".obj")
 FILE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,199}$")
@@ -372,54 +374,68 @@ class Sessions:
         self.forget(sid)
 
     # ---- plates ---------------------------------------------------------------------------------------
-    def plate_path(self, sid: str, frame: int, ext: str) -> Path:
-        """Where an uploaded plate of `frame` is kept."""
-        return self.store.session_dir(sid) / "plates" / f"plate.{frame:04d}.{ext.lower()}"
+    def view_dir(self, sid: str, view: str | None = None) -> Path:
+        """The folder of a view's uploaded files: the session's own for main, `views/NAME/` for the others."""
+        folder = self.store.session_dir(sid)
+        return folder if view is None or view == MAIN else folder / "views" / view
 
-    def plate_unchanged(self, row: dict[str, Any], frame: int, ext: str, sha: str, layer: str | None = None) -> bool:
-        """Whether the session already holds exactly these bytes (same SHA-256, extension and layer) as `frame`'s
-        plate."""
-        plates = row["doc"].get("plates") or {}
+    def plate_path(self, sid: str, frame: int, ext: str, view: str | None = None) -> Path:
+        """Where an uploaded plate of `frame` is kept (of the view `view`; None: main)."""
+        return self.view_dir(sid, view) / "plates" / f"plate.{frame:04d}.{ext.lower()}"
+
+    def plate_unchanged(self, row: dict[str, Any], frame: int, ext: str, sha: str, layer: str | None = None,
+                        view: str | None = None) -> bool:
+        """Whether the session (its view `view`) already holds exactly these bytes (same SHA-256, extension and
+        layer) as `frame`'s plate."""
+        plates = (need_inputs(row["doc"], view).get("plates")) or {}
         return (plates.get("source") == "upload" and plates.get("ext") == ext.lower()
                 and plates.get("layer") == layer
                 and (plates.get("sha") or {}).get(str(frame)) == sha and frame in (plates.get("frames") or [])
-                and self.plate_path(row["id"], frame, ext).is_file())
+                and self.plate_path(row["id"], frame, ext, view).is_file())
 
     def put_plate(self, row: dict[str, Any], frame: int, ext: str, tmp: Path, sha: str,
-                  layer: str | None = None) -> bool:
-        """Commit one uploaded plate (a fsynced temp file); True when it changed. Checks format, resolution and
-        that it holds the colour channels of `layer` (multi-layer EXRs) or plain R, G, B."""
+                  layer: str | None = None, view: str | None = None) -> bool:
+        """Commit one uploaded plate (a fsynced temp file) of the view `view` (None: main); True when it changed.
+        Checks format, resolution and that it holds the colour channels of `layer` (multi-layer EXRs) or plain
+        R, G, B."""
         from ..plates import PlateError, PlateLayerError, check_plate
 
         sid, doc = row["id"], row["doc"]
+        inputs = need_inputs(doc, view)
+        if not inputs.get("camera"):
+            raise ApiError(400, in_view(view, f"plate {frame}: the view has no camera yet: give it one first"))
         ext = ext.lower()
-        plates = doc.get("plates") or None
+        plates = inputs.get("plates") or None
         if plates is not None and plates.get("source") == "reference":
-            raise ApiError(409, "this session's plates are referenced from shared storage; uploads cannot be mixed in")
+            raise ApiError(409, in_view(view, "this session's plates are referenced from shared storage; uploads "
+                                        "cannot be mixed in"))
         if plates is not None and plates.get("ext") not in (None, ext):
-            raise ApiError(400, f"plate {frame}: extension .{ext} differs from the session's .{plates['ext']} plates")
+            raise ApiError(400, in_view(view, f"plate {frame}: extension .{ext} differs from the session's "
+                                              f".{plates['ext']} plates"))
         others = [f for f in (plates or {}).get("frames") or [] if f != frame]
         if others and (plates or {}).get("layer") != layer:
-            raise ApiError(400, f"plate {frame}: layer {layer!r} differs from the session's other plates' "
-                           f"({plates.get('layer')!r}): upload them all with one layer")
+            raise ApiError(400, in_view(view, f"plate {frame}: layer {layer!r} differs from the session's other "
+                                        f"plates' ({plates.get('layer')!r}): upload them all with one layer"))
         try:
             # every pixel, as the solve reads it: a NaN (or a layer that is not there) is refused now, not at solve time
             w, h = check_plate(tmp, layer)
         except PlateError as exc:
             if "NaN or infinite" in str(exc) or isinstance(exc, PlateLayerError):
-                raise ApiError(400, f"plate {frame}: {exc}") from None
-            raise ApiError(400, f"plate {frame}: not an image OpenImageIO can read ({_no_tmp(exc, tmp)})") from None
+                raise ApiError(400, in_view(view, f"plate {frame}: {exc}")) from None
+            raise ApiError(400, in_view(view, f"plate {frame}: not an image OpenImageIO can read "
+                                     f"({_no_tmp(exc, tmp)})")) from None
         except (OSError, RuntimeError, ValueError) as exc:
-            raise ApiError(400, f"plate {frame}: not an image OpenImageIO can read ({_no_tmp(exc, tmp)})") from None
+            raise ApiError(400, in_view(view, f"plate {frame}: not an image OpenImageIO can read "
+                                     f"({_no_tmp(exc, tmp)})")) from None
         res = [int(w), int(h)]
-        want = (plates or {}).get("resolution") or doc["camera"]["resolution"]
+        want = (plates or {}).get("resolution") or inputs["camera"]["resolution"]
         if res != list(want):
             where = "the session's other plates" if plates and plates.get("resolution") else "the camera"
-            raise ApiError(400, f"plate {frame} is {w}x{h} but {where} say{'s' if where == 'the camera' else ''} "
-                           f"{want[0]}x{want[1]}")
-        folder = self.store.session_dir(sid) / "plates"
-        path = self.plate_path(sid, frame, ext)
-        if self.plate_unchanged(row, frame, ext, sha):
+            raise ApiError(400, in_view(view, f"plate {frame} is {w}x{h} but {where} "
+                                     f"say{'s' if where == 'the camera' else ''} {want[0]}x{want[1]}"))
+        folder = self.view_dir(sid, view) / "plates"
+        path = self.plate_path(sid, frame, ext, view)
+        if self.plate_unchanged(row, frame, ext, sha, layer, view):
             tmp.unlink(missing_ok=True)
             return False
         plates = dict(plates or {"source": "upload", "pattern": str(folder / f"plate.####.{ext}"), "frames": [],
@@ -428,7 +444,7 @@ class Sessions:
         plates["frames"] = sorted(set(plates["frames"]) | {frame})
         plates["sha"] = {**plates.get("sha", {}), str(frame): sha}
         plates["resolution"] = res
-        doc = {**doc, "plates": plates}
+        doc = with_inputs(doc, view, plates=plates)
         # the file and its row change together: if the row cannot be written (a full disk), the old file comes back
         backup = path.with_name(f".{path.name}.old{os.getpid()}") if path.exists() else None
         if backup is not None:
@@ -437,7 +453,7 @@ class Sessions:
             commit_temp(tmp, path)
             with self.store.transaction() as tx:
                 tx.update_session_doc(sid, doc)
-                tx.event(sid, "session.updated", {"what": "plates", "frame": frame})
+                tx.event(sid, "session.updated", {"what": "plates", "frame": frame, **_view_field(view)})
         except BaseException:
             if backup is not None:
                 os.replace(backup, path)
@@ -451,45 +467,58 @@ class Sessions:
         return True
 
     def reference_plates(self, row: dict[str, Any], pattern: str, frames_spec: str, colorspace: str | None,
-                         layer: str | None = None) -> None:
-        """Point the session at a plate pattern on shared storage; every frame must exist and be readable."""
+                         layer: str | None = None, view: str | None = None) -> None:
+        """Point the session (its view `view`; None: main) at a plate pattern on shared storage; every frame must
+        exist and be readable."""
+        sid, doc = row["id"], row["doc"]
+        inputs = need_inputs(doc, view)
+        if not inputs.get("camera"):
+            raise ApiError(400, in_view(view, "plates: the view has no camera yet: give it one first"))
+        plates = self.check_plate_reference(pattern, frames_spec, colorspace, layer, inputs["camera"]["resolution"],
+                                            view)
+        with self.store.transaction() as tx:
+            tx.update_session_doc(sid, with_inputs(doc, view, plates=plates))
+            tx.event(sid, "session.updated", {"what": "plates", **_view_field(view)})
+
+    def check_plate_reference(self, pattern: str, frames_spec: str, colorspace: str | None, layer: str | None,
+                              resolution: Sequence[int], view: str | None = None) -> dict[str, Any]:
+        """The plates doc of a referenced pattern, every frame checked (under the allowed roots, readable, of
+        the camera's `resolution`); 400/403 naming the problem."""
         from ..plates import PlateError, PlateSequence, parse_frames
 
-        sid, doc = row["id"], row["doc"]
+        def bad(text: str) -> ApiError:
+            return ApiError(400, in_view(view, text))
+
         try:
             frames = parse_frames(frames_spec)
         except PlateError as exc:
-            raise ApiError(400, f"frames: {exc}") from None
+            raise bad(f"frames: {exc}") from None
         if not frames:
-            raise ApiError(400, f"frames {frames_spec!r} names no frame")
+            raise bad(f"frames {frames_spec!r} names no frame")
         pat = Path(pattern)
-        folder = self.roots.check(pat.parent, "pattern folder")
+        folder = self.roots.check(pat.parent, in_view(view, "pattern folder"))
         if not folder.is_dir():
-            raise ApiError(400, f"pattern folder {str(pat.parent)!r} is not a folder")
+            raise bad(f"pattern folder {str(pat.parent)!r} is not a folder")
         try:
             seq = PlateSequence(folder / pat.name, frames, colorspace, roots=self.roots.roots, layer=layer)
         except PlateError as exc:
-            raise ApiError(400, f"pattern: {exc}") from None
+            raise bad(f"pattern: {exc}") from None
         if seq.literal:
-            raise ApiError(400, f"pattern {pattern!r} has no frame token (####, %04d or @)")
+            raise bad(f"pattern {pattern!r} has no frame token (####, %04d or @)")
         for f in frames:
             p = seq.path(f)
             if p.exists() and not p.resolve().is_relative_to(folder):
-                self.roots.check(p, f"plate of frame {f}")
+                self.roots.check(p, in_view(view, f"plate of frame {f}"))
         try:
             seq.check()
             w, h = seq.resolution
         except PlateError as exc:
-            raise ApiError(400, f"plates: {exc}") from None
-        cam = doc["camera"]["resolution"]
-        if [w, h] != list(cam):
-            raise ApiError(400, f"plates are {w}x{h} but the camera says {cam[0]}x{cam[1]}")
-        plates = {"source": "reference", "pattern": str(folder / pat.name), "frames": frames,
-                  "ext": pat.suffix.lstrip(".").lower(), "resolution": [w, h], "colorspace": colorspace, "sha": {},
-                  "layer": layer}
-        with self.store.transaction() as tx:
-            tx.update_session_doc(sid, {**doc, "plates": plates})
-            tx.event(sid, "session.updated", {"what": "plates"})
+            raise bad(f"plates: {exc}") from None
+        if [w, h] != list(resolution):
+            raise bad(f"plates are {w}x{h} but the camera says {resolution[0]}x{resolution[1]}")
+        return {"source": "reference", "pattern": str(folder / pat.name), "frames": frames,
+                "ext": pat.suffix.lstrip(".").lower(), "resolution": [w, h], "colorspace": colorspace, "sha": {},
+                "layer": layer}
 
     # ---- keys and mask --------------------------------------------------------------------------------
     def put_key(self, row: dict[str, Any], frame: int, params: dict[str, float]) -> dict[str, float]:
@@ -522,9 +551,10 @@ class Sessions:
                 raise ApiError(404, f"frame {frame} has no key")
             tx.event(row["id"], "session.updated", {"what": "key", "frame": frame})
 
-    def mask_unchanged(self, row: dict[str, Any], ext: str, sha: str) -> bool:
-        """Whether the session's mask is already exactly these bytes (same SHA-256) with this extension."""
-        current = row["doc"].get("mask")
+    def mask_unchanged(self, row: dict[str, Any], ext: str, sha: str, view: str | None = None) -> bool:
+        """Whether the session's (its view's) mask is already exactly these bytes (same SHA-256) with this
+        extension."""
+        current = need_inputs(row["doc"], view).get("mask")
         if not current:
             return False
         path = Path(current)
@@ -533,11 +563,13 @@ class Sessions:
         except OSError:
             return False
 
-    def put_mask(self, row: dict[str, Any], ext: str, tmp: Path) -> None:
-        """Check a mask (image or mask JSON without image files) against the rig, then keep it."""
+    def put_mask(self, row: dict[str, Any], ext: str, tmp: Path, view: str | None = None) -> None:
+        """Check a mask (image or mask JSON without image files) against the rig, then keep it (as the view
+        `view`'s; None: the session's)."""
         from ..masks import MaskError, TextureMask
 
         sid, doc = row["id"], row["doc"]
+        need_inputs(doc, view)
         ext = ext.lower()
         staged = tmp.with_name(f"{tmp.name}.{ext}")
         os.replace(tmp, staged)
@@ -546,32 +578,40 @@ class Sessions:
                 try:
                     mdoc = json.loads(staged.read_text())
                 except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-                    raise ApiError(400, f"mask JSON is not valid JSON ({exc})") from None
+                    raise ApiError(400, in_view(view, f"mask JSON is not valid JSON ({exc})")) from None
                 regions = mdoc.get("regions") if isinstance(mdoc, dict) else None
                 if isinstance(regions, list) and any(isinstance(r, dict) and "image" in r for r in regions):
-                    raise ApiError(400, "mask JSON: 'image' regions cannot be uploaded (they name files); upload the "
-                                   "image itself as the mask")
+                    raise ApiError(400, in_view(view, "mask JSON: 'image' regions cannot be uploaded (they name "
+                                                "files); upload the image itself as the mask"))
             try:
                 TextureMask.load(staged, self.rig(sid, doc))
             except (MaskError, ValueError, OSError, RuntimeError) as exc:
-                raise ApiError(400, f"mask: {exc}") from None
-            path = self.store.session_dir(sid) / f"mask.{ext}"
-            for old in self.store.session_dir(sid).glob("mask.*"):
+                raise ApiError(400, in_view(view, f"mask: {exc}")) from None
+            folder = self.view_dir(sid, view)
+            folder.mkdir(parents=True, exist_ok=True)
+            path = folder / f"mask.{ext}"
+            for old in folder.glob("mask.*"):
                 if old != path:
                     old.unlink(missing_ok=True)
             commit_temp(staged, path)
         finally:
             staged.unlink(missing_ok=True)
         with self.store.transaction() as tx:
-            tx.update_session_doc(sid, {**doc, "mask": str(path)})
-            tx.event(sid, "session.updated", {"what": "mask"})
+            tx.update_session_doc(sid, with_inputs(doc, view, mask=str(path)))
+            tx.event(sid, "session.updated", {"what": "mask", **_view_field(view)})
 
-    def delete_mask(self, row: dict[str, Any]) -> None:
-        """Remove the mask; 404 when there is none."""
+    def delete_mask(self, row: dict[str, Any], view: str | None = None) -> None:
+        """Remove the mask (of the view `view`; None: the session's); 404 when there is none."""
         sid, doc = row["id"], row["doc"]
-        if not doc.get("mask"):
-            raise ApiError(404, "the session has no mask")
-        Path(doc["mask"]).unlink(missing_ok=True)
+        inputs = need_inputs(doc, view)
+        if not inputs.get("mask"):
+            raise ApiError(404, in_view(view, "no mask") if view not in (None, MAIN) else "the session has no mask")
+        Path(inputs["mask"]).unlink(missing_ok=True)
         with self.store.transaction() as tx:
-            tx.update_session_doc(sid, {**doc, "mask": None})
-            tx.event(sid, "session.updated", {"what": "mask"})
+            tx.update_session_doc(sid, with_inputs(doc, view, mask=None))
+            tx.event(sid, "session.updated", {"what": "mask", **_view_field(view)})
+
+
+def _view_field(view: str | None) -> dict[str, str]:
+    """The `view` field of a session.updated event (none for main, so single-view events stay as they were)."""
+    return {} if view is None or view == MAIN else {"view": view}

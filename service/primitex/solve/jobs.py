@@ -133,6 +133,26 @@ def settings_from_dict(d: Mapping[str, Any] | None) -> SolveSettings:
 
 
 @dataclass(frozen=True)
+class ViewSpec:
+    """One more camera's view of a shot (solve.views.View) as paths: its camera file, plate pattern (the shot's
+    frames), weight and texture-space mask."""
+
+    name: str
+    camera: str
+    plates: str
+    colorspace: str | None = None
+    layer: str | None = None
+    weight: float = 1.0
+    mask: str | None = None
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> ViewSpec:
+        """A view from plain data (`asdict`'s)."""
+        return cls(str(d["name"]), str(d["camera"]), str(d["plates"]), d.get("colorspace"), d.get("layer"),
+                   float(d.get("weight", 1.0)), d.get("mask"))
+
+
+@dataclass(frozen=True)
 class ShotSpec:
     """Everything a worker needs to solve segments of one shot, as paths and plain values."""
 
@@ -146,6 +166,8 @@ class ShotSpec:
     settings: tuple[tuple[str, Any], ...] = field(default_factory=tuple)  # SolveSettings overrides
     roots: tuple[str, ...] = ()  # every file is opened confined under these (primitex.confine); () = unconfined
     layer: str | None = None  # the plates' layer (multi-layer EXRs: "diffuse" for diffuse.R...), None = plain RGB
+    weight: float = 1.0  # the main view's weight in the cost (the camera and plates above are view "main")
+    views: tuple[ViewSpec, ...] = ()  # the other cameras' views, in the order their costs are summed
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON data."""
@@ -154,6 +176,7 @@ class ShotSpec:
         d["lock"] = list(self.lock)
         d["roots"] = list(self.roots)
         d["settings"] = {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.settings}
+        d["views"] = [asdict(v) for v in self.views]
         return d
 
     @classmethod
@@ -164,7 +187,8 @@ class ShotSpec:
         return cls(str(d["rig"]), str(d["camera"]), str(d["plates"]), tuple(int(f) for f in d["frames"]),
                    d.get("colorspace"), d.get("mask"), tuple(d.get("lock") or ()),
                    tuple(sorted((k, tuple(v) if isinstance(v, list) else v) for k, v in settings.items())),
-                   tuple(str(r) for r in d.get("roots") or ()), d.get("layer"))
+                   tuple(str(r) for r in d.get("roots") or ()), d.get("layer"), float(d.get("weight", 1.0)),
+                   tuple(ViewSpec.from_dict(v) for v in d.get("views") or ()))
 
     def solve_settings(self) -> SolveSettings:
         """The SolveSettings this spec names."""
@@ -236,6 +260,7 @@ def _make_tracker(spec: ShotSpec) -> ShotTracker:
     from ..plates import PlateSequence
     from ..rig import load_rig
     from .track import ShotTracker
+    from .views import View
 
     holder: dict[str, ShotTracker] = {}
     with confine.confined(spec.roots or None):
@@ -243,7 +268,13 @@ def _make_tracker(spec: ShotSpec) -> ShotTracker:
         cameras = CameraFile.load(spec.camera)
         plates = PlateSequence(spec.plates, list(spec.frames), spec.colorspace, layer=spec.layer)
         mask = mask_function(Path(spec.mask), rig, lambda: holder["t"]) if spec.mask else None
-    tracker = ShotTracker(rig, cameras, plates, spec.solve_settings(), mask=mask, locked=tuple(spec.lock))
+        # a view's mask is over the rig's UV raster, the same for every view's projector: the main tracker's serves
+        views = [View(v.name, CameraFile.load(v.camera), PlateSequence(v.plates, list(spec.frames), v.colorspace,
+                                                                        layer=v.layer), v.weight,
+                      (mask_function(Path(v.mask), rig, lambda: holder["t"]) if v.mask else None))
+                 for v in spec.views]
+    tracker = ShotTracker(rig, cameras, plates, spec.solve_settings(), mask=mask, locked=tuple(spec.lock),
+                          extra_views=views, weight=spec.weight)
     holder["t"] = tracker
     return tracker
 
