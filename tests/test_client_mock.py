@@ -38,6 +38,7 @@ class Fake:
         self.fail_solve = False
         self.expose_sha = True
         self.stream_connections: list[dict[str, str]] = []
+        self.with_views = True  # False: a server from before views (GET .../views is a 404)
 
     # -- state helpers --
     def session(self, ref: str) -> dict[str, Any]:
@@ -157,6 +158,8 @@ class Fake:
                 return httpx.Response(204)
             return httpx.Response(200, json=self.view(s))
         what = rest[0]
+        if what == "views" and self.with_views:
+            return self.views_route(request, s, rest[1:])
         if what == "plates" and m == "PUT":
             body = request.read()
             digest = hashlib.sha256(body).hexdigest()
@@ -223,6 +226,76 @@ class Fake:
                                              "stats": {str(f): ({"key": True} if f in s["keys"] else {"cost": {}})
                                                        for f in sorted(frames)}})
         return httpx.Response(404, json={"detail": f"no route {m} {path}"})
+
+    def view_doc(self, s: dict[str, Any], name: str) -> dict[str, Any]:
+        if name == "main":
+            frames = sorted(s["plates"])
+            return {"name": "main", "weight": s.get("weight", 1.0),
+                    "camera": {"source": "upload", "path": "/x/camera.json", "resolution": [320, 180]},
+                    "plates": {"source": "upload", "pattern": "/x/plate.####.exr", "layer": None, "colorspace": None,
+                               "frames": pc.format_frames(frames) if frames else None, "count": len(frames)},
+                    "mask": False}
+        v = s["views"][name]
+        frames = sorted(v["plates"])
+        ref = v.get("ref") or {}
+        return {"name": name, "weight": v["weight"],
+                "camera": {"source": "reference" if ref else "upload", "path": ref.get("camera", f"/x/{name}.json"),
+                           "resolution": [320, 180]},
+                "plates": {"source": ("reference" if ref else "upload") if frames else None,
+                           "pattern": ref.get("pattern"), "layer": None, "colorspace": ref.get("colorspace"),
+                           "frames": pc.format_frames(frames) if frames else None, "count": len(frames)},
+                "mask": v["mask"]}
+
+    def views_route(self, request: httpx.Request, s: dict[str, Any], rest: list[str]) -> httpx.Response:
+        """docs/api.md "Views", as far as the client uses it."""
+        m = request.method
+        views = s.setdefault("views", {})
+        if not rest:
+            return httpx.Response(200, json={"views": [self.view_doc(s, n) for n in ["main", *views]]})
+        name, sub = rest[0], rest[1:]
+        known = name == "main" or name in views
+        if m == "GET" and not sub:
+            if not known:
+                return httpx.Response(404, json={"detail": f"no view {name!r}"})
+            return httpx.Response(200, json=self.view_doc(s, name))
+        if m == "GET" and sub == ["plates"]:
+            return httpx.Response(200, json={"source": "upload", "frames": sorted(views[name]["plates"]),
+                                             "sha256": {str(k): v for k, v in views[name]["plates"].items()}})
+        body = request.read()
+        if self.active(s) and not (sub and sub[0] == "plates" and views[name]["plates"].get(int(sub[1])) ==
+                                   hashlib.sha256(body).hexdigest()):
+            return httpx.Response(409, json={"detail": f"view {name!r}: a solve of this session is queued or running"})
+        self.bodies.append(body)
+        if m == "PUT" and not sub:
+            doc = json.loads(body)
+            if name == "main":
+                s["weight"] = doc["weight"]
+                return httpx.Response(200, json=self.view_doc(s, name))
+            if not known and "camera_path" not in doc:
+                return httpx.Response(400, json={"detail": f"view {name!r} has no camera"})
+            v = views.setdefault(name, {"weight": 1.0, "plates": {}, "mask": False})
+            if "camera_path" in doc:
+                v["ref"] = {**v.get("ref", {}), "camera": doc["camera_path"]}
+            if "plates" in doc:
+                v["ref"] = {**v.get("ref", {}), "pattern": doc["plates"]["pattern"],
+                            "colorspace": doc["plates"].get("colorspace")}
+                v["plates"] = {f: "ref" for f in frame_list(doc["plates"]["frames"])}
+            if "weight" in doc:
+                v["weight"] = doc["weight"]
+            return httpx.Response(200, json=self.view_doc(s, name))
+        if m == "PUT" and sub == ["camera"]:
+            views.setdefault(name, {"weight": 1.0, "plates": {}, "mask": False})["camera"] = body
+            return httpx.Response(200, json=self.view_doc(s, name))
+        if m == "PUT" and sub[0] == "plates":
+            views[name]["plates"][int(sub[1])] = hashlib.sha256(body).hexdigest()
+            return httpx.Response(200, json=self.view_doc(s, name))
+        if m == "PUT" and sub == ["mask"]:
+            views[name]["mask"] = True
+            return httpx.Response(200, json=self.view_doc(s, name))
+        if m == "DELETE" and not sub:
+            views.pop(name)
+            return httpx.Response(204)
+        return httpx.Response(404, json={"detail": f"no route {m} {request.url.path}"})
 
     def create(self, request: httpx.Request) -> httpx.Response:
         ctype = request.headers.get("content-type", "")
@@ -901,3 +974,121 @@ def test_cli_interrupt_exit_code(run_cli, fake: Fake, tmp_path: Path) -> None:
     fake.tick_hook = hook
     code, _, err = run_cli(*_solve_args(tmp_path))
     assert code == cli.EXIT_INTERRUPTED and "interrupted" in err
+
+
+# ---- views (several cameras) ---------------------------------------------------------------------------------
+def _witness(tmp: Path, frames: range = range(1001, 1006)) -> dict[str, Path]:
+    """A second camera's files (contents fake)."""
+    (tmp / "witness").mkdir(exist_ok=True)
+    for f in frames:
+        (tmp / "witness" / f"plate.{f:04d}.exr").write_bytes(f"witness {f}".encode() * 10)
+    (tmp / "witness.json").write_text(json.dumps({"resolution": [320, 180]}))
+    return {"camera": tmp / "witness.json", "plates": tmp / "witness" / "plate.####.exr"}
+
+
+def _view_requests(fake: Fake) -> list[tuple[str, str]]:
+    return [(m, p.split("/views/", 1)[1]) for m, p, _ in fake.log if "/views/" in p and m != "GET"]
+
+
+def test_add_view_uploads_once_and_views_lists_it(client: pc.Client, fake: Fake, tmp_path: Path) -> None:
+    s = _ready(client, tmp_path)
+    w = _witness(tmp_path)
+    info = s.add_view("left", camera=w["camera"], plates=w["plates"], frames="1001-1005", weight=0.5)
+    assert isinstance(info, pc.ViewInfo) and info.name == "left" and info.weight == 0.5
+    assert info.plates["count"] == 5
+    sent = _view_requests(fake)
+    assert sent == [("PUT", "left/camera"), *(("PUT", f"left/plates/{f}") for f in range(1001, 1006)),
+                    ("PUT", "left")]
+    assert fake.bodies[-7] == w["camera"].read_bytes()
+    assert json.loads(fake.bodies[-1]) == {"weight": 0.5}
+    assert [(v.name, v.weight) for v in s.views()] == [("main", 1.0), ("left", 0.5)]
+
+    fake.log.clear()
+    s.add_view("left", camera=w["camera"], plates=w["plates"], frames="1001-1005", weight=0.5)
+    assert _view_requests(fake) == [("PUT", "left/camera")]  # unchanged plates and weight are not sent again
+    s.add_view("main", weight=2)
+    assert s.views()[0].weight == 2.0
+    s.delete_view("left")
+    assert [v.name for v in s.views()] == ["main"]
+
+
+def test_add_view_by_reference_sends_one_body(client: pc.Client, fake: Fake, tmp_path: Path) -> None:
+    s = _ready(client, tmp_path)
+    w = _witness(tmp_path)
+    s.add_view("left", camera=w["camera"], plates=w["plates"], frames=range(1001, 1006), reference=True,
+               colorspace="ACEScg")
+    assert _view_requests(fake) == [("PUT", "left")]
+    body = json.loads(fake.bodies[-1])
+    assert body == {"camera_path": str(w["camera"].resolve()),
+                    "plates": {"pattern": str(w["plates"].resolve()), "frames": "1001-1005",
+                               "colorspace": "ACEScg", "layer": None}}
+    fake.log.clear()
+    s.add_view("left", camera=w["camera"], plates=w["plates"], frames=range(1001, 1006), reference=True,
+               colorspace="ACEScg")
+    assert _view_requests(fake) == []  # the server references exactly these already
+
+
+def test_add_view_checks_before_sending(client: pc.Client, fake: Fake, tmp_path: Path) -> None:
+    s = _ready(client, tmp_path)
+    w = _witness(tmp_path)
+    fake.log.clear()
+    for kwargs, text in (({"name": "a.b"}, "view name"), ({"name": "left", "weight": -1.0}, "weight"),
+                         ({"name": "left", "weight": float("nan")}, "weight"), ({"name": "new"}, "camera="),
+                         ({"name": "main", "camera": w["camera"]}, "main"),
+                         ({"name": "left", "camera": tmp_path / "nope.json"}, "not found"),
+                         ({"name": "left", "camera": w["camera"], "plates": w["plates"]}, "frames=")):
+        with pytest.raises(pc.InputError, match=text):
+            s.add_view(**kwargs)
+    assert _view_requests(fake) == []
+
+
+def test_cli_solve_with_two_cameras(run_cli, fake: Fake, tmp_path: Path) -> None:
+    """`--camera A --plates A --camera B --plates B --view-weight 1 --view-weight 0.3`: the second pair becomes
+    view2 (as in primitex track) with its plates and weight; a re-run sends nothing again."""
+    w = _witness(tmp_path)
+    args = [*_solve_args(tmp_path), "--camera", str(w["camera"]), "--plates", str(w["plates"]),
+            "--view-weight", "1", "--view-weight", "0.3"]
+    code, out, err = run_cli(*args)
+    assert code == 0, err
+    s = fake.session("shot010")
+    assert list(s["views"]) == ["view2"] and s["views"]["view2"]["weight"] == 0.3
+    assert sorted(s["views"]["view2"]["plates"]) == list(range(1001, 1006))
+    assert s["views"]["view2"]["camera"] == w["camera"].read_bytes()
+    assert any(line.startswith("primitex: view view2:") and "weight 0.3" in line for line in out), out
+    posted = [i for i, (m, p, _) in enumerate(fake.log) if m == "POST" and p.endswith("/solves")]
+    last_view = max(i for i, (m, p, _) in enumerate(fake.log) if "/views/" in p and m == "PUT")
+    assert posted and last_view < posted[0]  # the views are in place before the solve is sent
+
+    fake.log.clear()
+    code, out, err = run_cli(*args)
+    assert code == 0, err
+    assert _view_requests(fake) == [("PUT", "view2/camera")]  # the same bytes: the server keeps them as they are
+
+
+def test_cli_views_bad_arguments_send_nothing(run_cli, fake: Fake, tmp_path: Path) -> None:
+    w = _witness(tmp_path)
+    base = _solve_args(tmp_path)
+    for extra, text in ((["--camera", str(w["camera"])], "--plates"),
+                        (["--camera", str(w["camera"]), "--plates", str(w["plates"]), "--view-weight", "1"],
+                         "--view-weight"),
+                        (["--camera", str(w["camera"]), "--plates", str(w["plates"]), "--view-weight", "1",
+                          "--view-weight", "-1"], ">= 0")):
+        code, _, err = run_cli(*base, *extra)
+        assert code == cli.EXIT_BAD_INPUT and text in err, err
+    assert fake.log == []
+
+
+def test_cli_refuses_a_view_it_does_not_name(run_cli, fake: Fake, tmp_path: Path) -> None:
+    """A session holding a view the command line does not name would solve it too: exit 2, nothing solved."""
+    w = _witness(tmp_path)
+    assert run_cli(*_solve_args(tmp_path), "--camera", str(w["camera"]), "--plates", str(w["plates"]))[0] == 0
+    solves = len(fake.session("shot010")["solves"])
+    code, _, err = run_cli(*_solve_args(tmp_path))
+    assert code == cli.EXIT_BAD_INPUT and "view2" in err, err
+    assert len(fake.session("shot010")["solves"]) == solves
+
+
+def test_cli_one_camera_against_a_server_without_views(run_cli, fake: Fake, tmp_path: Path) -> None:
+    fake.with_views = False
+    code, _, err = run_cli(*_solve_args(tmp_path))
+    assert code == 0, err

@@ -31,7 +31,7 @@ from ._errors import (
     ValidationError,
 )
 from ._frames import format_frames, parse_frames, plate_path
-from ._models import Event, FrameResult, Health, Progress, SessionInfo, SolveInfo
+from ._models import Event, FrameResult, Health, Progress, SessionInfo, SolveInfo, ViewInfo
 from ._retry import NO_RETRY, Retry
 from ._session import RESULT_FORMATS, Session, SolveRun, subset_result
 from ._stream import EventStream, SSEMessage, parse_sse
@@ -41,6 +41,6 @@ __all__ = [
     "ConflictError", "ConnectionFailed", "Event", "EventStream", "FrameResult", "Health", "InputError",
     "NameTakenError", "NotFoundError", "PayloadTooLargeError", "PermissionDeniedError", "PrimitexError", "Progress",
     "ProtocolError", "Retry", "SSEMessage", "ServerError", "ServiceUnavailableError", "Session", "SessionInfo",
-    "SolveCancelled", "SolveFailed", "SolveInfo", "SolveRun", "ValidationError", "__version__", "format_frames",
-    "parse_frames", "parse_sse", "plate_path", "subset_result",
+    "SolveCancelled", "SolveFailed", "SolveInfo", "SolveRun", "ValidationError", "ViewInfo", "__version__",
+    "format_frames", "parse_frames", "parse_sse", "plate_path", "subset_result",
 ]

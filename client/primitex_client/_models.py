@@ -186,3 +186,22 @@ def _finest(by_level: Any) -> float | None:
         key = list(by_level)[-1]
     v = by_level[key]
     return float(v) if isinstance(v, int | float) else None
+
+
+@dataclass(frozen=True)
+class ViewInfo:
+    """A View object: one camera's view of a session (main: the session's own camera and plates)."""
+
+    name: str
+    weight: float = 1.0
+    camera: dict[str, Any] | None = None  # source, path, resolution
+    plates: dict[str, Any] = field(default_factory=dict)  # source, pattern, layer, frames (a range string), count
+    mask: bool = False
+    raw: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ViewInfo:
+        """Parse a View object."""
+        cam, plates = d.get("camera"), d.get("plates")
+        return cls(str(_need(d, "name", "view")), float(d.get("weight", 1.0)), cam if isinstance(cam, dict) else None,
+                   plates if isinstance(plates, dict) else {}, bool(d.get("mask")), d)

@@ -16,7 +16,7 @@ from urllib.parse import quote
 
 from ._errors import APIError, ConflictError, InputError, NotFoundError, ProtocolError, SolveCancelled, SolveFailed
 from ._frames import frame_list, frames_str, has_frame_token, parse_frames, plate_path
-from ._models import Event, FrameResult, SessionInfo, SolveInfo
+from ._models import Event, FrameResult, SessionInfo, SolveInfo, ViewInfo
 from ._stream import EventStream
 
 if TYPE_CHECKING:
@@ -160,6 +160,13 @@ class Session:
             raise InputError("colorspace applies to referenced plates only (reference=True)")
         if frames is None:
             raise InputError("add_plates needs frames= to upload (e.g. '1001-1100')")
+        self._upload_plates(pattern, frames, layer, on_upload, wait_if_busy)
+        return self.refresh()
+
+    def _upload_plates(self, pattern: str | os.PathLike[str], frames: str | Sequence[int] | int, layer: str | None,
+                       on_upload: UploadCallback | None, wait_if_busy: bool, view: str | None = None) -> None:
+        """Upload the frames' plates the server does not hold with the same SHA-256 (of the view `view`; None:
+        the session's own)."""
         wanted = frame_list(frames)
         if not has_frame_token(pattern) and len(wanted) != 1:
             raise InputError(f"plate {pattern} has no frame token (####, %04d, @) but {len(wanted)} frames were given")
@@ -168,16 +175,15 @@ class Session:
         if missing:
             more = f" and {len(missing) - 5} more" if len(missing) > 5 else ""
             raise InputError(f"{len(missing)} plate file(s) missing: {', '.join(missing[:5])}{more}")
-        digests = self._plate_digests(layer)
+        digests = self._plate_digests(layer, view)
         for f, p in paths.items():
             if f in digests and digests[f] == _sha256(p):
                 if on_upload:
                     on_upload(f, p, "skipped")
                 continue
-            self._when_idle(wait_if_busy, lambda f=f, p=p: self.upload_plate(f, p, layer))
+            self._when_idle(wait_if_busy, lambda f=f, p=p: self.upload_plate(f, p, layer, view))
             if on_upload:
                 on_upload(f, p, "uploaded")
-        return self.refresh()
 
     def _when_idle(self, wait: bool, call: Callable[[], Any]) -> Any:
         """Run `call`; on 409 while a solve runs (and `wait`), wait for the session to go idle and run it again."""
@@ -198,8 +204,10 @@ class Session:
             for _ in self.events(after=info.last_event_id, until="idle"):
                 pass
 
-    def upload_plate(self, frame: int, path: str | os.PathLike[str], layer: str | None = None) -> Any:
-        """PUT one plate file (streamed from disk, retried from the start on connection errors)."""
+    def upload_plate(self, frame: int, path: str | os.PathLike[str], layer: str | None = None,
+                     view: str | None = None) -> Any:
+        """PUT one plate file (streamed from disk, retried from the start on connection errors); of the view
+        `view` when given (None: the session's own plates, the view main's)."""
         p = Path(path)
         ext = p.suffix.lstrip(".").lower()
         if not ext:
@@ -211,14 +219,15 @@ class Session:
                     "headers": {"Content-Type": "application/octet-stream", "Content-Length": str(size)}}
 
         params = {"ext": ext} if layer is None else {"ext": ext, "layer": layer}
-        return self.client.json("PUT", self._path("plates", int(frame)), params=params, body=body,
+        where = ("plates",) if view is None else ("views", view, "plates")
+        return self.client.json("PUT", self._path(*where, int(frame)), params=params, body=body,
                                 timeout=self.client._upload_timeout, context=f"upload plate {p.name}")
 
-    def _plate_digests(self, layer: str | None = None) -> dict[int, str]:
+    def _plate_digests(self, layer: str | None = None, view: str | None = None) -> dict[int, str]:
         """{frame: sha256} of the uploaded plates the server holds (GET .../plates `sha256`; {}: upload everything,
         also when they were uploaded to be read with another layer)."""
         try:
-            body = self.plates()
+            body = self.plates() if view is None else self.client.json("GET", self._path("views", view, "plates"))
         except NotFoundError:
             return {}
         if not isinstance(body, dict) or body.get("layer") != layer:
@@ -265,6 +274,34 @@ class Session:
     def delete_mask(self) -> None:
         """Remove the mask."""
         self.client.request("DELETE", self._path("mask"), context="delete mask")
+
+    # ---- views (several cameras) ---------------------------------------------------------------------------------
+    def views(self) -> list[ViewInfo]:
+        """Every view of the session: main (its own camera and plates) first, then the others as they were added."""
+        body = self.client.json("GET", self._path("views")) or {}
+        return [ViewInfo.from_dict(d) for d in body.get("views", [])]
+
+    def add_view(self, name: str, camera: str | os.PathLike[str] | None = None,
+                 plates: str | os.PathLike[str] | None = None, frames: str | Sequence[int] | int | None = None, *,
+                 weight: float | None = None, mask: str | os.PathLike[str] | Mapping[str, Any] | None = None,
+                 reference: bool = False, colorspace: str | None = None, layer: str | None = None,
+                 on_upload: UploadCallback | None = None, wait_if_busy: bool = True) -> ViewInfo:
+        """Add (or update) the view `name`: another camera of the same performance, solved with the session's.
+
+        `camera` is its camera JSON, `plates` its plate pattern for `frames` (every frame of the session's
+        plates is needed at solve time), uploaded (unchanged files are skipped) or with `reference=True` sent
+        as paths under the server's allowed roots. `weight` (default 1) weighs its cost; `mask` is its own
+        texture-space mask (without one it uses the session's). For "main" only `weight` can be given. Other
+        inputs cannot change while a solve runs (409): with `wait_if_busy` it waits for the solve to end.
+        """
+        from ._views import add_view
+
+        return add_view(self, name, camera, plates, frames, weight, mask, reference, colorspace, layer, on_upload,
+                        wait_if_busy)
+
+    def delete_view(self, name: str) -> None:
+        """Remove the view `name` (its uploaded files go; referenced files stay)."""
+        self.client.request("DELETE", self._path("views", name), context=f"delete view {name}")
 
     # ---- solves ------------------------------------------------------------------------------------------------
     def start_solve(self, frames: str | Sequence[int] | None = None, levels: Sequence[int] | None = None, *,

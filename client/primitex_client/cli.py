@@ -24,6 +24,7 @@ from ._errors import (
     AuthenticationError,
     ConnectionFailed,
     InputError,
+    NotFoundError,
     PrimitexError,
     ServiceUnavailableError,
     SolveFailed,
@@ -191,13 +192,14 @@ def _ensure_plates(s: Session, args: argparse.Namespace, frames: list[int]) -> N
     """Upload (or reference) the plates of `frames`, skipping what the server already has."""
     info = s.info
     have = set(parse_frames(info.plates["frames"])) if info.plates and info.plates.get("frames") else set()
+    main_plates = args.plates[0]
     if args.reference:
-        pattern = os.path.abspath(os.path.expanduser(args.plates))
+        pattern = os.path.abspath(os.path.expanduser(main_plates))
         real = os.path.join(os.path.realpath(os.path.dirname(pattern)), os.path.basename(pattern))
         same = (info.plates is not None and info.plates.get("pattern") in (pattern, real)
                 and info.plates.get("layer") == args.plate_layer)
         if same and set(frames) <= have:
-            say(f"plates: {len(frames)} referenced already ({args.plates})")
+            say(f"plates: {len(frames)} referenced already ({main_plates})")
             return
         want = sorted(set(frames) | (have if same else set()))
         s.add_plates(pattern, frames=want, reference=True, colorspace=args.colorspace, layer=args.plate_layer)
@@ -210,8 +212,50 @@ def _ensure_plates(s: Session, args: argparse.Namespace, frames: list[int]) -> N
         if what == "uploaded" and not args.quiet:
             say(f"plate {frame} uploaded ({path.name})")
 
-    s.add_plates(args.plates, frames=frames, on_upload=on_upload, layer=args.plate_layer)
+    s.add_plates(main_plates, frames=frames, on_upload=on_upload, layer=args.plate_layer)
     say(f"plates: {counts['uploaded']} uploaded, {counts['skipped']} unchanged")
+
+
+def view_names(n: int) -> list[str]:
+    """The names of the views after the first --camera/--plates pair: view2, view3, ... (as `primitex track`)."""
+    return [f"view{i}" for i in range(2, n + 1)]
+
+
+def _ensure_views(s: Session, args: argparse.Namespace, frames: list[int]) -> None:
+    """Make the session's views those of the command line: the second --camera/--plates pair is view2, the third
+    view3...; --view-weight gives each its weight (main's first). A view the command does not name is an error
+    (it would be solved too), not removed."""
+    cameras, patterns = list(args.camera), list(args.plates)
+    weights = list(args.view_weight) if args.view_weight else [1.0] * len(cameras)
+    names = view_names(len(cameras))
+    try:
+        views = {v.name: v for v in s.views()}
+    except NotFoundError:
+        if len(cameras) == 1 and not args.view_weight:
+            return  # a server without views: a single camera needs none
+        raise
+    extra = sorted(set(views) - {"main", *names})
+    if extra:
+        raise InputError(f"session {s.name} has view(s) {', '.join(extra)} that this command does not name (they "
+                         f"would be solved too): give {len(views)} --camera/--plates pairs, remove them, or use "
+                         "another --name")
+    if views.get("main") is not None and views["main"].weight != weights[0]:
+        s.add_view("main", weight=weights[0])
+        say(f"view main: weight {weights[0]:g}")
+    for name, cam, pattern, w in zip(names, cameras[1:], patterns[1:], weights[1:], strict=True):
+        counts = {"uploaded": 0, "skipped": 0}
+
+        def on_upload(frame: int, path: Path, what: str, name: str = name, counts: dict[str, int] = counts) -> None:
+            counts[what] += 1
+            if what == "uploaded" and not args.quiet:
+                say(f"view {name}: plate {frame} uploaded ({path.name})")
+
+        s.add_view(name, camera=cam, plates=pattern, frames=frames, weight=w, reference=args.reference,
+                   colorspace=args.colorspace if args.reference else None, layer=args.plate_layer,
+                   on_upload=on_upload)
+        how = ("referenced" if args.reference else
+               f"plates {counts['uploaded']} uploaded, {counts['skipped']} unchanged")
+        say(f"view {name}: {cam} with {pattern} ({how}), weight {w:g}")
 
 
 def _ensure_keys(s: Session, keys: dict[int, dict[str, float]]) -> None:
@@ -223,6 +267,21 @@ def _ensure_keys(s: Session, keys: dict[int, dict[str, float]]) -> None:
             continue
         s.set_key(frame, params)
         say(f"key {frame} set ({len(params)} control(s))")
+
+
+def _check_view_args(args: argparse.Namespace) -> None:
+    """One --plates per --camera, and --view-weight once per view (or not at all), each a number >= 0."""
+    if len(args.camera) != len(args.plates):
+        raise UsageError(f"--camera is given {len(args.camera)} time(s) but --plates {len(args.plates)}: give one "
+                         "--plates per --camera, in the same order (one pair per view)")
+    if args.view_weight is not None:
+        if len(args.view_weight) != len(args.camera):
+            raise UsageError(f"--view-weight is given {len(args.view_weight)} time(s) for {len(args.camera)} "
+                             "view(s): give one per --camera, in the same order, or none")
+        for i, w in enumerate(args.view_weight):
+            if not math.isfinite(w) or w < 0 or (i == 0 and w == 0):
+                raise UsageError(f"--view-weight {w!r} (view {i + 1}): use a weight >= 0 (above 0 for the first "
+                                 "view)")
 
 
 def cmd_solve(args: argparse.Namespace) -> int:
@@ -242,25 +301,31 @@ def cmd_solve(args: argparse.Namespace) -> int:
     if args.refine_keys:
         settings = {**(settings or {}), "refine_keys": True}
     lock = [x for item in args.lock or [] for x in item.split(",") if x]
+    _check_view_args(args)
     if not args.reference:
-        missing = [str(p) for f in sorted(set(chunk) | set(keys)) if not (p := plate_path(args.plates, f)).is_file()]
+        missing = [str(p) for pattern in args.plates for f in sorted(set(chunk) | set(keys))
+                   if not (p := plate_path(pattern, f)).is_file()]
         if missing:
             more = f" and {len(missing) - 3} more" if len(missing) > 3 else ""
             raise InputError(f"{len(missing)} plate file(s) missing: {', '.join(missing[:3])}{more}")
     with _client(args) as c:
-        s = c.create_session(args.name, args.rig, args.camera, reference=args.reference, rig_files=args.rig_file)
+        s = c.create_session(args.name, args.rig, args.camera[0], reference=args.reference, rig_files=args.rig_file)
         say(f"session {s.name} ({s.id}) {'created' if s.created else 'reused'} on {c.base_url}")
         all_keys = sorted(set(keys) | set(s.info.keys))
         span = solve_span(chunk, all_keys, shot)
         if not args.reference:
-            missing = [f for f in span if not plate_path(args.plates, f).is_file()]
-            if missing:
-                raise InputError(f"frames {format_frames(chunk)} are solved from key(s) {format_frames(all_keys)}, "
-                                 f"which needs plates {format_frames(missing)}: missing "
-                                 f"{plate_path(args.plates, missing[0])}")
+            for pattern in args.plates:
+                missing = [f for f in span if not plate_path(pattern, f).is_file()]
+                if missing:
+                    raise InputError(f"frames {format_frames(chunk)} are solved from key(s) "
+                                     f"{format_frames(all_keys)}, which needs plates {format_frames(missing)}: "
+                                     f"missing {plate_path(pattern, missing[0])}")
         plates_frames = sorted(set(span) | set(shot or ()) if args.reference else span)
         _ensure_keys(s, keys)  # keys first: a bad one (unknown control, out of range) fails before any upload
         _ensure_plates(s, args, plates_frames)
+        # every view needs a plate for each of main's frames (those of earlier runs too)
+        main_frames = (s.refresh().plates or {}).get("frames")
+        _ensure_views(s, args, sorted(parse_frames(main_frames)) if main_frames else plates_frames)
         if not all_keys:
             raise InputError(f"session {s.name} has no key: give one with --key FRAME=KEY.json")
         run = s.solve(frames=span, levels=levels, resolve=args.resolve, lock=lock, settings=settings)
@@ -360,8 +425,14 @@ def build_parser() -> argparse.ArgumentParser:
                        epilog=f"{EXIT_CODES_HELP}\n\n{PROGRESS_HELP}")
     p.add_argument("--name", required=True, help="session name ([A-Za-z0-9._-], unique on the server)")
     p.add_argument("--rig", required=True, help="rig file (.glb/.gltf, rig .json or .obj)")
-    p.add_argument("--camera", required=True, help="camera JSON")
-    p.add_argument("--plates", required=True, help="plate pattern, e.g. 'plates/plate.####.exr' (or %%04d, @)")
+    p.add_argument("--camera", required=True, action="append",
+                   help="camera JSON; repeat it with --plates for several views (stereo or witness cameras), in the "
+                        "same order as primitex track (the second pair is the session's view 'view2', ...)")
+    p.add_argument("--plates", required=True, action="append",
+                   help="plate pattern, e.g. 'plates/plate.####.exr' (or %%04d, @); one per --camera, in order")
+    p.add_argument("--view-weight", type=float, action="append", metavar="W",
+                   help="each view's weight in the cost, once per --camera in the same order (default 1 each; 0 "
+                        "leaves a view out of the solve)")
     p.add_argument("--frames", required=True, help="frames this task must solve: 1001-1100, 1001-1100x2, 1001,1005")
     p.add_argument("--shot-frames", default=None,
                    help="the shot's whole frame range (stepped shots, and the plates to reference in chunked jobs)")

@@ -180,13 +180,17 @@ class ViewPut(Strict):
                                   "0 leaves it out of the solve)")
 
 
+class ViewPlates(PlatesInfo):
+    colorspace: str | None = None
+
+
 class ViewOut(BaseModel):
     """One view of a session (main is the session's own camera and plates)."""
 
     name: str
     weight: float
     camera: CameraInfo | None = None
-    plates: PlatesInfo
+    plates: ViewPlates
     mask: bool
 
 

@@ -117,6 +117,12 @@ async def put_view_plate(row: Row, view: ViewName, frame: Frame, request: Reques
     return await run_in_threadpool(_out, request, sid, view)
 
 
+@router.get("/sessions/{sid}/views/{view}/plates", response_model=m.PlatesOut, responses=ERRORS)
+def get_view_plates(row: Row, view: ViewName) -> Any:
+    """The view's plates as GET .../plates shows main's (with the SHA-256 of each uploaded frame)."""
+    return v.plates_out(row, _existing(row, view))
+
+
 @router.post("/sessions/{sid}/views/{view}/plates", response_model=m.ViewOut, responses=ERRORS)
 def reference_view_plates(row: Row, view: ViewName, body: m.PlatesReference, request: Request) -> Any:
     """Point the view at a plate pattern + frame range under an allowed root (as POST .../plates for main)."""

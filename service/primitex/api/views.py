@@ -43,8 +43,18 @@ def view_out(row: dict[str, Any], name: str) -> dict[str, Any]:
     return {"name": name, "weight": float(weight),
             "camera": {k: cam[k] for k in ("source", "path", "resolution")} if cam else None,
             "plates": {"source": plates.get("source"), "pattern": plates.get("pattern"), "layer": plates.get("layer"),
-                       "frames": format_frames(frames) if frames else None, "count": len(frames)},
+                       "frames": format_frames(frames) if frames else None, "count": len(frames),
+                       "colorspace": plates.get("colorspace")},
             "mask": bool(inputs.get("mask"))}
+
+
+def plates_out(row: dict[str, Any], name: str) -> dict[str, Any]:
+    """The PlatesOut object of a view's plates: source, pattern, frames, resolution, uploaded frames' SHA-256."""
+    p = need_inputs(row["doc"], name).get("plates") or {}
+    sha = (p.get("sha") or {}) if p.get("source") == "upload" else {}
+    return {"source": p.get("source"), "pattern": p.get("pattern"), "layer": p.get("layer"),
+            "frames": p.get("frames") or [], "resolution": p.get("resolution"),
+            "sha256": {str(k): sha[k] for k in sorted(sha, key=int)}}
 
 
 def list_views(row: dict[str, Any]) -> list[dict[str, Any]]:
