@@ -380,3 +380,64 @@ def test_plate_layer_uploaded_and_referenced(client: pc.Client, shot: Any, share
     assert info.plates["layer"] == "albedo" and r.plates()["source"] == "reference"
     s.delete()
     r.delete()
+
+
+# ---- views (several cameras) ---------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def views_shot(shared: Path) -> Any:
+    """A 3-frame shot seen by two cameras, on the server's shared storage (so it can be referenced too)."""
+    from primitex.synth.shot import make_shot
+
+    return make_shot(shared / "views", n_frames=3, resolution=(320, 180), albedo_size=256, noise_sigma=0.005,
+                     light_drift=0.1, seed=3, progress=False, views=[("main", 0.0), ("left", 40.0)])
+
+
+def test_cli_solve_with_two_cameras_equals_primitex_track(server: Server, views_shot: Any, tmp_path: Path) -> None:
+    """`primitex-client solve` with two --camera/--plates pairs and --view-weight gives `primitex track`'s answer on
+    the same views, bit for bit; the session then lists main and view2."""
+    import contextlib
+    import io
+
+    from primitex.cli import main as primitex_main
+
+    shot, left = views_shot, views_shot.views["left"]
+    views = ["--camera", str(shot.camera_path), "--plates", shot.plate_pattern, "--camera", str(left.camera_path),
+             "--plates", left.plate_pattern, "--view-weight", "1", "--view-weight", "0.6"]
+    by_track = tmp_path / "track.json"
+    argv = ["track", "--rig", str(shot.rig_path), *views, "--frames", shot.frame_range, "--levels", "64,128",
+            "--key", f"{shot.first_frame}={shot.key_path}", "--out", str(by_track)]
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+        assert primitex_main(argv) == 0
+    out = tmp_path / "client.json"
+    p = cli("solve", "--server", server.url, "--name", "two-cams", "--rig", str(shot.rig_path), *views,
+            "--frames", shot.frame_range, "--key", f"{shot.first_frame}={shot.key_path}", "--levels", "64,128",
+            "--out", str(out))
+    assert p.returncode == 0, p.stderr
+    assert "primitex: view view2:" in p.stdout
+    want, got = json.loads(by_track.read_text()), json.loads(out.read_text())
+    assert sorted(got["frames"]) == sorted(want["frames"])
+    for f, params in want["frames"].items():
+        assert [got["frames"][f][n] for n in want["params"]] == [params[n] for n in want["params"]], f"frame {f}"
+    with pc.Client(server.url) as c:
+        views_now = c.session("two-cams").views()
+    assert [(v.name, v.weight, v.plates["count"]) for v in views_now] == [("main", 1.0, 3), ("view2", 0.6, 3)]
+
+
+def test_add_view_by_reference_and_its_errors(client: pc.Client, views_shot: Any, tmp_path: Path) -> None:
+    """A view referenced on shared storage is listed; a camera whose size is not its plates' is a 400 naming the
+    view, an unknown view a 404."""
+    shot, left = views_shot, views_shot.views["left"]
+    s = client.create_session(name="ref-views", rig=shot.rig_path, camera=shot.camera_path, reference=True)
+    s.add_plates(shot.plate_pattern, frames=shot.frame_range, reference=True)
+    info = s.add_view("left", camera=left.camera_path, plates=left.plate_pattern, frames=shot.frame_range,
+                      reference=True, weight=0.25)
+    assert info.plates["source"] == "reference" and info.weight == 0.25 and info.plates["count"] == 3
+    assert [v.name for v in s.views()] == ["main", "left"]
+    cam = json.loads(Path(left.camera_path).read_text())
+    cam["resolution"] = [160, 90]
+    small = tmp_path / "small.json"
+    small.write_text(json.dumps(cam))
+    with pytest.raises(pc.BadRequestError, match="'left'.*160x90"):
+        s.add_view("left", camera=small)
+    with pytest.raises(pc.NotFoundError, match="nope"):
+        s.upload_plate(1001, left.plates[1001], view="nope")
