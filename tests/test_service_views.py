@@ -197,3 +197,43 @@ def test_the_service_solves_what_primitex_track_solves_with_two_views(shot, tmp_
     moved = [f for f in by_cli["frames"] if f != str(shot.first_frame)
              and not np.allclose([solo[f][n] for n in names], [by_cli["frames"][f][n] for n in names], atol=1e-6)]
     assert moved, "the second view changed no frame"
+
+
+def test_a_views_own_mask_is_primitex_tracks_view_mask(shot, tmp_path: Path) -> None:
+    """The session's mask and a view's own mask solve as `primitex track --view-mask A --view-mask B`."""
+    left = shot.views["left"]
+    masks = {}
+    for name, rect in (("main", [0.0, 0.0, 0.5, 1.0]), ("left", [0.5, 0.0, 1.0, 1.0])):
+        masks[name] = tmp_path / f"{name}-mask.json"
+        masks[name].write_text(json.dumps({"default": 1.0, "regions": [{"rect": rect, "weight": 0.0}]}))
+    out = tmp_path / "track.json"
+    argv = ["track", "--rig", shot.rig_path, "--camera", shot.camera_path, "--plates", shot.plate_pattern,
+            "--camera", left.camera_path, "--plates", left.plate_pattern, "--view-mask", masks["main"],
+            "--view-mask", masks["left"], "--frames", shot.frame_range, "--levels", ",".join(map(str, LEVELS)),
+            "--out", out, "--key", f"{shot.first_frame}={shot.key_path}"]
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+        assert main([str(a) for a in argv]) == 0
+    by_cli = json.loads(out.read_text())
+    srv = Server(tmp_path / "data", "--workers", "1", "--allow-root", str(shot.root))
+    try:
+        srv.start()
+        with srv.client() as c:
+            sid = make_session(c, shot, "masked-views")
+            assert _ref_view(c, sid, shot).status_code == 200
+            r = c.put(f"/v1/sessions/{sid}/mask", params={"ext": "json"}, content=masks["main"].read_bytes())
+            assert r.status_code == 200, r.text
+            r = c.put(f"/v1/sessions/{sid}/views/left/mask", params={"ext": "json"}, content=masks["left"].read_bytes())
+            assert r.status_code == 200 and r.json()["mask"] is True, r.text
+            r = c.post(f"/v1/sessions/{sid}/solves", json={"levels": LEVELS, "settings": {"refine_keys": True}})
+            assert r.status_code == 400 and "refine_keys" in r.json()["detail"] and "views" in r.json()["detail"]
+            assert c.post(f"/v1/sessions/{sid}/solves", json={"levels": LEVELS}).status_code == 202
+            events = wait_idle(c, sid)
+            assert [e for e in events if e["type"] == "solve.finished"][-1]["data"]["state"] == "done"
+            by_service = c.get(f"/v1/sessions/{sid}/result").json()
+    finally:
+        srv.stop()
+        shutil.rmtree(tmp_path / "data", ignore_errors=True)
+    names = by_cli["params"]
+    assert sorted(by_service["frames"]) == sorted(by_cli["frames"])
+    for f, params in by_cli["frames"].items():
+        assert [by_service["frames"][f][n] for n in names] == [params[n] for n in names], f"frame {f}"

@@ -287,3 +287,28 @@ def test_demo_tracks_two_views(gl_ctx, tmp_path):
     assert sorted(map(int, doc["frames"])) == [1001, 1002, 1003]
     rc, _, se = run_cli(["demo", "--quick", "--views", "5", "--out", tmp_path / "no"])
     assert rc == 2 and "--views 5" in se
+
+
+def test_track_takes_a_mask_per_view(shot, tmp_path):
+    """--view-mask once per view: the same mask for both is --mask; another one for the second view changes the
+    answer; a count that does not pair, or --mask with it, is named before any solve."""
+    import json
+
+    left = shot.views["left"]
+    views = [(shot.camera_true_path, shot.plate_pattern), (left.camera_true_path, left.plate_pattern)]
+    half = tmp_path / "half.json"
+    half.write_text(json.dumps({"default": 1.0, "regions": [{"rect": [0.0, 0.0, 0.5, 1.0], "weight": 0.0}]}))
+    other = tmp_path / "other.json"
+    other.write_text(json.dumps({"default": 1.0, "regions": [{"rect": [0.5, 0.0, 1.0, 1.0], "weight": 0.0}]}))
+    both, each, mixed = tmp_path / "both.json", tmp_path / "each.json", tmp_path / "mixed.json"
+    assert run_cli([*cli_argv(shot, both, *views), "--mask", half])[0] == 0
+    assert run_cli([*cli_argv(shot, each, *views), "--view-mask", half, "--view-mask", half])[0] == 0
+    assert json.loads(both.read_text())["frames"] == json.loads(each.read_text())["frames"]
+    assert run_cli([*cli_argv(shot, mixed, *views), "--view-mask", half, "--view-mask", other])[0] == 0
+    assert json.loads(mixed.read_text())["frames"] != json.loads(each.read_text())["frames"]
+    rc, _, se = run_cli([*cli_argv(shot, tmp_path / "r.json", *views), "--view-mask", half])
+    assert rc == 2 and "--view-mask is given 1 time(s) for 2 view(s)" in se, se
+    rc, _, se = run_cli([*cli_argv(shot, tmp_path / "r.json", *views), "--mask", half, "--view-mask", half,
+                         "--view-mask", half])
+    assert rc == 2 and "--mask and --view-mask" in se, se
+    assert not (tmp_path / "r.json").exists()

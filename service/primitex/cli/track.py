@@ -60,7 +60,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--key", action="append", metavar="FRAME=KEY.json",
                     help="a keyed frame and its params JSON (repeat for several keys)")
     parser.add_argument("--levels", help="pyramid texture sizes, coarse to fine (default 256,512,1024,2048)")
-    parser.add_argument("--mask", help="texture-space mask: an image or a mask JSON")
+    parser.add_argument("--mask", help="texture-space mask: an image or a mask JSON (every view's)")
+    parser.add_argument("--view-mask", action="append", metavar="PATH",
+                        help="a texture-space mask per view instead of --mask: once per --camera, in the same order")
     parser.add_argument("--lock", help="comma-separated controls to keep at their key values")
     parser.add_argument("--jacobian", choices=("analytic", "fd"), help="Jacobian: analytic (default) or fd")
     parser.add_argument("--solver", choices=("auto", "gpu", "cpu", "scipy"),
@@ -98,6 +100,7 @@ def run(args: argparse.Namespace) -> int:
     if weights is not None and len(weights) != len(cameras):
         raise CLIError(f"--view-weight is given {len(weights)} time(s) for {len(cameras)} view(s): give one per "
                        "--camera, in the same order, or none")
+    view_masks = [Path(m) for m in args.view_mask] if args.view_mask else None
     req = TrackRequest(
         rig=Path(args.rig), camera=Path(cameras[0]), plates=plates[0], frames=parse_frames(args.frames), keys=keys,
         out=Path(args.out), levels=parse_levels(args.levels) if args.levels is not None else None,
@@ -107,6 +110,7 @@ def run(args: argparse.Namespace) -> int:
         layer=args.plate_layer, rig_primitives=args.rig_primitives, rig_untracked=args.rig_untracked,
         progress=not args.no_progress, refine_keys=args.refine_keys,
         views=[(Path(c), pl) for c, pl in zip(cameras[1:], plates[1:], strict=True)], view_weights=weights,
+        view_masks=view_masks,
     )
     summary = run_track(req)
     report(summary, sys.stdout, sys.stderr)
@@ -138,6 +142,7 @@ class TrackRequest:
     refine_keys: bool = False
     views: list[tuple[Path, str]] = field(default_factory=list)  # more views: (camera JSON, plate pattern) each
     view_weights: list[float] | None = None  # every view's weight, the first's first (None: 1 each)
+    view_masks: list[Path] | None = None  # every view's texture-space mask, the first's first (None: `mask` for all)
 
 
 @dataclass
@@ -264,9 +269,21 @@ def validate(req: TrackRequest) -> TrackInputs:
 
     settings = _settings(req)
     slot = TrackerSlot()
-    mask = mask_function(req.mask, rig, slot.get) if req.mask is not None else None
-    for v in views:
-        v.mask = mask  # the texture-space mask is the rig's: the same for every view
+    if req.view_masks is not None:
+        if req.mask is not None:
+            raise CLIError("--mask and --view-mask: give one mask for every view (--mask) or one per view "
+                           "(--view-mask), not both")
+        if len(req.view_masks) != 1 + len(views):
+            raise CLIError(f"--view-mask is given {len(req.view_masks)} time(s) for {1 + len(views)} view(s): give "
+                           "one per --camera, in the same order")
+        masks = [mask_function(m, rig, slot.get) for m in req.view_masks]  # each checked against the rig now
+        mask = masks[0]
+        for v, m in zip(views, masks[1:], strict=True):
+            v.mask = m
+    else:
+        mask = mask_function(req.mask, rig, slot.get) if req.mask is not None else None
+        for v in views:
+            v.mask = mask  # the texture-space mask is the rig's: the same for every view
     return TrackInputs(req, frames, rig, keys, cameras, plates, settings, mask, slot, views, weights[0])
 
 
