@@ -391,35 +391,51 @@ def get_frame(row: Row, frame: Frame, request: Request) -> Any:
 
 
 PREVIEW_HEADERS = {"X-Primitex-Frame": {"description": "the frame the preview shows (when known)",
-                                          "schema": {"type": "integer"}}}
+                                          "schema": {"type": "integer"}},
+                   "X-Primitex-Views": {"description": "the views that have previews, comma-separated, main first",
+                                        "schema": {"type": "string"}}}
 
 
 @router.get("/sessions/{sid}/preview/{kind}.png", response_class=Response,
             responses={200: {"content": {"image/png": {}}, "headers": PREVIEW_HEADERS}, **ERRORS})
 def get_preview(row: Row, kind: Literal["pyramid", "overlay"], request: Request,
-                frame: Annotated[int | None, Query(ge=0, le=MAX_FRAME)] = None) -> Response:
-    """The latest preview PNG written by the worker (or the one of ?frame=N when it was kept); 404 until then.
+                frame: Annotated[int | None, Query(ge=0, le=MAX_FRAME)] = None,
+                view: Annotated[str, Query(min_length=1, max_length=64)] = "main") -> Response:
+    """The latest preview PNG of a view (default main) written by the worker (or the one of ?frame=N when it was
+    kept); 404 until then, and for a view with no previews.
 
-    `X-Primitex-Frame: N` says which frame it shows (from the worker's preview.json, or the kept folder's name).
+    `X-Primitex-Frame: N` says which frame it shows (from the worker's preview.json, or the kept folder's name);
+    `X-Primitex-Views` lists the views that have previews (main first), so a page can ask for each.
     """
-    folder = svc(request).store.session_dir(row["id"]) / "previews"
+    from ..solve.preview_layout import MAIN, preview_views, view_folder  # the previews folder's layout
+
+    root = svc(request).store.session_dir(row["id"]) / "previews"
+    views = preview_views(root)
+    if view != MAIN and view not in views:
+        there = ", ".join(views) if views else "none yet"
+        raise ApiError(404, f"no previews of view {view!r} (views with previews: {there})")
+    folder = view_folder(root, view)
+    listed = ",".join(views)
     if frame is not None:
-        kept = folder / str(frame) / f"{kind}.png"
+        kept = view_folder(root / str(frame), view) / f"{kind}.png"
         data = _read(kept)
         if data is not None:
-            return _png(data, frame)
-    data, shown = _latest_preview(folder, kind)
+            return _png(data, frame, listed)
+    data, shown = _latest_preview(root / "preview.json", folder, kind)
+    what = kind if view == MAIN else f"{kind} (view {view!r})"
     if data is None:
-        raise ApiError(404, f"no {kind} preview yet")
+        raise ApiError(404, f"no {what} preview yet")
     if frame is not None and shown != frame:
-        raise ApiError(404, f"no {kind} preview of frame {frame}")
-    return _png(data, shown)
+        raise ApiError(404, f"no {what} preview of frame {frame}")
+    return _png(data, shown, listed)
 
 
-def _png(data: bytes, frame: int | None) -> Response:
+def _png(data: bytes, frame: int | None, views: str = "") -> Response:
     headers = {"Cache-Control": "no-cache"}
     if frame is not None:
         headers["X-Primitex-Frame"] = str(frame)
+    if views:
+        headers["X-Primitex-Views"] = views
     return Response(data, media_type="image/png", headers=headers)
 
 
@@ -430,13 +446,12 @@ def _read(path: Path) -> bytes | None:
         return None
 
 
-def _latest_preview(folder: Path, kind: str) -> tuple[bytes | None, int | None]:
-    """The latest `kind` PNG and the frame it shows (None when preview.json does not vouch for it).
+def _latest_preview(meta: Path, folder: Path, kind: str) -> tuple[bytes | None, int | None]:
+    """The latest `kind` PNG in `folder` and the frame it shows (None when `meta`, preview.json, does not vouch for it).
 
-    The worker renames the PNGs into place first and preview.json last, so preview.json (read first) names
-    the PNG's frame when the PNG is not newer than it; a newer PNG belongs to a preview still being written.
+    The worker renames every view's PNGs into place first and preview.json last, so preview.json (read first)
+    names the PNG's frame when the PNG is not newer than it; a newer PNG belongs to a preview still being written.
     """
-    meta = folder / "preview.json"
     try:
         meta_mtime = meta.stat().st_mtime_ns
         shown: int | None = int(json.loads(meta.read_text())["frame"])

@@ -20,8 +20,12 @@ DESCRIPTION = ("Project one plate into the rig's UV space: a float RGBA EXR with
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The `project` command's arguments."""
-    add_rig_and_camera(parser, "camera JSON")
-    parser.add_argument("--plate", required=True, help="plate image (or a pattern like plate.####.exr with --frame)")
+    add_rig_and_camera(parser, "camera JSON; repeat it with --plate for several views (as `primitex track`), in the "
+                       "same order", repeat=True)
+    parser.add_argument("--plate", required=True, action="append",
+                        help="plate image (or a pattern like plate.####.exr with --frame); one per --camera")
+    parser.add_argument("--view", metavar="NAME", help="with several --camera/--plate views: the view whose texture is "
+                        "written, named as `primitex track` names them: main (the first, the default), view2, view3...")
     parser.add_argument("--params", help="params JSON of the rig controls (default: the rig's defaults)")
     parser.add_argument("--frame", type=int, help="frame of the camera file's per-frame overrides (default: the plate "
                     "name's trailing frame number when the camera overrides it, else the base camera)")
@@ -43,10 +47,30 @@ def camera_frame(cameras: CameraFile, plate: Path, frame: int | None) -> int | N
     return None
 
 
+def view_names(n: int) -> list[str]:
+    """The names of `n` views given on the command line, as `primitex track` names them: main, view2, view3..."""
+    return ["main"] + [f"view{i + 2}" for i in range(n - 1)]
+
+
+def pick_view(cameras: list[str], plates: list[str], view: str | None) -> tuple[str, str, str]:
+    """The (name, camera JSON, plate) of the view `--view` names among the --camera/--plate pairs (default main)."""
+    if len(cameras) != len(plates):
+        raise CLIError(f"--camera is given {len(cameras)} time(s) but --plate {len(plates)}: give one --plate per "
+                       "--camera, in the same order (one pair per view)")
+    names = view_names(len(cameras))
+    name = "main" if view is None else view
+    if name not in names:
+        raise CLIError(f"--view {name!r} is not one of the views given: {', '.join(names)} (one per --camera/--plate "
+                       "pair, in their order)")
+    i = names.index(name)
+    return name, cameras[i], plates[i]
+
+
 def run(args: argparse.Namespace) -> int:
-    """`primitex project`: one plate into the rig's texture space, as a float RGBA EXR (+ preview)."""
+    """`primitex project`: one view's plate into the rig's texture space, as a float RGBA EXR (+ preview)."""
     check_out(args.out)
     check_out(args.preview, "--preview")
+    view, camera_path, plate = pick_view(list(args.camera), list(args.plate), args.view)
     from ..camera import CameraError, CameraFile
     from ..gl.projector import Projector
     from ..plates import PlateSequence, write_image, write_preview
@@ -58,10 +82,10 @@ def run(args: argparse.Namespace) -> int:
     except SizeError as exc:
         raise CLIError(f"--size: {exc}") from None
     rig = load_rig(args.rig, track=args.rig_primitives, untracked=args.rig_untracked)
-    cameras = CameraFile.load(args.camera)
+    cameras = CameraFile.load(camera_path)
     theta = read_params(args.params, rig, "--params") if args.params else rig.defaults()
 
-    plate_arg = Path(args.plate)
+    plate_arg = Path(plate)
     seq = PlateSequence(plate_arg, colorspace=args.plate_colorspace, layer=args.plate_layer,
                         frames=None if args.frame is None else [args.frame])
     if seq.literal:
@@ -78,12 +102,12 @@ def run(args: argparse.Namespace) -> int:
     img = seq.read_rgb(plate_frame)
     h, w = img.shape[:2]
     if (w, h) != cam.resolution:
-        where = f"{args.camera}" + (f" (frame {cam_frame})" if cam_frame is not None else "")
+        where = f"{camera_path}" + (f" (frame {cam_frame})" if cam_frame is not None else "")
         raise CLIError(f"{plate_path} is {w}x{h} but {where} says {cam.width}x{cam.height}")
     try:
         cam.check_sees(rig.deform(theta), f"the rig {args.rig}")
     except CameraError as exc:
-        where = f"{args.camera}" + (f" (frame {cam_frame})" if cam_frame is not None else "")
+        where = f"{camera_path}" + (f" (frame {cam_frame})" if cam_frame is not None else "")
         raise CameraError(f"{where}: {exc}") from None
 
     proj = Projector(rig)
@@ -100,5 +124,6 @@ def run(args: argparse.Namespace) -> int:
         write_preview(args.preview, tex, srgb=linear)
         msg += f"; preview {args.preview}"
     cam_desc = f"camera frame {cam_frame}" if cam_frame is not None else "base camera"
-    print(msg + f"; plate {plate_path.name}, {cam_desc})")
+    view_desc = f"view {view}, " if len(args.camera) > 1 else ""
+    print(msg + f"; {view_desc}plate {plate_path.name}, {cam_desc})")
     return 0

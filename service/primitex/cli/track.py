@@ -77,6 +77,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                     help="line the keys up with their plates first: refine the camera (position, rotation, focal "
                          "length) from the keys' outlines and eye and mouth openings against the plates' edges, "
                          "solve through it and write it into the result ('camera')")
+    parser.add_argument("--preview-dir", metavar="DIR",
+                        help="write the status page's previews into DIR as frames are solved and of the last frame at "
+                        "the end: pyramid.png and overlay.png (the plate with the solved mesh), the other views' in "
+                        "DIR/views/NAME/, preview.json naming the frame")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--out", required=True, help="result JSON")
 
@@ -107,6 +111,7 @@ def run(args: argparse.Namespace) -> int:
         layer=args.plate_layer, rig_primitives=args.rig_primitives, rig_untracked=args.rig_untracked,
         progress=not args.no_progress, refine_keys=args.refine_keys,
         views=[(Path(c), pl) for c, pl in zip(cameras[1:], plates[1:], strict=True)], view_weights=weights,
+        preview_dir=Path(args.preview_dir) if args.preview_dir else None,
     )
     summary = run_track(req)
     report(summary, sys.stdout, sys.stderr)
@@ -138,6 +143,7 @@ class TrackRequest:
     refine_keys: bool = False
     views: list[tuple[Path, str]] = field(default_factory=list)  # more views: (camera JSON, plate pattern) each
     view_weights: list[float] | None = None  # every view's weight, the first's first (None: 1 each)
+    preview_dir: Path | None = None  # --preview-dir: the previews of every solved view (track_previews.py)
 
 
 @dataclass
@@ -263,6 +269,10 @@ def validate(req: TrackRequest) -> TrackInputs:
         views.append(View(f"view{i + 2}", vcam, vplates, wt))
 
     settings = _settings(req)
+    if req.preview_dir is not None:
+        from .track_previews import check_preview_dir
+
+        check_preview_dir(req.preview_dir)
     slot = TrackerSlot()
     mask = mask_function(req.mask, rig, slot.get) if req.mask is not None else None
     for v in views:
@@ -448,6 +458,11 @@ class ShotRun:
                                         locked=tuple(inputs.req.lock), progress=self.on_progress,
                                         extra_views=inputs.views, weight=inputs.weight)
         inputs.slot.tracker = self.tracker
+        self.previews = None
+        if inputs.req.preview_dir is not None:
+            from .track_previews import TrackPreviews
+
+            self.previews = TrackPreviews(Path(inputs.req.preview_dir), self.tracker, err_s)
 
     def current(self) -> TrackResult:
         """The result so far: the keys, the kept frames and the frames already final."""
@@ -468,6 +483,8 @@ class ShotRun:
             post["valid"] = f"{list(valid.values())[-1]:.0%}"
         self.bar.set_postfix(post, refresh=False)
         self.bar.update(1)
+        if self.previews is not None:  # the tracker is between frames here: previews leave the solve alone
+            self.previews.frame_solved(frame, self.tracker.last.get(frame))
         if (frame < self.lo or frame > self.hi) and frame in self.tracker.last:  # solved from one key: final now
             self.plan.final[frame] = self.tracker.last[frame]
             self.plan.stats[frame] = st
@@ -491,6 +508,9 @@ def solve_and_write(inputs: TrackInputs, plan: TrackPlan, out_s: TextIO, err_s: 
         for w in tracker.key_warnings:
             err(f"warning: {w}", err_s)
         result = tracker.track(inputs.frames, inputs.keys, already=plan.keep()) if plan.todo else None
+        if result is not None and shot.previews is not None and result.frames:
+            last = max(result.frames)  # the shot's last frame, as solved (blended between keys)
+            shot.previews.write(last, result.frames[last])
     except BaseException as exc:
         shot.bar.close()
         n_done = len([f for f in plan.todo if f in final])

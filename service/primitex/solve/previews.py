@@ -1,9 +1,10 @@
-"""Preview images of a solved frame for the status page: the Primitex pyramid and the plate with the mesh drawn over.
+"""Preview images of a solved frame for the status page: the Primitex pyramid and the plate with the mesh drawn over,
+one pair per solved view (the main view's in the previews folder, the others' in views/NAME/).
 
-`write_previews` borrows the tracker's projector: it uploads the frame's raw plate, deforms the mesh to the
-solved controls and renders. That is safe between frames: `ShotTracker.iter_run` shows the next frame's
-(pre-filtered) plate with `_show` before every frame it solves, and the level solver deforms the mesh
-before every evaluation, so nothing a preview leaves on the projector reaches a solve.
+`write_previews` borrows each solved view's projector: it uploads the frame's raw plate, deforms the mesh to
+the solved controls and renders. That is safe between frames: `ShotTracker.iter_run` shows the next frame's
+(pre-filtered) plate with `_show` before every frame it solves (every view's), and the level solver deforms
+the mesh before every evaluation, so nothing a preview leaves on a projector reaches a solve.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import numpy as np
 
 from ..camera import Camera
 from ..plates import PINK, write_image
+from .preview_layout import KINDS, MAIN, preview_views, view_folder
 
 if TYPE_CHECKING:
     from .track import ShotTracker
@@ -209,20 +211,14 @@ def overlay_image(plate: np.ndarray, camera: Camera, vertices: np.ndarray, faces
     return rgb * (1 - cover) + WIRE * cover
 
 
-def write_previews(tracker: ShotTracker, frame: int, theta: np.ndarray, out_dir: Path) -> dict[str, Path]:
-    """Write `pyramid.png` and `overlay.png` of `frame` solved to `theta` into `out_dir` (atomically); their paths.
-
-    The pyramid shows the raw plate's texture at each of the tracker's levels, side by side, coarse to fine
-    (levels above PYRAMID_MAX_RENDER rendered at that size); the overlay, the plate with the mesh drawn over.
-    """
-    out_dir = Path(out_dir)
+def _write_view(tracker: ShotTracker, frame: int, theta: np.ndarray, out_dir: Path) -> dict[str, Path]:
+    """One view's `pyramid.png` and `overlay.png` of `frame` solved to `theta`, through that view's tracker."""
     camera = tracker.cameras.camera(frame)
     cached = getattr(tracker, "_plate", None)  # the tracker's small cache of raw plates, when it has one
     plate = cached(frame) if callable(cached) else tracker.plates.read_rgb(frame)
     linear = _plate_is_linear(tracker, frame)
     proj = tracker.projector
     proj.set_plate(plate, camera)
-    theta = np.asarray(theta, dtype=np.float64)
     proj.update(theta)
     levels = list(tracker.settings.levels)
     sizes = [min(size, PYRAMID_MAX_RENDER) for size in levels]
@@ -235,3 +231,45 @@ def write_previews(tracker: ShotTracker, frame: int, theta: np.ndarray, out_dir:
         "pyramid": write_image(out_dir / "pyramid.png", pyramid, dtype="uint8"),
         "overlay": write_image(out_dir / "overlay.png", overlay, dtype="uint8"),
     }
+
+
+def _view_dir(out_dir: Path, view: str) -> Path:
+    """`view`'s folder under `out_dir`, made when missing (never its parent: a deleted session stays deleted)."""
+    folder = view_folder(out_dir, view)
+    if folder != out_dir:
+        folder.parent.mkdir(exist_ok=True)
+        folder.mkdir(exist_ok=True)
+    return folder
+
+
+def _drop_other_views(out_dir: Path, views: list[str]) -> None:
+    """Remove the preview folders of views this solve does not have (left from a solve with other views)."""
+    for name in preview_views(out_dir):
+        if name not in views and name != MAIN:
+            folder = view_folder(out_dir, name)
+            for kind in KINDS:
+                (folder / f"{kind}.png").unlink(missing_ok=True)
+            try:
+                folder.rmdir()
+            except OSError:
+                pass  # something else is in there: leave it
+
+
+def write_previews(tracker: ShotTracker, frame: int, theta: np.ndarray, out_dir: Path) -> dict[str, Path]:
+    """Write every solved view's `pyramid.png` and `overlay.png` of `frame` solved to `theta` (atomically); their paths.
+
+    The main view's go into `out_dir` (keys "pyramid", "overlay"), every other solved view's into
+    `out_dir/views/NAME/` (keys "NAME/pyramid", "NAME/overlay"; preview_layout.py). The pyramid shows the
+    raw plate's texture at each of the tracker's levels, side by side, coarse to fine (levels above
+    PYRAMID_MAX_RENDER rendered at that size); the overlay, the plate with the mesh drawn over. Views of
+    weight 0 take no part in the solve and get none.
+    """
+    out_dir = Path(out_dir)
+    theta = np.asarray(theta, dtype=np.float64)
+    named = getattr(tracker, "named_views", None) or [(MAIN, tracker)]
+    paths: dict[str, Path] = {}
+    for name, view in named:
+        written = _write_view(view, frame, theta, _view_dir(out_dir, name))
+        paths.update({(kind if name == MAIN else f"{name}/{kind}"): p for kind, p in written.items()})
+    _drop_other_views(out_dir, [name for name, _ in named])
+    return paths

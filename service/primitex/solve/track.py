@@ -146,6 +146,11 @@ class ShotTracker:
         """The trackers of the other solved views (none for a single view)."""
         return list(self._others)
 
+    @property
+    def named_views(self) -> list[tuple[str, ShotTracker]]:
+        """Every solved view's name and tracker, the main view (this tracker) first (for previews per view)."""
+        return [(MAIN, self), *zip(self._other_names, self._others, strict=True)]
+
     @classmethod
     def from_views(cls, rig: Rig, views: Sequence[View], settings: SolveSettings | None = None,
                    locked: tuple[str, ...] = (), projector_settings: ProjectorSettings | None = None,
