@@ -49,9 +49,15 @@ def free_port() -> int:
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory):
+def serve_data(tmp_path_factory) -> Path:
+    """The data folder of the module's server."""
+    return tmp_path_factory.mktemp("serve_data")
+
+
+@pytest.fixture(scope="module")
+def server(serve_data):
     """A real `primitex serve` on a free loopback port with a token; killed at teardown."""
-    data = tmp_path_factory.mktemp("serve_data")
+    data = serve_data
     port = free_port()
     log = (data / "server.log").open("w")
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
@@ -181,6 +187,49 @@ def test_page_follows_a_solve(server, api, session, browser, tmp_path):
     assert prog.get_attribute("data-solved") == str(n_solve) and prog.get_attribute("data-total") == str(n_solve)
     assert "Done" in row.inner_text()
     assert not errors, errors
+    page.close()
+
+
+def test_page_shows_every_views_previews_labelled(server, serve_data, api, session, browser):
+    """With previews of two views in the session's folder (as a two-view solve writes them), the page asks for
+    each view's (?view=NAME, the views from X-Primitex-Views) and shows an overlay and a pyramid per view."""
+    import numpy as np
+
+    from primitex.plates import write_image
+
+    _, shot = session
+    files = [("rig", (shot.rig_path.name, shot.rig_path.read_bytes())),
+             ("camera", (shot.camera_path.name, shot.camera_path.read_bytes()))]
+    mesh = json.loads(shot.rig_path.read_text())["mesh"] if shot.rig_path.suffix == ".json" else None
+    if mesh:
+        files.append(("rig_files", (Path(mesh).name, (shot.rig_path.parent / mesh).read_bytes())))
+    r = api.post("/v1/sessions", data={"name": "twoviews"}, files=files)
+    assert r.status_code == 201, r.text
+    folder = serve_data / "sessions" / r.json()["id"] / "previews"
+    sizes = {("main", "overlay"): (320, 180), ("main", "pyramid"): (140, 70),
+             ("view2", "overlay"): (200, 112), ("view2", "pyramid"): (150, 75)}
+    for (view, kind), (w, h) in sizes.items():
+        where = folder if view == "main" else folder / "views" / view
+        where.mkdir(parents=True, exist_ok=True)
+        write_image(where / f"{kind}.png", np.full((h, w, 3), 0.5, np.float32), dtype="uint8")
+    time.sleep(0.05)  # preview.json is written after every view's PNGs, as the worker writes it
+    (folder / "preview.json").write_text(json.dumps({"frame": 1002}))
+
+    requested: list[str] = []
+    page = browser.new_page(viewport={"width": 1280, "height": 900})
+    page.on("request", lambda req: requested.append(req.url))
+    page.goto(f"{server}/?token={TOKEN}#/sessions/twoviews", timeout=20_000)
+    for (view, kind), (w, _) in sizes.items():
+        fig = f"figure.preview.{kind}[data-view='{view}']"
+        page.wait_for_selector(f"{fig}[data-loaded='true'] img:not([hidden])", timeout=20_000)
+        assert page.eval_on_selector(f"{fig} img", "img => img.naturalWidth") == w, (view, kind)
+        assert page.text_content(f"{fig} h2 .view-name") == view  # labelled with its view (main too: there are two)
+        assert page.is_visible(f"{fig} h2 .view-name")
+        assert "frame 1002" in page.inner_text(f"{fig} figcaption")
+    assert page.locator("figure.preview").count() == 4
+    assert [u for u in requested if "/preview/overlay.png" in u and "view=view2" in u]
+    assert [u for u in requested if "/preview/pyramid.png" in u and "view=view2" in u]
+    assert page.locator(".alert.error").count() == 0
     page.close()
 
 

@@ -12,6 +12,11 @@ const TOKEN_KEY = "primitex.token";
 const LIST_REFRESH_MS = 2000;
 const SESSION_REFRESH_MS = 3000;
 const PREVIEW_MIN_MS = 1500;
+const MAIN_VIEW = "main"; // the first camera's view: its previews are GET .../preview/KIND.png without ?view=
+const PREVIEW_TEXT = {
+  overlay: ["Plate with the solved mesh", "The mesh drawn over the plate: its outline, eyes and mouth should sit on the face."],
+  pyramid: ["Primitex pyramid", "The plate projected into the rig's texture at each solve level."],
+};
 const LEVEL_COLORS = ["#5aa9ff", "#5be3b4", "#f3b74f", "#ff7bd5", "#b48bff", "#ff9f5a"];
 const STATE_WORDS = {
   idle: "Idle", queued: "Waiting", solving: "Solving", done: "Done", failed: "Failed",
@@ -442,6 +447,7 @@ class SessionView {
     this.hoverFrame = null;
     this.previewAt = 0;
     this.previewTimer = null;
+    this.views = new Map(); // view name -> {overlay, pyramid, row}: the other views' previews (X-Primitex-Views)
   }
 
   start() {
@@ -489,10 +495,9 @@ class SessionView {
 
     this.head = h("section", { class: "panel session-head" });
     this.alerts = h("div", { class: "alerts" });
-    this.overlay = this.previewFigure("overlay", "Plate with the solved mesh",
-      "The mesh drawn over the plate: its outline, eyes and mouth should sit on the face.");
-    this.pyramid = this.previewFigure("pyramid", "Primitex pyramid",
-      "The plate projected into the rig's texture at each solve level.");
+    this.overlay = this.previewFigure("overlay", MAIN_VIEW);
+    this.pyramid = this.previewFigure("pyramid", MAIN_VIEW);
+    this.viewsBox = h("div", { class: "view-previews" });
     this.costChart = new Chart(150, { yZero: true, step: this.step });
     this.costChart.onHover = (f) => this.hover(f);
     this.costValue = h("span", { class: "value" });
@@ -521,7 +526,8 @@ class SessionView {
       grid);
     this.solvesBox = h("section", { class: "panel", id: "solves" });
     clear(this.el).append(this.head, this.alerts,
-      h("div", { class: "previews panel-row" }, this.overlay.el, this.pyramid.el),
+      h("div", { class: "previews panel-row", "data-view": MAIN_VIEW }, this.overlay.el, this.pyramid.el),
+      this.viewsBox,
       h("div", { style: "height:16px" }), costPanel, controlsPanel, this.solvesBox);
     this.renderHead();
     this.renderAlerts();
@@ -530,16 +536,48 @@ class SessionView {
     this.refreshPreviews(true);
   }
 
-  previewFigure(kind, title, hint) {
-    const img = h("img", { alt: title, hidden: true, "data-kind": kind });
+  /** One preview figure: `kind` (overlay or pyramid) of `view`; the main view's have ids preview-KIND. */
+  previewFigure(kind, view) {
+    const [title, hint] = PREVIEW_TEXT[kind];
+    const img = h("img", { alt: view === MAIN_VIEW ? title : `${title} (view ${view})`, hidden: true, "data-kind": kind });
     const placeholder = h("div", { class: "placeholder", text: "No preview yet: it appears after the first solved frame." });
     const caption = h("span", { class: "muted" });
+    const label = h("span", { class: "view-name", text: view, hidden: view === MAIN_VIEW });
     const extra = h("div", {});
-    const el = h("figure", { class: `preview ${kind}`, id: `preview-${kind}` },
-      h("figcaption", {}, h("h2", { text: title }), caption),
+    const el = h("figure", { class: `preview ${kind}`, id: view === MAIN_VIEW ? `preview-${kind}` : null, "data-view": view },
+      h("figcaption", {}, h("h2", {}, title, label), caption),
       h("div", { class: "frame" }, img, placeholder), extra,
       h("div", { class: "muted", style: "font-size:12px", text: hint }));
-    return { el, img, placeholder, caption, extra, loaded: false };
+    return { el, img, placeholder, caption, label, extra, view, loaded: false };
+  }
+
+  /** Match the view rows to the views the service has previews of (X-Primitex-Views: main first). */
+  syncViews(listed) {
+    const names = listed.split(",").map((n) => n.trim()).filter((n) => n && n !== MAIN_VIEW);
+    for (const [name, v] of this.views) {
+      if (!names.includes(name)) { v.row.remove(); this.views.delete(name); }
+    }
+    const fresh = [];
+    for (const name of names) {
+      if (this.views.has(name)) continue;
+      const v = { overlay: this.previewFigure("overlay", name), pyramid: this.previewFigure("pyramid", name) };
+      v.row = h("div", { class: "previews panel-row", "data-view": name }, v.overlay.el, v.pyramid.el);
+      this.views.set(name, v);
+      fresh.push(v.overlay, v.pyramid);
+    }
+    for (const name of names) this.viewsBox.append(this.views.get(name).row); // in the service's order
+    // the main view is labelled too once there are several
+    for (const fig of [this.overlay, this.pyramid]) fig.label.hidden = names.length === 0;
+    if (fresh.length) {
+      this.renderPyramidLevels();
+      for (const fig of fresh) this.loadPreview(fig, this.previewAt);
+    }
+  }
+
+  previewFigures() {
+    const out = [this.overlay, this.pyramid];
+    for (const v of this.views.values()) out.push(v.overlay, v.pyramid);
+    return out;
   }
 
   renderHead() {
@@ -815,10 +853,12 @@ class SessionView {
 
   renderPyramidLevels() {
     const lv = this.levels || [];
-    const extra = clear(this.pyramid.extra);
-    if (lv.length) extra.append(h("div", { class: "levels" }, lv.map((l) => h("span", { text: `${l}×${l}` }))));
-    extra.append(h("div", { class: "legend" }, h("span", {}, h("span", { class: "swatch pink" }),
-      "pink: hidden from the camera (not used by the solve)")));
+    for (const fig of this.previewFigures().filter((f) => f.img.dataset.kind === "pyramid")) {
+      const extra = clear(fig.extra);
+      if (lv.length) extra.append(h("div", { class: "levels" }, lv.map((l) => h("span", { text: `${l}×${l}` }))));
+      extra.append(h("div", { class: "legend" }, h("span", {}, h("span", { class: "swatch pink" }),
+        "pink: hidden from the camera (not used by the solve)")));
+    }
   }
 
   /* ---- previews ---- */
@@ -831,26 +871,30 @@ class SessionView {
       return;
     }
     this.previewAt = now;
-    for (const fig of [this.overlay, this.pyramid]) this.loadPreview(fig, now);
+    for (const fig of this.previewFigures()) this.loadPreview(fig, now);
   }
 
   /** Fetch one preview (bearer header, cache-busted) and swap it in once it has loaded: no flicker. */
   async loadPreview(fig, stamp) {
     const kind = fig.img.dataset.kind;
-    const url = api.url(`/v1/sessions/${encodeURIComponent(this.ref)}/preview/${kind}.png`, { v: `${this.lastId}-${stamp}` });
-    let blob, frame;
+    const view = fig.view === MAIN_VIEW ? null : fig.view; // the main view's URL stays the one it always was
+    const url = api.url(`/v1/sessions/${encodeURIComponent(this.ref)}/preview/${kind}.png`,
+      { view, v: `${this.lastId}-${stamp}` });
+    let blob, frame, views;
     try {
       const headers = {};
       if (api.token) headers.Authorization = "Bearer " + api.token;
       const resp = await fetch(url, { headers, cache: "no-store" });
       if (!resp.ok) throw new ApiError(resp.status, resp.statusText, url);
       frame = resp.headers.get("X-Primitex-Frame");
+      views = resp.headers.get("X-Primitex-Views");
       blob = await resp.blob();
     } catch (err) {
       if (!fig.loaded) { fig.img.hidden = true; fig.placeholder.hidden = false; }
       return;
     }
     if (this.stopped || stamp < (fig.stamp || 0)) return;
+    if (fig === this.overlay && views !== null) this.syncViews(views);
     fig.stamp = stamp;
     const src = URL.createObjectURL(blob);
     const probe = new Image();
