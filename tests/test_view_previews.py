@@ -214,3 +214,31 @@ def test_the_layout_names_the_main_view_as_the_solver_does():
     from primitex.solve import preview_layout, views
 
     assert preview_layout.MAIN == views.MAIN
+
+
+def test_previews_between_frames_leave_a_two_view_solve_unchanged(shot, tmp_path):
+    from primitex.solve.views import View
+
+    def two_views() -> ShotTracker:
+        v2 = shot.views["view2"]
+        return ShotTracker(shot.rig, shot.camera, PlateSequence(shot.plate_pattern, shot.frames),
+                           SolveSettings(levels=LEVELS, max_nfev=3, solver="cpu"),
+                           extra_views=[View("view2", v2.camera, PlateSequence(v2.plate_pattern, shot.frames))])
+
+    key, frames = shot.frames[0], shot.frames[1:]
+    tr = two_views()
+    try:
+        plain = {f: o.theta for f, o in tr.iter_run(key, shot.truth[key], frames)}
+    finally:
+        tr.release()
+    tr = two_views()
+    try:
+        with_previews = {}
+        for f, o in tr.iter_run(key, shot.truth[key], frames):
+            paths = write_previews(tr, f, o.theta, tmp_path)
+            assert set(paths) == {"pyramid", "overlay", "view2/pyramid", "view2/overlay"}
+            with_previews[f] = o.theta
+    finally:
+        tr.release()
+    for f in frames:
+        np.testing.assert_allclose(with_previews[f], plain[f], rtol=0, atol=1e-9)
