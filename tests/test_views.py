@@ -283,6 +283,19 @@ def test_demo_tracks_two_views(gl_ctx, tmp_path):
     assert rc == 0, se
     assert "2 views" in so and "control RMSE" in so
     assert (out / "shot" / "views" / "left" / "camera.json").is_file()
+    # texture previews per view: the other view's through its own camera (another set of texels seen)
+    import OpenImageIO as oiio
+
+    def png(path):
+        buf = oiio.ImageBuf(str(path))
+        assert not buf.has_error, buf.geterror()
+        return buf.get_pixels(oiio.FLOAT)[:, :, :3]
+
+    for size in (64, 128):
+        main = png(out / "previews" / f"pyramid_{size}.png")
+        left = png(out / "previews" / "views" / "left" / f"pyramid_{size}.png")
+        assert main.shape == left.shape == (size, size, 3)
+        assert np.abs(main - left).mean() > 0.02
     doc = json.loads((out / "result.json").read_text())
     assert sorted(map(int, doc["frames"])) == [1001, 1002, 1003]
     rc, _, se = run_cli(["demo", "--quick", "--views", "5", "--out", tmp_path / "no"])

@@ -8,11 +8,14 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from ..jsonutil import json_default
 from .common import CLIError, parse_levels, parse_size
 from .track import TrackRequest, TrackSummary, report, run_track
+
+if TYPE_CHECKING:
+    from ..plates import PlateSequence
 
 DEFAULT_DEMO_DIR = "primitex-demo"
 
@@ -107,6 +110,12 @@ def run(args: argparse.Namespace) -> int:
     for fmt, name in (("csv", "result.csv"), ("anim", "result.anim"), ("gltf", "result.glb")):
         written.append(export(res, fmt, out / name, rig=rig, fps=FPS))
     written += _demo_previews(summary, shot.last_frame, levels, out / "previews")
+    from ..plates import PlateSequence
+
+    for name, v in shot.views.items():  # every other view's, through its own camera, in previews/views/NAME/
+        plates = PlateSequence(v.plate_pattern, shot.frames)
+        written += _demo_previews(summary, shot.last_frame, levels, out / "previews" / "views" / name,
+                                  v.camera, plates)
     (out / "accuracy.json").write_text(json.dumps({**acc, "seconds_per_frame": summary.seconds_per_frame,
                                                    "levels": list(levels), "frames": n_frames,
                                                    "resolution": list(size)}, indent=1, default=json_default) + "\n")
@@ -124,14 +133,18 @@ def _calib_text(err: dict[str, Any]) -> str:
     return ", ".join(parts) or "no error"
 
 
-def _demo_previews(summary: TrackSummary, frame: int, levels: Sequence[int], folder: Path) -> list[Path]:
-    """Texture previews of `frame` (raw plate, solved controls, tracker's camera) at every level, pink invalid."""
+def _demo_previews(summary: TrackSummary, frame: int, levels: Sequence[int], folder: Path,
+                   cameras: Any = None, plates: PlateSequence | None = None) -> list[Path]:
+    """Texture previews of `frame` (raw plate, solved controls, tracker's camera) at every level, pink invalid;
+    of another view with its `cameras` and `plates` (default: the main view's)."""
     from ..gl.projector import Projector
     from ..plates import write_preview
 
+    cameras = cameras if cameras is not None else summary.cameras
+    plates = plates if plates is not None else summary.plates
     proj = Projector(summary.rig)
     try:
-        proj.set_plate(summary.plates.read_rgb(frame), summary.cameras.camera(frame))
+        proj.set_plate(plates.read_rgb(frame), cameras.camera(frame))
         pyr = proj.pyramid(summary.result.frames[frame], tuple(levels))
     finally:
         proj.release()
