@@ -242,3 +242,21 @@ def test_previews_between_frames_leave_a_two_view_solve_unchanged(shot, tmp_path
         tr.release()
     for f in frames:
         np.testing.assert_allclose(with_previews[f], plain[f], rtol=0, atol=1e-9)
+
+
+def test_the_layout_lists_views_with_previews_and_refuses_names_that_are_not_folders(tmp_path):
+    from primitex.solve.errors import TrackError
+    from primitex.solve.preview_layout import preview_views, view_folder
+
+    assert preview_views(tmp_path / "none") == []
+    assert view_folder(tmp_path, "main") == tmp_path
+    for name in ("b", "a.1"):
+        view_folder(tmp_path, name).mkdir(parents=True)
+        (view_folder(tmp_path, name) / "pyramid.png").write_bytes(b"png")
+    (tmp_path / "views" / "empty").mkdir()  # a folder without a preview is no view with previews
+    assert preview_views(tmp_path) == ["a.1", "b"]  # no main preview yet
+    (tmp_path / "overlay.png").write_bytes(b"png")
+    assert preview_views(tmp_path) == ["main", "a.1", "b"]
+    for bad in ("..", "../x", "a/b", ".hidden", "", "x" * 65):
+        with pytest.raises(TrackError, match="cannot name a preview folder"):
+            view_folder(tmp_path, bad)

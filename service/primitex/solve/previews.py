@@ -9,6 +9,7 @@ the mesh before every evaluation, so nothing a preview leaves on a projector rea
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -16,10 +17,12 @@ import numpy as np
 
 from ..camera import Camera
 from ..plates import PINK, write_image
-from .preview_layout import KINDS, MAIN, preview_views, view_folder
+from .preview_layout import KINDS, MAIN, is_folder_name, preview_views, view_folder
 
 if TYPE_CHECKING:
     from .track import ShotTracker
+
+log = logging.getLogger("primitex.solve.previews")
 
 MAX_OVERLAY_WIDTH = 960  # pixels: the overlay is the plate downscaled to at most this wide
 PYRAMID_TILE = 256  # pixels: every level is shown at this size (coarse levels blown up texel by texel)
@@ -269,6 +272,9 @@ def write_previews(tracker: ShotTracker, frame: int, theta: np.ndarray, out_dir:
     named = getattr(tracker, "named_views", None) or [(MAIN, tracker)]
     paths: dict[str, Path] = {}
     for name, view in named:
+        if name != MAIN and not is_folder_name(name):
+            log.warning("no previews of view %r: the name cannot name a folder (letters, digits, '_', '.', '-')", name)
+            continue
         written = _write_view(view, frame, theta, _view_dir(out_dir, name))
         paths.update({(kind if name == MAIN else f"{name}/{kind}"): p for kind, p in written.items()})
     _drop_other_views(out_dir, [name for name, _ in named])
