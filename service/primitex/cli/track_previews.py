@@ -50,7 +50,6 @@ class TrackPreviews:
 
     def write(self, frame: int, theta: np.ndarray) -> None:
         """Write every solved view's previews of `frame` at `theta`, then preview.json naming the frame."""
-        from ..errors import PrimitexError
         from ..export import write_text_atomic
         from ..solve.previews import write_previews
 
@@ -58,7 +57,7 @@ class TrackPreviews:
         try:
             write_previews(self.tracker, int(frame), np.asarray(theta, dtype=np.float64), self.folder)
             write_text_atomic(self.folder / "preview.json", json.dumps({"frame": int(frame)}) + "\n")
-        except (PrimitexError, OSError) as exc:
+        except Exception as exc:  # noqa: BLE001 - a preview is a convenience: never lose a solve to one
             if not self._warned:
                 err(f"warning: --preview-dir: the preview of frame {frame} failed ({exc}); solving goes on", self.err_s)
                 self._warned = True
