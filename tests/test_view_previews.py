@@ -260,3 +260,19 @@ def test_the_layout_lists_views_with_previews_and_refuses_names_that_are_not_fol
     for bad in ("..", "../x", "a/b", ".hidden", "", "x" * 65):
         with pytest.raises(TrackError, match="cannot name a preview folder"):
             view_folder(tmp_path, bad)
+
+
+def test_a_failed_preview_is_a_warning_and_the_solve_is_kept(shot, tmp_path):
+    v2 = shot.views["view2"]
+    previews = tmp_path / "previews"
+    previews.mkdir()
+    (previews / "views").write_text("a file where view2's folder should go")
+    rc, so, se = run(["track", "--rig", shot.rig_path, "--camera", shot.camera_path, "--plates", shot.plate_pattern,
+                      "--camera", v2.camera_path, "--plates", v2.plate_pattern, "--frames", shot.frame_range,
+                      "--key", f"{shot.first_frame}={shot.key_path}", "--levels", "64",
+                      "--preview-dir", previews, "--out", tmp_path / "result.json", "--no-progress"])
+    assert rc == 0, se
+    assert "warning: --preview-dir: the preview of frame" in se and "solving goes on" in se
+    result = json.loads((tmp_path / "result.json").read_text())
+    assert sorted(map(int, result["frames"])) == shot.frames
+    assert not (previews / "preview.json").exists()  # no frame vouched for: the previews are incomplete
