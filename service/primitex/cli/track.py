@@ -79,6 +79,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                     help="line the keys up with their plates first: refine the camera (position, rotation, focal "
                          "length) from the keys' outlines and eye and mouth openings against the plates' edges, "
                          "solve through it and write it into the result ('camera')")
+    parser.add_argument("--preview-dir", metavar="DIR",
+                        help="write the status page's previews into DIR as frames are solved and of the last frame at "
+                        "the end: pyramid.png and overlay.png (the plate with the solved mesh), the other views' in "
+                        "DIR/views/NAME/, preview.json naming the frame")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--out", required=True, help="result JSON")
 
@@ -111,6 +115,7 @@ def run(args: argparse.Namespace) -> int:
         progress=not args.no_progress, refine_keys=args.refine_keys,
         views=[(Path(c), pl) for c, pl in zip(cameras[1:], plates[1:], strict=True)], view_weights=weights,
         view_masks=view_masks,
+        preview_dir=Path(args.preview_dir) if args.preview_dir else None,
     )
     summary = run_track(req)
     report(summary, sys.stdout, sys.stderr)
@@ -143,6 +148,7 @@ class TrackRequest:
     views: list[tuple[Path, str]] = field(default_factory=list)  # more views: (camera JSON, plate pattern) each
     view_weights: list[float] | None = None  # every view's weight, the first's first (None: 1 each)
     view_masks: list[Path] | None = None  # every view's texture-space mask, the first's first (None: `mask` for all)
+    preview_dir: Path | None = None  # --preview-dir: the previews of every solved view (track_previews.py)
 
 
 @dataclass
@@ -268,6 +274,10 @@ def validate(req: TrackRequest) -> TrackInputs:
         views.append(View(f"view{i + 2}", vcam, vplates, wt))
 
     settings = _settings(req)
+    if req.preview_dir is not None:
+        from .track_previews import check_preview_dir
+
+        check_preview_dir(req.preview_dir)
     slot = TrackerSlot()
     if req.view_masks is not None:
         if req.mask is not None:
@@ -465,6 +475,11 @@ class ShotRun:
                                         locked=tuple(inputs.req.lock), progress=self.on_progress,
                                         extra_views=inputs.views, weight=inputs.weight)
         inputs.slot.tracker = self.tracker
+        self.previews = None
+        if inputs.req.preview_dir is not None:
+            from .track_previews import TrackPreviews
+
+            self.previews = TrackPreviews(Path(inputs.req.preview_dir), self.tracker, err_s)
 
     def current(self) -> TrackResult:
         """The result so far: the keys, the kept frames and the frames already final."""
@@ -485,6 +500,8 @@ class ShotRun:
             post["valid"] = f"{list(valid.values())[-1]:.0%}"
         self.bar.set_postfix(post, refresh=False)
         self.bar.update(1)
+        if self.previews is not None:  # the tracker is between frames here: previews leave the solve alone
+            self.previews.frame_solved(frame, self.tracker.last.get(frame))
         if (frame < self.lo or frame > self.hi) and frame in self.tracker.last:  # solved from one key: final now
             self.plan.final[frame] = self.tracker.last[frame]
             self.plan.stats[frame] = st
@@ -508,6 +525,9 @@ def solve_and_write(inputs: TrackInputs, plan: TrackPlan, out_s: TextIO, err_s: 
         for w in tracker.key_warnings:
             err(f"warning: {w}", err_s)
         result = tracker.track(inputs.frames, inputs.keys, already=plan.keep()) if plan.todo else None
+        if result is not None and shot.previews is not None and result.frames:
+            last = max(result.frames)  # the shot's last frame, as solved (blended between keys)
+            shot.previews.write(last, result.frames[last])
     except BaseException as exc:
         shot.bar.close()
         n_done = len([f for f in plan.todo if f in final])
