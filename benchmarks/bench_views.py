@@ -18,7 +18,7 @@ against the truth:
     python benchmarks/bench_views.py [--seeds 0 1] [--frames 8] [--yaw 40] [--rig auto|head|ict]
         [--speed 1.5] [--resolution 1280x720] [--true-camera] [--view-calibration rig|independent]
         [--focal-error 0.03] [--position-error-mm 5] [--rotation-error-deg 0.5]
-        [--json out.json]
+        [--variant name=setting:value,...] [--json out.json]
 """
 
 from __future__ import annotations
@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from bench_natural import parse_variant
 from rigs import pick_rig
 
 from primitex.gl.context import renderer_name
@@ -106,6 +107,8 @@ def main() -> int:
     ap.add_argument("--focal-error", type=float, default=0.03, help="the camera files' focal error (0.03: 3%%)")
     ap.add_argument("--position-error-mm", type=float, default=5.0)
     ap.add_argument("--rotation-error-deg", type=float, default=0.5)
+    ap.add_argument("--variant", action="append", default=[],
+                    help="name=setting:value,... : the two-view case again with these settings (repeatable)")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
     picked = pick_rig(args.rig)
@@ -131,7 +134,8 @@ def main() -> int:
             ends = [shot.frames[0], shot.frames[-1]]
             side = shot.views["side"]
             pairs = [(shot.camera, shot.camera_true), (side.camera, side.camera_true)]
-            for n in (1, 2):
+            variants = [(1, "default", {}), (2, "default", {})] + [(2, *parse_variant(v)) for v in args.variant]
+            for n, vname, over in variants:
                 if args.true_camera:
                     keys = {f: shot.truth[f] for f in ends}
                 elif n == 1:
@@ -139,16 +143,18 @@ def main() -> int:
                             for f in ends}
                 else:  # keyed with both views in sight: the head lined up best in both
                     keys = {f: key_through_cameras(shot.rig, shot.truth[f], pairs, f) for f in ends}
-                r = track_case(shot, views_of(shot, n, args.true_camera), keys, SolveSettings())
-                r.update(seed=seed, views=n, rig=rig_name)
+                r = track_case(shot, views_of(shot, n, args.true_camera), keys, SolveSettings(**over))
+                r.update(seed=seed, views=n, rig=rig_name, variant=vname)
                 rows.append(r)
-                print(f"seed {seed} views {n}: depth-weak RMSE {r['weak_rmse']:.4f} head_tz {r['head_tz_mm']:.3f} mm "
+                print(f"seed {seed} views {n} {vname}: depth-weak RMSE {r['weak_rmse']:.4f} "
+                      f"head_tz {r['head_tz_mm']:.3f} mm "
                       f"other RMSE {r['other_rmse']:.4f} {r['s_per_frame']:.2f} s/f (depth-weak moving: "
                       f"{', '.join(r['weak_moving']) or 'none'})", flush=True)
-    print("\n| seed | views | depth-weak RMSE | head_tz (mm) | other controls' RMSE | s/frame |")
-    print("|---|---|---|---|---|---|")
+    print("\n| seed | views | variant | depth-weak RMSE | head_tz (mm) | other controls' RMSE | s/frame |")
+    print("|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['seed']} | {r['views']} | {r['weak_rmse']:.4f} | {r['head_tz_mm']:.3f} | {r['other_rmse']:.4f} | "
+        print(f"| {r['seed']} | {r['views']} | {r['variant']} | {r['weak_rmse']:.4f} | {r['head_tz_mm']:.3f} | "
+              f"{r['other_rmse']:.4f} | "
               f"{r['s_per_frame']:.2f} |")
     if args.json:
         args.json.write_text(json.dumps({"renderer": renderer_name(), "rows": rows}, indent=1) + "\n")

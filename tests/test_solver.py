@@ -517,6 +517,32 @@ def test_a_direction_the_plate_cannot_see_is_held_at_the_key(shot, weak_weight):
         assert abs(diff - (start[jaw] - start[-1])) < 0.03, (diff, start[jaw] - start[-1])
 
 
+@pytest.mark.parametrize("weak_target", ["key", "previous"])
+def test_weak_directions_are_held_at_the_key_or_at_the_frame_before(shot, weak_target):
+    """weak_target: the direction the plate cannot see (jawOpen - jawGhost) is held at the run's key's value
+    ("key") or at the frame before's ("previous"), here a known frame that has it elsewhere."""
+    rig0 = shot.rig
+    jaw = rig0.param_names.index("jawOpen")
+    rig = rig0.with_params([*rig0.params, replace(rig0.params[jaw], name="jawGhost")])
+    key, f1, f2 = shot.frames[0], shot.frames[1], shot.frames[2]
+    tr = ShotTracker(rig, shot.camera_true, PlateSequence(shot.plate_pattern, shot.frames),
+                     settings(weak_target=weak_target, smooth_weight=0.0, temporal_weight=0.0))
+    key_theta = np.append(shot.truth[key], 0.0)
+    before = np.append(shot.truth[f1], 0.0)
+    moved = min(0.15, float(before[jaw]))
+    assert moved > 0.08, "the test needs a frame whose jaw is open"
+    before[jaw] -= moved  # the frame before: the same mesh, the invisible difference elsewhere than the key's
+    before[-1] += moved
+    try:
+        out = tr.run(key, key_theta, [f2], known={f1: before}, sequence=[key, f1, f2])[f2].theta
+    finally:
+        tr.release()
+    diff = out[jaw] - out[-1]
+    assert out[jaw] + out[-1] == pytest.approx(shot.truth[f2][jaw], abs=0.05)  # the sum is seen: solved
+    want = key_theta[jaw] - key_theta[-1] if weak_target == "key" else before[jaw] - before[-1]
+    assert abs(diff - want) < 0.03, (diff, want)
+
+
 @pytest.mark.parametrize("smooth_weight", [0.0, 100.0])
 def test_the_smooth_pull_holds_expressions_at_the_frame_before_and_lets_the_head_move(shot, smooth_weight):
     """smooth_weight pulls the expression controls (not the rigid ones) towards the frame before's, in units of

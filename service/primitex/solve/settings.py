@@ -13,6 +13,7 @@ SOLVERS = ("auto", "gpu", "cpu", "scipy")
 PLATE_FILTERS = ("log-shading", "log-highpass", "none")
 BETWEEN_KEYS = ("blend", "nearest")
 ANCHOR_KEYS = ("near", "both")
+WEAK_TARGETS = ("key", "previous")
 
 
 @dataclass(frozen=True)
@@ -39,6 +40,9 @@ class SolveSettings:
     # that median (controls the plate cannot see, and opposing pairs' sums). 0 = off. The numpy paths only (the
     # gpu path falls back to cpu).
     weak_weight: float = 1.0
+    # where the weak directions are held: at the frame before's controls ("previous": a weak control that
+    # animates is not pulled back to the key's value), or at the run's key ("key", the earlier behaviour)
+    weak_target: str = "previous"
     # frames between two keys: "blend" solves each from both keys (forward and backward) and blends the two by
     # the frame's place between them; "nearest" solves each once, from the nearer key (half the solves)
     between_keys: str = "blend"
@@ -52,8 +56,9 @@ class SolveSettings:
     smooth_weight: float = 0.15
     # start each frame at prev + predict * (prev - the one before): constant velocity
     predict: float = 1.0
-    # weight of the key frame's texture as a second reference (against drift)
-    anchor_weight: float = 1.0
+    # weight of the key frame's texture as a second reference, against the frame before's at 1 (against drift:
+    # an error in the frame before's controls misplaces its texture, which the next frame then follows)
+    anchor_weight: float = 3.0
     # between two keys, "both": each frame is compared with both keys' textures (each at anchor_weight) as well as
     # the frame before; "near": with the key its run starts from only (the earlier behaviour)
     anchor_keys: str = "near"
@@ -101,7 +106,8 @@ class SolveSettings:
     def __post_init__(self) -> None:
         for name, allowed in (("bounds", BOUNDS), ("jacobian", ("analytic", "fd")), ("solver", SOLVERS),
                               ("plate_filter", PLATE_FILTERS),
-                              ("between_keys", BETWEEN_KEYS), ("anchor_keys", ANCHOR_KEYS)):
+                              ("between_keys", BETWEEN_KEYS), ("anchor_keys", ANCHOR_KEYS),
+                              ("weak_target", WEAK_TARGETS)):
             value = getattr(self, name)
             if value not in allowed:
                 raise ValueError(f"{name} must be one of {', '.join(allowed)}, got {value!r}")
