@@ -12,9 +12,11 @@ JSON's `misalignment_px: null`) is reported with its reason.
 the camera file and with --refine-keys (run_track, as `primitex track` runs). Reports control RMSE, the error on
 the plate (the solved mesh through the camera it was solved through against the truth through the true
 camera; the floor, the true key through the true camera, is 0) and the refined camera's own error at the key.
+`--refine-frames 0 3` runs --refine-keys once per value side by side (N > 0: the camera refit to the keys and the
+first N frames after them, tracked through the keys' camera).
 
     python benchmarks/bench_keys.py [--seeds 0 1] [--size 1280x720] [--frames 12] [--levels 256,512,1024,2048]
-                                    [--rig head|ict|both] [--json out.json]
+                                    [--rig head|ict|both] [--refine-frames 0 3] [--json out.json]
 """
 
 from __future__ import annotations
@@ -106,16 +108,19 @@ def _posed_offset(rig: Rig, theta: np.ndarray, cam: Camera, cam_true: Camera, sh
     return float(np.linalg.norm(a - b, axis=1).mean())
 
 
-def refine_rows(shot: Shot, levels: tuple[int, ...], seed: int, root: Path) -> list[dict[str, Any]]:
-    """Track from the true key through the camera file, and with --refine-keys; accuracy of both."""
+def refine_rows(shot: Shot, levels: tuple[int, ...], seed: int, root: Path, refine_frames: tuple[int, ...] = (0,)
+                ) -> list[dict[str, Any]]:
+    """Track from the true key through the camera file, and with --refine-keys (once per --refine-frames value);
+    accuracy of each."""
     rows = []
     key = root / f"key{seed}.json"
     key.write_text(json.dumps(shot.truth_dict(shot.first_frame)))
-    for refine in (False, True):
-        out = root / f"result{seed}{'r' if refine else ''}.json"
+    for refine, n in [(False, 0), *((True, n) for n in refine_frames)]:
+        out = root / f"result{seed}{f'r{n}' if refine else ''}.json"
         out.unlink(missing_ok=True)
         req = TrackRequest(rig=shot.rig_path, camera=shot.camera_path, plates=shot.plate_pattern, frames=shot.frames,
-                           keys={shot.first_frame: key}, out=out, levels=levels, progress=False, refine_keys=refine)
+                           keys={shot.first_frame: key}, out=out, levels=levels, progress=False, refine_keys=refine,
+                           refine_frames=n)
         t0 = time.perf_counter()
         summary = run_track(req, stdout=sys.stderr, stderr=sys.stderr)
         seconds = time.perf_counter() - t0
@@ -126,7 +131,7 @@ def refine_rows(shot: Shot, levels: tuple[int, ...], seed: int, root: Path) -> l
         acc = accuracy(rig, solved, shot.truth, shot.camera_true, skip={shot.first_frame}, camera_tracked=cams)
         f = shot.first_frame
         key_px = true_offset(rig, shot.truth[f], cams.camera(f), shot.camera_true.camera(f))
-        rows.append({"seed": seed, "refine_keys": refine, "control_rmse": acc["control_rmse"],
+        rows.append({"seed": seed, "refine_keys": refine, "refine_frames": n, "control_rmse": acc["control_rmse"],
                      "plate_error_px": acc["plate_error_px_mean"], "plate_error_p95_px": acc["plate_error_px_p95"],
                      "key_on_plate_px": key_px, "key_check": doc.get("keys", {}).get(str(f)),
                      "seconds": seconds, "s_per_frame": summary.seconds_per_frame})
@@ -141,6 +146,9 @@ def main() -> int:
     ap.add_argument("--levels", default="256,512,1024,2048")
     ap.add_argument("--rig", choices=["head", "ict", "both"], default="head")
     ap.add_argument("--no-refine", action="store_true", help="the key check only")
+    ap.add_argument("--no-check", action="store_true", help="--refine-keys only (no key check rows)")
+    ap.add_argument("--refine-frames", type=int, nargs="+", default=[0],
+                    help="--refine-frames values to run --refine-keys with, side by side (default 0)")
     ap.add_argument("--json", type=Path)
     ap.add_argument("--keep", type=Path, help="write the shots here instead of a temporary folder")
     args = ap.parse_args()
@@ -165,8 +173,9 @@ def main() -> int:
                                  **common)
                 # the same rig with head controls (still head), for the key an artist poses through the camera
                 hc_rig = None if name == "head" else rig_fn()
-                shot_hc = make_shot(root / f"{name}{seed}hc", rig=hc_rig, n_frames=1, rigid_motion=True, **common)
-                for row in key_check_rows(shot, shot_hc, seed):
+                shot_hc = None if args.no_check else make_shot(root / f"{name}{seed}hc", rig=hc_rig, n_frames=1,
+                                                               rigid_motion=True, **common)
+                for row in ([] if shot_hc is None else key_check_rows(shot, shot_hc, seed)):
                     row["rig"] = name
                     report["check"].append(row)
                     est = "  null" if row["estimate_px"] is None else f"{row['estimate_px']:6.2f}"
@@ -175,10 +184,11 @@ def main() -> int:
                           f"{row['seconds']:.1f} s) {row['not_checked']}", flush=True)
                 if args.no_refine:
                     continue
-                for row in refine_rows(shot, levels, seed, root):
+                for row in refine_rows(shot, levels, seed, root, tuple(args.refine_frames)):
                     row["rig"] = name
                     report["refine"].append(row)
-                    print(f"{name} seed {seed} refine_keys={row['refine_keys']!s:<5} RMSE {row['control_rmse']:.4f}  "
+                    print(f"{name} seed {seed} refine_keys={row['refine_keys']!s:<5} "
+                          f"refine_frames={row['refine_frames']} RMSE {row['control_rmse']:.4f}  "
                           f"on the plate {row['plate_error_px']:.3f} px (p95 {row['plate_error_p95_px']:.3f})  key "
                           f"through its camera {row['key_on_plate_px']:.3f} px  check {row['key_check']}  "
                           f"{row['s_per_frame']:.2f} s/frame", flush=True)

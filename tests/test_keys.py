@@ -246,3 +246,124 @@ def test_the_service_streams_the_key_check_and_puts_it_in_the_result(still_shot,
         doc = c.get(f"/v1/sessions/{sid}/result").json()
         assert doc["keys"] == check and doc["camera"] == camera
         assert not any(KEY_REPORT in (st or {}) for st in doc["stats"].values())  # the report is not a frame
+
+
+def test_refine_frames_refits_the_camera_to_the_keys_and_the_frames_next_to_them(still_shot, tmp_path):
+    """--refine-frames 2: the camera refined from the key, two frames tracked through it, one correction fitted to
+    the key and those frames together; the shot solved through it. A worker (the service) comes to the same camera
+    and the same frames."""
+    from primitex.solve.evaluate import accuracy
+    from primitex.solve.jobs import SegmentWorker, ShotSpec
+    from primitex.solve.segments import split_shot
+
+    s, f = still_shot, still_shot.first_frame
+    frames = f"{f}-{f + 3}"
+    out = tmp_path / "result.json"
+    rc, so, err = _track(s, out, "--refine-frames", "2", "--frames", frames, "--levels", "256")
+    assert rc == 0, err
+    assert "refined the camera from the keys and 2 frame(s) next to each" in so
+    doc = json.loads(out.read_text())
+    cams = CameraFile.from_dict(doc["camera"])
+    assert sorted(doc["frames"]) == [str(x) for x in range(f, f + 4)]
+    assert doc["keys"][str(f)]["ok"] is True
+    assert _offset(s.rig, s.truth[f], cams.camera(f), s.camera_true.camera(f)) < 0.5
+    solved = {int(k): s.rig.params_from_dict(v) for k, v in doc["frames"].items()}
+    acc = accuracy(s.rig, solved, s.truth, s.camera_true, skip={f}, camera_tracked=cams)
+    assert acc["plate_error_px_mean"] < 0.5
+
+    spec = ShotSpec.from_dict({"rig": str(s.rig_path), "camera": str(s.camera_path), "plates": s.plate_pattern,
+                               "frames": list(range(f, f + 4)), "settings": {"levels": [256], "refine_keys": True,
+                                                                            "refine_frames": 2,
+                                                                            "min_texel_px": 0.0}})
+    reports: list[dict] = []
+    worker = SegmentWorker()
+    try:
+        done = worker.solve(spec, split_shot(list(range(f, f + 4)), [f])[0], {f: s.truth_dict(f)},
+                            on_keys=reports.append)
+    finally:
+        worker.close()
+    assert reports[0]["camera"] == doc["camera"]
+    assert {str(k): p for k, (p, _) in done.items()} == {k: v for k, v in doc["frames"].items() if k != str(f)}
+
+
+def test_refine_frames_takes_the_frames_after_each_key_or_before_the_last(still_shot):
+    from primitex.gl.projector import Projector  # noqa: F401 - the tracker needs GL (gl_ctx via still_shot)
+    from primitex.plates import PlateSequence
+    from primitex.solve.track import ShotTracker
+
+    s = still_shot
+    t = ShotTracker(s.rig, s.camera, PlateSequence(s.plate_pattern, s.frames))
+    try:
+        f = s.first_frame
+        assert t.refine_frames_of([f], 3) == {f: [f + 1, f + 2, f + 3]}
+        assert t.refine_frames_of([f, f + 2, f + 5], 3) == {f: [f + 1], f + 2: [f + 3, f + 4], f + 5: [f + 4, f + 3]}
+    finally:
+        t.release()
+
+
+@pytest.mark.parametrize("value", [-1, 51, 2.5, True])
+def test_a_bad_refine_frames_is_a_clear_error(value, still_shot, tmp_path):
+    from primitex.solve.errors import TrackError
+    from primitex.solve.jobs import settings_from_dict
+    from primitex.solve.settings import SolveSettings
+
+    with pytest.raises(TrackError, match="refine_frames"):
+        settings_from_dict({"refine_keys": True, "refine_frames": value})
+    with pytest.raises(ValueError, match="refine_frames"):
+        SolveSettings(refine_keys=True, refine_frames=value)
+    if isinstance(value, int) and not isinstance(value, bool):
+        rc, _, err = _track(still_shot, tmp_path / "r.json", "--refine-frames", str(value))
+        assert rc == 2 and "--refine-frames" in err and "0 to 50" in err, err
+
+
+def test_refine_frames_needs_refine_keys_in_the_settings():
+    from primitex.solve.errors import TrackError
+    from primitex.solve.jobs import settings_from_dict
+
+    with pytest.raises(TrackError, match="refine_frames 2 .*needs refine_keys"):
+        settings_from_dict({"refine_frames": 2})
+    assert settings_from_dict({"refine_keys": True, "refine_frames": 2}).refine_frames == 2
+
+
+@pytest.fixture(scope="module")
+def two_view_shot(gl_ctx, tmp_path_factory):
+    """Two cameras of one still performance (a rig without head controls), each camera file off on its own."""
+    from primitex.synth.head import make_head
+    from primitex.synth.shot import make_shot
+
+    return make_shot(tmp_path_factory.mktemp("keys_views"), rig=make_head(rigid=False), n_frames=3, resolution=SIZE,
+                     rigid_motion=False, focal_error=0.03, position_error_m=0.005, rotation_error_deg=0.5, seed=1,
+                     albedo_size=512, noise_sigma=0.005, views=[("main", 0.0), ("left", 35.0)],
+                     view_calibration="independent")
+
+
+def test_refine_keys_refines_every_views_camera_from_its_own_plates(two_view_shot, tmp_path):
+    """Two views, both camera files off: `camera` is the main view's refined camera, `view_cameras` the other's;
+    each lands the key closer to its own plate than its file did (the key check's misalignment)."""
+    s, f = two_view_shot, two_view_shot.first_frame
+    left = s.views["left"]
+    key = tmp_path / "key.json"
+    key.write_text(json.dumps(s.truth_dict(f)))
+    out = tmp_path / "result.json"
+    argv = ["track", "--rig", s.rig_path, "--camera", s.camera_path, "--plates", s.plate_pattern, "--camera",
+            left.camera_path, "--plates", left.plate_pattern, "--frames", f"{f}-{f + 1}", "--key", f"{f}={key}",
+            "--levels", "256", "--no-progress", "--refine-keys", "--out", out]
+    so, se = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(so), contextlib.redirect_stderr(se):
+        rc = main([str(a) for a in argv])
+    assert rc == 0, se.getvalue()
+    assert "refined the camera of view 'view2'" in so.getvalue()
+    doc = json.loads(out.read_text())
+    assert set(doc["view_cameras"]) == {"view2"} and sorted(doc["frames"]) == [str(f), str(f + 1)]
+    aligner = _aligner(s.rig)
+    for given, true, refined_json, pattern_shot in ((s.camera, s.camera_true, doc["camera"], s),
+                                                    (left.camera, left.camera_true, doc["view_cameras"]["view2"],
+                                                     left)):
+        refined = CameraFile.from_dict(refined_json)
+        plate = _plate(pattern_shot, f)
+        before = aligner.check(f, s.truth[f], given.camera(f), plate).misalignment_px
+        after = aligner.check(f, s.truth[f], refined.camera(f), plate).misalignment_px
+        assert after < 1.0 < before, (before, after)
+        off_before = _offset(s.rig, s.truth[f], given.camera(f), true.camera(f))
+        assert _offset(s.rig, s.truth[f], refined.camera(f), true.camera(f)) < min(0.5 * off_before, 1.0)
+    assert doc["keys"][str(f)]["ok"] is True

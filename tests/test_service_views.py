@@ -224,8 +224,6 @@ def test_a_views_own_mask_is_primitex_tracks_view_mask(shot, tmp_path: Path) -> 
             assert r.status_code == 200, r.text
             r = c.put(f"/v1/sessions/{sid}/views/left/mask", params={"ext": "json"}, content=masks["left"].read_bytes())
             assert r.status_code == 200 and r.json()["mask"] is True, r.text
-            r = c.post(f"/v1/sessions/{sid}/solves", json={"levels": LEVELS, "settings": {"refine_keys": True}})
-            assert r.status_code == 400 and "refine_keys" in r.json()["detail"] and "views" in r.json()["detail"]
             assert c.post(f"/v1/sessions/{sid}/solves", json={"levels": LEVELS}).status_code == 202
             events = wait_idle(c, sid)
             assert [e for e in events if e["type"] == "solve.finished"][-1]["data"]["state"] == "done"
@@ -233,6 +231,41 @@ def test_a_views_own_mask_is_primitex_tracks_view_mask(shot, tmp_path: Path) -> 
     finally:
         srv.stop()
         shutil.rmtree(tmp_path / "data", ignore_errors=True)
+    names = by_cli["params"]
+    assert sorted(by_service["frames"]) == sorted(by_cli["frames"])
+    for f, params in by_cli["frames"].items():
+        assert [by_service["frames"][f][n] for n in names] == [params[n] for n in names], f"frame {f}"
+
+
+def test_the_service_refines_every_views_camera_as_primitex_track_does(shot, tmp_path: Path) -> None:
+    """refine_keys with two views: the service's frames, `camera` and `view_cameras` (keyed by the session's view
+    name, where `primitex track` names its views view2, view3...) equal `primitex track --refine-keys`'s."""
+    left = shot.views["left"]
+    out = tmp_path / "track.json"
+    argv = ["track", "--rig", shot.rig_path, "--camera", shot.camera_path, "--plates", shot.plate_pattern,
+            "--camera", left.camera_path, "--plates", left.plate_pattern, "--refine-keys", "--frames",
+            shot.frame_range, "--levels", ",".join(map(str, LEVELS)), "--out", out,
+            "--key", f"{shot.first_frame}={shot.key_path}"]
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+        assert main([str(a) for a in argv]) == 0
+    by_cli = json.loads(out.read_text())
+    assert set(by_cli["view_cameras"]) == {"view2"} and by_cli["camera"] != by_cli["view_cameras"]["view2"]
+    srv = Server(tmp_path / "data", "--workers", "1", "--allow-root", str(shot.root))
+    try:
+        srv.start()
+        with srv.client() as c:
+            sid = make_session(c, shot, "refined-views")
+            assert _ref_view(c, sid, shot).status_code == 200
+            r = c.post(f"/v1/sessions/{sid}/solves", json={"levels": LEVELS, "settings": {"refine_keys": True}})
+            assert r.status_code == 202, r.text
+            events = wait_idle(c, sid)
+            assert [e for e in events if e["type"] == "solve.finished"][-1]["data"]["state"] == "done"
+            by_service = c.get(f"/v1/sessions/{sid}/result").json()
+    finally:
+        srv.stop()
+        shutil.rmtree(tmp_path / "data", ignore_errors=True)
+    assert by_service["camera"] == by_cli["camera"]
+    assert by_service["view_cameras"] == {"left": by_cli["view_cameras"]["view2"]}
     names = by_cli["params"]
     assert sorted(by_service["frames"]) == sorted(by_cli["frames"])
     for f, params in by_cli["frames"].items():

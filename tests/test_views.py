@@ -204,9 +204,6 @@ def test_views_that_cannot_be_solved_together_are_named(shot):
         main_tracker(shot, extra_views=[left_view(shot, weight=-1.0)])
     with pytest.raises(TrackError, match="first view's weight must be above 0"):
         main_tracker(shot, weight=0.0)
-    with pytest.raises(TrackError, match="refine-keys"):
-        ShotTracker(shot.rig, shot.camera_true, plates(shot.plate_pattern, shot.frames),
-                    settings(refine_keys=True), extra_views=[left_view(shot)])
 
 
 # ---- command line ----------------------------------------------------------------------------------------
@@ -264,8 +261,6 @@ def test_track_names_views_it_cannot_pair(shot, tmp_path):
     assert rc == 2 and "--view-weight is given 1 time(s) for 2 view(s)" in se, se
     rc, _, se = run_cli([*two, "--view-weight", "1", "--view-weight", "-1"])
     assert rc == 2 and "--view-weight -1.0 (view 2)" in se, se
-    rc, _, se = run_cli([*two, "--refine-keys"])
-    assert rc == 2 and "--refine-keys" in se and "several" in se, se
     # a view whose plates miss a frame of --frames is named before any solve
     missing = cli_argv(shot, tmp_path / "r.json", (shot.camera_true_path, shot.plate_pattern),
                        (left.camera_true_path, str(tmp_path / "nothing.####.exr")))

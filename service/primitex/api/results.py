@@ -40,6 +40,8 @@ def result_doc(store: Store, sid: str, rig: Rig) -> dict[str, Any]:
             out["keys"] = kc["keys"]
         if kc.get("camera") is not None:
             out["camera"] = kc["camera"]
+        if kc.get("view_cameras"):  # the other views' refined cameras (refine_keys with several views)
+            out["view_cameras"] = {n: c for n, c in sorted(kc["view_cameras"].items())}
     return out
 
 

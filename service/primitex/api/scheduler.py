@@ -134,9 +134,6 @@ class Scheduler:
             merged.setdefault("min_texel_px", 0.0)
         check_settings(merged)
         main_weight, views = solve_views(doc)  # every view's plates have main's frames (400 naming one that differs)
-        if merged.get("refine_keys") and (main_weight != 1.0 or any(v["weight"] > 0 for v in views)):
-            raise ApiError(400, "refine_keys refines one camera: it does not take several views yet (remove the "
-                           "other views or set refine_keys false)")
         spec = ShotSpec.from_dict({"rig": doc["rig"]["path"], "camera": doc["camera"]["path"],
                                    "plates": plates["pattern"], "frames": plate_frames,
                                    "colorspace": plates.get("colorspace"), "layer": plates.get("layer"),
@@ -282,7 +279,8 @@ class Scheduler:
                 doc = tx.get_solve(run.sid, run.solve_id)
                 if doc is None or doc.get("key_check") is not None:
                     return  # every worker reports the same: the first one counts
-                doc["key_check"] = {"keys": report.get("keys") or {}, "camera": report.get("camera")}
+                doc["key_check"] = {"keys": report.get("keys") or {}, "camera": report.get("camera"),
+                                    "view_cameras": report.get("view_cameras") or {}}
                 tx.put_solve(run.sid, doc)
                 tx.event(run.sid, "keys", {"solve": run.solve_id, "keys": report.get("keys") or {},
                                            "refined_camera": report.get("camera") is not None,

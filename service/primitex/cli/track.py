@@ -49,6 +49,7 @@ DESCRIPTION = ("Solve every frame's rig controls from one or more keyed frames; 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The `track` command's arguments."""
+    from ..solve.settings import MAX_REFINE_FRAMES
     add_rig_and_camera(parser, "camera JSON (per-frame overrides for moving cameras); repeat it with --plates for "
                        "several views (stereo head-mounted or witness cameras), in the same order", repeat=True)
     parser.add_argument("--plates", required=True, action="append",
@@ -78,7 +79,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--refine-keys", action="store_true",
                     help="line the keys up with their plates first: refine the camera (position, rotation, focal "
                          "length) from the keys' outlines and eye and mouth openings against the plates' edges, "
-                         "solve through it and write it into the result ('camera')")
+                         "solve through it and write it into the result ('camera'; the other views' in "
+                         "'view_cameras')")
+    parser.add_argument("--refine-frames", type=int, metavar="N", default=0,
+                    help="with --refine-keys (implied): then track N frames next to each key through the refined "
+                         "camera and refine it again from the keys and those frames together (0 to "
+                         f"{MAX_REFINE_FRAMES}; default 0, the keys alone)")
     parser.add_argument("--preview-dir", metavar="DIR",
                         help="write the status page's previews into DIR as frames are solved and of the last frame at "
                         "the end: pyramid.png and overlay.png (the plate with the solved mesh), the other views' in "
@@ -112,7 +118,7 @@ def run(args: argparse.Namespace) -> int:
         lock=tuple(n.strip() for n in (args.lock or "").split(",") if n.strip()),
         jacobian=args.jacobian, solver=args.solver, robust=args.robust, colorspace=args.plate_colorspace,
         layer=args.plate_layer, rig_primitives=args.rig_primitives, rig_untracked=args.rig_untracked,
-        progress=not args.no_progress, refine_keys=args.refine_keys,
+        progress=not args.no_progress, refine_keys=args.refine_keys, refine_frames=args.refine_frames,
         views=[(Path(c), pl) for c, pl in zip(cameras[1:], plates[1:], strict=True)], view_weights=weights,
         view_masks=view_masks,
         preview_dir=Path(args.preview_dir) if args.preview_dir else None,
@@ -145,6 +151,7 @@ class TrackRequest:
     settings: SolveSettings | None = None
     progress: bool = True
     refine_keys: bool = False
+    refine_frames: int = 0  # --refine-frames (implies refine_keys)
     views: list[tuple[Path, str]] = field(default_factory=list)  # more views: (camera JSON, plate pattern) each
     view_weights: list[float] | None = None  # every view's weight, the first's first (None: 1 each)
     view_masks: list[Path] | None = None  # every view's texture-space mask, the first's first (None: `mask` for all)
@@ -266,8 +273,6 @@ def validate(req: TrackRequest) -> TrackInputs:
     for i, wt in enumerate(weights):
         if not np.isfinite(wt) or wt < 0 or (i == 0 and wt == 0):
             raise CLIError(f"--view-weight {wt!r} (view {i + 1}): use a weight >= 0 (above 0 for the first view)")
-    if req.views and req.refine_keys:
-        raise CLIError("--refine-keys refines one camera: it does not take several --camera/--plates views yet")
     views = []
     for i, ((cam_path, pattern), wt) in enumerate(zip(req.views, weights[1:], strict=True)):
         vcam, vplates = _view_inputs(req, cam_path, pattern, frames, rig, keys)
@@ -335,7 +340,7 @@ def _view_inputs(req: TrackRequest, camera: Path, pattern: str, frames: list[int
 
 def _settings(req: TrackRequest) -> SolveSettings:
     """The request's solve settings: its SolveSettings (or the defaults) with the command line's overrides."""
-    from ..solve.settings import SOLVERS, SolveSettings
+    from ..solve.settings import MAX_REFINE_FRAMES, SOLVERS, SolveSettings
 
     settings = req.settings or SolveSettings()
     if req.levels is not None:
@@ -355,6 +360,12 @@ def _settings(req: TrackRequest) -> SolveSettings:
         settings = replace(settings, robust_c=float(req.robust))
     if req.refine_keys:
         settings = replace(settings, refine_keys=True)
+    n = req.refine_frames
+    if isinstance(n, bool) or not isinstance(n, int) or not 0 <= n <= MAX_REFINE_FRAMES:
+        raise CLIError(f"--refine-frames {n!r}: use a number of frames from 0 to {MAX_REFINE_FRAMES} (0: refine "
+                       "from the keys alone)")
+    if n > 0:
+        settings = replace(settings, refine_keys=True, refine_frames=n)
     return settings
 
 
@@ -487,7 +498,7 @@ class ShotRun:
 
         p, t = self.plan, self.tracker
         return TrackResult(self.inputs.rig.param_names, dict(p.final), dict(p.stats), dict(t.key_checks),
-                           t.refined_camera)
+                           t.refined_camera, dict(t.view_cameras))
 
     def on_progress(self, frame: int, st: dict[str, Any]) -> None:
         """The tracker solved `frame`: advance the bar; a frame solved from one key is final, so write it."""
@@ -520,8 +531,13 @@ def solve_and_write(inputs: TrackInputs, plan: TrackPlan, out_s: TextIO, err_s: 
         # the key check (and --refine-keys) first, so that its warnings come before the frames
         tracker.prepare_keys(inputs.keys)
         if settings.refine_keys:
-            print(f"refined the camera from the keys ({refined_text(cameras, tracker.cameras)}); solving through it "
+            source = "the keys" + (f" and {settings.refine_frames} frame(s) next to each" if settings.refine_frames
+                                    else "")
+            print(f"refined the camera from {source} ({refined_text(cameras, tracker.cameras)}); solving through it "
                   f"(written into {out} as 'camera')", file=out_s)
+            for name, other in zip([v.name for v in inputs.views if v.weight > 0], tracker.other_views, strict=True):
+                print(f"refined the camera of view {name!r} ({refined_text(other.base_cameras, other.cameras)}; "
+                      f"written into {out} as 'view_cameras')", file=out_s)
         for w in tracker.key_warnings:
             err(f"warning: {w}", err_s)
         result = tracker.track(inputs.frames, inputs.keys, already=plan.keep()) if plan.todo else None

@@ -17,7 +17,7 @@ import numpy as np
 
 from .errors import TrackError
 from .segments import Segment, solve_segment
-from .settings import SolveSettings
+from .settings import MAX_REFINE_FRAMES, SolveSettings
 
 if TYPE_CHECKING:  # the tracker (and its GL) is imported only by a worker that solves
     from .track import ShotTracker
@@ -37,6 +37,7 @@ _LEVEL_MIN, _LEVEL_MAX = 64, 4096  # gl.projector's texture sizes (not imported 
 _RANGES: dict[str, tuple[str, float, float, str]] = {
     "max_nfev": ("int", 1, 1000, "an integer from 1 to 1000"),
     "first_frame_nfev": ("int", 1, 100, "an integer from 1 to 100"),
+    "refine_frames": ("int", 0, MAX_REFINE_FRAMES, f"an integer from 0 to {MAX_REFINE_FRAMES} (with refine_keys true)"),
     "seed": ("int", 0, _INT_MAX, "a non-negative integer"),
     "hidden_cost": ("float", 0, math.inf, "a number >= 0"),
     "temporal_weight": ("float", 0, math.inf, "a number >= 0"),
@@ -239,6 +240,7 @@ class SegmentWorker:
         checks = tracker.prepare_keys(key_theta)
         if on_keys is not None:
             on_keys({"keys": {str(f): c for f, c in checks.items()}, "camera": tracker.refined_camera,
+                     "view_cameras": dict(tracker.view_cameras),
                      "warnings": list(tracker.key_warnings)})
         done = solve_segment(tracker, segment, key_theta, known_theta, emit, should_stop)
         return {f: (to_dict(th), st) for f, (th, st) in done.items()}

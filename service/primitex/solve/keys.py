@@ -76,6 +76,12 @@ class CameraCorrection:
         m[:3, 3] = self.params[3:6]
         return m
 
+    def then(self, other: CameraCorrection) -> CameraCorrection:
+        """The one correction that applies `self` and then `other` (in the corrected camera's own frame)."""
+        m = self.matrix() @ other.matrix()
+        p = np.concatenate([Rotation.from_matrix(m[:3, :3]).as_rotvec(), m[:3, 3], [self.params[6] + other.params[6]]])
+        return CameraCorrection(p)
+
     def apply(self, cam: Camera) -> Camera:
         """`cam` with the correction: moved and turned in its own frame, focal length scaled."""
         s = float(np.exp(self.params[6]))
@@ -367,14 +373,15 @@ class KeyAligner:
         mis = self.displacement_px(theta, cam, corr)
         return KeyCheck(frame, mis, mis < self.threshold_px, used, corr)
 
-    def refine(self, keys: Mapping[int, np.ndarray], cameras: CameraFile, plates: Mapping[int, np.ndarray]
-               ) -> tuple[CameraFile, CameraCorrection]:
-        """One camera correction from all keys at once; the camera file with it applied, and the correction."""
+    def refine(self, keys: Mapping[int, np.ndarray], cameras: CameraFile, plates: Mapping[int, np.ndarray],
+               what: str | None = None) -> tuple[CameraFile, CameraCorrection]:
+        """One camera correction from all keys (or any solved frames: controls per frame) at once; the camera
+        file with it applied, and the correction. `what` names them in errors (default: "keys 1001, 1012")."""
         if not keys:
             raise KeyCheckError("no key to refine the camera from")
         obs = [_Observation(f, np.asarray(th, dtype=np.float64), cameras.camera(f), plates[f])
                for f, th in sorted(keys.items())]
-        corr, _ = self.fit(obs, "keys " + ", ".join(str(o.frame) for o in obs))
+        corr, _ = self.fit(obs, what or "keys " + ", ".join(str(o.frame) for o in obs))
         return corr.apply_file(cameras), corr
 
 

@@ -13,6 +13,7 @@ SOLVERS = ("auto", "gpu", "cpu", "scipy")
 PLATE_FILTERS = ("log-shading", "log-highpass", "none")
 BETWEEN_KEYS = ("blend", "nearest")
 ANCHOR_KEYS = ("near", "both")
+MAX_REFINE_FRAMES = 50  # refine_frames: at most this many frames next to each key
 
 
 @dataclass(frozen=True)
@@ -97,6 +98,10 @@ class SolveSettings:
     # line the keys up with their plates before tracking: refine the camera (extrinsics, focal length) from the
     # keys' contours against the plates' edges and solve every frame through it (solve/keys.py; --refine-keys)
     refine_keys: bool = False
+    # with refine_keys: after refining from the keys, track this many frames next to each key through the refined
+    # camera and refit the camera to the keys and those frames together (their solved controls and plates); 0: the
+    # keys alone (solve/track.py; --refine-frames)
+    refine_frames: int = 0
 
     def __post_init__(self) -> None:
         for name, allowed in (("bounds", BOUNDS), ("jacobian", ("analytic", "fd")), ("solver", SOLVERS),
@@ -109,6 +114,12 @@ class SolveSettings:
             raise ValueError(f"pose_first must be true, false or 'first', got {self.pose_first!r}")
         if not self.robust_c >= 0:
             raise ValueError(f"robust_c must be 0 (off) or positive, got {self.robust_c!r}")
+        n = self.refine_frames
+        if isinstance(n, bool) or not isinstance(n, int) or not 0 <= n <= MAX_REFINE_FRAMES:
+            raise ValueError(f"refine_frames must be an integer from 0 to {MAX_REFINE_FRAMES}, got {n!r}")
+        if n > 0 and not self.refine_keys:
+            raise ValueError(f"refine_frames {n} refines the camera further from frames next to the keys: it needs "
+                             "refine_keys true")
 
     def texel_budget(self, size: int) -> int:
         """max_texels for the level of texture size `size`."""

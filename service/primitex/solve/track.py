@@ -63,6 +63,7 @@ class TrackResult:
     stats: dict[int, dict[str, Any]] = field(default_factory=dict)
     keys: dict[int, dict[str, Any]] = field(default_factory=dict)  # key check per key (solve/keys.py)
     camera: dict[str, Any] | None = None  # the refined camera JSON (--refine-keys), else None
+    view_cameras: dict[str, dict[str, Any]] = field(default_factory=dict)  # the other views' refined cameras
 
     def to_json(self) -> dict[str, Any]:
         out: dict[str, Any] = {
@@ -75,6 +76,8 @@ class TrackResult:
             out["keys"] = {str(f): dict(k) for f, k in sorted(self.keys.items())}
         if self.camera is not None:
             out["camera"] = self.camera
+        if self.view_cameras:
+            out["view_cameras"] = {n: c for n, c in sorted(self.view_cameras.items())}
         return out
 
 
@@ -113,8 +116,6 @@ class ShotTracker:
             if settings.solver == "gpu":
                 log.warning("several views are solved with numpy's sums: --solver gpu holds one view; using cpu")
             settings = replace(settings, solver="cpu")
-        if self.several_views and settings.refine_keys:
-            raise TrackError("--refine-keys refines one camera; it does not take several views yet")
         self.settings = settings
         self.mask = mask
         unknown = [n for n in locked if n not in rig.param_names]
@@ -132,6 +133,8 @@ class ShotTracker:
         self.key_warnings: list[str] = []
         self.key_checks: dict[int, dict[str, Any]] = {}  # set by prepare_keys (the result JSON's `keys`)
         self.refined_camera: dict[str, Any] | None = None  # set by prepare_keys with refine_keys
+        self.view_cameras: dict[str, dict[str, Any]] = {}  # the other views' refined cameras (refine_keys)
+        self._correction: Any = None  # the refined camera's CameraCorrection of the camera file as given
         self._prepared: tuple[tuple[int, bytes], ...] | None = None
         # the levels the current run solves: settings.levels up to what the plate resolves (levels_for)
         self.levels: tuple[int, ...] = tuple(settings.levels)
@@ -303,24 +306,90 @@ class ShotTracker:
 
     def _prepare_keys(self, keys: Mapping[int, np.ndarray], token: tuple[tuple[int, bytes], ...]
                       ) -> dict[int, dict[str, Any]]:
-        from .keys import KeyAligner, KeyCheckError
-
-        aligner = KeyAligner(self.rig, self.projector)
-        plates = {int(f): self._plate(int(f)) for f in keys}
         thetas = {int(f): np.asarray(th, dtype=np.float64) for f, th in keys.items()}
         self.key_warnings = []
         if self.settings.refine_keys:
-            try:
-                refined, corr = aligner.refine(thetas, self.base_cameras, plates)
-            except KeyCheckError as exc:
-                raise TrackError(f"--refine-keys: {exc}") from None
-            self.cameras = refined
-            self.refined_camera = _camera_json(refined)
-            log.info("refined the camera from key(s) %s: %s", ", ".join(map(str, sorted(thetas))), corr.describe())
+            views = self.named_views
+            for name, t in views:  # every solved view's camera from its own plates at the keys
+                t._refine_camera(thetas, {}, name)
+            n = self.settings.refine_frames
+            if n > 0:  # then from the keys and the frames next to them, tracked through the refined cameras
+                solved = self._first_frames(thetas, n)
+                for name, t in views:
+                    t._refine_camera(thetas, solved, name)
+            self.view_cameras = {name: t.refined_camera for name, t in views[1:] if t.refined_camera is not None}
+        checks = self._check_keys(thetas)
+        for name, other in zip(self._other_names, self._others, strict=True):  # every view's key check too
+            other._check_keys(thetas)
+            self.key_warnings += [f"view {name!r}: {w}" for w in other.key_warnings]
+        for w in self.key_warnings:  # at info: the CLI prints them, the service streams them as events
+            log.info("%s", w)
+        self._prepared = token
+        return checks
+
+    def _refine_camera(self, keys: Mapping[int, np.ndarray], frames: Mapping[int, np.ndarray], view: str) -> None:
+        """This view's camera refined (solve/keys.py) from its plates at the keys and, with `frames` (solved
+        controls), at those frames too: from the camera file as given, or (with frames) on top of the keys'."""
+        from .keys import KeyAligner, KeyCheckError
+
+        obs = {**{int(f): th for f, th in frames.items()}, **keys}
+        plates = {f: self._plate(f) for f in sorted(obs)}
+        where = "" if view == MAIN else f"view {view!r}: "
+        what = None if not frames else "keys and frames " + ", ".join(map(str, sorted(obs)))
+        base = self.cameras if frames else self.base_cameras
+        try:
+            _, corr = KeyAligner(self.rig, self.projector).refine(obs, base, plates, what)
+        except KeyCheckError as exc:
+            flag = "--refine-frames" if frames else "--refine-keys"
+            raise TrackError(f"{flag}: {where}{exc}") from None
+        total = self._correction.then(corr) if frames and self._correction is not None else corr
+        self._correction = total  # the one correction of the camera file as given
+        self.cameras = total.apply_file(self.base_cameras)
+        self.refined_camera = _camera_json(self.cameras)
+        log.info("%srefined the camera from %s %s: %s", where, "keys and frames" if frames else "key(s)",
+                 ", ".join(map(str, sorted(obs))), total.describe())
+
+    def refine_frames_of(self, keys: Sequence[int], n: int) -> dict[int, list[int]]:
+        """The frames `refine_frames` tracks from each key: the first `n` of the plate sequence after it (before
+        the next key); for a key with none after it, the `n` before it (after the key before), nearest first."""
+        shot = sorted(int(f) for f in self.plates.frames)
+        kf = sorted(int(k) for k in keys)
+        out: dict[int, list[int]] = {}
+        for i, k in enumerate(kf):
+            nxt = kf[i + 1] if i + 1 < len(kf) else None
+            run = [f for f in shot if f > k and (nxt is None or f < nxt)][:n]
+            if not run:
+                prev = kf[i - 1] if i > 0 else None
+                run = [f for f in reversed(shot) if f < k and (prev is None or f > prev)][:n]
+            out[k] = run
+        return out
+
+    def _first_frames(self, keys: Mapping[int, np.ndarray], n: int) -> dict[int, np.ndarray]:
+        """The frames next to each key (refine_frames_of) tracked from it through the current cameras: their
+        solved controls (a frame two keys reach keeps the first key's). Progress is not reported: these frames
+        are solved again through the refined camera."""
+        solved: dict[int, np.ndarray] = {}
+        progress, self.progress = self.progress, None
+        try:
+            for k, run in self.refine_frames_of(list(keys), n).items():
+                run = [f for f in run if f not in solved]
+                for f, o in self._run(k, keys[k], run, None, None, None):
+                    solved[f] = np.asarray(o.theta, dtype=np.float64)
+        finally:
+            self.progress = progress
+        return solved
+
+    def _check_keys(self, thetas: Mapping[int, np.ndarray]) -> dict[int, dict[str, Any]]:
+        """This view's key check through its (refined) camera: the result JSON's `keys` entries; warnings in
+        `key_warnings`."""
+        from .keys import KeyAligner, KeyCheckError
+
+        aligner = KeyAligner(self.rig, self.projector)
+        self.key_warnings = []
         checks: dict[int, dict[str, Any]] = {}
         for f, th in sorted(thetas.items()):
             try:
-                kc = aligner.check(f, th, self.cameras.camera(f), plates[f])
+                kc = aligner.check(f, th, self.cameras.camera(f), self._plate(f))
             except KeyCheckError as exc:
                 checks[f] = {"misalignment_px": None, "ok": False}
                 reason = str(exc).removeprefix(f"key {f}: ")
@@ -329,13 +398,7 @@ class ShotTracker:
             checks[f] = kc.to_json()
             if not kc.ok:
                 self.key_warnings.append(kc.warning(aligner.threshold_px))
-        for name, other in zip(self._other_names, self._others, strict=True):  # every view's key check too
-            other._prepare_keys(keys, token)
-            self.key_warnings += [f"view {name!r}: {w}" for w in other.key_warnings]
-        for w in self.key_warnings:  # at info: the CLI prints them, the service streams them as events
-            log.info("%s", w)
         self.key_checks = checks
-        self._prepared = token
         return checks
 
     # ---- one frame ------------------------------------------------------------------------------------
@@ -490,7 +553,8 @@ class ShotTracker:
         check_keys(frames, keys)
         kf = sorted(keys)
         self.prepare_keys(keys)
-        result = TrackResult(self.rig.param_names, keys=dict(self.key_checks), camera=self.refined_camera)
+        result = TrackResult(self.rig.param_names, keys=dict(self.key_checks), camera=self.refined_camera,
+                             view_cameras=dict(self.view_cameras))
         for k in kf:
             result.frames[k] = np.asarray(keys[k], dtype=np.float64)
             result.stats[k] = {"key": True}
