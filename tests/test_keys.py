@@ -367,3 +367,18 @@ def test_refine_keys_refines_every_views_camera_from_its_own_plates(two_view_sho
         off_before = _offset(s.rig, s.truth[f], given.camera(f), true.camera(f))
         assert _offset(s.rig, s.truth[f], refined.camera(f), true.camera(f)) < min(0.5 * off_before, 1.0)
     assert doc["keys"][str(f)]["ok"] is True
+
+
+def test_refine_frames_is_a_client_flag_and_the_service_names_a_bad_value(still_shot, tmp_path, monkeypatch):
+    from primitex_client.cli import build_parser
+    from service_helpers import inprocess_client, make_session
+
+    args = build_parser().parse_args(["solve", "--name", "n", "--rig", "r.glb", "--camera", "c.json", "--plates",
+                                      "p.####.exr", "--frames", "1-2", "--refine-frames", "3"])
+    assert args.refine_frames == 3
+    s = still_shot
+    with inprocess_client(monkeypatch, tmp_path / "d", allow_roots=[s.root]) as c:
+        sid = make_session(c, s, "frames")
+        for bad in ({"refine_keys": True, "refine_frames": 51}, {"refine_frames": 2}):
+            r = c.post(f"/v1/sessions/{sid}/solves", json={"settings": bad, "levels": [256]})
+            assert r.status_code == 400 and "refine_frames" in r.json()["detail"], r.text
