@@ -371,6 +371,7 @@ def test_refine_keys_refines_every_views_camera_from_its_own_plates(two_view_sho
 
 def test_refine_frames_is_a_client_flag_and_the_service_names_a_bad_value(still_shot, tmp_path, monkeypatch):
     from primitex_client.cli import build_parser
+
     from service_helpers import inprocess_client, make_session
 
     args = build_parser().parse_args(["solve", "--name", "n", "--rig", "r.glb", "--camera", "c.json", "--plates",
