@@ -292,9 +292,11 @@ class ShotTracker:
     # ---- keys -----------------------------------------------------------------------------------------
     def prepare_keys(self, keys: Mapping[int, np.ndarray]) -> dict[int, dict[str, Any]]:
         """Check every key against its plate (solve/keys.py) and, with `refine_keys`, first refine the camera
-        from all of them; the frames are then solved through the refined camera. Done once per set of keys.
-        With several views every solved view's plates are checked: the result's `keys` are the main view's,
-        the other views' warnings name their view.
+        from all of them (with `refine_frames` N, then again from the keys and the N frames tracked next to each);
+        the frames are then solved through the refined camera. Done once per set of keys, from the inputs alone
+        (a resumed solve and every worker come to the same camera). With several views every solved view's camera
+        is refined from its own plates (`view_cameras`) and its plates are checked: the result's `keys` are the
+        main view's, the other views' warnings name their view.
 
         Returns the result JSON's `keys` entries; the warnings are in `key_warnings` (and the log, at info).
         """
@@ -315,7 +317,7 @@ class ShotTracker:
             n = self.settings.refine_frames
             if n > 0:  # then from the keys and the frames next to them, tracked through the refined cameras
                 solved = self._first_frames(thetas, n)
-                for name, t in views:
+                for name, t in views if solved else ():  # a shot of its keys alone has no frame to add
                     t._refine_camera(thetas, solved, name)
             self.view_cameras = {name: t.refined_camera for name, t in views[1:] if t.refined_camera is not None}
         checks = self._check_keys(thetas)
