@@ -235,7 +235,7 @@ def test_the_service_streams_the_key_check_and_puts_it_in_the_result(still_shot,
         assert r.status_code in (200, 201, 202), r.text
         task, on_frame, _ = backend.tasks[-1]
         assert ("refine_keys", True) in [tuple(x) for x in task.spec["settings"].items()]
-        assert set(task.keys) == {str(f)}
+        assert set(task.keys) == {str(f)} and task.frames == s.frames  # the solve's frames (refine_frames)
         check = {str(f): {"misalignment_px": 12.5, "ok": False}}
         camera = json.loads(s.camera_path.read_text())
         on_frame(task.id, f, {}, {KEY_REPORT: {"keys": check, "camera": camera, "warnings": ["key 1001: off"]}})
@@ -249,41 +249,50 @@ def test_the_service_streams_the_key_check_and_puts_it_in_the_result(still_shot,
 
 
 def test_refine_frames_refits_the_camera_to_the_keys_and_the_frames_next_to_them(still_shot, tmp_path):
-    """--refine-frames 2: the camera refined from the key, two frames tracked through it, one correction fitted to
-    the key and those frames together; the shot solved through it. A worker (the service) comes to the same camera
-    and the same frames."""
+    """--refine-frames 2 on frames 1001-1004 keyed at 1004 (plates go on to 1006): the camera refined from the key,
+    the two frames before it tracked through that camera, one correction fitted to the key and those frames
+    together; the shot solved through it. A service worker, whose plate sequence goes on past the key, is given
+    the solve's frames and comes to the same camera and the same frames."""
     from primitex.solve.evaluate import accuracy
     from primitex.solve.jobs import SegmentWorker, ShotSpec
     from primitex.solve.segments import split_shot
 
-    s, f = still_shot, still_shot.first_frame
-    frames = f"{f}-{f + 3}"
+    s = still_shot
+    frames = list(range(s.first_frame, s.first_frame + 4))
+    k = frames[-1]
+    assert max(s.frames) > k
+    key = tmp_path / "key.json"
+    key.write_text(json.dumps(s.truth_dict(k)))
     out = tmp_path / "result.json"
-    rc, so, err = _track(s, out, "--refine-frames", "2", "--frames", frames, "--levels", "256")
-    assert rc == 0, err
-    assert "refined the camera from the keys and 2 frame(s) next to each" in so
+    argv = ["track", "--rig", s.rig_path, "--camera", s.camera_path, "--plates", s.plate_pattern, "--frames",
+            f"{frames[0]}-{k}", "--key", f"{k}={key}", "--levels", "256", "--no-progress", "--refine-frames", "2",
+            "--out", out]
+    so, se = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(so), contextlib.redirect_stderr(se):
+        rc = main([str(a) for a in argv])
+    assert rc == 0, se.getvalue()
+    assert "refined the camera from the keys and 2 frame(s) next to each" in so.getvalue()
     doc = json.loads(out.read_text())
     cams = CameraFile.from_dict(doc["camera"])
-    assert sorted(doc["frames"]) == [str(x) for x in range(f, f + 4)]
-    assert doc["keys"][str(f)]["ok"] is True
-    assert _offset(s.rig, s.truth[f], cams.camera(f), s.camera_true.camera(f)) < 0.5
-    solved = {int(k): s.rig.params_from_dict(v) for k, v in doc["frames"].items()}
-    acc = accuracy(s.rig, solved, s.truth, s.camera_true, skip={f}, camera_tracked=cams)
+    assert sorted(doc["frames"]) == [str(x) for x in frames]
+    assert doc["keys"][str(k)]["ok"] is True
+    assert _offset(s.rig, s.truth[k], cams.camera(k), s.camera_true.camera(k)) < 0.5
+    solved = {int(f): s.rig.params_from_dict(v) for f, v in doc["frames"].items()}
+    acc = accuracy(s.rig, solved, s.truth, s.camera_true, skip={k}, camera_tracked=cams)
     assert acc["plate_error_px_mean"] < 0.5
 
     spec = ShotSpec.from_dict({"rig": str(s.rig_path), "camera": str(s.camera_path), "plates": s.plate_pattern,
-                               "frames": list(range(f, f + 4)), "settings": {"levels": [256], "refine_keys": True,
-                                                                            "refine_frames": 2,
-                                                                            "min_texel_px": 0.0}})
+                               "frames": s.frames, "settings": {"levels": [256], "refine_keys": True,
+                                                                "refine_frames": 2, "min_texel_px": 0.0}})
     reports: list[dict] = []
     worker = SegmentWorker()
     try:
-        done = worker.solve(spec, split_shot(list(range(f, f + 4)), [f])[0], {f: s.truth_dict(f)},
-                            on_keys=reports.append)
+        done = worker.solve(spec, split_shot(frames, [k])[0], {k: s.truth_dict(k)}, on_keys=reports.append,
+                            frames=frames)
     finally:
         worker.close()
     assert reports[0]["camera"] == doc["camera"]
-    assert {str(k): p for k, (p, _) in done.items()} == {k: v for k, v in doc["frames"].items() if k != str(f)}
+    assert {str(f): p for f, (p, _) in done.items()} == {f: v for f, v in doc["frames"].items() if f != str(k)}
 
 
 def test_refine_frames_takes_the_frames_after_each_key_or_before_the_last(still_shot):
@@ -297,6 +306,9 @@ def test_refine_frames_takes_the_frames_after_each_key_or_before_the_last(still_
         f = s.first_frame
         assert t.refine_frames_of([f], 3) == {f: [f + 1, f + 2, f + 3]}
         assert t.refine_frames_of([f, f + 2, f + 5], 3) == {f: [f + 1], f + 2: [f + 3, f + 4], f + 5: [f + 4, f + 3]}
+        # the shot's frames, not the plate sequence's: a key at the end of a shorter shot looks back
+        assert t.refine_frames_of([f + 3], 2) == {f + 3: [f + 4, f + 5]}
+        assert t.refine_frames_of([f + 3], 2, range(f, f + 4)) == {f + 3: [f + 2, f + 1]}
     finally:
         t.release()
 

@@ -174,6 +174,9 @@ class Scheduler:
         spec = {**solve["spec"], "roots": self.sessions.read_roots(sid)}
         # every task gets all the solve's keys: each worker checks them all (and refines the camera from all)
         all_keys = {k: v for item in solve["plan"] for k, v in item["keys"].items()}
+        # and the solve's frames: refine_frames tracks the frames next to each key among them, as primitex track does
+        solve_frames = sorted({int(f) for item in solve["plan"] for f in item["segment"]["frames"]}
+                              | {int(k) for k in all_keys})
         for item in solve["plan"]:
             seg, basis = item["segment"], item["basis"]
             # a re-solve keeps only what it solved itself before an interruption
@@ -185,7 +188,8 @@ class Scheduler:
             if len(kept) == len(seg["frames"]):
                 continue
             tid = f"{sid}:{solve['id']}:{seg['index']}"
-            task = SegmentTask(tid, spec, seg, all_keys, {str(f): p for f, p in known.items()}, preview_dir)
+            task = SegmentTask(tid, spec, seg, all_keys, {str(f): p for f, p in known.items()}, preview_dir,
+                               solve_frames)
             pending.append(task)
             run.tasks[tid] = task
             run.bases[tid] = basis
@@ -318,7 +322,7 @@ class Scheduler:
         run.retries[task_id] = run.retries.get(task_id, 0) + 1
         seg_frames = {int(f) for f in task.segment["frames"]}
         known = {**task.known, **{str(f): p for f, p in run.emitted.items() if f in seg_frames}}
-        again = SegmentTask(task.id, task.spec, task.segment, task.keys, known, task.preview_dir)
+        again = SegmentTask(task.id, task.spec, task.segment, task.keys, known, task.preview_dir, task.frames)
         run.tasks[task_id] = again
         run.pending.appendleft(again)
         if run not in self._queue:

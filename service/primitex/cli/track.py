@@ -529,7 +529,7 @@ def solve_and_write(inputs: TrackInputs, plan: TrackPlan, out_s: TextIO, err_s: 
     cameras.last_frame = None
     try:
         # the key check (and --refine-keys) first, so that its warnings come before the frames
-        tracker.prepare_keys(inputs.keys)
+        tracker.prepare_keys(inputs.keys, inputs.frames)
         if settings.refine_keys:
             source = "the keys" + (f" and {settings.refine_frames} frame(s) next to each" if settings.refine_frames
                                     else "")

@@ -215,11 +215,13 @@ class SegmentWorker:
     def solve(self, spec: ShotSpec | Mapping[str, Any], segment: Segment | Mapping[str, Any],
               keys: Mapping[int | str, ParamsDict], known: Mapping[int | str, ParamsDict] | None = None,
               on_frame: OnFrame | None = None, should_stop: Callable[[], bool] | None = None,
-              on_keys: Callable[[dict[str, Any]], None] | None = None
+              on_keys: Callable[[dict[str, Any]], None] | None = None, frames: list[int] | None = None
               ) -> dict[int, tuple[ParamsDict, dict[str, Any]]]:
         """Solve one segment; `on_frame(frame, params, stats)` as each frame is final. Returns all of them.
 
-        `on_keys(report)` gets the key check of every key given (and the refined camera) before any frame."""
+        `on_keys(report)` gets the key check of every key given (and the refined camera) before any frame.
+        `frames`: the whole solve's frames, where refine_frames picks the frames next to each key (default: the
+        spec's plate frames)."""
         spec = spec if isinstance(spec, ShotSpec) else ShotSpec.from_dict(spec)
         segment = segment if isinstance(segment, Segment) else Segment.from_dict(segment)
         tracker = self.tracker(spec)
@@ -237,7 +239,7 @@ class SegmentWorker:
 
         # every key of the solve is checked (and with refine_keys the camera refined from all of them) before the
         # segment: each worker comes to the same camera, so segments solved apart agree with `primitex track`
-        checks = tracker.prepare_keys(key_theta)
+        checks = tracker.prepare_keys(key_theta, frames)
         if on_keys is not None:
             on_keys({"keys": {str(f): c for f, c in checks.items()}, "camera": tracker.refined_camera,
                      "view_cameras": dict(tracker.view_cameras),

@@ -135,7 +135,7 @@ class ShotTracker:
         self.refined_camera: dict[str, Any] | None = None  # set by prepare_keys with refine_keys
         self.view_cameras: dict[str, dict[str, Any]] = {}  # the other views' refined cameras (refine_keys)
         self._correction: Any = None  # the refined camera's CameraCorrection of the camera file as given
-        self._prepared: tuple[tuple[int, bytes], ...] | None = None
+        self._prepared: tuple[Any, ...] | None = None
         # the levels the current run solves: settings.levels up to what the plate resolves (levels_for)
         self.levels: tuple[int, ...] = tuple(settings.levels)
         # the other solved views: a tracker each (its projector, plates, texel sets), driven by this one
@@ -290,7 +290,8 @@ class ShotTracker:
         return resolvable_levels(s.levels, px, s.min_texel_px)
 
     # ---- keys -----------------------------------------------------------------------------------------
-    def prepare_keys(self, keys: Mapping[int, np.ndarray]) -> dict[int, dict[str, Any]]:
+    def prepare_keys(self, keys: Mapping[int, np.ndarray], frames: Sequence[int] | None = None
+                     ) -> dict[int, dict[str, Any]]:
         """Check every key against its plate (solve/keys.py) and, with `refine_keys`, first refine the camera
         from all of them (with `refine_frames` N, then again from the keys and the N frames tracked next to each);
         the frames are then solved through the refined camera. Done once per set of keys, from the inputs alone
@@ -298,15 +299,20 @@ class ShotTracker:
         is refined from its own plates (`view_cameras`) and its plates are checked: the result's `keys` are the
         main view's, the other views' warnings name their view.
 
+        `frames`: the shot's frames, where refine_frames picks the frames next to each key (default: the plate
+        sequence's).
+
         Returns the result JSON's `keys` entries; the warnings are in `key_warnings` (and the log, at info).
         """
-        token = tuple((int(f), np.asarray(th, dtype=np.float64).tobytes()) for f, th in sorted(keys.items()))
+        shot = tuple(sorted(int(f) for f in (self.plates.frames if frames is None else frames)))
+        token = (tuple((int(f), np.asarray(th, dtype=np.float64).tobytes()) for f, th in sorted(keys.items())),
+                 shot if self.settings.refine_frames > 0 else ())
         if self._prepared == token:
             return self.key_checks
         with single_blas_thread():
-            return self._prepare_keys(keys, token)
+            return self._prepare_keys(keys, token, shot)
 
-    def _prepare_keys(self, keys: Mapping[int, np.ndarray], token: tuple[tuple[int, bytes], ...]
+    def _prepare_keys(self, keys: Mapping[int, np.ndarray], token: tuple[Any, ...], shot: tuple[int, ...]
                       ) -> dict[int, dict[str, Any]]:
         thetas = {int(f): np.asarray(th, dtype=np.float64) for f, th in keys.items()}
         self.key_warnings = []
@@ -316,7 +322,7 @@ class ShotTracker:
                 t._refine_camera(thetas, {}, name)
             n = self.settings.refine_frames
             if n > 0:  # then from the keys and the frames next to them, tracked through the refined cameras
-                solved = self._first_frames(thetas, n)
+                solved = self._first_frames(thetas, n, shot)
                 for name, t in views if solved else ():  # a shot of its keys alone has no frame to add
                     t._refine_camera(thetas, solved, name)
             self.view_cameras = {name: t.refined_camera for name, t in views[1:] if t.refined_camera is not None}
@@ -351,10 +357,12 @@ class ShotTracker:
         log.info("%srefined the camera from %s %s: %s", where, "keys and frames" if frames else "key(s)",
                  ", ".join(map(str, sorted(obs))), total.describe())
 
-    def refine_frames_of(self, keys: Sequence[int], n: int) -> dict[int, list[int]]:
-        """The frames `refine_frames` tracks from each key: the first `n` of the plate sequence after it (before
-        the next key); for a key with none after it, the `n` before it (after the key before), nearest first."""
-        shot = sorted(int(f) for f in self.plates.frames)
+    def refine_frames_of(self, keys: Sequence[int], n: int, frames: Sequence[int] | None = None
+                         ) -> dict[int, list[int]]:
+        """The frames `refine_frames` tracks from each key: the first `n` of the shot's `frames` (default: the plate
+        sequence's) after it, before the next key; for a key with none after it, the `n` before it (after the key
+        before), nearest first."""
+        shot = sorted(int(f) for f in (self.plates.frames if frames is None else frames))
         kf = sorted(int(k) for k in keys)
         out: dict[int, list[int]] = {}
         for i, k in enumerate(kf):
@@ -366,14 +374,14 @@ class ShotTracker:
             out[k] = run
         return out
 
-    def _first_frames(self, keys: Mapping[int, np.ndarray], n: int) -> dict[int, np.ndarray]:
+    def _first_frames(self, keys: Mapping[int, np.ndarray], n: int, frames: Sequence[int]) -> dict[int, np.ndarray]:
         """The frames next to each key (refine_frames_of) tracked from it through the current cameras: their
         solved controls (a frame two keys reach keeps the first key's). Progress is not reported: these frames
         are solved again through the refined camera."""
         solved: dict[int, np.ndarray] = {}
         progress, self.progress = self.progress, None
         try:
-            for k, run in self.refine_frames_of(list(keys), n).items():
+            for k, run in self.refine_frames_of(list(keys), n, frames).items():
                 run = [f for f in run if f not in solved]
                 for f, o in self._run(k, keys[k], run, None, None, None):
                     solved[f] = np.asarray(o.theta, dtype=np.float64)
@@ -554,7 +562,7 @@ class ShotTracker:
         frames = sorted(set(frames))
         check_keys(frames, keys)
         kf = sorted(keys)
-        self.prepare_keys(keys)
+        self.prepare_keys(keys, frames)
         result = TrackResult(self.rig.param_names, keys=dict(self.key_checks), camera=self.refined_camera,
                              view_cameras=dict(self.view_cameras))
         for k in kf:

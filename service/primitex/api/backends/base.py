@@ -28,6 +28,7 @@ class SegmentTask:
     keys: dict[str, dict[str, float]]
     known: dict[str, dict[str, float]]  # frames already solved (resume)
     preview_dir: str | None = None  # where the worker writes preview PNGs
+    frames: list[int] | None = None  # the solve's frames (refine_frames picks the frames next to its keys there)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON data (for a queue or a remote call)."""
@@ -36,8 +37,9 @@ class SegmentTask:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> SegmentTask:
         """Inverse of `to_dict`."""
+        frames = d.get("frames")
         return cls(str(d["id"]), dict(d["spec"]), dict(d["segment"]), dict(d["keys"]), dict(d["known"]),
-                   d.get("preview_dir"))
+                   d.get("preview_dir"), None if frames is None else [int(f) for f in frames])
 
 
 class Backend(Protocol):

@@ -74,4 +74,4 @@ def run_segment_task(worker: SegmentWorker, task: SegmentTask, on_frame: Callabl
     def keys_cb(report: dict) -> None:  # through the backend's frame channel, marked (the scheduler keeps it apart)
         on_frame(min(int(k) for k in task.keys), {}, {KEY_REPORT: report})
 
-    worker.solve(spec, task.segment, task.keys, task.known, frame_cb, should_stop, keys_cb)
+    worker.solve(spec, task.segment, task.keys, task.known, frame_cb, should_stop, keys_cb, frames=task.frames)
