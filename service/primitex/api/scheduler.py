@@ -134,9 +134,6 @@ class Scheduler:
             merged.setdefault("min_texel_px", 0.0)
         check_settings(merged)
         main_weight, views = solve_views(doc)  # every view's plates have main's frames (400 naming one that differs)
-        if merged.get("refine_keys") and (main_weight != 1.0 or any(v["weight"] > 0 for v in views)):
-            raise ApiError(400, "refine_keys refines one camera: it does not take several views yet (remove the "
-                           "other views or set refine_keys false)")
         spec = ShotSpec.from_dict({"rig": doc["rig"]["path"], "camera": doc["camera"]["path"],
                                    "plates": plates["pattern"], "frames": plate_frames,
                                    "colorspace": plates.get("colorspace"), "layer": plates.get("layer"),
@@ -177,6 +174,9 @@ class Scheduler:
         spec = {**solve["spec"], "roots": self.sessions.read_roots(sid)}
         # every task gets all the solve's keys: each worker checks them all (and refines the camera from all)
         all_keys = {k: v for item in solve["plan"] for k, v in item["keys"].items()}
+        # and the solve's frames: refine_frames tracks the frames next to each key among them, as primitex track does
+        solve_frames = sorted({int(f) for item in solve["plan"] for f in item["segment"]["frames"]}
+                              | {int(k) for k in all_keys})
         for item in solve["plan"]:
             seg, basis = item["segment"], item["basis"]
             # a re-solve keeps only what it solved itself before an interruption
@@ -188,7 +188,8 @@ class Scheduler:
             if len(kept) == len(seg["frames"]):
                 continue
             tid = f"{sid}:{solve['id']}:{seg['index']}"
-            task = SegmentTask(tid, spec, seg, all_keys, {str(f): p for f, p in known.items()}, preview_dir)
+            task = SegmentTask(tid, spec, seg, all_keys, {str(f): p for f, p in known.items()}, preview_dir,
+                               solve_frames)
             pending.append(task)
             run.tasks[tid] = task
             run.bases[tid] = basis
@@ -282,7 +283,8 @@ class Scheduler:
                 doc = tx.get_solve(run.sid, run.solve_id)
                 if doc is None or doc.get("key_check") is not None:
                     return  # every worker reports the same: the first one counts
-                doc["key_check"] = {"keys": report.get("keys") or {}, "camera": report.get("camera")}
+                doc["key_check"] = {"keys": report.get("keys") or {}, "camera": report.get("camera"),
+                                    "view_cameras": report.get("view_cameras") or {}}
                 tx.put_solve(run.sid, doc)
                 tx.event(run.sid, "keys", {"solve": run.solve_id, "keys": report.get("keys") or {},
                                            "refined_camera": report.get("camera") is not None,
@@ -320,7 +322,7 @@ class Scheduler:
         run.retries[task_id] = run.retries.get(task_id, 0) + 1
         seg_frames = {int(f) for f in task.segment["frames"]}
         known = {**task.known, **{str(f): p for f, p in run.emitted.items() if f in seg_frames}}
-        again = SegmentTask(task.id, task.spec, task.segment, task.keys, known, task.preview_dir)
+        again = SegmentTask(task.id, task.spec, task.segment, task.keys, known, task.preview_dir, task.frames)
         run.tasks[task_id] = again
         run.pending.appendleft(again)
         if run not in self._queue:

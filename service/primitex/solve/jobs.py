@@ -17,7 +17,7 @@ import numpy as np
 
 from .errors import TrackError
 from .segments import Segment, solve_segment
-from .settings import SolveSettings
+from .settings import MAX_REFINE_FRAMES, SolveSettings
 
 if TYPE_CHECKING:  # the tracker (and its GL) is imported only by a worker that solves
     from .track import ShotTracker
@@ -37,6 +37,7 @@ _LEVEL_MIN, _LEVEL_MAX = 64, 4096  # gl.projector's texture sizes (not imported 
 _RANGES: dict[str, tuple[str, float, float, str]] = {
     "max_nfev": ("int", 1, 1000, "an integer from 1 to 1000"),
     "first_frame_nfev": ("int", 1, 100, "an integer from 1 to 100"),
+    "refine_frames": ("int", 0, MAX_REFINE_FRAMES, f"an integer from 0 to {MAX_REFINE_FRAMES} (with refine_keys true)"),
     "seed": ("int", 0, _INT_MAX, "a non-negative integer"),
     "hidden_cost": ("float", 0, math.inf, "a number >= 0"),
     "temporal_weight": ("float", 0, math.inf, "a number >= 0"),
@@ -214,11 +215,13 @@ class SegmentWorker:
     def solve(self, spec: ShotSpec | Mapping[str, Any], segment: Segment | Mapping[str, Any],
               keys: Mapping[int | str, ParamsDict], known: Mapping[int | str, ParamsDict] | None = None,
               on_frame: OnFrame | None = None, should_stop: Callable[[], bool] | None = None,
-              on_keys: Callable[[dict[str, Any]], None] | None = None
+              on_keys: Callable[[dict[str, Any]], None] | None = None, frames: list[int] | None = None
               ) -> dict[int, tuple[ParamsDict, dict[str, Any]]]:
         """Solve one segment; `on_frame(frame, params, stats)` as each frame is final. Returns all of them.
 
-        `on_keys(report)` gets the key check of every key given (and the refined camera) before any frame."""
+        `on_keys(report)` gets the key check of every key given (and the refined camera) before any frame.
+        `frames`: the whole solve's frames, where refine_frames picks the frames next to each key (default: the
+        spec's plate frames)."""
         spec = spec if isinstance(spec, ShotSpec) else ShotSpec.from_dict(spec)
         segment = segment if isinstance(segment, Segment) else Segment.from_dict(segment)
         tracker = self.tracker(spec)
@@ -236,9 +239,10 @@ class SegmentWorker:
 
         # every key of the solve is checked (and with refine_keys the camera refined from all of them) before the
         # segment: each worker comes to the same camera, so segments solved apart agree with `primitex track`
-        checks = tracker.prepare_keys(key_theta)
+        checks = tracker.prepare_keys(key_theta, frames)
         if on_keys is not None:
             on_keys({"keys": {str(f): c for f, c in checks.items()}, "camera": tracker.refined_camera,
+                     "view_cameras": dict(tracker.view_cameras),
                      "warnings": list(tracker.key_warnings)})
         done = solve_segment(tracker, segment, key_theta, known_theta, emit, should_stop)
         return {f: (to_dict(th), st) for f, (th, st) in done.items()}
