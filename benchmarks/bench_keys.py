@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from bench_natural import parse_variant
 
 from primitex.camera import Camera, CameraFile
 from primitex.cli import TrackRequest, parse_levels, parse_size, run_track
@@ -39,6 +40,7 @@ from primitex.rig import load_rig
 from primitex.rig.model import Rig
 from primitex.solve.evaluate import accuracy
 from primitex.solve.keys import CameraCorrection, KeyAligner, KeyCheckError
+from primitex.solve.settings import SolveSettings
 from primitex.synth.head import make_head
 from primitex.synth.shot import Shot, make_shot
 
@@ -108,8 +110,8 @@ def _posed_offset(rig: Rig, theta: np.ndarray, cam: Camera, cam_true: Camera, sh
     return float(np.linalg.norm(a - b, axis=1).mean())
 
 
-def refine_rows(shot: Shot, levels: tuple[int, ...], seed: int, root: Path, refine_frames: tuple[int, ...] = (0,)
-                ) -> list[dict[str, Any]]:
+def refine_rows(shot: Shot, levels: tuple[int, ...], seed: int, root: Path, refine_frames: tuple[int, ...] = (0,),
+                variant: tuple[str, dict[str, Any]] = ("default", {})) -> list[dict[str, Any]]:
     """Track from the true key through the camera file, and with --refine-keys (once per --refine-frames value);
     accuracy of each."""
     rows = []
@@ -120,7 +122,7 @@ def refine_rows(shot: Shot, levels: tuple[int, ...], seed: int, root: Path, refi
         out.unlink(missing_ok=True)
         req = TrackRequest(rig=shot.rig_path, camera=shot.camera_path, plates=shot.plate_pattern, frames=shot.frames,
                            keys={shot.first_frame: key}, out=out, levels=levels, progress=False, refine_keys=refine,
-                           refine_frames=n)
+                           refine_frames=n, settings=SolveSettings(**variant[1]) if variant[1] else None)
         t0 = time.perf_counter()
         summary = run_track(req, stdout=sys.stderr, stderr=sys.stderr)
         seconds = time.perf_counter() - t0
@@ -131,7 +133,8 @@ def refine_rows(shot: Shot, levels: tuple[int, ...], seed: int, root: Path, refi
         acc = accuracy(rig, solved, shot.truth, shot.camera_true, skip={shot.first_frame}, camera_tracked=cams)
         f = shot.first_frame
         key_px = true_offset(rig, shot.truth[f], cams.camera(f), shot.camera_true.camera(f))
-        rows.append({"seed": seed, "refine_keys": refine, "refine_frames": n, "control_rmse": acc["control_rmse"],
+        rows.append({"seed": seed, "variant": variant[0], "refine_keys": refine, "refine_frames": n,
+                     "control_rmse": acc["control_rmse"],
                      "plate_error_px": acc["plate_error_px_mean"], "plate_error_p95_px": acc["plate_error_px_p95"],
                      "key_on_plate_px": key_px, "key_check": doc.get("keys", {}).get(str(f)),
                      "seconds": seconds, "s_per_frame": summary.seconds_per_frame})
@@ -149,6 +152,9 @@ def main() -> int:
     ap.add_argument("--no-check", action="store_true", help="--refine-keys only (no key check rows)")
     ap.add_argument("--refine-frames", type=int, nargs="+", default=[0],
                     help="--refine-frames values to run --refine-keys with, side by side (default 0)")
+    ap.add_argument("--variant", action="append", default=[],
+                    help="name=setting:value,... : the --refine-keys rows again with these settings (repeatable)")
+    ap.add_argument("--no-default", action="store_true", help="run only the --variant settings")
     ap.add_argument("--json", type=Path)
     ap.add_argument("--keep", type=Path, help="write the shots here instead of a temporary folder")
     args = ap.parse_args()
@@ -184,10 +190,12 @@ def main() -> int:
                           f"{row['seconds']:.1f} s) {row['not_checked']}", flush=True)
                 if args.no_refine:
                     continue
-                for row in refine_rows(shot, levels, seed, root, tuple(args.refine_frames)):
+                variants = [] if args.no_default else [("default", {})]
+                for row in (r for v in variants + [parse_variant(t) for t in args.variant]
+                            for r in refine_rows(shot, levels, seed, root, tuple(args.refine_frames), v)):
                     row["rig"] = name
                     report["refine"].append(row)
-                    print(f"{name} seed {seed} refine_keys={row['refine_keys']!s:<5} "
+                    print(f"{name} seed {seed} {row['variant']} refine_keys={row['refine_keys']!s:<5} "
                           f"refine_frames={row['refine_frames']} RMSE {row['control_rmse']:.4f}  "
                           f"on the plate {row['plate_error_px']:.3f} px (p95 {row['plate_error_p95_px']:.3f})  key "
                           f"through its camera {row['key_on_plate_px']:.3f} px  check {row['key_check']}  "
