@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import contextlib
 import io
+import json
+from pathlib import Path
 
 from primitex.cli import main
 
@@ -14,3 +16,18 @@ def run(argv: list) -> tuple[int, str, str]:
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
         rc = main([str(a) for a in argv])
     return rc, out.getvalue(), err.getvalue()
+
+
+def track_result(argv: list, out) -> dict:
+    """`primitex track` (argv, writing `out`) run quietly; its result JSON. Fails the test when it exits non-zero."""
+    rc, _, err = run(argv)
+    assert rc == 0, err
+    return json.loads(Path(out).read_text())
+
+
+def assert_same_frames(got: dict, want: dict) -> None:
+    """Two result JSONs have the same frames with bit-for-bit the same params (in `want`'s params order)."""
+    names = want["params"]
+    assert sorted(got["frames"]) == sorted(want["frames"])
+    for f, params in want["frames"].items():
+        assert [got["frames"][f][n] for n in names] == [params[n] for n in names], f"frame {f}"

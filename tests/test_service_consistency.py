@@ -2,15 +2,12 @@
 
 from __future__ import annotations
 
-import contextlib
-import io
-import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from primitex.cli import main
+from cli_helpers import track_result
 from service_helpers import Server, make_session, wait_idle
 
 LEVELS = [64, 128]
@@ -29,9 +26,7 @@ def test_the_service_solves_what_primitex_track_solves(shot, tmp_path: Path) -> 
     argv = ["track", "--rig", shot.rig_path, "--camera", shot.camera_path, "--plates", shot.plate_pattern,
             "--frames", shot.frame_range, "--levels", ",".join(map(str, LEVELS)), "--out", out,
             "--key", f"{shot.first_frame}={shot.key_path}"]
-    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
-        assert main([str(a) for a in argv]) == 0
-    by_cli = json.loads(out.read_text())
+    by_cli = track_result(argv, out)
     srv = Server(tmp_path / "data", "--workers", "1", "--allow-root", str(shot.root))
     try:
         srv.start()

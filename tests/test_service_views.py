@@ -3,8 +3,6 @@ resume, and the service's answers equal to `primitex track`'s on the same two vi
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import shutil
 from pathlib import Path
@@ -12,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from primitex.cli import main
+from cli_helpers import assert_same_frames, track_result
 from service_helpers import Server, inprocess_client, make_session, wait_idle
 
 LEVELS = [64, 128]
@@ -159,9 +157,7 @@ def test_the_service_solves_what_primitex_track_solves_with_two_views(shot, tmp_
             "--camera", left.camera_path, "--plates", left.plate_pattern, "--view-weight", "1", "--view-weight",
             "0.7", "--frames", shot.frame_range, "--levels", ",".join(map(str, LEVELS)), "--out", out,
             "--key", f"{shot.first_frame}={shot.key_path}"]
-    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
-        assert main([str(a) for a in argv]) == 0
-    by_cli = json.loads(out.read_text())
+    by_cli = track_result(argv, out)
     srv = Server(tmp_path / "data", "--workers", "1", "--allow-root", str(shot.root))
     try:
         srv.start()
@@ -181,19 +177,14 @@ def test_the_service_solves_what_primitex_track_solves_with_two_views(shot, tmp_
     finally:
         srv.stop()
         shutil.rmtree(tmp_path / "data", ignore_errors=True)
-    assert sorted(by_service["frames"]) == sorted(by_cli["frames"])
+    assert_same_frames(by_service, by_cli)
     names = by_cli["params"]
-    for f, params in by_cli["frames"].items():
-        got = by_service["frames"][f]
-        assert [got[n] for n in names] == [params[n] for n in names], f"frame {f}"
     # and the second view counts: the one-view answer differs
     one = tmp_path / "one.json"
     solo_argv = ["track", "--rig", shot.rig_path, "--camera", shot.camera_path, "--plates", shot.plate_pattern,
                  "--frames", shot.frame_range, "--levels", ",".join(map(str, LEVELS)), "--out", one,
                  "--key", f"{shot.first_frame}={shot.key_path}"]
-    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
-        assert main([str(a) for a in solo_argv]) == 0
-    solo = json.loads(one.read_text())["frames"]
+    solo = track_result(solo_argv, one)["frames"]
     moved = [f for f in by_cli["frames"] if f != str(shot.first_frame)
              and not np.allclose([solo[f][n] for n in names], [by_cli["frames"][f][n] for n in names], atol=1e-6)]
     assert moved, "the second view changed no frame"
@@ -211,9 +202,7 @@ def test_a_views_own_mask_is_primitex_tracks_view_mask(shot, tmp_path: Path) -> 
             "--camera", left.camera_path, "--plates", left.plate_pattern, "--view-mask", masks["main"],
             "--view-mask", masks["left"], "--frames", shot.frame_range, "--levels", ",".join(map(str, LEVELS)),
             "--out", out, "--key", f"{shot.first_frame}={shot.key_path}"]
-    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
-        assert main([str(a) for a in argv]) == 0
-    by_cli = json.loads(out.read_text())
+    by_cli = track_result(argv, out)
     srv = Server(tmp_path / "data", "--workers", "1", "--allow-root", str(shot.root))
     try:
         srv.start()
@@ -231,10 +220,7 @@ def test_a_views_own_mask_is_primitex_tracks_view_mask(shot, tmp_path: Path) -> 
     finally:
         srv.stop()
         shutil.rmtree(tmp_path / "data", ignore_errors=True)
-    names = by_cli["params"]
-    assert sorted(by_service["frames"]) == sorted(by_cli["frames"])
-    for f, params in by_cli["frames"].items():
-        assert [by_service["frames"][f][n] for n in names] == [params[n] for n in names], f"frame {f}"
+    assert_same_frames(by_service, by_cli)
 
 
 def test_the_service_refines_every_views_camera_as_primitex_track_does(shot, tmp_path: Path) -> None:
@@ -246,9 +232,7 @@ def test_the_service_refines_every_views_camera_as_primitex_track_does(shot, tmp
             "--camera", left.camera_path, "--plates", left.plate_pattern, "--refine-keys", "--frames",
             shot.frame_range, "--levels", ",".join(map(str, LEVELS)), "--out", out,
             "--key", f"{shot.first_frame}={shot.key_path}"]
-    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
-        assert main([str(a) for a in argv]) == 0
-    by_cli = json.loads(out.read_text())
+    by_cli = track_result(argv, out)
     assert set(by_cli["view_cameras"]) == {"view2"} and by_cli["camera"] != by_cli["view_cameras"]["view2"]
     srv = Server(tmp_path / "data", "--workers", "1", "--allow-root", str(shot.root))
     try:
@@ -266,7 +250,4 @@ def test_the_service_refines_every_views_camera_as_primitex_track_does(shot, tmp
         shutil.rmtree(tmp_path / "data", ignore_errors=True)
     assert by_service["camera"] == by_cli["camera"]
     assert by_service["view_cameras"] == {"left": by_cli["view_cameras"]["view2"]}
-    names = by_cli["params"]
-    assert sorted(by_service["frames"]) == sorted(by_cli["frames"])
-    for f, params in by_cli["frames"].items():
-        assert [by_service["frames"][f][n] for n in names] == [params[n] for n in names], f"frame {f}"
+    assert_same_frames(by_service, by_cli)
