@@ -31,3 +31,11 @@ def assert_same_frames(got: dict, want: dict) -> None:
     assert sorted(got["frames"]) == sorted(want["frames"])
     for f, params in want["frames"].items():
         assert [got["frames"][f][n] for n in names] == [params[n] for n in names], f"frame {f}"
+
+
+def shot_track_argv(shot, levels, out, *extra) -> list:
+    """`primitex track` of a synthetic shot from its first frame's key at `levels`, writing `out`; `extra`
+    arguments (more views, masks, --refine-keys) after the shot's own camera and plates."""
+    return ["track", "--rig", shot.rig_path, "--camera", shot.camera_path, "--plates", shot.plate_pattern, *extra,
+            "--frames", shot.frame_range, "--levels", ",".join(map(str, levels)), "--out", out,
+            "--key", f"{shot.first_frame}={shot.key_path}"]

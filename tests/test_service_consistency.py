@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cli_helpers import track_result
+from cli_helpers import shot_track_argv, track_result
 from service_helpers import Server, make_session, wait_idle
 
 LEVELS = [64, 128]
@@ -23,10 +23,7 @@ def shot(tmp_path_factory, gl_ctx):
 
 def test_the_service_solves_what_primitex_track_solves(shot, tmp_path: Path) -> None:
     out = tmp_path / "track.json"
-    argv = ["track", "--rig", shot.rig_path, "--camera", shot.camera_path, "--plates", shot.plate_pattern,
-            "--frames", shot.frame_range, "--levels", ",".join(map(str, LEVELS)), "--out", out,
-            "--key", f"{shot.first_frame}={shot.key_path}"]
-    by_cli = track_result(argv, out)
+    by_cli = track_result(shot_track_argv(shot, LEVELS, out), out)
     srv = Server(tmp_path / "data", "--workers", "1", "--allow-root", str(shot.root))
     try:
         srv.start()

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cli_helpers import assert_same_frames, track_result
+from cli_helpers import assert_same_frames, shot_track_argv, track_result
 from service_helpers import Server, inprocess_client, make_session, wait_idle
 
 LEVELS = [64, 128]
@@ -153,11 +153,8 @@ def test_the_service_solves_what_primitex_track_solves_with_two_views(shot, tmp_
     --camera/--plates/--view-weight, bit for bit."""
     left = shot.views["left"]
     out = tmp_path / "track.json"
-    argv = ["track", "--rig", shot.rig_path, "--camera", shot.camera_path, "--plates", shot.plate_pattern,
-            "--camera", left.camera_path, "--plates", left.plate_pattern, "--view-weight", "1", "--view-weight",
-            "0.7", "--frames", shot.frame_range, "--levels", ",".join(map(str, LEVELS)), "--out", out,
-            "--key", f"{shot.first_frame}={shot.key_path}"]
-    by_cli = track_result(argv, out)
+    by_cli = track_result(shot_track_argv(shot, LEVELS, out, "--camera", left.camera_path, "--plates",
+                                          left.plate_pattern, "--view-weight", "1", "--view-weight", "0.7"), out)
     srv = Server(tmp_path / "data", "--workers", "1", "--allow-root", str(shot.root))
     try:
         srv.start()
@@ -181,10 +178,7 @@ def test_the_service_solves_what_primitex_track_solves_with_two_views(shot, tmp_
     names = by_cli["params"]
     # and the second view counts: the one-view answer differs
     one = tmp_path / "one.json"
-    solo_argv = ["track", "--rig", shot.rig_path, "--camera", shot.camera_path, "--plates", shot.plate_pattern,
-                 "--frames", shot.frame_range, "--levels", ",".join(map(str, LEVELS)), "--out", one,
-                 "--key", f"{shot.first_frame}={shot.key_path}"]
-    solo = track_result(solo_argv, one)["frames"]
+    solo = track_result(shot_track_argv(shot, LEVELS, one), one)["frames"]
     moved = [f for f in by_cli["frames"] if f != str(shot.first_frame)
              and not np.allclose([solo[f][n] for n in names], [by_cli["frames"][f][n] for n in names], atol=1e-6)]
     assert moved, "the second view changed no frame"
@@ -198,11 +192,9 @@ def test_a_views_own_mask_is_primitex_tracks_view_mask(shot, tmp_path: Path) -> 
         masks[name] = tmp_path / f"{name}-mask.json"
         masks[name].write_text(json.dumps({"default": 1.0, "regions": [{"rect": rect, "weight": 0.0}]}))
     out = tmp_path / "track.json"
-    argv = ["track", "--rig", shot.rig_path, "--camera", shot.camera_path, "--plates", shot.plate_pattern,
-            "--camera", left.camera_path, "--plates", left.plate_pattern, "--view-mask", masks["main"],
-            "--view-mask", masks["left"], "--frames", shot.frame_range, "--levels", ",".join(map(str, LEVELS)),
-            "--out", out, "--key", f"{shot.first_frame}={shot.key_path}"]
-    by_cli = track_result(argv, out)
+    by_cli = track_result(shot_track_argv(shot, LEVELS, out, "--camera", left.camera_path, "--plates",
+                                          left.plate_pattern, "--view-mask", masks["main"], "--view-mask",
+                                          masks["left"]), out)
     srv = Server(tmp_path / "data", "--workers", "1", "--allow-root", str(shot.root))
     try:
         srv.start()
@@ -228,11 +220,8 @@ def test_the_service_refines_every_views_camera_as_primitex_track_does(shot, tmp
     name, where `primitex track` names its views view2, view3...) equal `primitex track --refine-keys`'s."""
     left = shot.views["left"]
     out = tmp_path / "track.json"
-    argv = ["track", "--rig", shot.rig_path, "--camera", shot.camera_path, "--plates", shot.plate_pattern,
-            "--camera", left.camera_path, "--plates", left.plate_pattern, "--refine-keys", "--frames",
-            shot.frame_range, "--levels", ",".join(map(str, LEVELS)), "--out", out,
-            "--key", f"{shot.first_frame}={shot.key_path}"]
-    by_cli = track_result(argv, out)
+    by_cli = track_result(shot_track_argv(shot, LEVELS, out, "--camera", left.camera_path, "--plates",
+                                          left.plate_pattern, "--refine-keys"), out)
     assert set(by_cli["view_cameras"]) == {"view2"} and by_cli["camera"] != by_cli["view_cameras"]["view2"]
     srv = Server(tmp_path / "data", "--workers", "1", "--allow-root", str(shot.root))
     try:
