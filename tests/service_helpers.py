@@ -247,3 +247,14 @@ def group_alive(pgid: int, wait_s: float = 5.0) -> list[int]:
         if not alive or time.monotonic() > deadline:
             return alive
         time.sleep(0.1)
+
+
+def solve_result(client: httpx.Client, sid: str, body: dict[str, Any]) -> dict[str, Any]:
+    """Start a solve of the session with `body`, wait until it is done (asserting it finished so) and return the
+    session's result JSON."""
+    r = client.post(f"/v1/sessions/{sid}/solves", json=body)
+    assert r.status_code == 202, r.text
+    events = wait_idle(client, sid)
+    finished = [e for e in events if e["type"] == "solve.finished"]
+    assert finished and finished[-1]["data"]["state"] == "done", finished
+    return client.get(f"/v1/sessions/{sid}/result").json()

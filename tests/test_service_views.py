@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from cli_helpers import assert_same_frames, shot_track_argv, track_result
-from service_helpers import Server, inprocess_client, make_session, wait_idle
+from service_helpers import Server, inprocess_client, make_session, solve_result
 
 LEVELS = [64, 128]
 
@@ -166,11 +166,7 @@ def test_the_service_solves_what_primitex_track_solves_with_two_views(shot, tmp_
                 r = c.put(f"/v1/sessions/{sid}/views/left/plates/{f}", content=left.plates[f].read_bytes())
                 assert r.status_code == 200, r.text
             assert c.put(f"/v1/sessions/{sid}/views/left", json={"weight": 0.7}).status_code == 200
-            assert c.post(f"/v1/sessions/{sid}/solves", json={"levels": LEVELS}).status_code == 202
-            events = wait_idle(c, sid)
-            finished = [e for e in events if e["type"] == "solve.finished"]
-            assert finished and finished[-1]["data"]["state"] == "done", finished
-            by_service = c.get(f"/v1/sessions/{sid}/result").json()
+            by_service = solve_result(c, sid, {"levels": LEVELS})
     finally:
         srv.stop()
         shutil.rmtree(tmp_path / "data", ignore_errors=True)
@@ -205,10 +201,7 @@ def test_a_views_own_mask_is_primitex_tracks_view_mask(shot, tmp_path: Path) -> 
             assert r.status_code == 200, r.text
             r = c.put(f"/v1/sessions/{sid}/views/left/mask", params={"ext": "json"}, content=masks["left"].read_bytes())
             assert r.status_code == 200 and r.json()["mask"] is True, r.text
-            assert c.post(f"/v1/sessions/{sid}/solves", json={"levels": LEVELS}).status_code == 202
-            events = wait_idle(c, sid)
-            assert [e for e in events if e["type"] == "solve.finished"][-1]["data"]["state"] == "done"
-            by_service = c.get(f"/v1/sessions/{sid}/result").json()
+            by_service = solve_result(c, sid, {"levels": LEVELS})
     finally:
         srv.stop()
         shutil.rmtree(tmp_path / "data", ignore_errors=True)
@@ -229,11 +222,7 @@ def test_the_service_refines_every_views_camera_as_primitex_track_does(shot, tmp
         with srv.client() as c:
             sid = make_session(c, shot, "refined-views")
             assert _ref_view(c, sid, shot).status_code == 200
-            r = c.post(f"/v1/sessions/{sid}/solves", json={"levels": LEVELS, "settings": {"refine_keys": True}})
-            assert r.status_code == 202, r.text
-            events = wait_idle(c, sid)
-            assert [e for e in events if e["type"] == "solve.finished"][-1]["data"]["state"] == "done"
-            by_service = c.get(f"/v1/sessions/{sid}/result").json()
+            by_service = solve_result(c, sid, {"levels": LEVELS, "settings": {"refine_keys": True}})
     finally:
         srv.stop()
         shutil.rmtree(tmp_path / "data", ignore_errors=True)
