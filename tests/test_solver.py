@@ -571,6 +571,27 @@ def test_the_smooth_pull_holds_expressions_at_the_frame_before_and_lets_the_head
     assert np.sum(np.abs(out.theta[head] - shot.truth[f][head])) < 0.5 * np.sum(head_moved)
 
 
+@pytest.mark.parametrize("smooth_target", ["previous", "predicted"])
+def test_the_smooth_pull_targets_the_frame_before_or_the_prediction(shot, smooth_target):
+    """smooth_target: a very strong smooth pull holds the expressions at the frame before's controls
+    ("previous") or where constant velocity from the two frames before puts them ("predicted")."""
+    key, f1, f2, f3 = shot.frames[:4]
+    tr = tracker(shot, smooth_weight=100.0, smooth_target=smooth_target, weak_weight=0.0, temporal_weight=0.0)
+    older = shot.truth[f2].copy()
+    older[~shot.rig.is_rigid()] -= 0.1  # the frame before that: the expressions 0.1 back (only the start uses it)
+    known = {f1: np.clip(older, shot.rig.lower, shot.rig.upper), f2: shot.truth[f2]}
+    try:
+        out = tr.run(key, shot.truth[key], [f3], known=known, sequence=[key, f1, f2, f3])[f3].theta
+    finally:
+        tr.release()
+    blend = np.flatnonzero(~shot.rig.is_rigid())
+    predicted = np.clip(2 * shot.truth[f2] - known[f1], shot.rig.lower, shot.rig.upper)
+    target = shot.truth[f2] if smooth_target == "previous" else predicted
+    other = predicted if smooth_target == "previous" else shot.truth[f2]
+    assert np.abs(out - target)[blend].max() < 0.02, np.abs(out - target)[blend].max()
+    assert np.abs(out - other)[blend].max() > 0.04
+
+
 def test_a_runs_first_frame_solves_the_pose_first_and_the_others_do_not(shot):
     """pose_first "first" (the default): the first frame after a key has no motion to predict from, so the
     head's pose is solved alone before the levels, with first_frame_nfev times the evaluations; the frames

@@ -14,6 +14,7 @@ PLATE_FILTERS = ("log-shading", "log-highpass", "none")
 BETWEEN_KEYS = ("blend", "nearest")
 ANCHOR_KEYS = ("near", "both")
 WEAK_TARGETS = ("key", "previous")
+SMOOTH_TARGETS = ("previous", "predicted")
 MAX_REFINE_FRAMES = 50  # refine_frames: at most this many frames next to each key
 
 
@@ -55,6 +56,10 @@ class SolveSettings:
     # information (the same median as the weak directions'): the directions the plate sees well move as it
     # says, those it sees weakly move slowly instead of jumping between the trades the rig allows. 0 = off.
     smooth_weight: float = 0.15
+    # what the smooth pull (and the temporal one) pull towards: the frame before's controls ("previous"), or
+    # where the frame's start predicts them ("predicted": constant velocity, `predict`), so that steady motion
+    # does not lag
+    smooth_target: str = "previous"
     # start each frame at prev + predict * (prev - the one before): constant velocity
     predict: float = 1.0
     # weight of the key frame's texture as a second reference, against the frame before's at 1 (against drift:
@@ -112,7 +117,7 @@ class SolveSettings:
         for name, allowed in (("bounds", BOUNDS), ("jacobian", ("analytic", "fd")), ("solver", SOLVERS),
                               ("plate_filter", PLATE_FILTERS),
                               ("between_keys", BETWEEN_KEYS), ("anchor_keys", ANCHOR_KEYS),
-                              ("weak_target", WEAK_TARGETS)):
+                              ("weak_target", WEAK_TARGETS), ("smooth_target", SMOOTH_TARGETS)):
             value = getattr(self, name)
             if value not in allowed:
                 raise ValueError(f"{name} must be one of {', '.join(allowed)}, got {value!r}")

@@ -547,8 +547,9 @@ class ShotTracker:
                 guess = prev_theta + self.settings.predict * (prev_theta - older)
                 init = np.clip(guess, self.rig.lower, self.rig.upper)
                 init[list(self.locked)] = prev_theta[list(self.locked)]
-            hold = key_theta if self.settings.weak_target == "key" else None  # None: held at the frame before's
-            o = self.solve_frame(f, init, previous, anchor, prev_theta, hold, far_anchors=far,
+            hold = key_theta if self.settings.weak_target == "key" else prev_theta
+            prior = init if self.settings.smooth_target == "predicted" else prev_theta
+            o = self.solve_frame(f, init, previous, anchor, prior, hold, far_anchors=far,
                                  first_of_run=older is None)
             o.stats["from_key"] = key_frame
             previous = self.references(o.theta)
