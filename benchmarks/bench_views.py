@@ -13,7 +13,7 @@ against the truth:
   or those of them the rig has);
 - head_tz: RMSE of the head's depth translation (mm);
 - RMSE of the other expression controls;
-- seconds a frame (the shot's set-up excluded).
+- seconds a frame (the shot's set-up and the key checks excluded; the key checks' seconds apart).
 
     python benchmarks/bench_views.py [--seeds 0 1] [--frames 8] [--yaw 40] [--rig auto|head|ict]
         [--speed 1.5] [--resolution 1280x720] [--true-camera] [--view-calibration rig|independent]
@@ -69,12 +69,15 @@ def track_case(shot: Shot, views: list[View], keys: dict[int, np.ndarray], setti
                ) -> dict[str, Any]:
     """Track the shot from its keys through `views`; the scores against the truth."""
     tracker = ShotTracker.from_views(shot.rig, views, settings)
-    t0 = time.perf_counter()
     try:
+        t_keys = time.perf_counter()
+        tracker.prepare_keys(keys)  # every view's key check, once per shot: timed apart from the frames
+        t0 = time.perf_counter()
         result = tracker.track(shot.frames, keys)
     finally:
         tracker.release()
     elapsed = time.perf_counter() - t0
+    key_check_s = t0 - t_keys
     solved = [f for f in shot.frames if f not in keys]
     acc = accuracy(shot.rig, result.frames, shot.truth, shot.camera_true, skip=set(keys))
     names = shot.rig.param_names
@@ -89,7 +92,7 @@ def track_case(shot: Shot, views: list[View], keys: dict[int, np.ndarray], setti
 
     return {"weak_rmse": rmse(weak), "head_tz_mm": float(acc["rigid_rmse"].get(DEPTH, float("nan"))),
             "other_rmse": rmse(other), "control_rmse": float(acc["control_rmse"]),
-            "s_per_frame": elapsed / max(len(solved), 1), "weak_controls": weak,
+            "s_per_frame": elapsed / max(len(solved), 1), "key_check_s": key_check_s, "weak_controls": weak,
             "weak_moving": [n for n in weak if n in shot.moving]}
 
 
@@ -148,7 +151,9 @@ def main() -> int:
                 rows.append(r)
                 print(f"seed {seed} views {n} {vname}: depth-weak RMSE {r['weak_rmse']:.4f} "
                       f"head_tz {r['head_tz_mm']:.3f} mm "
-                      f"other RMSE {r['other_rmse']:.4f} {r['s_per_frame']:.2f} s/f (depth-weak moving: "
+                      f"other RMSE {r['other_rmse']:.4f} {r['s_per_frame']:.2f} s/f, "
+                      f"key checks {r['key_check_s']:.1f} s "
+                      f"(depth-weak moving: "
                       f"{', '.join(r['weak_moving']) or 'none'})", flush=True)
     print("\n| seed | views | variant | depth-weak RMSE | head_tz (mm) | other controls' RMSE | s/frame |")
     print("|---|---|---|---|---|---|---|")

@@ -320,3 +320,18 @@ def test_track_takes_a_mask_per_view(shot, tmp_path):
                          "--view-mask", half])
     assert rc == 2 and "--mask and --view-mask" in se, se
     assert not (tmp_path / "r.json").exists()
+
+
+def test_the_views_sums_made_side_by_side_equal_those_made_one_after_the_other(shot, monkeypatch):
+    """The views' Jacobian sums run in threads (views._complete_all); the answers are bit for bit those of the
+    views' sums made one after the other."""
+    from primitex.solve import views as views_module
+
+    def solve() -> dict[int, np.ndarray]:
+        return track(main_tracker(shot, extra_views=[left_view(shot)]), shot)
+
+    side_by_side = solve()
+    monkeypatch.setattr(views_module, "_complete_all", lambda evs: [ev.complete() for ev in evs])
+    one_by_one = solve()
+    for f in shot.frames:
+        np.testing.assert_array_equal(side_by_side[f], one_by_one[f])

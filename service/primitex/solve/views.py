@@ -9,7 +9,9 @@ one camera sees poorly (depth, jawForward, mouthPucker) are seen by the other.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -142,11 +144,26 @@ class ViewsLevelSolver(LevelSolver):
         generation = self.nfev
 
         def finish(ne: NormalEquations) -> None:
-            for ev in evs:
-                part = ev.complete()
+            for part in _complete_all(evs):  # summed in the views' order: the same answer as one after the other
                 ne.jtj += part.jtj
                 ne.jtr += part.jtr
             ne.jtj += reg.jtj
             ne.jtr += reg.jtr
 
         return Evaluation(total, finish, lambda: self.nfev == generation)
+
+
+_POOL: ThreadPoolExecutor | None = None
+
+
+def _complete_all(evs: Sequence[Evaluation]) -> list[NormalEquations]:
+    """Every view's Jacobian sums (`Evaluation.complete`), in threads: numpy work on each view's own arrays, with
+    no GL, that releases the GIL, so the views' sums run side by side on the cores the GL passes leave idle."""
+    global _POOL
+    if len(evs) < 2 or (os.cpu_count() or 1) < 2:
+        return [ev.complete() for ev in evs]
+    if _POOL is None:
+        _POOL = ThreadPoolExecutor(max_workers=min(4, os.cpu_count() or 2), thread_name_prefix="primitex-views")
+    futures = [_POOL.submit(ev.complete) for ev in evs[1:]]
+    first = evs[0].complete()
+    return [first, *(f.result() for f in futures)]
