@@ -28,7 +28,6 @@ Scores, for every case and seed (none is left out):
 from __future__ import annotations
 
 import argparse
-import json
 import tempfile
 import time
 from dataclasses import fields, replace
@@ -36,6 +35,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from report import print_table, write_rows
 from rigs import pick_rig
 
 from primitex.gl.context import renderer_name
@@ -181,15 +181,14 @@ def main() -> int:
     finally:
         if root_ctx:
             root_ctx.cleanup()
-    print("\n| lighting | deg/frame | seed | variant | control RMSE | plate px | floor | excess | zero-truth max "
-          "| s/frame | cpu s/frame |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
-    for r in rows:
-        print(f"| {r['lighting']} | {r['speed']:g} | {r['seed']} | {r['variant']} | {r['control_rmse']:.4f} | "
-              f"{r['plate_px']:.3f} | {r['floor_px']:.3f} | {r['excess_px']:+.3f} | {r['zero_max']:.3f} "
-              f"({r['zero_max_control']}) | {r['s_per_frame']:.2f} | {r['cpu_s_per_frame']:.2f} |")
-    if args.json:
-        args.json.write_text(json.dumps({"renderer": renderer_name(), "rows": rows}, indent=1) + "\n")
+    print_table([("lighting", lambda r: r["lighting"]), ("deg/frame", lambda r: f"{r['speed']:g}"),
+                 ("seed", lambda r: str(r["seed"])), ("variant", lambda r: r["variant"]),
+                 ("control RMSE", lambda r: f"{r['control_rmse']:.4f}"), ("plate px", lambda r: f"{r['plate_px']:.3f}"),
+                 ("floor", lambda r: f"{r['floor_px']:.3f}"), ("excess", lambda r: f"{r['excess_px']:+.3f}"),
+                 ("zero-truth max", lambda r: f"{r['zero_max']:.3f} ({r['zero_max_control']})"),
+                 ("s/frame", lambda r: f"{r['s_per_frame']:.2f}"),
+                 ("cpu s/frame", lambda r: f"{r['cpu_s_per_frame']:.2f}")], rows)
+    write_rows(args.json, rows)
     return 0
 
 

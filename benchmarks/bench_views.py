@@ -24,7 +24,6 @@ against the truth:
 from __future__ import annotations
 
 import argparse
-import json
 import tempfile
 import time
 from pathlib import Path
@@ -32,6 +31,7 @@ from typing import Any
 
 import numpy as np
 from bench_natural import parse_variant
+from report import print_table, write_rows
 from rigs import pick_rig
 
 from primitex.gl.context import renderer_name
@@ -155,14 +155,12 @@ def main() -> int:
                       f"key checks {r['key_check_s']:.1f} s "
                       f"(depth-weak moving: "
                       f"{', '.join(r['weak_moving']) or 'none'})", flush=True)
-    print("\n| seed | views | variant | depth-weak RMSE | head_tz (mm) | other controls' RMSE | s/frame |")
-    print("|---|---|---|---|---|---|---|")
-    for r in rows:
-        print(f"| {r['seed']} | {r['views']} | {r['variant']} | {r['weak_rmse']:.4f} | {r['head_tz_mm']:.3f} | "
-              f"{r['other_rmse']:.4f} | "
-              f"{r['s_per_frame']:.2f} |")
-    if args.json:
-        args.json.write_text(json.dumps({"renderer": renderer_name(), "rows": rows}, indent=1) + "\n")
+    print_table([("seed", lambda r: str(r["seed"])), ("views", lambda r: str(r["views"])),
+                 ("variant", lambda r: r["variant"]), ("depth-weak RMSE", lambda r: f"{r['weak_rmse']:.4f}"),
+                 ("head_tz (mm)", lambda r: f"{r['head_tz_mm']:.3f}"),
+                 ("other controls' RMSE", lambda r: f"{r['other_rmse']:.4f}"),
+                 ("s/frame", lambda r: f"{r['s_per_frame']:.2f}")], rows)
+    write_rows(args.json, rows)
     return 0
 
 

@@ -63,3 +63,13 @@ def oblique_camera(yaw_deg: float = 35.0, dist: float = 0.45, size: tuple[int, i
     eye = np.array([dist * np.sin(a), 0.02, dist * np.cos(a)])
     return camera_from_dict({"resolution": list(size), "focal_length_mm": 50.0, "filmback_mm": [36.0, 27.0],
                              "world_from_camera": look_at(eye, np.zeros(3)).tolist()})
+
+
+def assert_projection_jacobian_matches_differences(cam: Camera, pts: np.ndarray, rtol: float) -> None:
+    """cam.projection_jacobian at `pts` equals central differences of cam.project (steps of 1e-6 m)."""
+    jac = cam.projection_jacobian(pts)
+    for k in range(3):
+        e = np.zeros(3)
+        e[k] = 1e-6
+        fd = (cam.project(pts + e)[0] - cam.project(pts - e)[0]) / 2e-6
+        np.testing.assert_allclose(jac[:, :, k], fd, rtol=rtol, atol=1e-3)

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from primitex.camera import CameraError, CameraFile, camera_from_dict, camera_to_dict, look_at
+from scenes import assert_projection_jacobian_matches_differences
 
 BASE = {"resolution": [1920, 1080], "focal_length_mm": 35.0, "filmback_mm": [36.0, 20.25],
         "world_from_camera": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0.6], [0, 0, 0, 1]],
@@ -32,12 +33,7 @@ def test_gl_projection_matches_pinhole_and_jacobian_matches_differences():
     clip = np.c_[cam.to_camera(pts), np.ones(20)] @ cam.gl_projection(0.05, 5.0).T
     ndc = clip[:, :2] / clip[:, 3:]
     np.testing.assert_allclose((ndc + 1) / 2 * [cam.width, cam.height], px, atol=1e-6)
-    jac = cam.projection_jacobian(pts)
-    for k in range(3):
-        e = np.zeros(3)
-        e[k] = 1e-6
-        fd = (cam.project(pts + e)[0] - cam.project(pts - e)[0]) / 2e-6
-        np.testing.assert_allclose(jac[:, :, k], fd, rtol=1e-4, atol=1e-3)
+    assert_projection_jacobian_matches_differences(cam, pts, rtol=1e-4)
 
 
 def test_per_frame_overrides_and_round_trip(tmp_path):

@@ -15,7 +15,7 @@ from primitex.camera import Camera, CameraError, CameraFile, Distortion, camera_
 from primitex.gl.projector import Projector, ProjectorSettings
 from primitex.synth import lens as lens_warp
 from raycast import bilinear, reference_validity, texel_surface_points
-from scenes import nosed_cylinder
+from scenes import assert_projection_jacobian_matches_differences, nosed_cylinder
 
 LENS = {"model": "opencv", "k1": -0.2, "k2": 0.05, "p1": 0.001, "p2": -0.0015, "k3": 0.0}
 BASE = {"resolution": [640, 480], "focal_length_mm": 35.0, "filmback_mm": [36.0, 27.0],
@@ -125,12 +125,7 @@ def test_undistort_inverts_the_model_and_the_jacobian_is_the_derivative():
     xd, yd = cam.distortion.apply(x, y)
     np.testing.assert_allclose(np.stack([cam.cx + cam.fx * xd, cam.cy + cam.fy * yd], 1), px, atol=1e-7)
     pts = rng.normal(scale=0.05, size=(40, 3))
-    jac = cam.projection_jacobian(pts)
-    for k in range(3):
-        e = np.zeros(3)
-        e[k] = 1e-6
-        fd = (cam.project(pts + e)[0] - cam.project(pts - e)[0]) / 2e-6
-        np.testing.assert_allclose(jac[:, :, k], fd, rtol=1e-5, atol=1e-3)
+    assert_projection_jacobian_matches_differences(cam, pts, rtol=1e-5)
 
 
 def test_points_beyond_the_fold_land_outside_the_frame():

@@ -261,13 +261,7 @@ class Session:
 
     def set_mask(self, mask: str | os.PathLike[str] | Mapping[str, Any]) -> None:
         """Upload a texture-space mask: an image file (.png/.exr) or mask JSON (a path or a dict)."""
-        if isinstance(mask, Mapping):
-            data, ext = json.dumps(dict(mask)).encode(), "json"
-        else:
-            p = Path(mask)
-            if not p.is_file():
-                raise InputError(f"mask file not found: {p}")
-            data, ext = p.read_bytes(), p.suffix.lstrip(".").lower()
+        data, ext = mask_bytes(mask)
         self.client.request("PUT", self._path("mask"), params={"ext": ext}, content=data,
                             headers={"Content-Type": "application/octet-stream"}, context="mask")
 
@@ -583,3 +577,13 @@ def _body_kwargs(body: Mapping[str, Any]) -> dict[str, Any]:
     """Session.start_solve keyword arguments from a solve body."""
     return {"frames": body.get("frames"), "levels": body.get("levels"), "resolve": bool(body.get("resolve")),
             "lock": body.get("lock") or (), "settings": body.get("settings")}
+
+
+def mask_bytes(mask: str | os.PathLike[str] | Mapping[str, Any]) -> tuple[bytes, str]:
+    """A mask's bytes and extension for upload: a mask JSON dict, or an image or mask JSON file."""
+    if isinstance(mask, Mapping):
+        return json.dumps(dict(mask)).encode(), "json"
+    p = Path(mask)
+    if not p.is_file():
+        raise InputError(f"mask file not found: {p}")
+    return p.read_bytes(), p.suffix.lstrip(".").lower()

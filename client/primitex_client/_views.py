@@ -5,7 +5,6 @@ The view `main` is the session's own camera and plates; only its weight is set t
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import re
@@ -16,6 +15,7 @@ from typing import TYPE_CHECKING, Any
 from ._errors import InputError, NotFoundError
 from ._frames import frames_str, parse_frames
 from ._models import ViewInfo
+from ._session import mask_bytes
 
 if TYPE_CHECKING:
     from ._session import Session, UploadCallback
@@ -120,18 +120,9 @@ def add_view(s: Session, name: str, camera: str | os.PathLike[str] | None, plate
             s._when_idle(wait_if_busy, lambda: s.client.json("PUT", s._path("views", name), json={"weight": weight},
                                                               context=f"view {name}"))
     if mask is not None:
-        data, ext = _mask_bytes(mask)
+        data, ext = mask_bytes(mask)
         s._when_idle(wait_if_busy, lambda: s.client.request(
             "PUT", s._path("views", name, "mask"), params={"ext": ext}, content=data,
             headers={"Content-Type": "application/octet-stream"}, context=f"view {name}: mask"))
     return ViewInfo.from_dict(s.client.json("GET", s._path("views", name)))
 
-
-def _mask_bytes(mask: str | os.PathLike[str] | Mapping[str, Any]) -> tuple[bytes, str]:
-    """A mask's bytes and extension: a mask JSON dict, or an image or mask JSON file."""
-    if isinstance(mask, Mapping):
-        return json.dumps(dict(mask)).encode(), "json"
-    p = Path(mask)
-    if not p.is_file():
-        raise InputError(f"mask file not found: {p}")
-    return p.read_bytes(), p.suffix.lstrip(".").lower()

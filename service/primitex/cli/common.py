@@ -33,6 +33,11 @@ class Parser(argparse.ArgumentParser):
         raise CLIError(f"{self.prog}: error: {message} (see {self.prog} --help)")
 
 
+def view_names(n: int) -> list[str]:
+    """The names of `n` views given as repeated --camera options, in their order: main, view2, view3..."""
+    return ["main"] + [f"view{i + 2}" for i in range(n - 1)]
+
+
 def add_rig_and_camera(parser: argparse.ArgumentParser, camera_help: str, repeat: bool = False) -> None:
     """The --rig and --camera arguments of the commands that look at a rig through a camera (`repeat`: --camera
     may be given once per view)."""

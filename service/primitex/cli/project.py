@@ -7,7 +7,7 @@ import re
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from .common import CLIError, add_rig_and_camera, check_out, read_params
+from .common import CLIError, add_rig_and_camera, check_out, read_params, view_names
 
 if TYPE_CHECKING:
     from ..camera import CameraFile
@@ -45,11 +45,6 @@ def camera_frame(cameras: CameraFile, plate: Path, frame: int | None) -> int | N
     if m and int(m.group(1)) in cameras.frames:
         return int(m.group(1))
     return None
-
-
-def view_names(n: int) -> list[str]:
-    """The names of `n` views given on the command line, as `primitex track` names them: main, view2, view3..."""
-    return ["main"] + [f"view{i + 2}" for i in range(n - 1)]
 
 
 def pick_view(cameras: list[str], plates: list[str], view: str | None) -> tuple[str, str, str]:

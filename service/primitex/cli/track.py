@@ -28,6 +28,7 @@ from .common import (
     parse_levels,
     read_params,
     user_errors,
+    view_names,
     write_json_atomic,
 )
 
@@ -106,10 +107,7 @@ def run(args: argparse.Namespace) -> int:
     if len(cameras) != len(plates):
         raise CLIError(f"--camera is given {len(cameras)} time(s) but --plates {len(plates)}: give one --plates per "
                        "--camera, in the same order (one pair per view)")
-    weights = list(args.view_weight) if args.view_weight else None
-    if weights is not None and len(weights) != len(cameras):
-        raise CLIError(f"--view-weight is given {len(weights)} time(s) for {len(cameras)} view(s): give one per "
-                       "--camera, in the same order, or none")
+    weights = list(args.view_weight) if args.view_weight else None  # their count is checked with the views
     view_masks = [Path(m) for m in args.view_mask] if args.view_mask else None
     req = TrackRequest(
         rig=Path(args.rig), camera=Path(cameras[0]), plates=plates[0], frames=parse_frames(args.frames), keys=keys,
@@ -269,14 +267,15 @@ def validate(req: TrackRequest) -> TrackInputs:
     cameras, plates = _view_inputs(req, req.camera, req.plates, frames, rig, keys)
     weights = list(req.view_weights) if req.view_weights is not None else [1.0] * (1 + len(req.views))
     if len(weights) != 1 + len(req.views):
-        raise CLIError(f"--view-weight is given {len(weights)} time(s) for {1 + len(req.views)} view(s)")
+        raise CLIError(f"--view-weight is given {len(weights)} time(s) for {1 + len(req.views)} view(s): give one "
+                       "per --camera, in the same order, or none")
     for i, wt in enumerate(weights):
         if not np.isfinite(wt) or wt < 0 or (i == 0 and wt == 0):
             raise CLIError(f"--view-weight {wt!r} (view {i + 1}): use a weight >= 0 (above 0 for the first view)")
     views = []
-    for i, ((cam_path, pattern), wt) in enumerate(zip(req.views, weights[1:], strict=True)):
+    for name, (cam_path, pattern), wt in zip(view_names(1 + len(req.views))[1:], req.views, weights[1:], strict=True):
         vcam, vplates = _view_inputs(req, cam_path, pattern, frames, rig, keys)
-        views.append(View(f"view{i + 2}", vcam, vplates, wt))
+        views.append(View(name, vcam, vplates, wt))
 
     settings = _settings(req)
     if req.preview_dir is not None:
