@@ -661,3 +661,100 @@ def test_with_anchor_keys_both_a_segment_matches_both_of_its_keys(shot, monkeypa
     acc = accuracy(shot.rig, res.frames, shot.truth, shot.camera_true, skip=set(keys))
     assert acc["control_rmse"] < 0.05, acc
     assert set(one.frames) == set(frames[:3])
+
+
+def test_the_normals_columns_remove_the_shading_an_expression_makes():
+    """shading_normals: a texture difference that is the log-shading change of normals turned by an expression
+    under a smooth light (first order in the turn) is removed by the rest basis plus the normals at both frames'
+    controls (and more of it with their change times the rest normals), and not by the rest basis alone; a basis
+    per reference projects each reference with its own."""
+    from primitex.solve.metric import residual_sums, shading_basis
+
+    rng = np.random.default_rng(7)
+    n = 3000
+    rest = rng.normal(size=(n, 3))
+    rest /= np.linalg.norm(rest, axis=1, keepdims=True)
+
+    def turned(amount: float) -> np.ndarray:  # an expression: normals turned by a smooth field, more in places
+        bend = amount * np.sin(3 * rest[:, [0]]) * np.cross(rest, [0.0, 0.0, 1.0])
+        out = rest + bend
+        return out / np.linalg.norm(out, axis=1, keepdims=True)
+
+    light = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
+
+    def log_shade(normals: np.ndarray) -> np.ndarray:  # a smooth Lambert-like light plus ambient
+        return np.log(0.6 + 0.35 * normals @ light)[:, None] * np.ones(3)
+
+    now, before = turned(0.08), turned(-0.05)
+    albedo = rng.normal(size=(n, 3))
+    ref = Reference(albedo + log_shade(before), np.ones(n, bool))
+    plate = albedo + log_shade(now)
+    valid, w, sig = np.ones(n, bool), np.ones(n), [np.ones((2, 3))]
+    base = shading_basis(rest)
+    with_normals = np.hstack([base, now, before])
+    alone, _ = residual_sums([ref], plate, valid, w, sig, 1.0, 3, base)
+    both, _ = residual_sums([ref], plate, valid, w, sig, 1.0, 3, [with_normals])
+    d = now - before
+    second = np.hstack([with_normals, *(d[:, [i]] * rest for i in range(3))])
+    products, _ = residual_sums([ref], plate, valid, w, sig, 1.0, 3, [second])
+    # first order in the normals' turn with a constant light gradient (1), or one that varies over the normals (2)
+    assert both.cost < 0.25 * alone.cost, (both.cost, alone.cost)
+    assert products.cost < 0.05 * alone.cost, (products.cost, alone.cost)
+    # one basis per reference: the second reference (the same texture) keeps the rest basis only
+    two, _ = residual_sums([ref, ref], plate, valid, w, sig * 2, 1.0, 3, [with_normals, base])
+    assert two.cost == pytest.approx(both.cost + alone.cost, rel=1e-9)
+
+
+def test_the_whitened_basis_cache_gives_the_same_sums_and_follows_the_valid_set():
+    """residual_sums with a psi cache: the same cost and residuals bit for bit as without, on a repeated valid
+    set and after it changes (the cache is keyed on it)."""
+    from primitex.solve.metric import residual_sums, shading_basis
+
+    rng = np.random.default_rng(8)
+    n = 500
+    normals = rng.normal(size=(n, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    basis = shading_basis(normals)
+    refs = [Reference(rng.normal(size=(n, 3)), rng.random(n) > 0.1), Reference(rng.normal(size=(n, 3)),
+                                                                                 np.ones(n, bool), 3.0)]
+    w, sig, cache = rng.uniform(0.5, 1, n), [np.ones((2, 3))] * 2, {}
+    first = rng.random(n) > 0.2
+    for valid in (first, first, rng.random(n) > 0.3):  # the second call finds its whitened bases cached
+        b = rng.normal(size=(n, 3))
+        plain, s_plain = residual_sums(refs, b, valid, w, sig, 1.0, 4, basis)
+        cached, s_cached = residual_sums(refs, b, valid, w, sig, 1.0, 4, basis, cache)
+        assert cached.cost == plain.cost
+        for p, c in zip(s_plain.parts, s_cached.parts, strict=True):
+            np.testing.assert_array_equal(p.r, c.r)
+        assert sorted(cache) == [0, 1] and cache[0][0] == ((refs[0].valid & (w > 0)) & valid).tobytes()
+
+
+@pytest.mark.parametrize("terms", [1, 2])
+def test_shading_normals_give_each_reference_its_normals_columns(shot, terms):
+    """With shading_normals, a level's references carry the texels' rest-frame normals at their controls and the
+    level solve projects out the rest basis plus the normals at its start and at the reference (1), and (2)
+    their difference times the rest normals; 0 keeps the rest basis alone."""
+    f, key = shot.frames[2], shot.frames[0]
+    tr = tracker(shot, shading_normals=terms)
+    try:
+        tr._show(key, shot.truth[key])
+        refs = tr.references(shot.truth[key])
+        data = tr._level(LEVELS[-1])
+        np.testing.assert_allclose(refs[LEVELS[-1]].normals, data.model_normals(shot.truth[key]))
+        tr._show(f, shot.truth[key])
+        solver = LevelSolver(shot.rig, tr.projector, data, [refs[LEVELS[-1]]], tr.settings)
+        bases = solver._shading_bases(shot.truth[f])
+        assert len(bases) == 1 and bases[0].shape == (data.n, 9 + 6 + (9 if terms == 2 else 0))
+        np.testing.assert_allclose(bases[0][:, 9:12], data.model_normals(shot.truth[f]))
+        plain = tracker(shot, shading_normals=0)
+        plain._show(key, shot.truth[key])
+        plain_refs = plain.references(shot.truth[key])
+        assert plain_refs[LEVELS[-1]].normals is None
+        plain.release()
+    finally:
+        tr.release()
+
+
+def test_shading_normals_must_be_0_1_or_2():
+    with pytest.raises(ValueError, match="shading_normals must be 0"):
+        SolveSettings(shading_normals=3)

@@ -224,9 +224,9 @@ class Rig:
         v = self.vertices if vertices is None else vertices
         f = self.faces
         fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-        n = np.zeros_like(v)
-        for c in range(3):
-            np.add.at(n, f[:, c], fn)
+        # each face's normal added to its three corners (bincount: many times faster than np.add.at)
+        n = np.stack([sum(np.bincount(f[:, c], weights=fn[:, d], minlength=len(v)) for c in range(3))
+                      for d in range(3)], axis=1)
         return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
 
     def with_params(self, params: list[Param]) -> Rig:

@@ -43,9 +43,11 @@ from .level_data import LevelData, gram_columns, gram_layout, robust_weights, te
 from .lm import AT_BOUND, DIAG_FLOOR, levenberg_marquardt
 from .metric import (
     NormalEquations,
+    PsiCache,
     Reference,
     accumulate_factored,
     accumulate_refs,
+    basis_of,
     compress,
     factored_jacobian_sums,
     from_gram,
@@ -237,6 +239,12 @@ class LevelSolver:
         self._n_seen: list[int] | None = None
         self._shift: list[np.ndarray] = []
         self.weak_directions = 0  # how many directions hold_weak_directions held at this level
+        # the plate's information about the free controls at the level's start (J^T J in theta units, the temporal
+        # and default pulls taken out; set by hold_weak_directions on the numpy paths): the segment smoother's
+        # weights (solve/smoother.py)
+        self.information: np.ndarray | None = None
+        self._bases: list[np.ndarray] | None = None  # per reference, with shading_normals (_shading_bases)
+        self._psi_cache: PsiCache = {}  # each reference's whitened shading basis on its valid set (metric.py)
         self.pass_timings: dict[str, float] | None = None  # set (benchmarks): seconds per pass of the GPU's LM loop
 
     # ---- evaluation -------------------------------------------------------------------------------
@@ -264,10 +272,10 @@ class LevelSolver:
         samples = self.sample(theta, gradient=analytic)
         rgb = samples[:, :3].astype(np.float64)
         valid = samples[:, 3] > VALID
-        basis = self.data.shading_basis() if s.plate_filter == "log-shading" else None
+        basis = self._shading_bases(theta) if s.plate_filter == "log-shading" else None
         if not self.sigma:
             self.sigma = [texture_sigmas(ref.rgb, rgb, ref.valid & valid & (self.data.weights > 0), self.data.weights,
-                                         basis) for ref in self.references]
+                                         basis_of(basis, i)) for i, ref in enumerate(self.references)]
             if s.robust_c > 0:  # fixed for the level's solve, as the sigmas are
                 self.weights = self.data.weights * robust_weights(self.references, rgb, valid, self.data.weights,
                                                                   self.sigma, s.robust_c)
@@ -275,7 +283,7 @@ class LevelSolver:
         self._regularise(reg, theta, cols)
         if analytic:
             total, sums = residual_sums(self.references, rgb, valid, self.weights, self.sigma, s.hidden_cost,
-                                        len(cols), basis)
+                                        len(cols), basis, self._psi_cache)
             self.last_counts = (total.n_valid, total.n_seen)
             total.cost += reg.cost
             theta, generation = theta.copy(), self.nfev
@@ -303,6 +311,30 @@ class LevelSolver:
             ne.jtr = full.jtr + reg.jtr
 
         return Evaluation(total, finish_fd, lambda: self.nfev == generation)
+
+    def _shading_bases(self, theta: np.ndarray) -> np.ndarray | list[np.ndarray]:
+        """The shading basis the metric projects out: the level's (spherical harmonics of the rest normals), or
+        with `shading_normals` one per reference that adds the texels' normals at this level's start and at the
+        reference's controls (made at the level's first evaluation and kept: the columns span, to first order,
+        the shading change an expression's normals make under a smooth light, which the basis alone misses)."""
+        base = self.data.shading_basis()
+        if not self.settings.shading_normals or all(r.normals is None for r in self.references):
+            return base
+        if self._bases is None:
+            now = self.data.model_normals(theta)
+            rest = self.data.rest_normals()
+            out = []
+            for r in self.references:
+                if r.normals is None:
+                    out.append(base)
+                    continue
+                cols = [base, now, r.normals]
+                if self.settings.shading_normals == 2:  # first order in the light's gradient over the normals
+                    d = now - r.normals
+                    cols += [d[:, [i]] * rest for i in range(3)]
+                out.append(np.hstack(cols))
+            self._bases = out
+        return self._bases
 
     def _gpu_normal_equations(self, theta: np.ndarray, cols: np.ndarray, jacobian: bool) -> NormalEquations:
         """normal_equations with the sums made on the GPU: only a few kilobytes come back."""
@@ -400,6 +432,7 @@ class LevelSolver:
         s = self.settings
         target_src = self.hold if self.hold is not None else self.prior
         self._pulls = []
+        self.information = self._plate_information(ne, cols)
         smooth = s.smooth_weight > 0 and self.prior is not None
         if (s.weak_weight <= 0 or target_src is None) and not smooth or ne.jtj.shape != (len(cols), len(cols)):
             return
@@ -416,7 +449,8 @@ class LevelSolver:
         if smooth:
             assert self.prior is not None
             diag = np.zeros(len(cols))
-            diag[blend] = s.smooth_weight * ref / scale**2
+            own = np.minimum(np.diag(h), ref) if s.smooth_scale == "own" else ref
+            diag[blend] = s.smooth_weight * own / scale**2
             self._pulls.append((np.asarray(cols).copy(), np.diag(diag),
                                 np.asarray(self.prior, dtype=np.float64)[cols].copy()))
             self._add_pull(ne, theta, self._pulls[-1])
@@ -435,6 +469,16 @@ class LevelSolver:
         self._pulls.append((np.asarray(cols).copy(), r, target))
         self._add_pull(ne, theta, self._pulls[-1])
         self.weak_directions = int(weak.sum())
+
+    def _plate_information(self, ne: NormalEquations, cols: np.ndarray) -> np.ndarray | None:
+        """J^T J of the plate alone over `cols` (theta units): `ne`'s less the temporal and default pulls."""
+        if ne.jtj.shape != (len(cols), len(cols)):
+            return None
+        s = self.settings
+        info = np.array(ne.jtj, dtype=np.float64)
+        pulled = (s.temporal_weight if self.prior is not None else 0.0) + s.default_weight
+        info[np.diag_indices(len(cols))] -= pulled / self.span[cols] ** 2
+        return info
 
     # ---- LM ------------------------------------------------------------------------------------------
     def solve(self, theta0: np.ndarray, free: np.ndarray, min_valid: float = 0.0, min_texels: int = 0

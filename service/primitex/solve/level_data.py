@@ -18,6 +18,11 @@ from ..rig.model import Rig
 from .metric import Reference, shading_basis
 
 
+def rest_frame_vertex_normals(rig: Rig, theta: np.ndarray) -> np.ndarray:
+    """The mesh's unit vertex normals (V, 3) at controls theta with the head's rigid motion left out."""
+    return rig.vertex_normals(rig.deform(np.where(rig.is_rigid(), 0.0, np.asarray(theta, dtype=np.float64))))
+
+
 class LevelData:
     """Per-level constants: the texel list on the GPU and dX/dtheta of blendshape controls at each texel."""
 
@@ -36,6 +41,7 @@ class LevelData:
         self.size = size
         self.rig = rig
         self._basis: np.ndarray | None = None  # made on first use (shading_basis)
+        self._rest_normals: np.ndarray | None = None  # made on first use (rest_normals)
         self._gram: GramReducer | None = None  # the GPU reduction, made on first use
         self._lm: GpuLevelLM | None = None  # the GPU's LM loop, made on first use
         self.gram_layouts: dict[bytes, tuple[np.ndarray, list[str]]] = {}  # gram_columns' layouts per column set
@@ -87,11 +93,24 @@ class LevelData:
         """The shading basis (N, 9) of this level's texels: spherical harmonics of the rest pose's normals
         (metric.shading_basis; the plate filter "log-shading" projects it out of every texture difference)."""
         if self._basis is None:
-            rest = self.rig.deform(np.where(self.rig.is_rigid(), 0.0, self.rig.defaults()))
-            normals = self._interp @ self.rig.vertex_normals(rest)
-            normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
-            self._basis = shading_basis(normals)
+            self._basis = shading_basis(self.rest_normals())
         return self._basis
+
+    def rest_normals(self) -> np.ndarray:
+        """Unit normals (N, 3) of this level's texels at the rig's rest pose."""
+        if self._rest_normals is None:
+            self._rest_normals = self.model_normals(self.rig.defaults())
+        return self._rest_normals
+
+    def model_normals(self, theta: np.ndarray) -> np.ndarray:
+        """Unit normals (N, 3) of this level's texels at controls theta, in the head's rest frame (the head's
+        rigid motion left out): what an expression does to the shading, which the shading basis alone misses."""
+        return self.texel_normals(rest_frame_vertex_normals(self.rig, theta))
+
+    def texel_normals(self, vertex_normals: np.ndarray) -> np.ndarray:
+        """Unit normals (N, 3) of this level's texels from the mesh's vertex normals (V, 3)."""
+        normals = self._interp @ vertex_normals
+        return normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
 
     def gpu_lm(self, projector: Projector) -> GpuLevelLM:
         """This level's LM loop on the GPU (made on first use)."""

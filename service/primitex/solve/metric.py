@@ -20,6 +20,7 @@ to be stored for more than one reference at a time.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -32,6 +33,15 @@ class Reference:
     rgb: np.ndarray
     valid: np.ndarray
     weight: float = 1.0
+    # the texels' rest-frame unit normals (N, 3) at the reference's controls, for the shading basis's normal
+    # columns (SolveSettings.shading_normals); None: not made
+    normals: np.ndarray | None = None
+
+
+# a shading basis (N, K) for every reference, or one per reference (with the normal columns), or None
+Basis = np.ndarray | Sequence[np.ndarray] | None
+# per reference index: its valid set's bytes and the basis whitened on it (_residual_sums)
+PsiCache = dict[int, tuple[bytes, np.ndarray | None]]
 
 
 @dataclass
@@ -79,6 +89,13 @@ def texture_sigmas(a: np.ndarray, b: np.ndarray, both: np.ndarray, weight: np.nd
     w2 = None if weight is None else weight[both] ** 2
     s = np.stack([_weighted_std(a[both], w2), _weighted_std(b[both], w2)])
     return np.maximum(s, 1e-6)
+
+
+def basis_of(basis: Basis, i: int) -> np.ndarray | None:
+    """Reference i's shading basis: `basis` itself (one for every reference), or its i-th entry (one each)."""
+    if basis is None or isinstance(basis, np.ndarray):
+        return basis
+    return basis[i]
 
 
 def whitened_basis(basis: np.ndarray, w2: np.ndarray) -> np.ndarray | None:
@@ -204,14 +221,15 @@ class ResidualSums:
 
 def _residual_sums(refs: list[Reference], rgb: np.ndarray, valid: np.ndarray, weight: np.ndarray,
                    sigmas: list[np.ndarray], hidden_cost: float, out: NormalEquations,
-                   basis: np.ndarray | None = None) -> ResidualSums:
+                   basis: Basis = None, psi_cache: PsiCache | None = None) -> ResidualSums:
     """Cost and counts into `out`, and each reference's residuals for the Jacobian sums.
 
     Each reference's difference is centred (its weighted mean removed) or, with a shading `basis` (N, K),
     has its weighted projection onto the basis removed (smooth shading change between the frames costs
-    nothing)."""
+    nothing). `psi_cache` (one per level solve, whose basis and texel weights are fixed) keeps each reference's
+    whitened basis while its valid set is unchanged."""
     parts = []
-    for ref, sigma in zip(refs, sigmas, strict=True):
+    for i, (ref, sigma) in enumerate(zip(refs, sigmas, strict=True)):
         seen = ref.valid & (weight > 0)
         both = seen & valid
         n_seen, n_valid = int(np.count_nonzero(seen)), int(np.count_nonzero(both))
@@ -224,7 +242,17 @@ def _residual_sums(refs: list[Reference], rgb: np.ndarray, valid: np.ndarray, we
         wv = np.where(both, weight, 0.0)
         w2 = wv * wv
         d = ref.rgb * (1.0 / sa) - rgb * (1.0 / sb)
-        psi = None if basis is None else whitened_basis(basis, w2)
+        own = basis_of(basis, i)
+        psi = None
+        if own is not None:
+            mask = both.tobytes()
+            hit = psi_cache.get(i) if psi_cache is not None else None
+            if hit is not None and hit[0] == mask:
+                psi = hit[1]
+            else:
+                psi = whitened_basis(own, w2)
+                if psi_cache is not None:
+                    psi_cache[i] = (mask, psi)
         if psi is None:
             d -= (w2 @ d) / w2.sum()
         else:
@@ -238,7 +266,7 @@ def _residual_sums(refs: list[Reference], rgb: np.ndarray, valid: np.ndarray, we
 
 def accumulate_refs(refs: list[Reference], rgb: np.ndarray, valid: np.ndarray, weight: np.ndarray,
                     sigmas: list[np.ndarray], jac: np.ndarray | None, hidden_cost: float,
-                    basis: np.ndarray | None = None) -> NormalEquations:
+                    basis: Basis = None) -> NormalEquations:
     """The sum of `accumulate` over several references, with one pass over the Jacobian for all of them.
 
     J^T J = sum_ic Omega_ic j_ic j_ic^T - sum_qc W_qc / sb_qc^2 m_qc m_qc^T with Omega_ic = sum_q s_q^2
@@ -261,7 +289,7 @@ def accumulate_refs(refs: list[Reference], rgb: np.ndarray, valid: np.ndarray, w
 
 def accumulate_factored(refs: list[Reference], rgb: np.ndarray, valid: np.ndarray, weight: np.ndarray,
                         sigmas: list[np.ndarray], grad: np.ndarray, dx: np.ndarray, hidden_cost: float,
-                        basis: np.ndarray | None = None) -> NormalEquations:
+                        basis: Basis = None) -> NormalEquations:
     """`accumulate_refs` for a Jacobian that factors per texel as j_i = grad_i (3x3) @ dx_i (3xP).
 
     The weights go onto the 3x3 factor (sqrt(Omega) grad, 9 numbers a texel) before one batched product,
@@ -273,12 +301,12 @@ def accumulate_factored(refs: list[Reference], rgb: np.ndarray, valid: np.ndarra
 
 
 def residual_sums(refs: list[Reference], rgb: np.ndarray, valid: np.ndarray, weight: np.ndarray,
-                  sigmas: list[np.ndarray], hidden_cost: float, n_params: int, basis: np.ndarray | None = None
-                  ) -> tuple[NormalEquations, ResidualSums]:
+                  sigmas: list[np.ndarray], hidden_cost: float, n_params: int, basis: Basis = None,
+                  psi_cache: PsiCache | None = None) -> tuple[NormalEquations, ResidualSums]:
     """The cost and counts of `accumulate_refs` alone (J^T J, J^T r zero), and what `factored_jacobian_sums`
     needs to add them later: LM's rejected and last trial steps never pay for their Jacobian."""
     out = NormalEquations.zeros(n_params)
-    return out, _residual_sums(refs, rgb, valid, weight, sigmas, hidden_cost, out, basis)
+    return out, _residual_sums(refs, rgb, valid, weight, sigmas, hidden_cost, out, basis, psi_cache)
 
 
 def factored_jacobian_sums(out: NormalEquations, sums: ResidualSums, grad: np.ndarray, dx: np.ndarray

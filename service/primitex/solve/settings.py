@@ -15,6 +15,7 @@ BETWEEN_KEYS = ("blend", "nearest")
 ANCHOR_KEYS = ("near", "both")
 WEAK_TARGETS = ("key", "previous")
 SMOOTH_TARGETS = ("previous", "predicted")
+SMOOTH_SCALES = ("median", "own")
 MAX_REFINE_FRAMES = 50  # refine_frames: at most this many frames next to each key
 
 
@@ -60,6 +61,10 @@ class SolveSettings:
     # where the frame's start predicts them ("predicted": constant velocity, `predict`), so that steady motion
     # does not lag
     smooth_target: str = "previous"
+    # the smooth pull on each expression control: smooth_weight x the level's median information ("median"), or
+    # x the smaller of that and the control's own ("own": a control the plate sees weakly is pulled as little,
+    # relative to what the plate says of it, as one it sees well)
+    smooth_scale: str = "median"
     # start each frame at prev + predict * (prev - the one before): constant velocity
     predict: float = 1.0
     # weight of the key frame's texture as a second reference, against the frame before's at 1 (against drift:
@@ -87,6 +92,11 @@ class SolveSettings:
     # starting pose (the mask follows the pose estimate: wrong as soon as the head moves); numpy and GPU paths.
     # "none": the paper, plates as they are.
     plate_filter: str = "log-shading"
+    # with "log-shading": the basis also holds the texels' normals (rest frame) at the level's start and at each
+    # reference's controls (1), and (2) those normals' changes from the rest pose times the rest normals, so the
+    # shading an expression changes (a lip that rolls turns its normals to the light) is not read as motion.
+    # 0 = off. The numpy paths only.
+    shading_normals: int = 0
     # robust weights (opt-in): each level's texels weighted by 1/sqrt(1 + r^2/c^2), r their residual where the
     # level's solve starts (normalised units), so texels no motion explains (shading that changes on a moving
     # lip, occluders) pull less. 0 = off: it helps some shots and hurts others (docs/accuracy.md). The numpy
@@ -117,7 +127,8 @@ class SolveSettings:
         for name, allowed in (("bounds", BOUNDS), ("jacobian", ("analytic", "fd")), ("solver", SOLVERS),
                               ("plate_filter", PLATE_FILTERS),
                               ("between_keys", BETWEEN_KEYS), ("anchor_keys", ANCHOR_KEYS),
-                              ("weak_target", WEAK_TARGETS), ("smooth_target", SMOOTH_TARGETS)):
+                              ("weak_target", WEAK_TARGETS), ("smooth_target", SMOOTH_TARGETS),
+                              ("smooth_scale", SMOOTH_SCALES)):
             value = getattr(self, name)
             if value not in allowed:
                 raise ValueError(f"{name} must be one of {', '.join(allowed)}, got {value!r}")
@@ -125,6 +136,8 @@ class SolveSettings:
             raise ValueError(f"pose_first must be true, false or 'first', got {self.pose_first!r}")
         if not self.robust_c >= 0:
             raise ValueError(f"robust_c must be 0 (off) or positive, got {self.robust_c!r}")
+        if self.shading_normals not in (0, 1, 2):
+            raise ValueError(f"shading_normals must be 0 (off), 1 or 2, got {self.shading_normals!r}")
         n = self.refine_frames
         if isinstance(n, bool) or not isinstance(n, int) or not 0 <= n <= MAX_REFINE_FRAMES:
             raise ValueError(f"refine_frames must be an integer from 0 to {MAX_REFINE_FRAMES}, got {n!r}")

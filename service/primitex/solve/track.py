@@ -27,7 +27,7 @@ from ..rig.model import Rig
 from .errors import TrackError
 from .footprint import resolvable_levels, texel_footprint_px
 from .level import LevelResult, LevelSolver, resolve_solver, solve_levels_on_gpu, uses_gpu
-from .level_data import LevelData
+from .level_data import LevelData, rest_frame_vertex_normals
 from .metric import Reference
 from .prefilter import EPS as PLATE_EPS
 from .prefilter import log_highpass
@@ -50,8 +50,13 @@ def _reader() -> ThreadPoolExecutor:
 
 @dataclass
 class FrameOutcome:
+    """One solved frame: its controls, its stats (the result JSON's), and the plate's information about the free
+    controls at its finest solved level (J^T J in theta units; None where the solve did not form it, e.g. the
+    GPU's LM), which the segment smoother weighs the frame by."""
+
     theta: np.ndarray
     stats: dict[str, Any]
+    information: np.ndarray | None = None
 
 
 @dataclass
@@ -269,9 +274,14 @@ class ShotTracker:
         else:
             self.projector.update(theta)
         out = {}
+        vertex_normals = None  # the shading basis's normal columns (shading_normals): made once for every level
+        if self.settings.shading_normals and self.settings.plate_filter == "log-shading":
+            vertex_normals = rest_frame_vertex_normals(self.rig, theta)
         for size in self.levels:
-            s = self.projector.sample(self._level(size).texels, gradient=False)
-            out[size] = Reference(s[:, :3].astype(np.float64), s[:, 3] > 0.5)
+            data = self._level(size)
+            s = self.projector.sample(data.texels, gradient=False)
+            out[size] = Reference(s[:, :3].astype(np.float64), s[:, 3] > 0.5,
+                                  normals=None if vertex_normals is None else data.texel_normals(vertex_normals))
         return out
 
     def levels_for(self, frame: int, theta: np.ndarray) -> tuple[int, ...]:
@@ -449,6 +459,7 @@ class ShotTracker:
             if not res.skipped:
                 theta = res.theta
                 stats["pose_first"] = {"cost": res.cost, "initial_cost": res.initial_cost, "iterations": res.nfev}
+        information: np.ndarray | None = None
         queued: list[LevelResult] | None = None
         if all(solver.level_queueable(self.free) for solver in solvers):
             # the whole frame on the GPU: one wait for it instead of one a level
@@ -465,6 +476,7 @@ class ShotTracker:
                 stats["valid_fraction"][str(size)] = res.valid_fraction
                 continue
             theta = res.theta
+            information = solver.information
             key = str(size)
             stats["cost"][key] = res.cost
             stats["initial_cost"][key] = res.initial_cost
@@ -475,7 +487,7 @@ class ShotTracker:
             if solver.weak_directions:
                 stats.setdefault("weak_directions", {})[key] = solver.weak_directions
         stats["time_s"] = time.perf_counter() - t0
-        return FrameOutcome(theta, stats)
+        return FrameOutcome(theta, stats, information)
 
     def _level_solver(self, size: int, refs: list[Any], settings: SolveSettings, prior: np.ndarray | None,
                       hold: np.ndarray | None) -> LevelSolver:
