@@ -239,10 +239,6 @@ class LevelSolver:
         self._n_seen: list[int] | None = None
         self._shift: list[np.ndarray] = []
         self.weak_directions = 0  # how many directions hold_weak_directions held at this level
-        # the plate's information about the free controls at the level's start (J^T J in theta units, the temporal
-        # and default pulls taken out; set by hold_weak_directions on the numpy paths): the segment smoother's
-        # weights (solve/smoother.py)
-        self.information: np.ndarray | None = None
         self._bases: list[np.ndarray] | None = None  # per reference, with shading_normals (_shading_bases)
         self._psi_cache: PsiCache = {}  # each reference's whitened shading basis on its valid set (metric.py)
         self.pass_timings: dict[str, float] | None = None  # set (benchmarks): seconds per pass of the GPU's LM loop
@@ -432,7 +428,6 @@ class LevelSolver:
         s = self.settings
         target_src = self.hold if self.hold is not None else self.prior
         self._pulls = []
-        self.information = self._plate_information(ne, cols)
         smooth = s.smooth_weight > 0 and self.prior is not None
         if (s.weak_weight <= 0 or target_src is None) and not smooth or ne.jtj.shape != (len(cols), len(cols)):
             return
@@ -469,16 +464,6 @@ class LevelSolver:
         self._pulls.append((np.asarray(cols).copy(), r, target))
         self._add_pull(ne, theta, self._pulls[-1])
         self.weak_directions = int(weak.sum())
-
-    def _plate_information(self, ne: NormalEquations, cols: np.ndarray) -> np.ndarray | None:
-        """J^T J of the plate alone over `cols` (theta units): `ne`'s less the temporal and default pulls."""
-        if ne.jtj.shape != (len(cols), len(cols)):
-            return None
-        s = self.settings
-        info = np.array(ne.jtj, dtype=np.float64)
-        pulled = (s.temporal_weight if self.prior is not None else 0.0) + s.default_weight
-        info[np.diag_indices(len(cols))] -= pulled / self.span[cols] ** 2
-        return info
 
     # ---- LM ------------------------------------------------------------------------------------------
     def solve(self, theta0: np.ndarray, free: np.ndarray, min_valid: float = 0.0, min_texels: int = 0

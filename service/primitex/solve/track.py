@@ -50,13 +50,8 @@ def _reader() -> ThreadPoolExecutor:
 
 @dataclass
 class FrameOutcome:
-    """One solved frame: its controls, its stats (the result JSON's), and the plate's information about the free
-    controls at its finest solved level (J^T J in theta units; None where the solve did not form it, e.g. the
-    GPU's LM), which the segment smoother weighs the frame by."""
-
     theta: np.ndarray
     stats: dict[str, Any]
-    information: np.ndarray | None = None
 
 
 @dataclass
@@ -459,7 +454,6 @@ class ShotTracker:
             if not res.skipped:
                 theta = res.theta
                 stats["pose_first"] = {"cost": res.cost, "initial_cost": res.initial_cost, "iterations": res.nfev}
-        information: np.ndarray | None = None
         queued: list[LevelResult] | None = None
         if all(solver.level_queueable(self.free) for solver in solvers):
             # the whole frame on the GPU: one wait for it instead of one a level
@@ -476,7 +470,6 @@ class ShotTracker:
                 stats["valid_fraction"][str(size)] = res.valid_fraction
                 continue
             theta = res.theta
-            information = solver.information
             key = str(size)
             stats["cost"][key] = res.cost
             stats["initial_cost"][key] = res.initial_cost
@@ -487,7 +480,7 @@ class ShotTracker:
             if solver.weak_directions:
                 stats.setdefault("weak_directions", {})[key] = solver.weak_directions
         stats["time_s"] = time.perf_counter() - t0
-        return FrameOutcome(theta, stats, information)
+        return FrameOutcome(theta, stats)
 
     def _level_solver(self, size: int, refs: list[Any], settings: SolveSettings, prior: np.ndarray | None,
                       hold: np.ndarray | None) -> LevelSolver:
