@@ -42,7 +42,7 @@ class SolveSettings:
     # the plate at a level is below weak_ratio x the median control's are pulled to the key with weak_weight x
     # that median (controls the plate cannot see, and opposing pairs' sums). 0 = off. The numpy paths only (the
     # gpu path falls back to cpu).
-    weak_weight: float = 1.0
+    weak_weight: float = 0.1
     # where the weak directions are held: at the frame before's controls ("previous": a weak control that
     # animates is not pulled back to the key's value), or at the run's key ("key", the earlier behaviour)
     weak_target: str = "previous"
@@ -64,7 +64,7 @@ class SolveSettings:
     # the smooth pull on each expression control: smooth_weight x the level's median information ("median"), or
     # x the smaller of that and the control's own ("own": a control the plate sees weakly is pulled as little,
     # relative to what the plate says of it, as one it sees well)
-    smooth_scale: str = "median"
+    smooth_scale: str = "own"
     # start each frame at prev + predict * (prev - the one before): constant velocity
     predict: float = 1.0
     # weight of the key frame's texture as a second reference, against the frame before's at 1 (against drift:
@@ -96,7 +96,7 @@ class SolveSettings:
     # reference's controls (1), and (2) those normals' changes from the rest pose times the rest normals, so the
     # shading an expression changes (a lip that rolls turns its normals to the light) is not read as motion.
     # 0 = off. The numpy paths only.
-    shading_normals: int = 0
+    shading_normals: int = 1
     # robust weights (opt-in): each level's texels weighted by 1/sqrt(1 + r^2/c^2), r their residual where the
     # level's solve starts (normalised units), so texels no motion explains (shading that changes on a moving
     # lip, occluders) pull less. 0 = off: it helps some shots and hurts others (docs/accuracy.md). The numpy
