@@ -707,30 +707,6 @@ def test_the_normals_columns_remove_the_shading_an_expression_makes():
     assert two.cost == pytest.approx(both.cost + alone.cost, rel=1e-9)
 
 
-def test_the_whitened_basis_cache_gives_the_same_sums_and_follows_the_valid_set():
-    """residual_sums with a psi cache: the same cost and residuals bit for bit as without, on a repeated valid
-    set and after it changes (the cache is keyed on it)."""
-    from primitex.solve.metric import residual_sums, shading_basis
-
-    rng = np.random.default_rng(8)
-    n = 500
-    normals = rng.normal(size=(n, 3))
-    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
-    basis = shading_basis(normals)
-    refs = [Reference(rng.normal(size=(n, 3)), rng.random(n) > 0.1), Reference(rng.normal(size=(n, 3)),
-                                                                                 np.ones(n, bool), 3.0)]
-    w, sig, cache = rng.uniform(0.5, 1, n), [np.ones((2, 3))] * 2, {}
-    first = rng.random(n) > 0.2
-    for valid in (first, first, rng.random(n) > 0.3):  # the second call finds its whitened bases cached
-        b = rng.normal(size=(n, 3))
-        plain, s_plain = residual_sums(refs, b, valid, w, sig, 1.0, 4, basis)
-        cached, s_cached = residual_sums(refs, b, valid, w, sig, 1.0, 4, basis, cache)
-        assert cached.cost == plain.cost
-        for p, c in zip(s_plain.parts, s_cached.parts, strict=True):
-            np.testing.assert_array_equal(p.r, c.r)
-        assert sorted(cache) == [0, 1] and cache[0][0] == ((refs[0].valid & (w > 0)) & valid).tobytes()
-
-
 @pytest.mark.parametrize("terms", [1, 2])
 def test_shading_normals_give_each_reference_its_normals_columns(shot, terms):
     """With shading_normals, a level's references carry the texels' rest-frame normals at their controls and the

@@ -43,7 +43,6 @@ from .level_data import LevelData, gram_columns, gram_layout, robust_weights, te
 from .lm import AT_BOUND, DIAG_FLOOR, levenberg_marquardt
 from .metric import (
     NormalEquations,
-    PsiCache,
     Reference,
     accumulate_factored,
     accumulate_refs,
@@ -240,7 +239,6 @@ class LevelSolver:
         self._shift: list[np.ndarray] = []
         self.weak_directions = 0  # how many directions hold_weak_directions held at this level
         self._bases: list[np.ndarray] | None = None  # per reference, with shading_normals (_shading_bases)
-        self._psi_cache: PsiCache = {}  # each reference's whitened shading basis on its valid set (metric.py)
         self.pass_timings: dict[str, float] | None = None  # set (benchmarks): seconds per pass of the GPU's LM loop
 
     # ---- evaluation -------------------------------------------------------------------------------
@@ -279,7 +277,7 @@ class LevelSolver:
         self._regularise(reg, theta, cols)
         if analytic:
             total, sums = residual_sums(self.references, rgb, valid, self.weights, self.sigma, s.hidden_cost,
-                                        len(cols), basis, self._psi_cache)
+                                        len(cols), basis)
             self.last_counts = (total.n_valid, total.n_seen)
             total.cost += reg.cost
             theta, generation = theta.copy(), self.nfev

@@ -40,8 +40,6 @@ class Reference:
 
 # a shading basis (N, K) for every reference, or one per reference (with the normal columns), or None
 Basis = np.ndarray | Sequence[np.ndarray] | None
-# per reference index: its valid set's bytes and the basis whitened on it (_residual_sums)
-PsiCache = dict[int, tuple[bytes, np.ndarray | None]]
 
 
 @dataclass
@@ -221,13 +219,12 @@ class ResidualSums:
 
 def _residual_sums(refs: list[Reference], rgb: np.ndarray, valid: np.ndarray, weight: np.ndarray,
                    sigmas: list[np.ndarray], hidden_cost: float, out: NormalEquations,
-                   basis: Basis = None, psi_cache: PsiCache | None = None) -> ResidualSums:
+                   basis: Basis = None) -> ResidualSums:
     """Cost and counts into `out`, and each reference's residuals for the Jacobian sums.
 
     Each reference's difference is centred (its weighted mean removed) or, with a shading `basis` (N, K),
     has its weighted projection onto the basis removed (smooth shading change between the frames costs
-    nothing). `psi_cache` (one per level solve, whose basis and texel weights are fixed) keeps each reference's
-    whitened basis while its valid set is unchanged."""
+    nothing)."""
     parts = []
     for i, (ref, sigma) in enumerate(zip(refs, sigmas, strict=True)):
         seen = ref.valid & (weight > 0)
@@ -243,16 +240,7 @@ def _residual_sums(refs: list[Reference], rgb: np.ndarray, valid: np.ndarray, we
         w2 = wv * wv
         d = ref.rgb * (1.0 / sa) - rgb * (1.0 / sb)
         own = basis_of(basis, i)
-        psi = None
-        if own is not None:
-            mask = both.tobytes()
-            hit = psi_cache.get(i) if psi_cache is not None else None
-            if hit is not None and hit[0] == mask:
-                psi = hit[1]
-            else:
-                psi = whitened_basis(own, w2)
-                if psi_cache is not None:
-                    psi_cache[i] = (mask, psi)
+        psi = None if own is None else whitened_basis(own, w2)
         if psi is None:
             d -= (w2 @ d) / w2.sum()
         else:
@@ -301,12 +289,12 @@ def accumulate_factored(refs: list[Reference], rgb: np.ndarray, valid: np.ndarra
 
 
 def residual_sums(refs: list[Reference], rgb: np.ndarray, valid: np.ndarray, weight: np.ndarray,
-                  sigmas: list[np.ndarray], hidden_cost: float, n_params: int, basis: Basis = None,
-                  psi_cache: PsiCache | None = None) -> tuple[NormalEquations, ResidualSums]:
+                  sigmas: list[np.ndarray], hidden_cost: float, n_params: int, basis: Basis = None
+                  ) -> tuple[NormalEquations, ResidualSums]:
     """The cost and counts of `accumulate_refs` alone (J^T J, J^T r zero), and what `factored_jacobian_sums`
     needs to add them later: LM's rejected and last trial steps never pay for their Jacobian."""
     out = NormalEquations.zeros(n_params)
-    return out, _residual_sums(refs, rgb, valid, weight, sigmas, hidden_cost, out, basis, psi_cache)
+    return out, _residual_sums(refs, rgb, valid, weight, sigmas, hidden_cost, out, basis)
 
 
 def factored_jacobian_sums(out: NormalEquations, sums: ResidualSums, grad: np.ndarray, dx: np.ndarray
