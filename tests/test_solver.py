@@ -442,15 +442,22 @@ def test_robust_weights_keep_an_occluder_from_dragging_the_solve(shot):
 def test_shading_basis_removes_smooth_shading_and_its_jacobian_sums_are_exact():
     """The "log-shading" metric: a difference spanned by the shading basis costs nothing, and J^T J, J^T r
     match the explicitly projected Jacobian (two references, texel weights, hidden texels)."""
-    from primitex.solve.metric import accumulate_factored, residual_sums, shading_basis, texture_sigmas
+    from primitex.solve.metric import (
+        accumulate_factored,
+        orthonormal_basis,
+        residual_sums,
+        shading_basis,
+        texture_sigmas,
+    )
 
     rng = np.random.default_rng(4)
     n, p = 800, 5
     normals = rng.normal(size=(n, 3))
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
-    basis = shading_basis(normals)
+    raw = shading_basis(normals)
+    basis = orthonormal_basis(raw)  # the metric takes orthonormal bases
     a = rng.normal(size=(n, 3))
-    shading = basis @ rng.normal(size=(9, 3))  # any smooth (band <= 2) log-shading change, per channel
+    shading = raw @ rng.normal(size=(9, 3))  # any smooth (band <= 2) log-shading change, per channel
     valid = np.ones(n, bool)
     w = rng.uniform(0.5, 1.0, n)
     refs = [Reference(a, valid), Reference(a + 0.01 * rng.normal(size=(n, 3)), rng.random(n) > 0.1, 0.7)]
@@ -666,11 +673,12 @@ def test_with_anchor_keys_both_a_segment_matches_both_of_its_keys(shot, monkeypa
 
 
 def test_the_normals_columns_remove_the_shading_an_expression_makes():
-    """shading_normals: a texture difference that is the log-shading change of normals turned by an expression
-    under a smooth light (first order in the turn) is removed by the rest basis plus the normals at both frames'
-    controls (and more of it with their change times the rest normals), and not by the rest basis alone; a basis
-    per reference projects each reference with its own."""
-    from primitex.solve.metric import residual_sums, shading_basis
+    """shading_normals: a texture difference that is the log-shading change of normals turned by an expression is
+    removed by the rest basis plus polynomials of the normals at both frames' controls, and not by the rest basis
+    alone: under a smooth light by degree 1 mostly and degree 2 nearly all; with an attached shadow's edge (a
+    light from the side: a kink in the log shading) more with each degree. A basis per reference projects each
+    reference with its own."""
+    from primitex.solve.metric import normal_monomials, orthonormal_basis, residual_sums, shading_basis
 
     rng = np.random.default_rng(7)
     n = 3000
@@ -683,37 +691,46 @@ def test_the_normals_columns_remove_the_shading_an_expression_makes():
         return out / np.linalg.norm(out, axis=1, keepdims=True)
 
     light = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
-
-    def log_shade(normals: np.ndarray) -> np.ndarray:  # a smooth Lambert-like light plus ambient
-        return np.log(0.6 + 0.35 * normals @ light)[:, None] * np.ones(3)
-
     now, before = turned(0.08), turned(-0.05)
-    albedo = rng.normal(size=(n, 3))
-    ref = Reference(albedo + log_shade(before), np.ones(n, bool))
-    plate = albedo + log_shade(now)
     valid, w, sig = np.ones(n, bool), np.ones(n), [np.ones((2, 3))]
-    base = shading_basis(rest)
-    with_normals = np.hstack([base, now, before])
+    base = orthonormal_basis(shading_basis(rest))
+
+    def left(log_shade, degree: int) -> float:  # the cost left by a degree's basis, against the rest basis's
+        albedo = rng.normal(size=(n, 3))
+        ref = Reference(albedo + log_shade(before)[:, None], np.ones(n, bool))
+        plate = albedo + log_shade(now)[:, None]
+        alone, _ = residual_sums([ref], plate, valid, w, sig, 1.0, 3, base)
+        basis = orthonormal_basis(np.hstack([base, normal_monomials(now, degree), normal_monomials(before, degree)]))
+        both, _ = residual_sums([ref], plate, valid, w, sig, 1.0, 3, [basis])
+        return both.cost / alone.cost
+
+    def smooth(m: np.ndarray) -> np.ndarray:  # a Lambert-like light that lights every normal, plus ambient
+        return np.log(0.6 + 0.35 * m @ light)
+
+    def terminator(m: np.ndarray) -> np.ndarray:  # Lambert with its attached shadow, plus ambient
+        return np.log(0.2 + np.maximum(m @ light, 0.0))
+
+    assert left(smooth, 1) < 0.25 and left(smooth, 2) < 0.05
+    kink = [left(terminator, d) for d in (1, 2, 3, 4)]
+    assert kink[0] < 0.9 and all(np.diff(kink) < 0) and kink[3] < 0.6 * kink[0], kink
+    # one basis per reference: the second reference (the same texture) keeps the rest basis only
+    albedo = rng.normal(size=(n, 3))
+    ref = Reference(albedo + smooth(before)[:, None], np.ones(n, bool))
+    plate = albedo + smooth(now)[:, None]
+    with_normals = orthonormal_basis(np.hstack([base, now, before]))
     alone, _ = residual_sums([ref], plate, valid, w, sig, 1.0, 3, base)
     both, _ = residual_sums([ref], plate, valid, w, sig, 1.0, 3, [with_normals])
-    d = now - before
-    second = np.hstack([with_normals, *(d[:, [i]] * rest for i in range(3))])
-    products, _ = residual_sums([ref], plate, valid, w, sig, 1.0, 3, [second])
-    # first order in the normals' turn with a constant light gradient (1), or one that varies over the normals (2)
-    assert both.cost < 0.25 * alone.cost, (both.cost, alone.cost)
-    assert products.cost < 0.05 * alone.cost, (products.cost, alone.cost)
-    # one basis per reference: the second reference (the same texture) keeps the rest basis only
     two, _ = residual_sums([ref, ref], plate, valid, w, sig * 2, 1.0, 3, [with_normals, base])
     assert two.cost == pytest.approx(both.cost + alone.cost, rel=1e-9)
 
 
-@pytest.mark.parametrize("terms", [1, 2])
-def test_shading_normals_give_each_reference_its_normals_columns(shot, terms):
+@pytest.mark.parametrize("degree", [1, 3])
+def test_shading_normals_give_each_reference_its_normals_columns(shot, degree):
     """With shading_normals, a level's references carry the texels' rest-frame normals at their controls and the
-    level solve projects out the rest basis plus the normals at its start and at the reference (1), and (2)
-    their difference times the rest normals; 0 keeps the rest basis alone."""
+    level solve projects out the rest basis plus the monomials up to that degree of the normals at its start and
+    at the reference; 0 keeps the rest basis alone."""
     f, key = shot.frames[2], shot.frames[0]
-    tr = tracker(shot, shading_normals=terms)
+    tr = tracker(shot, shading_normals=degree)
     try:
         tr._show(key, shot.truth[key])
         refs = tr.references(shot.truth[key])
@@ -722,8 +739,12 @@ def test_shading_normals_give_each_reference_its_normals_columns(shot, terms):
         tr._show(f, shot.truth[key])
         solver = LevelSolver(shot.rig, tr.projector, data, [refs[LEVELS[-1]]], tr.settings)
         bases = solver._shading_bases(shot.truth[f])
-        assert len(bases) == 1 and bases[0].shape == (data.n, 9 + 6 + (9 if terms == 2 else 0))
-        np.testing.assert_allclose(bases[0][:, 9:12], data.model_normals(shot.truth[f]))
+        per = {1: 3, 3: 19}[degree]  # the monomials of degree 1 to d in x, y, z
+        q = bases[0]
+        assert len(bases) == 1 and 9 + per <= q.shape[1] <= 9 + 2 * per and q.shape[0] == data.n
+        np.testing.assert_allclose(q.T @ q, np.eye(q.shape[1]), atol=1e-9)
+        for normals in (data.model_normals(shot.truth[f]), refs[LEVELS[-1]].normals):  # both frames' normals
+            np.testing.assert_allclose(q @ (q.T @ normals), normals, atol=1e-8)
         plain = tracker(shot, shading_normals=0)
         plain._show(key, shot.truth[key])
         plain_refs = plain.references(shot.truth[key])
@@ -733,6 +754,70 @@ def test_shading_normals_give_each_reference_its_normals_columns(shot, terms):
         tr.release()
 
 
-def test_shading_normals_must_be_0_1_or_2():
+@pytest.mark.parametrize("bad", [5, -1, True])
+def test_shading_normals_is_a_degree_up_to_4(bad):
     with pytest.raises(ValueError, match="shading_normals must be 0"):
-        SolveSettings(shading_normals=3)
+        SolveSettings(shading_normals=bad)
+
+
+@pytest.mark.parametrize("kind", ["binary", "graded"])
+def test_weighted_inverse_root_whitens_an_orthonormal_basis(kind):
+    """weighted_inverse_root: Q M is orthonormal under the weights, both where most weights are 1 (the rows with
+    another weight are the only ones it sums) and where none is; a direction no weighted texel sees is dropped."""
+    from primitex.solve.metric import orthonormal_basis, project, weighted_inverse_root
+
+    rng = np.random.default_rng(3)
+    n = 500
+    raw = rng.normal(size=(n, 6))
+    raw[:, 5] = np.where(np.arange(n) < 20, rng.normal(size=n), 0.0)  # a column only the first 20 texels have
+    q = orthonormal_basis(raw)
+    np.testing.assert_allclose(q.T @ q, np.eye(6), atol=1e-10)
+    w2 = (rng.random(n) > 0.1).astype(float) if kind == "binary" else rng.uniform(0.2, 1.0, n)
+    w2[:20] = 0.0  # nobody sees the texels of the last column
+    root = weighted_inverse_root(q, w2)
+    psi = q @ root
+    assert root.shape == (6, 5)
+    np.testing.assert_allclose(psi.T @ (w2[:, None] * psi), np.eye(5), atol=1e-9)
+    x = rng.normal(size=(n, 3))
+    want = psi @ (psi.T @ (w2[:, None] * x))
+    np.testing.assert_allclose(project(q, root, w2, x), want, atol=1e-10)
+    assert weighted_inverse_root(q, np.zeros(n)) is None
+
+
+@pytest.mark.parametrize("pair_weight", [0.3, 0.0])
+def test_an_opposing_pair_does_not_cancel_itself(shot, pair_weight):
+    """pair_weight: a pair whose controls move the mesh in opposite directions (here the jaw as eyeLookOut_R and
+    its negative as eyeLookIn_R: their sum moves nothing). Started with both up by 0.15 (the mesh where the truth
+    has it), the pull takes the smaller one to its bound and the other to the truth's opening; without it the
+    pair stays where it started. Their difference, which the plate sees, is solved either way."""
+    rig0 = shot.rig
+    jaw = rig0.param_names.index("jawOpen")
+    out_p = replace(rig0.params[jaw], name="eyeLookOut_R")
+    in_p = replace(rig0.params[jaw], name="eyeLookIn_R", targets={t: -w for t, w in rig0.params[jaw].targets.items()})
+    params = list(rig0.params)
+    params[jaw] = out_p
+    rig = rig0.with_params([*params, in_p])
+    f, key = shot.frames[2], shot.frames[0]
+    tr = ShotTracker(rig, shot.camera_true, PlateSequence(shot.plate_pattern, shot.frames),
+                     settings(pair_weight=pair_weight, weak_weight=0.0, smooth_weight=0.0, temporal_weight=0.0))
+    try:
+        key_theta = np.append(shot.truth[key], 0.0)
+        tr._show(key, key_theta)
+        refs = tr.references(key_theta)
+        tr._show(f, key_theta)
+        start = np.append(shot.truth[f], 0.15)
+        start[jaw] += 0.15
+        assert start[jaw] <= rig.params[jaw].max
+        out = tr.solve_frame(f, start, refs, None, key_theta)
+    finally:
+        tr.release()
+    assert out.theta[jaw] - out.theta[-1] == pytest.approx(shot.truth[f][jaw], abs=0.03)
+    if pair_weight > 0:
+        assert out.theta[-1] < 0.05 and out.theta[jaw] == pytest.approx(shot.truth[f][jaw], abs=0.05)
+    else:
+        assert out.theta[-1] > 0.12
+
+
+def test_pair_weight_must_not_be_negative():
+    with pytest.raises(ValueError, match="pair_weight must be 0"):
+        SolveSettings(pair_weight=-1.0)

@@ -37,7 +37,7 @@ _LEVEL_MIN, _LEVEL_MAX = 64, 4096  # gl.projector's texture sizes (not imported 
 _RANGES: dict[str, tuple[str, float, float, str]] = {
     "max_nfev": ("int", 1, 1000, "an integer from 1 to 1000"),
     "first_frame_nfev": ("int", 1, 100, "an integer from 1 to 100"),
-    "shading_normals": ("int", 0, 2, "0 (off), 1 or 2"),
+    "shading_normals": ("int", 0, 4, "0 (off) or a degree from 1 to 4"),
     "refine_frames": ("int", 0, MAX_REFINE_FRAMES, f"an integer from 0 to {MAX_REFINE_FRAMES} (with refine_keys true)"),
     "seed": ("int", 0, _INT_MAX, "a non-negative integer"),
     "hidden_cost": ("float", 0, math.inf, "a number >= 0"),
@@ -49,6 +49,7 @@ _RANGES: dict[str, tuple[str, float, float, str]] = {
     "weak_weight": ("float", 0, math.inf, "a number >= 0 (0 = off)"),
     "weak_ratio": ("float", 0, 1, "a number from 0 to 1"),
     "smooth_weight": ("float", 0, math.inf, "a number >= 0 (0 = off)"),
+    "pair_weight": ("float", 0, math.inf, "a number >= 0 (0 = off)"),
     "predict": ("float", 0, 10, "a number from 0 to 10"),
     "min_texel_px": ("float", 0, 100, "a number from 0 (every level) to 100 (plate pixels)"),
     "fd_step": ("float", 1e-9, 1, "a number above 0, at most 1"),

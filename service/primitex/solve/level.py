@@ -50,6 +50,8 @@ from .metric import (
     compress,
     factored_jacobian_sums,
     from_gram,
+    normal_monomials,
+    orthonormal_basis,
     residual_sums,
     sigmas_from_stats,
     texture_sigmas,
@@ -57,6 +59,12 @@ from .metric import (
 from .settings import SolveSettings
 
 log = logging.getLogger("primitex.solve")
+
+# ARKit's opposing pairs: controls a face does not drive together (the eye looks in or out, the jaw goes left or
+# right), whose sum the plate sees weakly (SolveSettings.pair_weight)
+OPPOSING_PAIRS = (("jawLeft", "jawRight"), ("mouthLeft", "mouthRight"),
+                  ("eyeLookIn_L", "eyeLookOut_L"), ("eyeLookIn_R", "eyeLookOut_R"),
+                  ("eyeLookUp_L", "eyeLookDown_L"), ("eyeLookUp_R", "eyeLookDown_R"))
 
 # ---- tolerances (named once) ------------------------------------------------------------------------------
 GPU_AGREEMENT = 1e-3  # the GPU's sums, and its LM's answer, must match the host's to this (relative; first use)
@@ -166,7 +174,7 @@ def uses_gpu(settings: SolveSettings, n_cols: int) -> bool:
     """
     if (resolve_solver(settings) != "gpu" or settings.jacobian != "analytic" or settings.relevance
             or settings.robust_c > 0 or settings.plate_filter == "log-shading" or settings.weak_weight > 0
-            or settings.smooth_weight > 0):
+            or settings.smooth_weight > 0 or settings.pair_weight > 0):
         return False
     if GPU_HEALTH.reduction_failed and settings.solver == "auto":
         return False
@@ -307,26 +315,20 @@ class LevelSolver:
         return Evaluation(total, finish_fd, lambda: self.nfev == generation)
 
     def _shading_bases(self, theta: np.ndarray) -> np.ndarray | list[np.ndarray]:
-        """The shading basis the metric projects out: the level's (spherical harmonics of the rest normals), or
-        with `shading_normals` one per reference that adds the texels' normals at this level's start and at the
-        reference's controls (made at the level's first evaluation and kept: the columns span, to first order,
-        the shading change an expression's normals make under a smooth light, which the basis alone misses)."""
+        """The shading basis the metric projects out (orthonormal columns): the level's (spherical harmonics of the
+        rest normals), or with `shading_normals` one per reference that adds the monomials up to that degree of
+        the texels' normals at this level's start and at the reference's controls (made at the level's first
+        evaluation and kept: they span the shading change an expression's normals make, which the rest basis
+        misses; the higher degrees follow an attached shadow's edge, which a smooth light's band 2 cannot)."""
         base = self.data.shading_basis()
         if not self.settings.shading_normals or all(r.normals is None for r in self.references):
             return base
         if self._bases is None:
-            now = self.data.model_normals(theta)
-            rest = self.data.rest_normals()
-            out = []
-            for r in self.references:
-                if r.normals is None:
-                    out.append(base)
-                    continue
-                cols = [base, now, r.normals]
-                if self.settings.shading_normals == 2:  # first order in the light's gradient over the normals
-                    d = now - r.normals
-                    cols += [d[:, [i]] * rest for i in range(3)]
-                out.append(np.hstack(cols))
+            degree = self.settings.shading_normals
+            # the frame's columns once for every reference, then each reference's own outside their span
+            frame = orthonormal_basis(normal_monomials(self.data.model_normals(theta), degree), against=base)
+            out = [base if r.normals is None else orthonormal_basis(r.normal_monomials(degree), against=frame)
+                   for r in self.references]
             self._bases = out
         return self._bases
 
@@ -427,7 +429,8 @@ class LevelSolver:
         target_src = self.hold if self.hold is not None else self.prior
         self._pulls = []
         smooth = s.smooth_weight > 0 and self.prior is not None
-        if (s.weak_weight <= 0 or target_src is None) and not smooth or ne.jtj.shape != (len(cols), len(cols)):
+        if ((s.weak_weight <= 0 or target_src is None) and not smooth and s.pair_weight <= 0
+                or ne.jtj.shape != (len(cols), len(cols))):
             return
         blend = np.flatnonzero(~self.rig.is_rigid()[cols])
         if blend.size == 0:
@@ -447,6 +450,8 @@ class LevelSolver:
             self._pulls.append((np.asarray(cols).copy(), np.diag(diag),
                                 np.asarray(self.prior, dtype=np.float64)[cols].copy()))
             self._add_pull(ne, theta, self._pulls[-1])
+        if s.pair_weight > 0:
+            self._hold_opposing_pairs(theta, cols, ne, ref)
         if s.weak_weight <= 0 or target_src is None:
             return
         evals, evecs = np.linalg.eigh(0.5 * (h + h.T))
@@ -462,6 +467,30 @@ class LevelSolver:
         self._pulls.append((np.asarray(cols).copy(), r, target))
         self._add_pull(ne, theta, self._pulls[-1])
         self.weak_directions = int(weak.sum())
+
+    def _hold_opposing_pairs(self, theta: np.ndarray, cols: np.ndarray, ne: NormalEquations, ref: float) -> None:
+        """Of each opposing pair (OPPOSING_PAIRS: an eye cannot look in and out at once), pull the one nearer its
+        lower bound (both, when both are there) towards that bound with pair_weight x the level's median
+        information: their sum moves the mesh least, so the plate barely tells a turn of 0.3 from 0.6 in and
+        0.3 out, and the solve trades one for the other (docs/accuracy.md, "Opposing pairs")."""
+        names = self.rig.param_names
+        where = {int(c): i for i, c in enumerate(cols)}
+        diag = np.zeros(len(cols))
+        target = np.asarray(theta, dtype=np.float64)[cols].copy()
+        for a, b in OPPOSING_PAIRS:
+            if a not in names or b not in names:
+                continue
+            ia, ib = where.get(names.index(a)), where.get(names.index(b))
+            if ia is None or ib is None:
+                continue
+            lo = self.rig.lower[cols]
+            up_a, up_b = target[ia] - lo[ia], target[ib] - lo[ib]
+            for i in ([ia, ib] if up_a <= 0 and up_b <= 0 else [ia] if up_a <= up_b else [ib]):
+                diag[i] = self.settings.pair_weight * ref / self.span[cols][i] ** 2
+                target[i] = lo[i]
+        if diag.any():
+            self._pulls.append((np.asarray(cols).copy(), np.diag(diag), target))
+            self._add_pull(ne, theta, self._pulls[-1])
 
     # ---- LM ------------------------------------------------------------------------------------------
     def solve(self, theta0: np.ndarray, free: np.ndarray, min_valid: float = 0.0, min_texels: int = 0

@@ -15,7 +15,7 @@ from ..gl.gram import GramReducer
 from ..gl.lm import GpuLevelLM
 from ..gl.projector import Projector, TexelSet
 from ..rig.model import Rig
-from .metric import Reference, shading_basis
+from .metric import Reference, orthonormal_basis, shading_basis
 
 
 def rest_frame_vertex_normals(rig: Rig, theta: np.ndarray) -> np.ndarray:
@@ -90,10 +90,11 @@ class LevelData:
         return self.texels.n
 
     def shading_basis(self) -> np.ndarray:
-        """The shading basis (N, 9) of this level's texels: spherical harmonics of the rest pose's normals
-        (metric.shading_basis; the plate filter "log-shading" projects it out of every texture difference)."""
+        """The shading basis (N, 9) of this level's texels, orthonormal: spherical harmonics of the rest pose's
+        normals (metric.shading_basis; the plate filter "log-shading" projects it out of every texture
+        difference)."""
         if self._basis is None:
-            self._basis = shading_basis(self.rest_normals())
+            self._basis = orthonormal_basis(shading_basis(self.rest_normals()))
         return self._basis
 
     def rest_normals(self) -> np.ndarray:

@@ -21,7 +21,7 @@ to be stored for more than one reference at a time.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -36,9 +36,21 @@ class Reference:
     # the texels' rest-frame unit normals (N, 3) at the reference's controls, for the shading basis's normal
     # columns (SolveSettings.shading_normals); None: not made
     normals: np.ndarray | None = None
+    # normal_monomials of `normals` by degree, made on first use; shared by the copies `replace` makes (a run's key
+    # is matched at every frame)
+    monomials: dict[int, np.ndarray] = field(default_factory=dict, repr=False, compare=False)
+
+    def normal_monomials(self, degree: int) -> np.ndarray:
+        """`normal_monomials` of this reference's normals (cached)."""
+        if self.normals is None:
+            raise ValueError("this reference was made without its normals")
+        if degree not in self.monomials:
+            self.monomials[degree] = normal_monomials(self.normals, degree)
+        return self.monomials[degree]
 
 
-# a shading basis (N, K) for every reference, or one per reference (with the normal columns), or None
+# a shading basis (N, K) with orthonormal columns (`orthonormal_basis`) for every reference, or one per reference
+# (with the normal columns), or None
 Basis = np.ndarray | Sequence[np.ndarray] | None
 
 
@@ -70,18 +82,18 @@ def texture_sigmas(a: np.ndarray, b: np.ndarray, both: np.ndarray, weight: np.nd
     """Per-channel standard deviations (2, 3) of A and of B over the common valid set (weighted by the
     squared texel weights when given, as the centring is; 0/1 weights give the plain deviations).
 
-    With a shading `basis` (N, K) the deviations are those left once each texture's projection onto the
-    basis is removed (what the metric compares)."""
+    With a shading `basis` (N, K; orthonormal columns) the deviations are those left once each texture's
+    projection onto the basis is removed (what the metric compares)."""
     if both.sum() < 2:
         return np.ones((2, a.shape[1]))
     if basis is not None:
         w2 = np.where(both, 1.0 if weight is None else weight, 0.0) ** 2
-        psi = whitened_basis(basis, w2)
-        if psi is not None:
+        root = weighted_inverse_root(basis, w2)
+        if root is not None:
             wsum = w2.sum()
             out = []
             for x in (a, b):
-                res = x - psi @ (psi.T @ (w2[:, None] * x))
+                res = x - project(basis, root, w2, x)
                 out.append(np.sqrt(np.maximum((w2 @ (res * res)) / wsum, 0.0)))
             return np.maximum(np.stack(out), 1e-6)
     w2 = None if weight is None else weight[both] ** 2
@@ -96,17 +108,49 @@ def basis_of(basis: Basis, i: int) -> np.ndarray | None:
     return basis[i]
 
 
-def whitened_basis(basis: np.ndarray, w2: np.ndarray) -> np.ndarray | None:
-    """The basis (N, K) made orthonormal under the weights w2 (Psi^T diag(w2) Psi = I), by a Cholesky factor
-    of its weighted Gram matrix; directions the weighted texels cannot tell apart are dropped. None when no
-    texel has weight."""
-    g = basis.T @ (w2[:, None] * basis)
-    scale = float(np.max(np.diag(g), initial=0.0))
+def orthonormal_basis(basis: np.ndarray, rtol: float = 1e-9, against: np.ndarray | None = None) -> np.ndarray:
+    """Orthonormal columns spanning `basis`'s (N, K), made once per level so that each evaluation's weighting is
+    cheap (`weighted_inverse_root`). With `against` (N, J), an orthonormal basis already made, the result is
+    `against` followed by the columns of `basis`'s part outside its span. Directions whose share of the largest
+    column's energy is below rtol are dropped (monomials of unit normals are dependent on the sphere, and a
+    reference's normals are mostly the frame's)."""
+    b = np.asarray(basis, dtype=np.float64)
+    scale = float(np.max(np.einsum("nk,nk->k", b, b), initial=0.0))
+    if against is not None and against.shape[1]:
+        for _ in range(2):  # classical Gram-Schmidt twice: orthogonal to rounding
+            b = b - against @ (against.T @ b)
     if scale <= 0:
+        return np.zeros((len(b), 0)) if against is None else against
+    evals, evecs = np.linalg.eigh((b.T @ b) / scale)
+    keep = evals > rtol
+    b = b @ (evecs[:, keep] / np.sqrt(evals[keep] * scale))
+    evals, evecs = np.linalg.eigh(b.T @ b)  # near I: a second pass makes Q^T Q = I to rounding
+    b = b @ (evecs / np.sqrt(evals))
+    return b if against is None else np.hstack([against, b])
+
+
+def weighted_inverse_root(q: np.ndarray, w2: np.ndarray) -> np.ndarray | None:
+    """M (r, r') with (Q M)^T diag(w2) (Q M) = I for an orthonormal basis Q (N, r): Q M is the basis made
+    orthonormal under the weights, without forming it. Q^T diag(w2) Q is I less the texels whose weight is not 1
+    (the few a reference or the candidate does not see, with 0/1 weights), so it costs those rows only.
+    Directions the weighted texels cannot tell apart are dropped; None when none is left."""
+    r = q.shape[1]
+    if r == 0:
         return None
-    evals, evecs = np.linalg.eigh(g / scale)
-    keep = evals > 1e-9
-    return basis @ (evecs[:, keep] / np.sqrt(evals[keep] * scale))
+    off = np.flatnonzero(w2 != 1.0)
+    qo = q[off]
+    g = np.eye(r) - qo.T @ ((1.0 - w2[off])[:, None] * qo)
+    evals, evecs = np.linalg.eigh(0.5 * (g + g.T))
+    # relative to the largest, as a Gram's rounding is; and above what I - (sum) rounds to (weights are at most 1)
+    keep = evals > max(1e-9 * float(evals[-1]), 1e-12)
+    if not keep.any():
+        return None
+    return evecs[:, keep] / np.sqrt(evals[keep])
+
+
+def project(q: np.ndarray, root: np.ndarray, w2: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """The weighted projection of x (N, C) onto the basis Q (orthonormal; `root` its weighted inverse root)."""
+    return q @ (root @ (root.T @ (q.T @ (w2[:, None] * x))))
 
 
 def shading_basis(normals: np.ndarray) -> np.ndarray:
@@ -118,6 +162,25 @@ def shading_basis(normals: np.ndarray) -> np.ndarray:
     """
     x, y, z = (normals[:, i].astype(np.float64) for i in range(3))
     return np.stack([np.ones_like(x), x, y, z, x * y, y * z, x * z, x * x - y * y, 3.0 * z * z - 1.0], 1)
+
+
+def normal_monomials(normals: np.ndarray, degree: int) -> np.ndarray:
+    """Every monomial x^a y^b z^c of the unit normals (N, 3) with 1 <= a + b + c <= degree (the constant left out:
+    the shading basis has it). On the sphere they span the spherical harmonics up to band `degree`: shading that
+    a band-2 basis misses near the terminator (an attached shadow's edge) is within band 3 or 4's reach. The
+    first three columns are x, y, z."""
+    n = normals.astype(np.float64)
+    x, y, z = n[:, 0], n[:, 1], n[:, 2]
+    made: dict[tuple[int, int, int], np.ndarray] = {(0, 0, 0): np.ones(len(n))}
+    cols = []
+    for total in range(1, degree + 1):
+        for a in range(total, -1, -1):
+            for b in range(total - a, -1, -1):
+                c = total - a - b  # each monomial one product from one of the degree before
+                col = made[a - 1, b, c] * x if a else made[a, b - 1, c] * y if b else made[a, b, c - 1] * z
+                made[a, b, c] = col
+                cols.append(col)
+    return np.stack(cols, 1)
 
 
 def _weighted_std(x: np.ndarray, w2: np.ndarray | None) -> np.ndarray:
@@ -182,7 +245,8 @@ class _RefResidual:
     wv: np.ndarray  # texel weights on the common valid set, 0 elsewhere
     s2: float  # the reference's weight / (3 N_seen)
     sb: np.ndarray  # sigmas of B (3,)
-    psi: np.ndarray | None = None  # the shading basis whitened on this reference's weights (N, K), or None
+    q: np.ndarray | None = None  # the shading basis (N, K, orthonormal), or None: centring alone
+    root: np.ndarray | None = None  # its inverse root under this reference's weights (K, K'; weighted_inverse_root)
 
 
 class ResidualSums:
@@ -191,30 +255,43 @@ class ResidualSums:
     def __init__(self, n: int, parts: list[_RefResidual]):
         self.n, self.parts = n, parts
 
-    def weights(self) -> tuple[np.ndarray, np.ndarray, list, list]:
+    def weights(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[tuple[int, np.ndarray | None]], np.ndarray]:
         """Per texel and channel the Jacobian weights Omega and the weighted residual R (both summed over the
-        references), and the projection's terms: per reference and basis function the weights u (N,) whose
-        sums u . j are removed from J^T J, with their correction factors (3,).
+        references), and the projection's terms: the weights U (N, K) whose sums U^T j are removed from J^T J,
+        per reference its block of U's columns (their count, and the inverse root M that turns the block's sums
+        into whitened ones, or None), and per whitened sum its correction factors (3,).
 
-        J^T J of one reference is s2 / sb^2 (j^T W2 j - (Psi^T W2 j)^T (Psi^T W2 j)) per channel: with the
-        constant alone (centring) Psi = 1 / sqrt(sum w2)."""
+        J^T J of one reference is s2 / sb^2 (j^T W2 j - (Psi^T W2 j)^T (Psi^T W2 j)) per channel, Psi = Q M: with
+        the constant alone (centring) Psi = 1 / sqrt(sum w2)."""
         omega = np.zeros((self.n, 3))
         big_r = np.zeros((self.n, 3))
-        us, corr = [], []
+        blocks, cols, corr = [], [], []
         for part in self.parts:
             w2 = part.wv * part.wv
             inv_sb = 1.0 / part.sb
             omega += (part.s2 * w2)[:, None] * (inv_sb * inv_sb)[None, :]
             big_r += (np.sqrt(part.s2) * part.wv)[:, None] * part.r * inv_sb[None, :]
             c = part.s2 * inv_sb * inv_sb  # (3,)
-            if part.psi is None:
-                us.append(w2 / np.sqrt(w2.sum()))
-                corr.append(c)
+            if part.q is None or part.root is None:
+                cols.append((w2 / np.sqrt(w2.sum()))[:, None])
+                blocks.append((1, None))
+                corr.append(c[None, :])
             else:
-                for k in range(part.psi.shape[1]):
-                    us.append(w2 * part.psi[:, k])
-                    corr.append(c)
-        return omega, big_r, us, corr
+                cols.append(w2[:, None] * part.q)
+                blocks.append((part.q.shape[1], part.root))
+                corr.append(np.repeat(c[None, :], part.root.shape[1], axis=0))
+        u = np.hstack(cols).astype(np.float32) if cols else np.zeros((self.n, 0), np.float32)
+        return omega, big_r, u, blocks, np.vstack(corr) if corr else np.zeros((0, 3))
+
+
+def _whitened_means(raw: np.ndarray, blocks: list[tuple[int, np.ndarray | None]]) -> np.ndarray:
+    """The sums U^T j (K, 3, P) per reference block turned into whitened ones (M^T U^T j)."""
+    out, at = [], 0
+    for width, root in blocks:
+        part = raw[at:at + width].astype(np.float64)
+        at += width
+        out.append(part if root is None else np.tensordot(root.T, part, axes=1))
+    return np.concatenate(out) if out else raw[:0].astype(np.float64)
 
 
 def _residual_sums(refs: list[Reference], rgb: np.ndarray, valid: np.ndarray, weight: np.ndarray,
@@ -240,15 +317,15 @@ def _residual_sums(refs: list[Reference], rgb: np.ndarray, valid: np.ndarray, we
         w2 = wv * wv
         d = ref.rgb * (1.0 / sa) - rgb * (1.0 / sb)
         own = basis_of(basis, i)
-        psi = None if own is None else whitened_basis(own, w2)
-        if psi is None:
+        root = None if own is None else weighted_inverse_root(own, w2)
+        if root is None:
             d -= (w2 @ d) / w2.sum()
         else:
-            d -= psi @ (psi.T @ (w2[:, None] * d))
+            d -= project(own, root, w2, d)
         r = (np.sqrt(s2) * wv)[:, None] * d  # zero outside V
         hidden_w = weight[seen & ~valid]
         out.cost += float(np.dot(r.ravel(), r.ravel()) + 3.0 * s2 * hidden_cost ** 2 * np.dot(hidden_w, hidden_w))
-        parts.append(_RefResidual(r, wv, s2, sb, psi))
+        parts.append(_RefResidual(r, wv, s2, sb, own, root))
     return ResidualSums(len(rgb), parts)
 
 
@@ -263,16 +340,16 @@ def accumulate_refs(refs: list[Reference], rgb: np.ndarray, valid: np.ndarray, w
     """
     p = 0 if jac is None else jac.shape[2]
     out = NormalEquations.zeros(p)
-    omega, big_r, w2s, corr = _residual_sums(refs, rgb, valid, weight, sigmas, hidden_cost, out, basis).weights()
-    if jac is None or not w2s:
+    omega, big_r, u, blocks, corr = _residual_sums(refs, rgb, valid, weight, sigmas, hidden_cost, out, basis).weights()
+    if jac is None or not blocks:
         return out
     # one GEMM gives J^T J and J^T r: [sqrt(Omega) j | R / sqrt(Omega)]^T [sqrt(Omega) j | ...]
     root = np.sqrt(omega)
     aug = np.empty((len(rgb), 3, p + 1), dtype=np.float32)
     np.multiply(jac, root.astype(np.float32)[:, :, None], out=aug[:, :, :p])
     aug[:, :, p] = np.divide(big_r, root, out=np.zeros_like(big_r), where=root > 0)
-    means = np.stack([np.stack([w2.astype(np.float32) @ jac[:, c, :] for c in range(3)]) for w2 in w2s])
-    return _finish(out, aug, means, corr)
+    means = (u.T @ jac.reshape(len(rgb), 3 * p)).reshape(u.shape[1], 3, p)
+    return _finish(out, aug, _whitened_means(means, blocks), corr)
 
 
 def accumulate_factored(refs: list[Reference], rgb: np.ndarray, valid: np.ndarray, weight: np.ndarray,
@@ -300,8 +377,8 @@ def residual_sums(refs: list[Reference], rgb: np.ndarray, valid: np.ndarray, wei
 def factored_jacobian_sums(out: NormalEquations, sums: ResidualSums, grad: np.ndarray, dx: np.ndarray
                            ) -> NormalEquations:
     """J^T J and J^T r of `accumulate_factored` into `out` (which holds the cost from `residual_sums`)."""
-    omega, big_r, w2s, corr = sums.weights()
-    if not w2s:
+    omega, big_r, u, blocks, corr = sums.weights()
+    if not blocks:
         return out
     p = dx.shape[2]
     n = len(omega)
@@ -311,12 +388,11 @@ def factored_jacobian_sums(out: NormalEquations, sums: ResidualSums, grad: np.nd
     np.multiply(jac, root.astype(np.float32)[:, :, None], out=aug[:, :, :p])
     aug[:, :, p] = np.divide(big_r, root, out=np.zeros_like(big_r), where=root > 0)
     # m_kc = sum_i u_ki j_ic for every projection term k: one GEMM of U (N, K) with the Jacobian as (N, 3P)
-    u = np.stack(w2s, 1).astype(np.float32)
-    means = (u.T @ jac.reshape(n, 3 * p)).reshape(len(w2s), 3, p)
-    return _finish(out, aug, means, corr)
+    means = (u.T @ jac.reshape(n, 3 * p)).reshape(u.shape[1], 3, p)
+    return _finish(out, aug, _whitened_means(means, blocks), corr)
 
 
-def _finish(out: NormalEquations, aug: np.ndarray, means: np.ndarray, corr: list) -> NormalEquations:
+def _finish(out: NormalEquations, aug: np.ndarray, means: np.ndarray, corr: np.ndarray) -> NormalEquations:
     p = aug.shape[2] - 1
     flat = aug.reshape(-1, p + 1)
     gram = (flat.T @ flat).astype(np.float64)

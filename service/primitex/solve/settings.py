@@ -16,6 +16,7 @@ ANCHOR_KEYS = ("near", "both")
 WEAK_TARGETS = ("key", "previous")
 SMOOTH_TARGETS = ("previous", "predicted")
 SMOOTH_SCALES = ("median", "own")
+MAX_SHADING_DEGREE = 4  # shading_normals: the highest degree of the normals' polynomials
 MAX_REFINE_FRAMES = 50  # refine_frames: at most this many frames next to each key
 
 
@@ -57,6 +58,10 @@ class SolveSettings:
     # information (the same median as the weak directions'): the directions the plate sees well move as it
     # says, those it sees weakly move slowly instead of jumping between the trades the rig allows. 0 = off.
     smooth_weight: float = 0.15
+    # of each opposing pair (jawLeft/jawRight, mouthLeft/mouthRight, eyeLookIn/Out, eyeLookUp/Down; solve/level.py
+    # OPPOSING_PAIRS) the control nearer its lower bound is pulled to it with pair_weight x the level's median
+    # information: a face does not drive both, and their sum is what the plate sees least. 0 = off.
+    pair_weight: float = 0.0
     # what the smooth pull (and the temporal one) pull towards: the frame before's controls ("previous"), or
     # where the frame's start predicts them ("predicted": constant velocity, `predict`), so that steady motion
     # does not lag
@@ -134,10 +139,14 @@ class SolveSettings:
                 raise ValueError(f"{name} must be one of {', '.join(allowed)}, got {value!r}")
         if self.pose_first not in (True, False, "first"):
             raise ValueError(f"pose_first must be true, false or 'first', got {self.pose_first!r}")
+        for name in ("pair_weight", "smooth_weight", "weak_weight"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be 0 (off) or positive, got {getattr(self, name)!r}")
         if not self.robust_c >= 0:
             raise ValueError(f"robust_c must be 0 (off) or positive, got {self.robust_c!r}")
-        if self.shading_normals not in (0, 1, 2):
-            raise ValueError(f"shading_normals must be 0 (off), 1 or 2, got {self.shading_normals!r}")
+        if isinstance(self.shading_normals, bool) or self.shading_normals not in range(MAX_SHADING_DEGREE + 1):
+            raise ValueError(f"shading_normals must be 0 (off) or a degree from 1 to {MAX_SHADING_DEGREE}, got "
+                             f"{self.shading_normals!r}")
         n = self.refine_frames
         if isinstance(n, bool) or not isinstance(n, int) or not 0 <= n <= MAX_REFINE_FRAMES:
             raise ValueError(f"refine_frames must be an integer from 0 to {MAX_REFINE_FRAMES}, got {n!r}")

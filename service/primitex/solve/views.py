@@ -120,8 +120,8 @@ class ViewsLevelSolver(LevelSolver):
         super().__init__(rig, first_pr, first_data, main_refs, settings, prior, hold)
         self.parts: list[_ViewPart] = []
         for i, (pr, data, weight) in enumerate(parts):
-            refs = [Reference(r.views[i].rgb, r.views[i].valid, r.weight * weight, r.views[i].normals)
-                    for r in references]
+            refs = [Reference(r.views[i].rgb, r.views[i].valid, r.weight * weight, r.views[i].normals,
+                              r.views[i].monomials) for r in references]
             self.parts.append(_ViewPart(rig, pr, data, refs, settings))
 
     def evaluate(self, theta: np.ndarray, cols: np.ndarray, jacobian: bool = True) -> Evaluation:
