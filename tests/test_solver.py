@@ -784,12 +784,13 @@ def test_weighted_inverse_root_whitens_an_orthonormal_basis(kind):
     assert weighted_inverse_root(q, np.zeros(n)) is None
 
 
-@pytest.mark.parametrize("pair_weight", [0.3, 0.0])
-def test_an_opposing_pair_does_not_cancel_itself(shot, pair_weight):
+@pytest.mark.parametrize(("pair_weight", "key_drives_both"), [(0.3, False), (0.0, False), (0.3, True)])
+def test_an_opposing_pair_does_not_cancel_itself(shot, pair_weight, key_drives_both):
     """pair_weight: a pair whose controls move the mesh in opposite directions (here the jaw as eyeLookOut_R and
     its negative as eyeLookIn_R: their sum moves nothing). Started with both up by 0.15 (the mesh where the truth
-    has it), the pull takes the smaller one to its bound and the other to the truth's opening; without it the
-    pair stays where it started. Their difference, which the plate sees, is solved either way."""
+    has it), the pull takes the smaller one to its bound and the other to the truth's opening; without it, or
+    when the run's key drives both (that performance uses them together), the pair stays where it started.
+    Their difference, which the plate sees, is solved either way."""
     rig0 = shot.rig
     jaw = rig0.param_names.index("jawOpen")
     out_p = replace(rig0.params[jaw], name="eyeLookOut_R")
@@ -808,11 +809,15 @@ def test_an_opposing_pair_does_not_cancel_itself(shot, pair_weight):
         start = np.append(shot.truth[f], 0.15)
         start[jaw] += 0.15
         assert start[jaw] <= rig.params[jaw].max
-        out = tr.solve_frame(f, start, refs, None, key_theta)
+        run_key = key_theta.copy()
+        if key_drives_both:
+            run_key[jaw] += 0.1
+            run_key[-1] = 0.1
+        out = tr.solve_frame(f, start, refs, None, key_theta, key=run_key)
     finally:
         tr.release()
     assert out.theta[jaw] - out.theta[-1] == pytest.approx(shot.truth[f][jaw], abs=0.03)
-    if pair_weight > 0:
+    if pair_weight > 0 and not key_drives_both:
         assert out.theta[-1] < 0.05 and out.theta[jaw] == pytest.approx(shot.truth[f][jaw], abs=0.05)
     else:
         assert out.theta[-1] > 0.12
@@ -821,3 +826,39 @@ def test_an_opposing_pair_does_not_cancel_itself(shot, pair_weight):
 def test_pair_weight_must_not_be_negative():
     with pytest.raises(ValueError, match="pair_weight must be 0"):
         SolveSettings(pair_weight=-1.0)
+
+
+@pytest.mark.parametrize(("start_ghost", "rest_weight"), [(0.06, 0.3), (0.06, 0.0), (0.15, 0.3)])
+def test_a_control_near_its_rest_is_pulled_to_it(shot, start_ghost, rest_weight):
+    """rest_weight: a control that duplicates jawOpen (their difference moves nothing), started a little above 0
+    with jawOpen lowered as much (the mesh where the truth has it), goes back to 0 and jawOpen to the truth's;
+    without the pull it stays up, and started further up than rest_band it is not pulled down. The sum, which
+    the plate sees, is solved either way."""
+    rig0 = shot.rig
+    jaw = rig0.param_names.index("jawOpen")
+    rig = rig0.with_params([*rig0.params, replace(rig0.params[jaw], name="jawGhost")])
+    f, key = shot.frames[2], shot.frames[0]
+    tr = ShotTracker(rig, shot.camera_true, PlateSequence(shot.plate_pattern, shot.frames),
+                     settings(rest_weight=rest_weight, weak_weight=0.0, smooth_weight=0.0, temporal_weight=0.0))
+    try:
+        key_theta = np.append(shot.truth[key], 0.0)
+        tr._show(key, key_theta)
+        refs = tr.references(key_theta)
+        tr._show(f, key_theta)
+        start = np.append(shot.truth[f], start_ghost)
+        start[jaw] -= start_ghost
+        assert start[jaw] >= 0, "the test needs a frame whose jaw is open"
+        out = tr.solve_frame(f, start, refs, None, key_theta)
+    finally:
+        tr.release()
+    assert out.theta[jaw] + out.theta[-1] == pytest.approx(shot.truth[f][jaw], abs=0.03)
+    if start_ghost < 0.1 and rest_weight > 0:
+        assert out.theta[-1] < 0.02, out.theta[-1]
+    else:
+        assert out.theta[-1] > 0.04, out.theta[-1]
+
+
+@pytest.mark.parametrize("name", ["rest_weight", "rest_band"])
+def test_rest_settings_must_not_be_negative(name):
+    with pytest.raises(ValueError, match=f"{name} must be 0"):
+        SolveSettings(**{name: -0.5})

@@ -174,7 +174,7 @@ def uses_gpu(settings: SolveSettings, n_cols: int) -> bool:
     """
     if (resolve_solver(settings) != "gpu" or settings.jacobian != "analytic" or settings.relevance
             or settings.robust_c > 0 or settings.plate_filter == "log-shading" or settings.weak_weight > 0
-            or settings.smooth_weight > 0 or settings.pair_weight > 0):
+            or settings.smooth_weight > 0 or settings.pair_weight > 0 or settings.rest_weight > 0):
         return False
     if GPU_HEALTH.reduction_failed and settings.solver == "auto":
         return False
@@ -232,6 +232,9 @@ class LevelSolver:
         self.prior = prior
         # where the directions the plate hardly constrains are held (the segment's key); None: the prior
         self.hold = hold
+        # the run's key controls (set by the tracker): an opposing pair both of whose controls the key drives is
+        # one this performance drives together, and is not pulled apart (pair_weight); None: no key known
+        self.key: np.ndarray | None = None
         # the quadratic pulls set at the level's first evaluation (hold_weak_directions): the smooth pull and the
         # weak-direction prior, each (cols, R in theta units, target); cost (theta - target)^T R (theta - target)
         self._pulls: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
@@ -429,7 +432,7 @@ class LevelSolver:
         target_src = self.hold if self.hold is not None else self.prior
         self._pulls = []
         smooth = s.smooth_weight > 0 and self.prior is not None
-        if ((s.weak_weight <= 0 or target_src is None) and not smooth and s.pair_weight <= 0
+        if ((s.weak_weight <= 0 or target_src is None) and not smooth and s.pair_weight <= 0 and s.rest_weight <= 0
                 or ne.jtj.shape != (len(cols), len(cols))):
             return
         blend = np.flatnonzero(~self.rig.is_rigid()[cols])
@@ -452,6 +455,8 @@ class LevelSolver:
             self._add_pull(ne, theta, self._pulls[-1])
         if s.pair_weight > 0:
             self._hold_opposing_pairs(theta, cols, ne, ref)
+        if s.rest_weight > 0:
+            self._hold_near_rest(theta, cols, blend, ne, ref)
         if s.weak_weight <= 0 or target_src is None:
             return
         evals, evecs = np.linalg.eigh(0.5 * (h + h.T))
@@ -469,10 +474,11 @@ class LevelSolver:
         self.weak_directions = int(weak.sum())
 
     def _hold_opposing_pairs(self, theta: np.ndarray, cols: np.ndarray, ne: NormalEquations, ref: float) -> None:
-        """Of each opposing pair (OPPOSING_PAIRS: an eye cannot look in and out at once), pull the one nearer its
-        lower bound (both, when both are there) towards that bound with pair_weight x the level's median
+        """Of each opposing pair (OPPOSING_PAIRS: an eye does not look in and out at once), pull the one nearer
+        its lower bound (both, when both are there) towards that bound with pair_weight x the level's median
         information: their sum moves the mesh least, so the plate barely tells a turn of 0.3 from 0.6 in and
-        0.3 out, and the solve trades one for the other (docs/accuracy.md, "Opposing pairs")."""
+        0.3 out, and the solve trades one for the other (docs/accuracy.md, "Opposing pairs"). A pair the run's
+        key drives both of is left alone: that performance (or rig) uses them together."""
         names = self.rig.param_names
         where = {int(c): i for i, c in enumerate(cols)}
         diag = np.zeros(len(cols))
@@ -484,6 +490,8 @@ class LevelSolver:
             if ia is None or ib is None:
                 continue
             lo = self.rig.lower[cols]
+            if self.key is not None and min(self.key[cols[ia]] - lo[ia], self.key[cols[ib]] - lo[ib]) > 1e-6:
+                continue  # the key drives both: this performance does, and the pull would be wrong
             up_a, up_b = target[ia] - lo[ia], target[ib] - lo[ib]
             for i in ([ia, ib] if up_a <= 0 and up_b <= 0 else [ia] if up_a <= up_b else [ib]):
                 diag[i] = self.settings.pair_weight * ref / self.span[cols][i] ** 2
@@ -491,6 +499,24 @@ class LevelSolver:
         if diag.any():
             self._pulls.append((np.asarray(cols).copy(), np.diag(diag), target))
             self._add_pull(ne, theta, self._pulls[-1])
+
+    def _hold_near_rest(self, theta: np.ndarray, cols: np.ndarray, blend: np.ndarray, ne: NormalEquations,
+                        ref: float) -> None:
+        """Pull the expression controls that start the level within `rest_band` of their lower bound towards it,
+        with rest_weight x the level's median information: most of a face's controls rest at 0 most of the time,
+        and a small bias in the plate's evidence must not walk one up frame by frame."""
+        s = self.settings
+        lo = self.rig.lower[cols]
+        span = self.span[cols]
+        up = np.asarray(theta, dtype=np.float64)[cols] - lo
+        near = np.zeros(len(cols), bool)
+        near[blend] = up[blend] < s.rest_band * span[blend]
+        if not near.any():
+            return
+        diag = np.where(near, s.rest_weight * ref / span**2, 0.0)
+        target = np.where(near, lo, np.asarray(theta, dtype=np.float64)[cols])
+        self._pulls.append((np.asarray(cols).copy(), np.diag(diag), target))
+        self._add_pull(ne, theta, self._pulls[-1])
 
     # ---- LM ------------------------------------------------------------------------------------------
     def solve(self, theta0: np.ndarray, free: np.ndarray, min_valid: float = 0.0, min_texels: int = 0

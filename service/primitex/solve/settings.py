@@ -62,6 +62,10 @@ class SolveSettings:
     # OPPOSING_PAIRS) the control nearer its lower bound is pulled to it with pair_weight x the level's median
     # information: a face does not drive both, and their sum is what the plate sees least. 0 = off.
     pair_weight: float = 0.0
+    # the expression controls that start a level within rest_band x their range of their lower bound are pulled to
+    # it with rest_weight x the level's median information (a face's controls mostly rest at 0). 0 = off.
+    rest_weight: float = 0.0
+    rest_band: float = 0.1
     # what the smooth pull (and the temporal one) pull towards: the frame before's controls ("previous"), or
     # where the frame's start predicts them ("predicted": constant velocity, `predict`), so that steady motion
     # does not lag
@@ -139,7 +143,7 @@ class SolveSettings:
                 raise ValueError(f"{name} must be one of {', '.join(allowed)}, got {value!r}")
         if self.pose_first not in (True, False, "first"):
             raise ValueError(f"pose_first must be true, false or 'first', got {self.pose_first!r}")
-        for name in ("pair_weight", "smooth_weight", "weak_weight"):
+        for name in ("pair_weight", "rest_weight", "rest_band", "smooth_weight", "weak_weight"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be 0 (off) or positive, got {getattr(self, name)!r}")
         if not self.robust_c >= 0:

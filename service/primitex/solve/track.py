@@ -420,11 +420,12 @@ class ShotTracker:
     def solve_frame(self, frame: int, init: np.ndarray, previous: dict[int, Reference],
                     anchor: dict[int, Reference] | None, prior: np.ndarray | None,
                     hold: np.ndarray | None = None, far_anchors: list[dict[int, Reference]] | None = None,
-                    first_of_run: bool = False) -> FrameOutcome:
+                    first_of_run: bool = False, key: np.ndarray | None = None) -> FrameOutcome:
         """Solve `frame` (its plate must be shown) from `init`, coarse to fine; `hold`: where the directions
         the plate hardly constrains are kept (the key's controls); `far_anchors`: more key textures to match
         (a between-keys segment's far key); `first_of_run`: the first frame solved from a key, which has no motion
-        to predict from (with pose_first "first" its pose is solved alone first; first_frame_nfev)."""
+        to predict from (with pose_first "first" its pose is solved alone first; first_frame_nfev); `key`: the
+        run's key controls (which opposing pairs the performance drives together)."""
         t0 = time.perf_counter()
         s = self.settings
         if first_of_run and s.first_frame_nfev > 1:
@@ -443,6 +444,7 @@ class ShotTracker:
             if s.anchor_weight > 0:
                 refs += [replace(k[size], weight=s.anchor_weight) for k in keyed]
             solvers.append(self._level_solver(size, refs, s, prior, hold))
+            solvers[-1].key = key
         rigid_free = np.array([i for i in self.free if self.rig.params[i].rigid is not None], dtype=np.int64)
         pose_first = s.pose_first is True or (s.pose_first == "first" and first_of_run)
         if pose_first and rigid_free.size and len(rigid_free) < len(self.free):
@@ -450,6 +452,7 @@ class ShotTracker:
             size = self.levels[0]
             refs = [previous[size]]
             pose = self._level_solver(size, refs, s, prior, hold)
+            pose.key = key
             res = pose.solve(theta, rigid_free, min_valid=MIN_VALID_FRACTION, min_texels=MIN_VALID_TEXELS)
             if not res.skipped:
                 theta = res.theta
@@ -555,7 +558,7 @@ class ShotTracker:
             hold = key_theta if self.settings.weak_target == "key" else prev_theta
             prior = init if self.settings.smooth_target == "predicted" else prev_theta
             o = self.solve_frame(f, init, previous, anchor, prior, hold, far_anchors=far,
-                                 first_of_run=older is None)
+                                 first_of_run=older is None, key=key_theta)
             o.stats["from_key"] = key_frame
             previous = self.references(o.theta)
             older, prev_theta, prev_frame = prev_theta, o.theta, f
