@@ -813,7 +813,7 @@ def test_an_opposing_pair_does_not_cancel_itself(shot, pair_weight, key_drives_b
         if key_drives_both:
             run_key[jaw] += 0.1
             run_key[-1] = 0.1
-        out = tr.solve_frame(f, start, refs, None, key_theta, key=run_key)
+        out = tr.solve_frame(f, start, refs, None, key_theta, keys=run_key[None])
     finally:
         tr.release()
     assert out.theta[jaw] - out.theta[-1] == pytest.approx(shot.truth[f][jaw], abs=0.03)
@@ -828,12 +828,13 @@ def test_pair_weight_must_not_be_negative():
         SolveSettings(pair_weight=-1.0)
 
 
-@pytest.mark.parametrize(("start_ghost", "rest_weight"), [(0.06, 0.3), (0.06, 0.0), (0.15, 0.3)])
-def test_a_control_near_its_rest_is_pulled_to_it(shot, start_ghost, rest_weight):
+@pytest.mark.parametrize(("start_ghost", "rest_weight", "keyed"),
+                         [(0.06, 0.3, False), (0.06, 0.0, False), (0.15, 0.3, False), (0.06, 0.3, True)])
+def test_a_control_near_its_rest_is_pulled_to_it(shot, start_ghost, rest_weight, keyed):
     """rest_weight: a control that duplicates jawOpen (their difference moves nothing), started a little above 0
     with jawOpen lowered as much (the mesh where the truth has it), goes back to 0 and jawOpen to the truth's;
-    without the pull it stays up, and started further up than rest_band it is not pulled down. The sum, which
-    the plate sees, is solved either way."""
+    without the pull it stays up, started further up than rest_band, or where a key of the segment drives it,
+    it is not pulled down. The sum, which the plate sees, is solved either way."""
     rig0 = shot.rig
     jaw = rig0.param_names.index("jawOpen")
     rig = rig0.with_params([*rig0.params, replace(rig0.params[jaw], name="jawGhost")])
@@ -848,11 +849,12 @@ def test_a_control_near_its_rest_is_pulled_to_it(shot, start_ghost, rest_weight)
         start = np.append(shot.truth[f], start_ghost)
         start[jaw] -= start_ghost
         assert start[jaw] >= 0, "the test needs a frame whose jaw is open"
-        out = tr.solve_frame(f, start, refs, None, key_theta)
+        keys = np.stack([key_theta, np.append(shot.truth[key], 0.2 if keyed else 0.0)])
+        out = tr.solve_frame(f, start, refs, None, key_theta, keys=keys)
     finally:
         tr.release()
     assert out.theta[jaw] + out.theta[-1] == pytest.approx(shot.truth[f][jaw], abs=0.03)
-    if start_ghost < 0.1 and rest_weight > 0:
+    if start_ghost < 0.1 and rest_weight > 0 and not keyed:
         assert out.theta[-1] < 0.02, out.theta[-1]
     else:
         assert out.theta[-1] > 0.04, out.theta[-1]

@@ -232,9 +232,10 @@ class LevelSolver:
         self.prior = prior
         # where the directions the plate hardly constrains are held (the segment's key); None: the prior
         self.hold = hold
-        # the run's key controls (set by the tracker): an opposing pair both of whose controls the key drives is
-        # one this performance drives together, and is not pulled apart (pair_weight); None: no key known
-        self.key: np.ndarray | None = None
+        # the segment's keys' controls (K, P; set by the tracker): a control they all leave at its lower bound is
+        # one this performance rests (rest_weight), an opposing pair one of them drives both of is one it drives
+        # together and is not pulled apart (pair_weight); None: no key known (both pulls apply)
+        self.keys: np.ndarray | None = None
         # the quadratic pulls set at the level's first evaluation (hold_weak_directions): the smooth pull and the
         # weak-direction prior, each (cols, R in theta units, target); cost (theta - target)^T R (theta - target)
         self._pulls: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
@@ -477,8 +478,8 @@ class LevelSolver:
         """Of each opposing pair (OPPOSING_PAIRS: an eye does not look in and out at once), pull the one nearer
         its lower bound (both, when both are there) towards that bound with pair_weight x the level's median
         information: their sum moves the mesh least, so the plate barely tells a turn of 0.3 from 0.6 in and
-        0.3 out, and the solve trades one for the other (docs/accuracy.md, "Opposing pairs"). A pair the run's
-        key drives both of is left alone: that performance (or rig) uses them together."""
+        0.3 out, and the solve trades one for the other (docs/accuracy.md, "Opposing pairs"). A pair one of the
+        segment's keys drives both of is left alone: that performance (or rig) uses them together."""
         names = self.rig.param_names
         where = {int(c): i for i, c in enumerate(cols)}
         diag = np.zeros(len(cols))
@@ -490,8 +491,9 @@ class LevelSolver:
             if ia is None or ib is None:
                 continue
             lo = self.rig.lower[cols]
-            if self.key is not None and min(self.key[cols[ia]] - lo[ia], self.key[cols[ib]] - lo[ib]) > 1e-6:
-                continue  # the key drives both: this performance does, and the pull would be wrong
+            if self.keys is not None and np.any(np.minimum(self.keys[:, cols[ia]] - lo[ia],
+                                                           self.keys[:, cols[ib]] - lo[ib]) > 1e-6):
+                continue  # a key drives both: this performance does, and the pull would be wrong
             up_a, up_b = target[ia] - lo[ia], target[ib] - lo[ib]
             for i in ([ia, ib] if up_a <= 0 and up_b <= 0 else [ia] if up_a <= up_b else [ib]):
                 diag[i] = self.settings.pair_weight * ref / self.span[cols][i] ** 2
@@ -502,15 +504,19 @@ class LevelSolver:
 
     def _hold_near_rest(self, theta: np.ndarray, cols: np.ndarray, blend: np.ndarray, ne: NormalEquations,
                         ref: float) -> None:
-        """Pull the expression controls that start the level within `rest_band` of their lower bound towards it,
-        with rest_weight x the level's median information: most of a face's controls rest at 0 most of the time,
-        and a small bias in the plate's evidence must not walk one up frame by frame."""
+        """Pull the expression controls that the segment's keys leave at their lower bound, and that start the level
+        within `rest_band` of it, towards it with rest_weight x the level's median information: a control the
+        artist keyed at rest and the plate sees weakly must not walk up frame by frame on a small bias in the
+        plate's evidence (where it does animate, the plate's push has to beat the pull until it leaves the
+        band). Controls a key drives are left alone."""
         s = self.settings
         lo = self.rig.lower[cols]
         span = self.span[cols]
         up = np.asarray(theta, dtype=np.float64)[cols] - lo
         near = np.zeros(len(cols), bool)
         near[blend] = up[blend] < s.rest_band * span[blend]
+        if self.keys is not None:
+            near &= np.all(self.keys[:, cols] - lo <= 1e-6, axis=0)
         if not near.any():
             return
         diag = np.where(near, s.rest_weight * ref / span**2, 0.0)

@@ -420,12 +420,13 @@ class ShotTracker:
     def solve_frame(self, frame: int, init: np.ndarray, previous: dict[int, Reference],
                     anchor: dict[int, Reference] | None, prior: np.ndarray | None,
                     hold: np.ndarray | None = None, far_anchors: list[dict[int, Reference]] | None = None,
-                    first_of_run: bool = False, key: np.ndarray | None = None) -> FrameOutcome:
+                    first_of_run: bool = False, keys: np.ndarray | None = None) -> FrameOutcome:
         """Solve `frame` (its plate must be shown) from `init`, coarse to fine; `hold`: where the directions
         the plate hardly constrains are kept (the key's controls); `far_anchors`: more key textures to match
         (a between-keys segment's far key); `first_of_run`: the first frame solved from a key, which has no motion
-        to predict from (with pose_first "first" its pose is solved alone first; first_frame_nfev); `key`: the
-        run's key controls (which opposing pairs the performance drives together)."""
+        to predict from (with pose_first "first" its pose is solved alone first; first_frame_nfev); `keys` (K, P):
+        the controls of the segment's keys (which controls the performance leaves at rest, and which opposing
+        pairs it drives together)."""
         t0 = time.perf_counter()
         s = self.settings
         if first_of_run and s.first_frame_nfev > 1:
@@ -444,7 +445,7 @@ class ShotTracker:
             if s.anchor_weight > 0:
                 refs += [replace(k[size], weight=s.anchor_weight) for k in keyed]
             solvers.append(self._level_solver(size, refs, s, prior, hold))
-            solvers[-1].key = key
+            solvers[-1].keys = keys
         rigid_free = np.array([i for i in self.free if self.rig.params[i].rigid is not None], dtype=np.int64)
         pose_first = s.pose_first is True or (s.pose_first == "first" and first_of_run)
         if pose_first and rigid_free.size and len(rigid_free) < len(self.free):
@@ -452,7 +453,7 @@ class ShotTracker:
             size = self.levels[0]
             refs = [previous[size]]
             pose = self._level_solver(size, refs, s, prior, hold)
-            pose.key = key
+            pose.keys = keys
             res = pose.solve(theta, rigid_free, min_valid=MIN_VALID_FRACTION, min_texels=MIN_VALID_TEXELS)
             if not res.skipped:
                 theta = res.theta
@@ -531,6 +532,9 @@ class ShotTracker:
             self._show(key_frame, key_theta)
         anchor = self.references(key_theta)
         previous, prev_theta, prev_frame = anchor, key_theta, key_frame
+        # the segment's keys: where the performance rests and which opposing pairs it drives (the level's pulls)
+        keys = np.stack([np.asarray(key_theta, dtype=np.float64)]
+                        + ([np.asarray(other_key[1], dtype=np.float64)] if other_key is not None else []))
         older: np.ndarray | None = None  # the frame before prev, for the motion prediction
         before = {} if sequence is None else {b: a for a, b in zip(sequence[:-1], sequence[1:], strict=False)}
         for n, f in enumerate(frames):
@@ -558,7 +562,7 @@ class ShotTracker:
             hold = key_theta if self.settings.weak_target == "key" else prev_theta
             prior = init if self.settings.smooth_target == "predicted" else prev_theta
             o = self.solve_frame(f, init, previous, anchor, prior, hold, far_anchors=far,
-                                 first_of_run=older is None, key=key_theta)
+                                 first_of_run=older is None, keys=keys)
             o.stats["from_key"] = key_frame
             previous = self.references(o.theta)
             older, prev_theta, prev_frame = prev_theta, o.theta, f
