@@ -20,7 +20,8 @@ Scores, for every case and seed (none is left out):
 - seconds a frame (the shot's set-up excluded).
 
     python benchmarks/bench_natural.py [--speeds 0 0.5 1.5 3] [--lightings world-key side-moving]
-        [--seeds 0 1 2] [--frames 24] [--rig auto|head|ict] [--variant NAME=KEY:VALUE,...] [--json out.json]
+        [--seeds 0 1 2] [--frames 24] [--rig auto|head|ict] [--animate CONTROL ...] [--bursts CONTROL ...]
+        [--variant NAME=KEY:VALUE,...] [--json out.json]
 
 `--variant` adds settings to compare side by side on the same shots, e.g. `--variant old=plate_filter:log-highpass`.
 """
@@ -125,6 +126,12 @@ def main() -> int:
     ap.add_argument("--resolution", default="1280x720")
     ap.add_argument("--rig", choices=("auto", "head", "ict"), default="auto")
     ap.add_argument("--one-key", action="store_true", help="key the first frame only (default: first and last)")
+    ap.add_argument("--animate", nargs="+", default=[], metavar="CONTROL",
+                    help="expression controls that animate besides the 12 drawn ones, e.g. both of an opposing pair "
+                         "(eyeLookIn_R eyeLookOut_R), which a performance rarely drives together")
+    ap.add_argument("--bursts", nargs="+", default=[], metavar="CONTROL",
+                    help="expression controls at rest at both ends of the shot (so in the keys) that rise once in "
+                         "between: a blink, a passing smile")
     ap.add_argument("--true-camera", action="store_true",
                     help="diagnosis: track through the true camera from the true keys (the floor is then 0)")
     ap.add_argument("--variant", action="append", default=[], help="name=setting:value,... (repeatable)")
@@ -150,7 +157,9 @@ def main() -> int:
             for speed in args.speeds:
                 for seed in args.seeds:
                     t0 = time.perf_counter()
-                    folder = root / f"{rig_name}_{lighting}_{speed:g}_{seed}_{args.frames}_{w}x{h}"
+                    extra = ("_" + "+".join(args.animate)) if args.animate else ""
+                    extra += ("_bursts_" + "+".join(args.bursts)) if args.bursts else ""
+                    folder = root / f"{rig_name}_{lighting}_{speed:g}_{seed}_{args.frames}_{w}x{h}{extra}"
                     if args.keep is not None and (folder / "shot.json").exists():
                         shot = load_shot(folder)  # kept from an earlier run with the same case
                     else:
@@ -158,7 +167,8 @@ def main() -> int:
                                          n_frames=args.frames, resolution=(w, h), n_moving=12,
                                          head_speed_deg=speed, lighting=lighting, light_drift=0.0,
                                          noise_sigma=0.005, plate_bits=8, jaw_open=0.8, focal_error=0.03,
-                                         position_error_m=0.005, rotation_error_deg=0.5, seed=seed)
+                                         position_error_m=0.005, rotation_error_deg=0.5, seed=seed,
+                                         animate=args.animate, bursts=args.bursts)
                     ends = [shot.frames[0]] if args.one_key else [shot.frames[0], shot.frames[-1]]
                     if args.true_camera:
                         keys, floor = {f: shot.truth[f] for f in ends}, 0.0

@@ -467,3 +467,19 @@ def test_natural_shot_turns_the_head_lights_it_from_the_world_and_quantises(tmp_
     assert np.abs(srgb - np.round(srgb)).max() < 0.02  # 8-bit sRGB codes
     with pytest.raises(ValueError, match="lighting"):
         make_shot(tmp_path / "bad", n_frames=2, lighting="studio")
+
+
+def test_bursts_rest_at_the_ends_and_rise_in_between(head: Rig) -> None:
+    """_motion's bursts: a control at its lower bound at the first and last frames (where keys sit) that rises
+    once in between; a control the draw animated gets the bump instead; the other curves are the same shot's."""
+    from primitex.synth.shot import _motion
+
+    blink = head.param_names.index("eyeBlink_L")
+    plain = _motion(head, 30, 4, True, np.random.default_rng(5), head_speed_deg=1.0)[1]
+    names, theta = _motion(head, 30, 4, True, np.random.default_rng(5), head_speed_deg=1.0, seed=5, bursts=[blink])
+    lo = head.params[blink].min
+    assert "eyeBlink_L" in names
+    assert theta[0, blink] == lo and theta[-1, blink] == lo and theta[:4, blink].max() == lo
+    assert 0.3 * head.params[blink].span <= theta[:, blink].max() - lo <= 0.7 * head.params[blink].span
+    others = [j for j in range(head.n_params) if j != blink]
+    np.testing.assert_array_equal(theta[:, others], plain[:, others])

@@ -114,7 +114,7 @@ def make_shot(out_dir: str | Path, rig: Rig | str | Path | None = None, n_frames
               flat: bool = False, plate_dtype: str | None = None, head_speed_deg: float | None = None,
               lighting: str = "drift", plate_bits: int | None = None, jaw_open: float | None = None,
               distortion: Distortion | dict[str, Any] | None = None, lens_supersample: int = 2,
-              views: Sequence[tuple[str, float]] | None = None, animate: Sequence[str] = (),
+              views: Sequence[tuple[str, float]] | None = None, animate: Sequence[str] = (), bursts: Sequence[str] = (),
               view_calibration: str = "rig") -> Shot:
     """Render a synthetic shot into `out_dir` (see the module docstring for the files) and return it.
 
@@ -142,7 +142,9 @@ def make_shot(out_dir: str | Path, rig: Rig | str | Path | None = None, n_frames
     random draws do not depend on either.
 
     `animate`: expression controls that move in any case, besides the `n_moving` drawn ones (their curves
-    drawn apart, so the rest of the shot is the one without them).
+    drawn apart, so the rest of the shot is the one without them). `bursts`: expression controls that rest
+    at their lower bound at both ends of the shot and rise once in between (a blink, a passing smile: what
+    keys at rest do not show), their bumps drawn apart too; a drawn control named here gets the bump instead.
     """
     extra = _extra_views(views)
     if lighting not in LIGHTINGS:
@@ -169,7 +171,7 @@ def make_shot(out_dir: str | Path, rig: Rig | str | Path | None = None, n_frames
     true_file = CameraFile(camera_to_dict(cam_true, (36.0, 36.0 * resolution[1] / resolution[0])))
     cam_file, calib = _perturb_camera(true_file, focal_error, position_error_m, rotation_error_deg, rng)
     moving, truth = _motion(rig_obj, n_frames, n_moving, rigid_motion, rng, head_speed_deg, jaw_open,
-                            _animate_index(rig_obj, animate), seed)
+                            _animate_index(rig_obj, animate), seed, _animate_index(rig_obj, bursts))
     lights = _lights(cam_true, n_frames, light_drift, rng, lighting)
     if view_calibration not in ("rig", "independent"):
         raise ValueError(f"view_calibration must be 'rig' or 'independent', got {view_calibration!r}")
@@ -569,7 +571,7 @@ def _animate_index(rig: Rig, names: Sequence[str]) -> list[int]:
 
 def _motion(rig: Rig, n_frames: int, n_moving: int, rigid_motion: bool, rng: np.random.Generator,
             head_speed_deg: float | None = None, jaw_open: float | None = None, animate: Sequence[int] = (),
-            seed: int = 0) -> tuple[list[str], np.ndarray]:
+            seed: int = 0, bursts: Sequence[int] = ()) -> tuple[list[str], np.ndarray]:
     """Smooth control curves (T, P): n_moving expression controls as sums of low-frequency sinusoids; the
     head sways gently, or turns at `head_speed_deg` (see `_head_turn`); `jawOpen` opens to `jaw_open`;
     the controls `animate` (indices) move too, drawn from their own generator."""
@@ -582,7 +584,9 @@ def _motion(rig: Rig, n_frames: int, n_moving: int, rigid_motion: bool, rng: np.
     extra = [j for j in dict.fromkeys(animate) if j not in pick]
     for j in extra:
         _curve(rig, theta, j, t, np.random.default_rng([seed, 77, j]))
-    pick = sorted(pick + extra)
+    for j in dict.fromkeys(bursts):
+        _burst(rig, theta, j, np.random.default_rng([seed, 91, j]))
+    pick = sorted(set(pick + extra + list(bursts)))
     if jaw_open is not None and "jawOpen" in rig.param_names:
         j = rig.param_names.index("jawOpen")
         if j not in pick:
@@ -606,6 +610,15 @@ def _motion(rig: Rig, n_frames: int, n_moving: int, rigid_motion: bool, rng: np.
     if rigid_motion:
         names += [rig.params[j].name for j in sorted(rig.rigid_index().values())]
     return names, theta
+
+
+def _burst(rig: Rig, theta: np.ndarray, j: int, rng: np.random.Generator) -> None:
+    """Control j at its lower bound at both ends of the shot, rising once to 0.3-0.7 of its range in between."""
+    p = rig.params[j]
+    u = np.linspace(0.0, 1.0, len(theta))
+    u0, u1, peak = rng.uniform(0.15, 0.35), rng.uniform(0.65, 0.85), rng.uniform(0.3, 0.7)
+    inside = (u > u0) & (u < u1)
+    theta[:, j] = p.min + p.span * peak * np.where(inside, np.sin(np.pi * (u - u0) / (u1 - u0)) ** 2, 0.0)
 
 
 def _curve(rig: Rig, theta: np.ndarray, j: int, t: np.ndarray, rng: np.random.Generator) -> None:
