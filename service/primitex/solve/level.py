@@ -457,7 +457,9 @@ class LevelSolver:
         if s.pair_weight > 0:
             self._hold_opposing_pairs(theta, cols, ne, ref)
         if s.rest_weight > 0:
-            self._hold_near_rest(theta, cols, blend, ne, ref)
+            own = np.zeros(len(cols))
+            own[blend] = np.minimum(np.diag(h), ref)
+            self._hold_near_rest(theta, cols, blend, ne, own)
         if s.weak_weight <= 0 or target_src is None:
             return
         evals, evecs = np.linalg.eigh(0.5 * (h + h.T))
@@ -503,12 +505,13 @@ class LevelSolver:
             self._add_pull(ne, theta, self._pulls[-1])
 
     def _hold_near_rest(self, theta: np.ndarray, cols: np.ndarray, blend: np.ndarray, ne: NormalEquations,
-                        ref: float) -> None:
+                        own: np.ndarray) -> None:
         """Pull the expression controls that the segment's keys leave at their lower bound, and that start the level
-        within `rest_band` of it, towards it with rest_weight x the level's median information: a control the
-        artist keyed at rest and the plate sees weakly must not walk up frame by frame on a small bias in the
-        plate's evidence (where it does animate, the plate's push has to beat the pull until it leaves the
-        band). Controls a key drives are left alone."""
+        within `rest_band` of it, towards it with rest_weight x the control's own information (at most the
+        level's median; `own`, range-scaled): a control the artist keyed at rest must not walk up frame by frame
+        on a small bias in the plate's evidence. Relative to what the plate says of it, so a blink the keys do
+        not show still rises (to 1 / (1 + rest_weight) of the plate's value until it leaves the band), while a
+        drift is pulled back to rest at every frame. Controls a key drives are left alone."""
         s = self.settings
         lo = self.rig.lower[cols]
         span = self.span[cols]
@@ -519,7 +522,7 @@ class LevelSolver:
             near &= np.all(self.keys[:, cols] - lo <= 1e-6, axis=0)
         if not near.any():
             return
-        diag = np.where(near, s.rest_weight * ref / span**2, 0.0)
+        diag = np.where(near, s.rest_weight * own / span**2, 0.0)
         target = np.where(near, lo, np.asarray(theta, dtype=np.float64)[cols])
         self._pulls.append((np.asarray(cols).copy(), np.diag(diag), target))
         self._add_pull(ne, theta, self._pulls[-1])

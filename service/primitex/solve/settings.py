@@ -61,10 +61,11 @@ class SolveSettings:
     # of each opposing pair (jawLeft/jawRight, mouthLeft/mouthRight, eyeLookIn/Out, eyeLookUp/Down; solve/level.py
     # OPPOSING_PAIRS) the control nearer its lower bound is pulled to it with pair_weight x the level's median
     # information: a face does not drive both, and their sum is what the plate sees least. 0 = off.
-    pair_weight: float = 0.0
-    # the expression controls that start a level within rest_band x their range of their lower bound are pulled to
-    # it with rest_weight x the level's median information (a face's controls mostly rest at 0). 0 = off.
-    rest_weight: float = 0.0
+    pair_weight: float = 0.3
+    # the expression controls that the segment's keys leave at their lower bound and that start a level within
+    # rest_band x their range of it are pulled to it with rest_weight x their own information (at most the level's
+    # median): a control keyed at rest does not drift up, one that rises (a blink) still does. 0 = off.
+    rest_weight: float = 0.3
     rest_band: float = 0.1
     # what the smooth pull (and the temporal one) pull towards: the frame before's controls ("previous"), or
     # where the frame's start predicts them ("predicted": constant velocity, `predict`), so that steady motion
@@ -101,11 +102,11 @@ class SolveSettings:
     # starting pose (the mask follows the pose estimate: wrong as soon as the head moves); numpy and GPU paths.
     # "none": the paper, plates as they are.
     plate_filter: str = "log-shading"
-    # with "log-shading": the basis also holds the texels' normals (rest frame) at the level's start and at each
-    # reference's controls (1), and (2) those normals' changes from the rest pose times the rest normals, so the
-    # shading an expression changes (a lip that rolls turns its normals to the light) is not read as motion.
-    # 0 = off. The numpy paths only.
-    shading_normals: int = 1
+    # with "log-shading": the basis also holds the monomials up to this degree (1-4) of the texels' normals (rest
+    # frame) at the level's start and at each reference's controls, so the shading an expression changes (a lip
+    # that rolls turns its normals to the light; the higher degrees follow an attached shadow's edge) is not read
+    # as motion. 0 = off. The numpy paths only.
+    shading_normals: int = 4
     # robust weights (opt-in): each level's texels weighted by 1/sqrt(1 + r^2/c^2), r their residual where the
     # level's solve starts (normalised units), so texels no motion explains (shading that changes on a moving
     # lip, occluders) pull less. 0 = off: it helps some shots and hurts others (docs/accuracy.md). The numpy
