@@ -480,8 +480,9 @@ class LevelSolver:
         """Of each opposing pair (OPPOSING_PAIRS: an eye does not look in and out at once), pull the one nearer
         its lower bound (both, when both are there) towards that bound with pair_weight x the level's median
         information: their sum moves the mesh least, so the plate barely tells a turn of 0.3 from 0.6 in and
-        0.3 out, and the solve trades one for the other (docs/accuracy.md, "Opposing pairs"). A pair one of the
-        segment's keys drives both of is left alone: that performance (or rig) uses them together."""
+        0.3 out, and the solve trades one for the other (docs/accuracy.md, "Shading up to degree 4, opposing
+        pairs and controls keyed at rest"). A pair one of the segment's keys drives both of is left alone: that
+        performance (or rig) uses them together."""
         names = self.rig.param_names
         where = {int(c): i for i, c in enumerate(cols)}
         diag = np.zeros(len(cols))
