@@ -784,6 +784,25 @@ def test_weighted_inverse_root_whitens_an_orthonormal_basis(kind):
     assert weighted_inverse_root(q, np.zeros(n)) is None
 
 
+def _solve_with_a_control_added(shot, rig, start: np.ndarray, keys: np.ndarray, **kw):
+    """Frame 3 of `shot` solved from `start` against the first frame's texture (the truth's, the added last
+    control at 0) with `rig` (the shot's rig with one control more), the given pull and no other (no weak
+    directions, smooth or temporal pull); `keys`: the segment's keys."""
+    f, key = shot.frames[2], shot.frames[0]
+    alone = {"weak_weight": 0.0, "smooth_weight": 0.0, "temporal_weight": 0.0, "pair_weight": 0.0,
+             "rest_weight": 0.0}
+    tr = ShotTracker(rig, shot.camera_true, PlateSequence(shot.plate_pattern, shot.frames),
+                     settings(**{**alone, **kw}))
+    try:
+        key_theta = np.append(shot.truth[key], 0.0)
+        tr._show(key, key_theta)
+        refs = tr.references(key_theta)
+        tr._show(f, key_theta)
+        return tr.solve_frame(f, start, refs, None, key_theta, keys=keys)
+    finally:
+        tr.release()
+
+
 @pytest.mark.parametrize(("pair_weight", "key_drives_both"), [(0.3, False), (0.0, False), (0.3, True)])
 def test_an_opposing_pair_does_not_cancel_itself(shot, pair_weight, key_drives_both):
     """pair_weight: a pair whose controls move the mesh in opposite directions (here the jaw as eyeLookOut_R and
@@ -799,23 +818,14 @@ def test_an_opposing_pair_does_not_cancel_itself(shot, pair_weight, key_drives_b
     params[jaw] = out_p
     rig = rig0.with_params([*params, in_p])
     f, key = shot.frames[2], shot.frames[0]
-    tr = ShotTracker(rig, shot.camera_true, PlateSequence(shot.plate_pattern, shot.frames),
-                     settings(pair_weight=pair_weight, weak_weight=0.0, smooth_weight=0.0, temporal_weight=0.0))
-    try:
-        key_theta = np.append(shot.truth[key], 0.0)
-        tr._show(key, key_theta)
-        refs = tr.references(key_theta)
-        tr._show(f, key_theta)
-        start = np.append(shot.truth[f], 0.15)
-        start[jaw] += 0.15
-        assert start[jaw] <= rig.params[jaw].max
-        run_key = key_theta.copy()
-        if key_drives_both:
-            run_key[jaw] += 0.1
-            run_key[-1] = 0.1
-        out = tr.solve_frame(f, start, refs, None, key_theta, keys=run_key[None])
-    finally:
-        tr.release()
+    start = np.append(shot.truth[f], 0.15)
+    start[jaw] += 0.15
+    assert start[jaw] <= rig.params[jaw].max
+    run_key = np.append(shot.truth[key], 0.0)
+    if key_drives_both:
+        run_key[jaw] += 0.1
+        run_key[-1] = 0.1
+    out = _solve_with_a_control_added(shot, rig, start, run_key[None], pair_weight=pair_weight)
     assert out.theta[jaw] - out.theta[-1] == pytest.approx(shot.truth[f][jaw], abs=0.03)
     if pair_weight > 0 and not key_drives_both:
         assert out.theta[-1] < 0.05 and out.theta[jaw] == pytest.approx(shot.truth[f][jaw], abs=0.05)
@@ -839,20 +849,11 @@ def test_a_control_near_its_rest_is_pulled_to_it(shot, start_ghost, rest_weight,
     jaw = rig0.param_names.index("jawOpen")
     rig = rig0.with_params([*rig0.params, replace(rig0.params[jaw], name="jawGhost")])
     f, key = shot.frames[2], shot.frames[0]
-    tr = ShotTracker(rig, shot.camera_true, PlateSequence(shot.plate_pattern, shot.frames),
-                     settings(rest_weight=rest_weight, weak_weight=0.0, smooth_weight=0.0, temporal_weight=0.0))
-    try:
-        key_theta = np.append(shot.truth[key], 0.0)
-        tr._show(key, key_theta)
-        refs = tr.references(key_theta)
-        tr._show(f, key_theta)
-        start = np.append(shot.truth[f], start_ghost)
-        start[jaw] -= start_ghost
-        assert start[jaw] >= 0, "the test needs a frame whose jaw is open"
-        keys = np.stack([key_theta, np.append(shot.truth[key], 0.2 if keyed else 0.0)])
-        out = tr.solve_frame(f, start, refs, None, key_theta, keys=keys)
-    finally:
-        tr.release()
+    start = np.append(shot.truth[f], start_ghost)
+    start[jaw] -= start_ghost
+    assert start[jaw] >= 0, "the test needs a frame whose jaw is open"
+    keys = np.stack([np.append(shot.truth[key], 0.0), np.append(shot.truth[key], 0.2 if keyed else 0.0)])
+    out = _solve_with_a_control_added(shot, rig, start, keys, rest_weight=rest_weight)
     assert out.theta[jaw] + out.theta[-1] == pytest.approx(shot.truth[f][jaw], abs=0.03)
     if start_ghost < 0.1 and rest_weight > 0 and not keyed:
         assert out.theta[-1] < 0.02, out.theta[-1]
