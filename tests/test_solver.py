@@ -162,7 +162,8 @@ def test_projected_bounds_hold_controls_at_zero_in_one_lm_run(shot):
     rig = shot.rig
     results = {}
     for bounds in ("projected", "active-set"):
-        tr, refs = _frame_problem(shot, f, bounds=bounds, max_nfev=8)
+        # the bounds alone: no pull to rest (it would hold the controls this test starts at 0)
+        tr, refs = _frame_problem(shot, f, bounds=bounds, max_nfev=8, rest_weight=0.0, pair_weight=0.0)
         start = np.where(rig.is_rigid(), shot.truth[f], 0.0)
         solver = LevelSolver(rig, tr.projector, tr._level(256), [refs[256]], tr.settings)
         results[bounds] = solver.solve(start, tr.free)
@@ -503,7 +504,7 @@ def test_a_direction_the_plate_cannot_see_is_held_at_the_key(shot, weak_weight):
     rig = rig0.with_params([*rig0.params, ghost])
     f, key = shot.frames[2], shot.frames[0]
     tr = ShotTracker(rig, shot.camera_true, PlateSequence(shot.plate_pattern, shot.frames),
-                     settings(weak_weight=weak_weight))
+                     settings(weak_weight=weak_weight, rest_weight=0.0, pair_weight=0.0))
     key_theta = np.append(shot.truth[key], 0.0)
     tr._show(key, key_theta)
     refs = tr.references(key_theta)
