@@ -225,17 +225,18 @@ class LevelSolver:
     """Solves one level: minimise the metric against the references over the free controls."""
 
     def __init__(self, rig: Rig, projector: Projector, data: LevelData, references: list[Reference],
-                 settings: SolveSettings, prior: np.ndarray | None = None, hold: np.ndarray | None = None):
+                 settings: SolveSettings, prior: np.ndarray | None = None, hold: np.ndarray | None = None,
+                 keys: np.ndarray | None = None):
         self.rig, self.projector, self.data = rig, projector, data
         self.references = references
         self.settings = settings
         self.prior = prior
         # where the directions the plate hardly constrains are held (the segment's key); None: the prior
         self.hold = hold
-        # the segment's keys' controls (K, P; set by the tracker): a control they all leave at its lower bound is
-        # one this performance rests (rest_weight), an opposing pair one of them drives both of is one it drives
-        # together and is not pulled apart (pair_weight); None: no key known (both pulls apply)
-        self.keys: np.ndarray | None = None
+        # the segment's keys' controls (K, P): a control they all leave at its lower bound is one this performance
+        # rests (rest_weight), an opposing pair one of them drives both of is one it drives together and is not
+        # pulled apart (pair_weight); None: no key known (both pulls apply)
+        self.keys = keys
         # the quadratic pulls set at the level's first evaluation (hold_weak_directions): the smooth pull and the
         # weak-direction prior, each (cols, R in theta units, target); cost (theta - target)^T R (theta - target)
         self._pulls: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
@@ -485,6 +486,7 @@ class LevelSolver:
         performance (or rig) uses them together."""
         names = self.rig.param_names
         where = {int(c): i for i, c in enumerate(cols)}
+        lo, span = self.rig.lower[cols], self.span[cols]
         diag = np.zeros(len(cols))
         target = np.asarray(theta, dtype=np.float64)[cols].copy()
         for a, b in OPPOSING_PAIRS:
@@ -493,13 +495,12 @@ class LevelSolver:
             ia, ib = where.get(names.index(a)), where.get(names.index(b))
             if ia is None or ib is None:
                 continue
-            lo = self.rig.lower[cols]
             if self.keys is not None and np.any(np.minimum(self.keys[:, cols[ia]] - lo[ia],
                                                            self.keys[:, cols[ib]] - lo[ib]) > 1e-6):
                 continue  # a key drives both: this performance does, and the pull would be wrong
             up_a, up_b = target[ia] - lo[ia], target[ib] - lo[ib]
             for i in ([ia, ib] if up_a <= 0 and up_b <= 0 else [ia] if up_a <= up_b else [ib]):
-                diag[i] = self.settings.pair_weight * ref / self.span[cols][i] ** 2
+                diag[i] = self.settings.pair_weight * ref / span[i] ** 2
                 target[i] = lo[i]
         if diag.any():
             self._pulls.append((np.asarray(cols).copy(), np.diag(diag), target))

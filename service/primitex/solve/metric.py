@@ -116,11 +116,11 @@ def orthonormal_basis(basis: np.ndarray, rtol: float = 1e-9, against: np.ndarray
     reference's normals are mostly the frame's)."""
     b = np.asarray(basis, dtype=np.float64)
     scale = float(np.max(np.einsum("nk,nk->k", b, b), initial=0.0))
+    if scale <= 0:
+        return np.zeros((len(b), 0)) if against is None else against
     if against is not None and against.shape[1]:
         for _ in range(2):  # classical Gram-Schmidt twice: orthogonal to rounding
             b = b - against @ (against.T @ b)
-    if scale <= 0:
-        return np.zeros((len(b), 0)) if against is None else against
     evals, evecs = np.linalg.eigh((b.T @ b) / scale)
     keep = evals > rtol
     b = b @ (evecs[:, keep] / np.sqrt(evals[keep] * scale))

@@ -444,16 +444,14 @@ class ShotTracker:
             refs = [previous[size]]
             if s.anchor_weight > 0:
                 refs += [replace(k[size], weight=s.anchor_weight) for k in keyed]
-            solvers.append(self._level_solver(size, refs, s, prior, hold))
-            solvers[-1].keys = keys
+            solvers.append(self._level_solver(size, refs, s, prior, hold, keys))
         rigid_free = np.array([i for i in self.free if self.rig.params[i].rigid is not None], dtype=np.int64)
         pose_first = s.pose_first is True or (s.pose_first == "first" and first_of_run)
         if pose_first and rigid_free.size and len(rigid_free) < len(self.free):
             # the head's pose alone at the coarsest level first: six controls the whole face sees
             size = self.levels[0]
             refs = [previous[size]]
-            pose = self._level_solver(size, refs, s, prior, hold)
-            pose.keys = keys
+            pose = self._level_solver(size, refs, s, prior, hold, keys)
             res = pose.solve(theta, rigid_free, min_valid=MIN_VALID_FRACTION, min_texels=MIN_VALID_TEXELS)
             if not res.skipped:
                 theta = res.theta
@@ -487,14 +485,14 @@ class ShotTracker:
         return FrameOutcome(theta, stats)
 
     def _level_solver(self, size: int, refs: list[Any], settings: SolveSettings, prior: np.ndarray | None,
-                      hold: np.ndarray | None) -> LevelSolver:
+                      hold: np.ndarray | None, keys: np.ndarray | None = None) -> LevelSolver:
         """The level's solver with `settings` (the frame's: a run's first frame has a larger budget): against the
         main view alone, or (several views) against every solved view."""
         if not self.several_views:
-            return LevelSolver(self.rig, self.projector, self._level(size), refs, settings, prior, hold)
+            return LevelSolver(self.rig, self.projector, self._level(size), refs, settings, prior, hold, keys)
         parts = [(self.projector, self._level(size), self._weights[0])]
         parts += [(o.projector, o._level(size), w) for o, w in zip(self._others, self._weights[1:], strict=True)]
-        return ViewsLevelSolver(self.rig, parts, refs, settings, prior, hold)
+        return ViewsLevelSolver(self.rig, parts, refs, settings, prior, hold, keys)
 
     def run(self, key_frame: int, key_theta: np.ndarray, frames: list[int],
             known: Mapping[int, np.ndarray] | None = None, sequence: list[int] | None = None

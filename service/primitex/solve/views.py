@@ -12,7 +12,7 @@ from __future__ import annotations
 import os
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -114,14 +114,13 @@ class ViewsLevelSolver(LevelSolver):
 
     def __init__(self, rig: Rig, parts: Sequence[tuple[Projector, LevelData, float]],
                  references: Sequence[ViewsReference], settings: SolveSettings, prior: np.ndarray | None = None,
-                 hold: np.ndarray | None = None):
+                 hold: np.ndarray | None = None, keys: np.ndarray | None = None):
         first_pr, first_data, _ = parts[0]
         main_refs = [Reference(r.views[0].rgb, r.views[0].valid, r.weight) for r in references]
-        super().__init__(rig, first_pr, first_data, main_refs, settings, prior, hold)
+        super().__init__(rig, first_pr, first_data, main_refs, settings, prior, hold, keys)
         self.parts: list[_ViewPart] = []
         for i, (pr, data, weight) in enumerate(parts):
-            refs = [Reference(r.views[i].rgb, r.views[i].valid, r.weight * weight, r.views[i].normals,
-                              r.views[i].monomials) for r in references]
+            refs = [replace(r.views[i], weight=r.weight * weight) for r in references]
             self.parts.append(_ViewPart(rig, pr, data, refs, settings))
 
     def evaluate(self, theta: np.ndarray, cols: np.ndarray, jacobian: bool = True) -> Evaluation:
