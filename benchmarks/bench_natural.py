@@ -48,12 +48,19 @@ from primitex.synth.shot import Shot, key_through_camera, load_shot, make_shot
 
 
 def parse_variant(text: str) -> tuple[str, dict[str, Any]]:
-    """'name=key:value,key:value' into a name and SolveSettings overrides (values typed as the defaults)."""
+    """'name=key:value,key:value' into a name and SolveSettings overrides (values typed as the defaults); the
+    key `processes` (1 or 2) is not a setting: how many processes solve a between-keys segment (both runs in one,
+    or the backward run in a second; default: as the tracker decides)."""
     name, _, body = text.partition("=")
     types = {f.name: type(getattr(SolveSettings(), f.name)) for f in fields(SolveSettings)}
     out: dict[str, Any] = {}
     for item in filter(None, body.split(",")):
         key, _, value = item.partition(":")
+        if key == "processes":
+            if value not in ("1", "2"):
+                raise SystemExit(f"--variant {text!r}: processes is 1 or 2")
+            out[key] = int(value)
+            continue
         if key not in types:
             raise SystemExit(f"--variant {text!r}: no setting {key!r}")
         kind = types[key]
@@ -75,13 +82,15 @@ def plate_floor(shot: Shot, frames: list[int]) -> float:
     return float(acc["plate_error_px_mean"])
 
 
-def track_case(shot: Shot, settings: SolveSettings, keys: dict[int, np.ndarray], true_camera: bool = False
-               ) -> dict[str, Any]:
+def track_case(shot: Shot, settings: SolveSettings, keys: dict[int, np.ndarray], true_camera: bool = False,
+               processes: int | None = None) -> dict[str, Any]:
     """Track the whole shot from its keys with `settings`; scores against the truth (`true_camera`: through
     the camera the plates were rendered with, a diagnosis of the tracker without the calibration error)."""
     frames = shot.frames
     cams = shot.camera_true if true_camera else shot.camera
     tracker = ShotTracker(shot.rig, cams, PlateSequence(shot.plate_pattern, frames), settings)
+    if processes is not None:
+        tracker.use_backward_process = processes == 2
     first = min(keys)
     tracker._show(first, keys[first])
     for size in tracker.levels_for(first, keys[first]):  # each level's texel set, made once per shot: not timed
@@ -92,9 +101,10 @@ def track_case(shot: Shot, settings: SolveSettings, keys: dict[int, np.ndarray],
     t0, c0 = time.perf_counter(), time.process_time()
     try:
         result = tracker.track(frames, keys)
+        # this process's CPU time and the backward runs' second process's (solve/backward_process.py)
+        elapsed, cpu = time.perf_counter() - t0, time.process_time() - c0 + tracker.backward_cpu_s()
     finally:
         tracker.release()
-    elapsed, cpu = time.perf_counter() - t0, time.process_time() - c0
     solved = [f for f in frames if f not in keys]
     acc = accuracy(shot.rig, result.frames, shot.truth, shot.camera_true, skip=set(keys), camera_tracked=cams)
     blend = np.flatnonzero(~shot.rig.is_rigid())
@@ -109,8 +119,8 @@ def track_case(shot: Shot, settings: SolveSettings, keys: dict[int, np.ndarray],
     return {"control_rmse": acc["control_rmse"], "plate_px": acc["plate_error_px_mean"],
             "plate_p95": acc["plate_error_px_p95"], "zero_max": worst_zero, "zero_max_control": worst_name,
             "s_per_frame": elapsed / max(len(solved), 1), "evaluations_per_frame": float(np.mean(evals)),
-            # the process's CPU time (all threads: BLAS, llvmpipe) a frame: less disturbed by other work than wall
-            # time on a shared machine; wall time on an idle 2-core one lies between cpu/2 and cpu
+            # the processes' CPU time a frame (all threads: BLAS, llvmpipe; the backward runs' process too): less
+            # disturbed by other work than wall time on a shared machine
             "cpu_s_per_frame": cpu / max(len(solved), 1), "key_check_s": t_keys,
             "keys": {str(f): k for f, k in key_checks.items()},
             "worst_frame_true_cam_px": max(per_frame.values()),
@@ -178,7 +188,9 @@ def main() -> int:
                         floor = plate_floor(shot, [f for f in shot.frames if f not in keys])
                     made = time.perf_counter() - t0
                     for name, over in variants:
-                        r = track_case(shot, replace(SolveSettings(), **over), keys, args.true_camera)
+                        over = dict(over)
+                        processes = over.pop("processes", None)
+                        r = track_case(shot, replace(SolveSettings(), **over), keys, args.true_camera, processes)
                         r.update(variant=name, lighting=lighting, speed=speed, seed=seed, floor_px=floor,
                                  excess_px=r["plate_px"] - floor, n_params=shot.rig.n_params, rig=rig_name)
                         rows.append(r)

@@ -9,6 +9,9 @@ import numpy as np
 import pytest
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+# trackers solve between-keys segments in one process in the tests (and in the CLI runs they start): a second
+# process per tracker would add its start to hundreds of short solves; test_backward_process.py tests it
+os.environ.setdefault("PRIMITEX_BACKWARD_PROCESS", "0")
 
 # the ICT face rig, in ../shared beside the repository: the tests take it from the `ict_path` fixture (or mark
 # themselves `ict`), and both skip when it is not there

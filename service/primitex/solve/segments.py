@@ -175,8 +175,7 @@ def solve_segment(tracker: ShotTracker, segment: Segment, keys: Mapping[int, np.
         for f in seg:
             emit(f, *done[f])
         return done
-    fwd = dict(tracker.iter_run(a, ka, seg, before_frame=check, other_key=(b, kb)))
-    bwd = dict(tracker.iter_run(b, kb, seg[::-1], before_frame=check, other_key=(a, ka)))
+    fwd, bwd = _both_ways(tracker, seg, (a, ka), (b, kb), check)
     for f in seg:
         alpha = (f - a) / (b - a)
         theta = (1 - alpha) * fwd[f].theta + alpha * bwd[f].theta
@@ -188,3 +187,31 @@ def solve_segment(tracker: ShotTracker, segment: Segment, keys: Mapping[int, np.
         emit(f, theta, stats)
     return done
 
+
+
+def _both_ways(tracker: ShotTracker, seg: list[int], left: tuple[int, np.ndarray], right: tuple[int, np.ndarray],
+               check: Callable[[], None]) -> tuple[dict[int, Any], dict[int, Any]]:
+    """The forward run from `left` and the backward run from `right` over `seg`: the backward one in the tracker's
+    second process while this one solves forward where it has one (solve/backward_process.py), else one after
+    the other here. Either way the outcomes are the same."""
+    side = tracker.backward_process(len(seg))
+    if side is None:
+        fwd = dict(tracker.iter_run(*left, seg, before_frame=check, other_key=right))
+        return fwd, dict(tracker.iter_run(*right, seg[::-1], before_frame=check, other_key=left))
+    progress = tracker.progress
+    side.start(tracker.run_cameras(), *right, seg[::-1], left)
+
+    def between_frames() -> None:
+        check()
+        side.report(progress)
+
+    try:
+        fwd = dict(tracker.iter_run(*left, seg, before_frame=between_frames, other_key=right))
+        bwd = side.wait(check, progress)
+    except BaseException:
+        tracker.stop_backward_process()  # a run cut short: a later segment starts a fresh process
+        raise
+    if bwd is None:
+        tracker.backward_failed(side.failure or "no answer")
+        bwd = dict(tracker.iter_run(*right, seg[::-1], before_frame=check, other_key=left))
+    return fwd, bwd

@@ -24,6 +24,9 @@ from ..gl.programs import ShaderError
 from ..gl.projector import Projector, ProjectorSettings
 from ..plates import PlateSequence
 from ..rig.model import Rig
+from .backward_process import MIN_FRAMES as BACKWARD_MIN_FRAMES
+from .backward_process import BackwardProcess, LevelMasks, TrackerRecipe, ViewRecipe
+from .backward_process import wanted as backward_wanted
 from .errors import TrackError
 from .footprint import resolvable_levels, texel_footprint_px
 from .level import LevelResult, LevelSolver, resolve_solver, solve_levels_on_gpu, uses_gpu
@@ -143,6 +146,13 @@ class ShotTracker:
                         for v in solved]
         self._weights = [weight] + [v.weight for v in solved]
         self._other_names = [v.name for v in solved]
+        # what a second process needs to build this tracker again (recipe), and that process once started
+        self._inputs = (tuple(locked), projector_settings, tuple(extra_views), weight)
+        # solve between-keys segments' backward runs in a second process (solve/backward_process.py): None = as
+        # PRIMITEX_BACKWARD_PROCESS or the cores say; False after the process failed once
+        self.use_backward_process: bool | None = None
+        self._backward: BackwardProcess | None = None
+        self._backward_cpu_s = 0.0  # the CPU time of the backward processes stopped so far
 
     @property
     def other_views(self) -> list[ShotTracker]:
@@ -165,7 +175,9 @@ class ShotTracker:
                    extra_views=rest, weight=first.weight)
 
     def release(self) -> None:
-        """Free the GPU objects (levels, projector) now: moderngl frees nothing at garbage collection."""
+        """Free the GPU objects (levels, projector) now, and stop the backward runs' process: moderngl frees
+        nothing at garbage collection."""
+        self.stop_backward_process()
         for data in self._levels.values():
             data.release()
         self._levels.clear()
@@ -175,6 +187,61 @@ class ShotTracker:
         self.projector.release()
         for other in self._others:
             other.release()
+
+    # ---- a second process for backward runs ---------------------------------------------------------
+    def recipe(self) -> TrackerRecipe:
+        """This tracker's inputs as a fresh process needs them (masks resolved to their per-level weights)."""
+        locked, projector_settings, extra_views, weight = self._inputs
+        views = tuple(ViewRecipe(v.name, v.cameras, v.plates, v.weight, self._resolved_mask(v.mask))
+                      for v in extra_views)
+        return TrackerRecipe(self.rig, self.base_cameras, self.plates, self.settings, self._resolved_mask(self.mask),
+                             locked, projector_settings, views, weight)
+
+    def _resolved_mask(self, mask: Any) -> Any:
+        if not callable(mask) or isinstance(mask, LevelMasks):
+            return mask
+        return LevelMasks({size: mask(size) for size in self.settings.levels})
+
+    def run_cameras(self) -> list[CameraFile]:
+        """Every solved view's cameras as the runs use them (the keys may have refined them), the main one first."""
+        return [t.cameras for _, t in self.named_views]
+
+    def backward_process(self, n_frames: int) -> BackwardProcess | None:
+        """The process that solves a between-keys segment of `n_frames` frames backward while this one solves it
+        forward; None where this process solves both (one core, PRIMITEX_BACKWARD_PROCESS=0, a short segment,
+        or the process failed once)."""
+        if self.use_backward_process is None:
+            self.use_backward_process = backward_wanted()
+        if not self.use_backward_process or n_frames < BACKWARD_MIN_FRAMES:
+            return None
+        if self._backward is not None and self._backward.alive:
+            return self._backward
+        if self._backward is not None:
+            self.backward_failed(self._backward.failure or "it ended")
+            return None
+        try:
+            self._backward = BackwardProcess(self.recipe())
+        except Exception as exc:  # noqa: BLE001 - e.g. an input that does not pickle: this process solves both
+            self.backward_failed(f"{type(exc).__name__}: {exc}")
+            return None
+        return self._backward
+
+    def stop_backward_process(self) -> None:
+        """Stop the backward runs' process (a run cut short); a later segment starts another."""
+        if self._backward is not None:
+            self._backward.close()
+            self._backward_cpu_s += self._backward.cpu_s
+            self._backward = None
+
+    def backward_cpu_s(self) -> float:
+        """The CPU time the backward runs' processes have spent (benchmarks: a frame's CPU cost, both runs)."""
+        return self._backward_cpu_s + (self._backward.cpu_s if self._backward is not None else 0.0)
+
+    def backward_failed(self, why: str) -> None:
+        """The backward runs' process failed: say so once, and solve both runs here from now on."""
+        log.warning("the backward runs' second process failed (%s); solving them in this process", why)
+        self.use_backward_process = False
+        self.stop_backward_process()
 
     # ---- plumbing -----------------------------------------------------------------------------------
     def _plate(self, frame: int) -> np.ndarray:

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from ...egl_device import egl_device_env
+from ...processes import die_with_parent
 from .base import CANCELLED, WORKER_DIED, OnDone, OnFrame, SegmentTask
 
 log = logging.getLogger("primitex.api.backends.local")
@@ -37,19 +38,9 @@ def default_workers() -> int:
     return nvidia_gpus() or max(1, (os.cpu_count() or 2) // 2)
 
 
-def _die_with_parent() -> None:
-    try:
-        import ctypes
-        import signal
-
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    except Exception:  # noqa: BLE001 - best effort (not Linux); the idle parent check remains
-        pass
-
-
 def _worker_main(wid: int, tasks: Any, results: Any, cancel: Any, parent: int, env: dict[str, str]) -> None:
     """A worker process: solve the tasks it is sent, one at a time, until told to stop or the parent dies."""
-    _die_with_parent()
+    die_with_parent()
     os.environ.update(env)
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     from ...solve.jobs import SegmentWorker

@@ -1,0 +1,14 @@
+"""Small helpers for the child processes Primitex starts (solve workers, a tracker's backward run)."""
+
+from __future__ import annotations
+
+
+def die_with_parent() -> None:
+    """Ask Linux to kill this process when its parent dies (PR_SET_PDEATHSIG), so no orphan keeps solving."""
+    try:
+        import ctypes
+        import signal
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)
+    except Exception:  # noqa: BLE001 - best effort (not Linux): the child also stops when its pipe closes
+        pass
