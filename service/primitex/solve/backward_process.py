@@ -201,23 +201,22 @@ def _serve(inbox: BinaryIO, outbox: BinaryIO) -> None:
     from .threads import single_blas_thread
 
     die_with_parent()
-    recipe: TrackerRecipe | None = None
-    tracker = None
+    tracker, broken = None, "no recipe came before the run"
     while True:
         try:
             message = pickle.load(inbox)
         except EOFError:
             return
-        if message[0] == "recipe":
-            recipe: TrackerRecipe = message[1]
-            tracker = None
+        if message[0] == "recipe":  # built at once: the imports and the GL context overlap the caller's work
+            try:
+                tracker, broken = message[1].build(), ""
+            except Exception as exc:  # noqa: BLE001 - told to the caller at its first run
+                tracker, broken = None, f"{type(exc).__name__}: {exc}"
             continue
         _, cameras, key_frame, key_theta, frames, other_key = message
         try:
             if tracker is None:
-                if recipe is None:
-                    raise RuntimeError("a run came before the tracker's recipe")
-                tracker = recipe.build()
+                raise RuntimeError(broken)
             for (_, view), cams in zip(tracker.named_views, cameras, strict=True):
                 view.cameras = cams
             with single_blas_thread():

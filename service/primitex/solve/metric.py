@@ -25,6 +25,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+LIVE_FRACTION = 0.9  # the Jacobian sums leave out the texels that add nothing when they are more than a tenth
+
 
 @dataclass
 class Reference:
@@ -265,22 +267,25 @@ class ResidualSums:
         the constant alone (centring) Psi = 1 / sqrt(sum w2)."""
         omega = np.zeros((self.n, 3))
         big_r = np.zeros((self.n, 3))
-        blocks, cols, corr = [], [], []
-        for part in self.parts:
+        blocks, corr = [], []
+        widths = [1 if part.q is None or part.root is None else part.q.shape[1] for part in self.parts]
+        u = np.empty((self.n, sum(widths)), np.float32)  # each block written in place (float64 products, rounded)
+        at = 0
+        for part, width in zip(self.parts, widths, strict=True):
             w2 = part.wv * part.wv
             inv_sb = 1.0 / part.sb
             omega += (part.s2 * w2)[:, None] * (inv_sb * inv_sb)[None, :]
             big_r += (np.sqrt(part.s2) * part.wv)[:, None] * part.r * inv_sb[None, :]
             c = part.s2 * inv_sb * inv_sb  # (3,)
             if part.q is None or part.root is None:
-                cols.append((w2 / np.sqrt(w2.sum()))[:, None])
+                u[:, at] = w2 / np.sqrt(w2.sum())
                 blocks.append((1, None))
                 corr.append(c[None, :])
             else:
-                cols.append(w2[:, None] * part.q)
-                blocks.append((part.q.shape[1], part.root))
+                np.multiply(w2[:, None], part.q, out=u[:, at:at + width], casting="same_kind")
+                blocks.append((width, part.root))
                 corr.append(np.repeat(c[None, :], part.root.shape[1], axis=0))
-        u = np.hstack(cols).astype(np.float32) if cols else np.zeros((self.n, 0), np.float32)
+            at += width
         return omega, big_r, u, blocks, np.vstack(corr) if corr else np.zeros((0, 3))
 
 
@@ -381,6 +386,9 @@ def factored_jacobian_sums(out: NormalEquations, sums: ResidualSums, grad: np.nd
     if not blocks:
         return out
     p = dx.shape[2]
+    live = np.flatnonzero(omega.any(axis=1))  # texels no reference compares (hidden, or unseen) add nothing
+    if len(live) < LIVE_FRACTION * len(omega):
+        omega, big_r, u, grad, dx = omega[live], big_r[live], u[live], grad[live], dx[live]
     n = len(omega)
     root = np.sqrt(omega)
     jac = np.matmul(grad, dx)  # (N, 3, P): dB/dtheta per texel and channel, float32

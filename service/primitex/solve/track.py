@@ -377,6 +377,10 @@ class ShotTracker:
         Returns the result JSON's `keys` entries; the warnings are in `key_warnings` (and the log, at info).
         """
         shot = tuple(sorted(int(f) for f in (self.plates.frames if frames is None else frames)))
+        if self.use_backward_process is not False and set(keys) <= set(shot):
+            # started now where a segment will use it: its start overlaps the key check
+            self.backward_process(max((len(seg.frames) for seg in split_shot(shot, list(keys))
+                                       if seg.kind == "between"), default=0))
         token = (tuple((int(f), np.asarray(th, dtype=np.float64).tobytes()) for f, th in sorted(keys.items())),
                  shot if self.settings.refine_frames > 0 else ())
         if self._prepared == token:
