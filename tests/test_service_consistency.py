@@ -41,3 +41,48 @@ def test_the_service_solves_what_primitex_track_solves(shot, tmp_path: Path) -> 
         np.testing.assert_allclose([got[n] for n in by_cli["params"]], [params[n] for n in by_cli["params"]],
                                    rtol=0, atol=1e-9, err_msg=f"frame {f}")
     assert by_service.get("keys") == by_cli.get("keys")
+
+
+@pytest.fixture(scope="module")
+def between_keys_shot(tmp_path_factory, gl_ctx):
+    from primitex.synth.shot import make_shot
+
+    return make_shot(tmp_path_factory.mktemp("consistency-both"), n_frames=7, resolution=(320, 180),
+                     albedo_size=256, head_speed_deg=1.5, lighting="side-moving", progress=False, seed=6)
+
+
+def test_with_a_second_process_for_backward_runs_both_still_agree(between_keys_shot, tmp_path: Path,
+                                                                monkeypatch) -> None:
+    """Keys at both ends, and every tracker (the CLI's, the service worker's) solving backward runs in its second
+    process: the service's answers are still the CLI's to the bit, and the CLI's those of one process."""
+    import json
+
+    shot = between_keys_shot
+    last = shot.frames[-1]
+    last_key = tmp_path / "last.json"
+    last_key.write_text(json.dumps(shot.truth_dict(last)))
+
+    def cli(name: str) -> dict:
+        out = tmp_path / f"{name}.json"
+        return track_result(shot_track_argv(shot, LEVELS, out, "--key", f"{last}={last_key}"), out)
+
+    in_one = cli("one")
+    monkeypatch.setenv("PRIMITEX_BACKWARD_PROCESS", "1")
+    by_cli = cli("two")
+    srv = Server(tmp_path / "data", "--workers", "1", "--allow-root", str(shot.root))
+    try:
+        srv.start()
+        with srv.client() as c:
+            sid = make_session(c, shot, "consistency-both")
+            assert c.put(f"/v1/sessions/{sid}/keys/{last}", json=shot.truth_dict(last)).status_code == 200
+            assert c.post(f"/v1/sessions/{sid}/solves", json={"levels": LEVELS}).status_code == 202
+            events = wait_idle(c, sid)
+            assert any(e["type"] == "solve.finished" for e in events), [e["type"] for e in events]
+            by_service = c.get(f"/v1/sessions/{sid}/result").json()
+    finally:
+        srv.stop()
+    names = by_cli["params"]
+    assert sorted(by_service["frames"]) == sorted(by_cli["frames"]) == sorted(in_one["frames"])
+    for f, params in by_cli["frames"].items():
+        assert [by_service["frames"][f][n] for n in names] == [params[n] for n in names], f"frame {f}"
+        assert [in_one["frames"][f][n] for n in names] == [params[n] for n in names], f"frame {f}"
