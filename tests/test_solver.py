@@ -785,6 +785,34 @@ def test_weighted_inverse_root_whitens_an_orthonormal_basis(kind):
     assert weighted_inverse_root(q, np.zeros(n)) is None
 
 
+def test_a_known_gram_leaves_an_evaluation_only_the_rows_it_changes():
+    """weighted_gram from a known Gram (a reference's own weights) equals the dense Q^T diag(w2) Q, and the
+    inverse root made from it whitens as the one made from scratch does."""
+    from primitex.solve.metric import (
+        Reference,
+        orthonormal_basis,
+        reference_weights,
+        weighted_gram,
+        weighted_inverse_root,
+    )
+
+    rng = np.random.default_rng(8)
+    n = 600
+    q = orthonormal_basis(rng.normal(size=(n, 7)))
+    weight = np.where(rng.random(n) > 0.1, rng.uniform(0.3, 1.0, n), 0.0)
+    ref = Reference(rng.normal(size=(n, 3)), rng.random(n) > 0.3)
+    b2 = reference_weights(ref, weight)
+    known = (weighted_gram(q, b2), b2)
+    np.testing.assert_allclose(known[0], q.T @ (b2[:, None] * q), atol=1e-12)
+    candidate = rng.random(n) > 0.05  # the candidate hides a few texels the reference sees
+    w2 = np.where(candidate, b2, 0.0)
+    np.testing.assert_allclose(weighted_gram(q, w2, known), q.T @ (w2[:, None] * q), atol=1e-12)
+    root = weighted_inverse_root(q, w2, known)
+    psi = q @ root
+    np.testing.assert_allclose(psi.T @ (w2[:, None] * psi), np.eye(root.shape[1]), atol=1e-9)
+    assert root.shape == weighted_inverse_root(q, w2).shape
+
+
 def _solve_with_a_control_added(shot, rig, start: np.ndarray, keys: np.ndarray, **kw):
     """Frame 3 of `shot` solved from `start` against the first frame's texture (the truth's, the added last
     control at 0) with `rig` (the shot's rig with one control more), the given pull and no other (no weak

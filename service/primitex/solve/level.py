@@ -42,6 +42,7 @@ from ..rig.model import Rig
 from .level_data import LevelData, gram_columns, gram_layout, robust_weights, texel_dx
 from .lm import AT_BOUND, DIAG_FLOOR, levenberg_marquardt
 from .metric import (
+    Basis,
     NormalEquations,
     Reference,
     accumulate_factored,
@@ -52,9 +53,11 @@ from .metric import (
     from_gram,
     normal_monomials,
     orthonormal_basis,
+    reference_weights,
     residual_sums,
     sigmas_from_stats,
     texture_sigmas,
+    weighted_gram,
 )
 from .settings import SolveSettings
 
@@ -252,6 +255,7 @@ class LevelSolver:
         self._shift: list[np.ndarray] = []
         self.weak_directions = 0  # how many directions hold_weak_directions held at this level
         self._bases: list[np.ndarray] | None = None  # per reference, with shading_normals (_shading_bases)
+        self._grams: list[tuple[np.ndarray, np.ndarray] | None] | None = None  # per reference (_known_grams)
         self.pass_timings: dict[str, float] | None = None  # set (benchmarks): seconds per pass of the GPU's LM loop
 
     # ---- evaluation -------------------------------------------------------------------------------
@@ -290,7 +294,7 @@ class LevelSolver:
         self._regularise(reg, theta, cols)
         if analytic:
             total, sums = residual_sums(self.references, rgb, valid, self.weights, self.sigma, s.hidden_cost,
-                                        len(cols), basis)
+                                        len(cols), basis, self._known_grams(basis))
             self.last_counts = (total.n_valid, total.n_seen)
             total.cost += reg.cost
             theta, generation = theta.copy(), self.nfev
@@ -318,6 +322,19 @@ class LevelSolver:
             ne.jtr = full.jtr + reg.jtr
 
         return Evaluation(total, finish_fd, lambda: self.nfev == generation)
+
+    def _known_grams(self, basis: Basis) -> list[tuple[np.ndarray, np.ndarray] | None] | None:
+        """Per reference its basis's Gram under its own texel weights (metric.weighted_gram), made once a level:
+        the bases and the weights are fixed for the level's solve."""
+        if basis is None:
+            return None
+        if self._grams is None:
+            self._grams = []
+            for i, ref in enumerate(self.references):
+                b2 = reference_weights(ref, self.weights)
+                own = basis_of(basis, i)
+                self._grams.append(None if own is None else (weighted_gram(own, b2), b2))
+        return self._grams
 
     def _shading_bases(self, theta: np.ndarray) -> np.ndarray | list[np.ndarray]:
         """The shading basis the metric projects out (orthonormal columns): the level's (spherical harmonics of the

@@ -131,23 +131,41 @@ def orthonormal_basis(basis: np.ndarray, rtol: float = 1e-9, against: np.ndarray
     return b if against is None else np.hstack([against, b])
 
 
-def weighted_inverse_root(q: np.ndarray, w2: np.ndarray) -> np.ndarray | None:
+def weighted_gram(q: np.ndarray, w2: np.ndarray, known: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """Q^T diag(w2) Q for an orthonormal basis Q (N, r), from the rows whose weight differs from a known Gram's:
+    `known` (G0, b2) with G0 = Q^T diag(b2) Q, or (default) I with the weights all 1. A reference's own weights
+    (where it sees) are known once a level, so an evaluation pays only for the few texels the candidate hides."""
+    g0, b2 = (np.eye(q.shape[1]), None) if known is None else known
+    rows = np.flatnonzero(w2 != 1.0) if b2 is None else np.flatnonzero(w2 != b2)
+    if rows.size == 0:
+        return g0.copy()
+    qd = q[rows]
+    delta = w2[rows] - (1.0 if b2 is None else b2[rows])
+    return g0 + qd.T @ (delta[:, None] * qd)
+
+
+def weighted_inverse_root(q: np.ndarray, w2: np.ndarray, known: tuple[np.ndarray, np.ndarray] | None = None
+                          ) -> np.ndarray | None:
     """M (r, r') with (Q M)^T diag(w2) (Q M) = I for an orthonormal basis Q (N, r): Q M is the basis made
     orthonormal under the weights, without forming it. Q^T diag(w2) Q is I less the texels whose weight is not 1
-    (the few a reference or the candidate does not see, with 0/1 weights), so it costs those rows only.
-    Directions the weighted texels cannot tell apart are dropped; None when none is left."""
-    r = q.shape[1]
-    if r == 0:
+    (the few a reference or the candidate does not see, with 0/1 weights), so it costs those rows only, or fewer
+    with a `known` Gram (weighted_gram). Directions the weighted texels cannot tell apart are dropped; None when
+    none is left."""
+    if q.shape[1] == 0:
         return None
-    off = np.flatnonzero(w2 != 1.0)
-    qo = q[off]
-    g = np.eye(r) - qo.T @ ((1.0 - w2[off])[:, None] * qo)
+    g = weighted_gram(q, w2, known)
     evals, evecs = np.linalg.eigh(0.5 * (g + g.T))
     # relative to the largest, as a Gram's rounding is; and above what I - (sum) rounds to (weights are at most 1)
     keep = evals > max(1e-9 * float(evals[-1]), 1e-12)
     if not keep.any():
         return None
     return evecs[:, keep] / np.sqrt(evals[keep])
+
+
+def reference_weights(ref: Reference, weight: np.ndarray) -> np.ndarray:
+    """The squared texel weights of a reference against a candidate that sees every texel (the metric's w2 where
+    the reference sees): what `weighted_gram`'s known Gram is made with."""
+    return np.where(ref.valid & (weight > 0), weight, 0.0) ** 2
 
 
 def project(q: np.ndarray, root: np.ndarray, w2: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -301,12 +319,14 @@ def _whitened_means(raw: np.ndarray, blocks: list[tuple[int, np.ndarray | None]]
 
 def _residual_sums(refs: list[Reference], rgb: np.ndarray, valid: np.ndarray, weight: np.ndarray,
                    sigmas: list[np.ndarray], hidden_cost: float, out: NormalEquations,
-                   basis: Basis = None) -> ResidualSums:
+                   basis: Basis = None, grams: Sequence[tuple[np.ndarray, np.ndarray] | None] | None = None
+                   ) -> ResidualSums:
     """Cost and counts into `out`, and each reference's residuals for the Jacobian sums.
 
     Each reference's difference is centred (its weighted mean removed) or, with a shading `basis` (N, K),
     has its weighted projection onto the basis removed (smooth shading change between the frames costs
-    nothing)."""
+    nothing). `grams`: per reference its basis's known Gram under `reference_weights` (or None), which makes
+    each evaluation's whitening cheaper."""
     parts = []
     for i, (ref, sigma) in enumerate(zip(refs, sigmas, strict=True)):
         seen = ref.valid & (weight > 0)
@@ -322,7 +342,7 @@ def _residual_sums(refs: list[Reference], rgb: np.ndarray, valid: np.ndarray, we
         w2 = wv * wv
         d = ref.rgb * (1.0 / sa) - rgb * (1.0 / sb)
         own = basis_of(basis, i)
-        root = None if own is None else weighted_inverse_root(own, w2)
+        root = None if own is None else weighted_inverse_root(own, w2, None if grams is None else grams[i])
         if root is None:
             d -= (w2 @ d) / w2.sum()
         else:
@@ -371,12 +391,13 @@ def accumulate_factored(refs: list[Reference], rgb: np.ndarray, valid: np.ndarra
 
 
 def residual_sums(refs: list[Reference], rgb: np.ndarray, valid: np.ndarray, weight: np.ndarray,
-                  sigmas: list[np.ndarray], hidden_cost: float, n_params: int, basis: Basis = None
+                  sigmas: list[np.ndarray], hidden_cost: float, n_params: int, basis: Basis = None,
+                  grams: Sequence[tuple[np.ndarray, np.ndarray] | None] | None = None
                   ) -> tuple[NormalEquations, ResidualSums]:
     """The cost and counts of `accumulate_refs` alone (J^T J, J^T r zero), and what `factored_jacobian_sums`
     needs to add them later: LM's rejected and last trial steps never pay for their Jacobian."""
     out = NormalEquations.zeros(n_params)
-    return out, _residual_sums(refs, rgb, valid, weight, sigmas, hidden_cost, out, basis)
+    return out, _residual_sums(refs, rgb, valid, weight, sigmas, hidden_cost, out, basis, grams)
 
 
 def factored_jacobian_sums(out: NormalEquations, sums: ResidualSums, grad: np.ndarray, dx: np.ndarray
