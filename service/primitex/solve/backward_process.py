@@ -29,12 +29,13 @@ import numpy as np
 from ..camera import CameraFile
 from ..gl.projector import ProjectorSettings
 from ..plates import PlateSequence
+from ..processes import BACKWARD_PROCESS_ENV
 from ..rig.model import Rig
 from .settings import SolveSettings
 
 log = logging.getLogger("primitex.solve")
 
-ENV = "PRIMITEX_BACKWARD_PROCESS"  # "0": never; "1": always (even on one core); unset: where there are 2+ cores
+ENV = BACKWARD_PROCESS_ENV
 MIN_FRAMES = 4  # a segment with fewer frames between its keys is not worth a second process's start
 POLL_S = 0.1  # how often a wait polls the caller's stop check
 

@@ -29,6 +29,7 @@ import ray
 from ray.exceptions import ActorUnavailableError, GetTimeoutError, RayActorError
 
 from ...egl_device import egl_device_env, egl_device_setting
+from ...processes import BACKWARD_PROCESS_ENV as BACKWARD_ENV
 from .base import CANCELLED, OnDone, OnFrame, SegmentTask
 from .task import run_segment_task
 
@@ -362,6 +363,9 @@ class RayBackend:
                                 "max_restarts": self.max_restarts, "max_task_retries": 0}
         if self.num_gpus_per_actor == 0:
             opts["scheduling_strategy"] = "SPREAD"  # CPU actors: one node's cores each, where there are nodes
+        if self.num_cpus_per_actor < 2 and os.environ.get(BACKWARD_ENV) is None:
+            # an actor holds one core: it solves a segment's backward run itself, not in a second process
+            opts["runtime_env"] = {"env_vars": {BACKWARD_ENV: "0"}}
         return RemoteSegmentActor.options(**opts).remote()
 
     def _next_job(self) -> _Job | None:
