@@ -68,7 +68,7 @@ def parse_variant(text: str) -> tuple[str, dict[str, Any]]:
             out[key] = {"true": True, "1": True, "false": False, "0": False}.get(value.lower(), value)
         elif kind is bool:
             out[key] = value.lower() in ("1", "true", "yes")
-        elif kind is tuple:
+        elif kind is tuple or (kind is int and "/" in value):  # e.g. max_texels per level: 12288/24576/...
             out[key] = tuple(int(v) for v in value.split("/"))
         else:
             out[key] = kind(value)

@@ -62,7 +62,7 @@ class Fake:
                 "camera": {"source": "upload", "path": "/x/camera.json", "resolution": [320, 180]},
                 "plates": {"source": "upload" if frames else None, "pattern": "/x/plate.####.exr",
                            "frames": pc.format_frames(frames) if frames else None, "count": len(frames)},
-                "keys": sorted(s["keys"]), "mask": False, "settings": {},
+                "keys": sorted(s["keys"]), "mask": False, "views": ["main", *s.get("views", {})], "settings": {},
                 "progress": {"solved": latest["solved"] if latest else 0, "total": latest["total"] if latest else 0,
                              "solve_id": latest["id"] if latest else None},
                 "last_event_id": len(s["events"]), "error": latest["error"] if latest else None}
@@ -1002,6 +1002,7 @@ def test_add_view_uploads_once_and_views_lists_it(client: pc.Client, fake: Fake,
     assert fake.bodies[-7] == w["camera"].read_bytes()
     assert json.loads(fake.bodies[-1]) == {"weight": 0.5}
     assert [(v.name, v.weight) for v in s.views()] == [("main", 1.0), ("left", 0.5)]
+    assert s.refresh().views == ["main", "left"]  # the Session object names its views too
 
     fake.log.clear()
     s.add_view("left", camera=w["camera"], plates=w["plates"], frames="1001-1005", weight=0.5)

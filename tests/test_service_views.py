@@ -67,8 +67,10 @@ def test_views_are_added_listed_and_checked(tmp_path, shot, monkeypatch):
         assert r.status_code == 400 and "'left'" in r.json()["detail"] and "160x90" in r.json()["detail"], r.text
         assert [v["name"] for v in c.get(f"/v1/sessions/{sid}/views").json()["views"]] == ["main"]  # nothing kept
 
+        assert c.get(f"/v1/sessions/{sid}").json()["views"] == ["main"]
         r = _ref_view(c, sid, shot, weight=0.5)
         assert r.status_code == 200, r.text
+        assert c.get(f"/v1/sessions/{sid}").json()["views"] == ["main", "left"]  # the session lists its views
         got = r.json()
         assert got["weight"] == 0.5 and got["plates"]["count"] == len(shot.frames) and got["plates"]["source"] == \
             "reference" and got["camera"]["resolution"] == [320, 180]

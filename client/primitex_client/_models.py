@@ -58,6 +58,7 @@ class SessionInfo:
     last_event_id: int = 0
     error: str | None = None
     settings: dict[str, Any] = field(default_factory=dict)
+    views: list[str] = field(default_factory=lambda: ["main"])  # main first (an older server: main alone)
     raw: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
 
     @property
@@ -80,7 +81,7 @@ class SessionInfo:
             progress=Progress(int(prog.get("solved") or 0), int(prog.get("total") or 0),
                               None if prog.get("solve_id") is None else int(prog["solve_id"])),
             last_event_id=int(d.get("last_event_id") or 0), error=d.get("error"),
-            settings=dict(d.get("settings") or {}), raw=d)
+            settings=dict(d.get("settings") or {}), views=[str(v) for v in d.get("views") or ["main"]], raw=d)
 
 
 @dataclass(frozen=True)

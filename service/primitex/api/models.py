@@ -104,6 +104,8 @@ class Session(BaseModel):
     plates: PlatesInfo
     keys: list[int]
     mask: bool
+    views: list[str] = Field(description="the session's views: main first, then the others in the order they were "
+                             "added (GET .../views/{view} for each one's camera and plates)")
     settings: dict[str, Any]
     progress: Progress
     last_event_id: int

@@ -21,7 +21,7 @@ from ..rig.model import Rig
 from .files import UploadTooLarge, commit_temp, copy_stream_atomic, fsync_dir, remove_tree, sha256_file, sha256_text
 from .security import ApiError, Roots, check_rig_refs
 from .store import Store, now_iso
-from .view_inputs import MAIN, need_inputs, with_inputs
+from .view_inputs import MAIN, need_inputs, views_of, with_inputs
 from .view_inputs import what as in_view
 
 RIG_EXTS = (".glb", ".gltf", ".json", ".obj")
@@ -214,6 +214,7 @@ class Sessions:
                        "frames": format_frames(frames) if frames else None, "count": len(frames)},
             "keys": sorted(self.store.keys(sid)),
             "mask": bool(doc.get("mask")),
+            "views": [MAIN, *views_of(doc)],
             "settings": doc.get("settings") or {},
             "progress": {"solved": latest["solved"] if latest else 0, "total": latest["total"] if latest else 0,
                          "solve_id": latest["id"] if latest else None},

@@ -230,6 +230,9 @@ def _serve(inbox: BinaryIO, outbox: BinaryIO) -> None:
 
 def main() -> None:
     """Entry point of the child: messages on stdin and stdout; anything else printed goes to stderr."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the caller stops this process
     inbox, outbox = sys.stdin.buffer, os.fdopen(os.dup(sys.stdout.fileno()), "wb")
     os.dup2(sys.stderr.fileno(), sys.stdout.fileno())  # a stray print must not corrupt the message stream
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")

@@ -6,6 +6,7 @@ them and the CLI, the service and the benchmarks make them.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 BOUNDS = ("projected", "active-set", "clamp", "trf", "none")
@@ -33,6 +34,10 @@ class SolveSettings:
     # texels per level used by the solve (a fixed random subset above this); one number for every level or
     # one per level, coarse to fine
     max_texels: int | tuple[int, ...] = 24576
+    # with one max_texels: the levels of this size and finer use max_texels, a coarser level of size T uses
+    # max_texels x sqrt(T / this) (its texels are larger and its plate smoother: 256² gets half). 0 = every level
+    # max_texels
+    full_texels_from: int = 1024
     max_nfev: int = 6  # LM evaluations per level (later active-set rounds get half)
     # a run's first frame (no motion to predict from: it starts at the key) gets this many times max_nfev
     first_frame_nfev: int = 2
@@ -152,6 +157,9 @@ class SolveSettings:
         if isinstance(self.shading_normals, bool) or self.shading_normals not in range(MAX_SHADING_DEGREE + 1):
             raise ValueError(f"shading_normals must be 0 (off) or a degree from 1 to {MAX_SHADING_DEGREE}, got "
                              f"{self.shading_normals!r}")
+        if isinstance(self.full_texels_from, bool) or not isinstance(self.full_texels_from, int) \
+                or self.full_texels_from < 0:
+            raise ValueError(f"full_texels_from must be 0 (off) or a texture size, got {self.full_texels_from!r}")
         n = self.refine_frames
         if isinstance(n, bool) or not isinstance(n, int) or not 0 <= n <= MAX_REFINE_FRAMES:
             raise ValueError(f"refine_frames must be an integer from 0 to {MAX_REFINE_FRAMES}, got {n!r}")
@@ -160,9 +168,11 @@ class SolveSettings:
                              "refine_keys true")
 
     def texel_budget(self, size: int) -> int:
-        """max_texels for the level of texture size `size`."""
+        """The texels the level of texture size `size` solves with (max_texels, full_texels_from)."""
         if isinstance(self.max_texels, int):
-            return self.max_texels
+            if self.full_texels_from <= 0 or size >= self.full_texels_from:
+                return self.max_texels
+            return max(1, round(self.max_texels * math.sqrt(size / self.full_texels_from)))
         budgets = tuple(int(b) for b in self.max_texels)
         if len(budgets) != len(self.levels):
             raise ValueError(f"max_texels has {len(budgets)} values for {len(self.levels)} levels")
