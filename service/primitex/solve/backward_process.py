@@ -147,6 +147,12 @@ class BackwardProcess:
                                   list(frames), (int(other_key[0]), np.asarray(other_key[1], dtype=np.float64))),
                                  protocol=pickle.HIGHEST_PROTOCOL))
 
+    def warm(self, key_frame: int, key_theta: np.ndarray) -> None:
+        """Have the child make ready what a run from this key needs first (the key's levels' texel sets), while
+        the caller does other work; the run itself does the same where this was not done or guessed wrong."""
+        self._write(pickle.dumps(("warm", int(key_frame), np.asarray(key_theta, dtype=np.float64)),
+                                 protocol=pickle.HIGHEST_PROTOCOL))
+
     def report(self, progress: Callable[[int, dict[str, Any]], None] | None) -> None:
         """Take in what the child has sent so far (each solved frame goes to `progress`)."""
         while True:
@@ -213,6 +219,14 @@ def _serve(inbox: BinaryIO, outbox: BinaryIO) -> None:
                 tracker, broken = message[1].build(), ""
             except Exception as exc:  # noqa: BLE001 - told to the caller at its first run
                 tracker, broken = None, f"{type(exc).__name__}: {exc}"
+            continue
+        if message[0] == "warm":
+            try:
+                if tracker is not None:
+                    with single_blas_thread():
+                        tracker.warm(message[1], message[2])
+            except Exception as exc:  # noqa: BLE001 - only a head start: the run does it again and reports
+                log.info("warming the backward run's levels failed (%s)", exc)
             continue
         _, cameras, key_frame, key_theta, frames, other_key = message
         try:

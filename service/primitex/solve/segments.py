@@ -188,7 +188,6 @@ def solve_segment(tracker: ShotTracker, segment: Segment, keys: Mapping[int, np.
     return done
 
 
-
 def _both_ways(tracker: ShotTracker, seg: list[int], left: tuple[int, np.ndarray], right: tuple[int, np.ndarray],
                check: Callable[[], None]) -> tuple[dict[int, Any], dict[int, Any]]:
     """The forward run from `left` and the backward run from `right` over `seg`: the backward one in the tracker's

@@ -243,6 +243,12 @@ class ShotTracker:
         self.use_backward_process = False
         self.stop_backward_process()
 
+    def warm(self, key_frame: int, key_theta: np.ndarray) -> None:
+        """Make the texel sets of the levels a run from this key solves (what a run does first; a head start)."""
+        self._show(key_frame, np.asarray(key_theta, dtype=np.float64))
+        for size in self.levels_for(key_frame, np.asarray(key_theta, dtype=np.float64)):
+            self._level(size)
+
     # ---- plumbing -----------------------------------------------------------------------------------
     def _plate(self, frame: int) -> np.ndarray:
         if frame not in self._plate_cache:
@@ -378,9 +384,13 @@ class ShotTracker:
         """
         shot = tuple(sorted(int(f) for f in (self.plates.frames if frames is None else frames)))
         if self.use_backward_process is not False and set(keys) <= set(shot):
-            # started now where a segment will use it: its start overlaps the key check
-            self.backward_process(max((len(seg.frames) for seg in split_shot(shot, list(keys))
-                                       if seg.kind == "between"), default=0))
+            # started now where a segment will use it, and warmed at the longest segment's far key (its first
+            # backward run): the process's start and its levels' texel sets overlap the key check
+            between = [seg for seg in split_shot(shot, list(keys)) if seg.kind == "between"]
+            longest = max(between, key=lambda seg: len(seg.frames), default=None)
+            side = None if longest is None else self.backward_process(len(longest.frames))
+            if side is not None and longest is not None and longest.right is not None:
+                side.warm(longest.right, keys[longest.right])
         token = (tuple((int(f), np.asarray(th, dtype=np.float64).tobytes()) for f, th in sorted(keys.items())),
                  shot if self.settings.refine_frames > 0 else ())
         if self._prepared == token:
