@@ -755,6 +755,23 @@ def test_shading_normals_give_each_reference_its_normals_columns(shot, degree):
         tr.release()
 
 
+def test_coarse_levels_solve_with_fewer_texels():
+    """full_texels_from: below it (or below the finest level, if that is coarser) a level's budget shrinks with the
+    square root of its size; 0 gives every level max_texels; a per-level max_texels is taken as given."""
+    from primitex.solve.jobs import settings_from_dict
+
+    s = SolveSettings()
+    assert [s.texel_budget(t) for t in (256, 512, 1024, 2048)] == [12288, 17378, 24576, 24576]
+    small = SolveSettings(levels=(128, 256), max_texels=20000)
+    assert [small.texel_budget(t) for t in (128, 256)] == [14142, 20000]  # the finest level gets the budget
+    assert SolveSettings(full_texels_from=0).texel_budget(256) == 24576
+    assert SolveSettings(max_texels=(100, 200, 300, 400)).texel_budget(512) == 200
+    with pytest.raises(TrackError, match="full_texels_from"):
+        settings_from_dict({"full_texels_from": -1})
+    with pytest.raises(ValueError, match="full_texels_from"):
+        SolveSettings(full_texels_from=True)
+
+
 @pytest.mark.parametrize("bad", [5, -1, True])
 def test_shading_normals_is_a_degree_up_to_4(bad):
     with pytest.raises(ValueError, match="shading_normals must be 0"):

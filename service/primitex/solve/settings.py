@@ -34,9 +34,9 @@ class SolveSettings:
     # texels per level used by the solve (a fixed random subset above this); one number for every level or
     # one per level, coarse to fine
     max_texels: int | tuple[int, ...] = 24576
-    # with one max_texels: the levels of this size and finer use max_texels, a coarser level of size T uses
-    # max_texels x sqrt(T / this) (its texels are larger and its plate smoother: 256² gets half). 0 = every level
-    # max_texels
+    # with one max_texels: the levels of this size and finer (and the finest of `levels`, if it is coarser) use
+    # max_texels, a coarser level of size T uses max_texels x sqrt(T / that size) (its texels are larger and its
+    # plate smoother: with the default levels 256² gets half). 0 = every level max_texels
     full_texels_from: int = 1024
     max_nfev: int = 6  # LM evaluations per level (later active-set rounds get half)
     # a run's first frame (no motion to predict from: it starts at the key) gets this many times max_nfev
@@ -170,9 +170,10 @@ class SolveSettings:
     def texel_budget(self, size: int) -> int:
         """The texels the level of texture size `size` solves with (max_texels, full_texels_from)."""
         if isinstance(self.max_texels, int):
-            if self.full_texels_from <= 0 or size >= self.full_texels_from:
+            full = min(self.full_texels_from, max(self.levels))
+            if self.full_texels_from <= 0 or size >= full:
                 return self.max_texels
-            return max(1, round(self.max_texels * math.sqrt(size / self.full_texels_from)))
+            return max(1, round(self.max_texels * math.sqrt(size / full)))
         budgets = tuple(int(b) for b in self.max_texels)
         if len(budgets) != len(self.levels):
             raise ValueError(f"max_texels has {len(budgets)} values for {len(self.levels)} levels")
