@@ -21,20 +21,28 @@ def shot(tmp_path_factory, gl_ctx):
                      head_speed_deg=1.5, lighting="side-moving", progress=False, seed=4)
 
 
-def test_the_service_solves_what_primitex_track_solves(shot, tmp_path: Path) -> None:
-    out = tmp_path / "track.json"
-    by_cli = track_result(shot_track_argv(shot, LEVELS, out), out)
+def _solved_by_the_service(shot, tmp_path: Path, name: str, more_keys: list[int] | None = None) -> dict:
+    """The result JSON of a session solving `shot` on a real server (one worker), keyed at its first frame and
+    at `more_keys` (the truth)."""
     srv = Server(tmp_path / "data", "--workers", "1", "--allow-root", str(shot.root))
     try:
         srv.start()
         with srv.client() as c:
-            sid = make_session(c, shot, "consistency")
+            sid = make_session(c, shot, name)
+            for k in more_keys or []:
+                assert c.put(f"/v1/sessions/{sid}/keys/{k}", json=shot.truth_dict(k)).status_code == 200
             assert c.post(f"/v1/sessions/{sid}/solves", json={"levels": LEVELS}).status_code == 202
             events = wait_idle(c, sid)
             assert any(e["type"] == "solve.finished" for e in events), [e["type"] for e in events]
-            by_service = c.get(f"/v1/sessions/{sid}/result").json()
+            return c.get(f"/v1/sessions/{sid}/result").json()
     finally:
         srv.stop()
+
+
+def test_the_service_solves_what_primitex_track_solves(shot, tmp_path: Path) -> None:
+    out = tmp_path / "track.json"
+    by_cli = track_result(shot_track_argv(shot, LEVELS, out), out)
+    by_service = _solved_by_the_service(shot, tmp_path, "consistency")
     assert sorted(by_service["frames"]) == sorted(by_cli["frames"])
     for f, params in by_cli["frames"].items():
         got = by_service["frames"][f]
@@ -69,18 +77,7 @@ def test_with_a_second_process_for_backward_runs_both_still_agree(between_keys_s
     in_one = cli("one")
     monkeypatch.setenv("PRIMITEX_BACKWARD_PROCESS", "1")
     by_cli = cli("two")
-    srv = Server(tmp_path / "data", "--workers", "1", "--allow-root", str(shot.root))
-    try:
-        srv.start()
-        with srv.client() as c:
-            sid = make_session(c, shot, "consistency-both")
-            assert c.put(f"/v1/sessions/{sid}/keys/{last}", json=shot.truth_dict(last)).status_code == 200
-            assert c.post(f"/v1/sessions/{sid}/solves", json={"levels": LEVELS}).status_code == 202
-            events = wait_idle(c, sid)
-            assert any(e["type"] == "solve.finished" for e in events), [e["type"] for e in events]
-            by_service = c.get(f"/v1/sessions/{sid}/result").json()
-    finally:
-        srv.stop()
+    by_service = _solved_by_the_service(shot, tmp_path, "consistency-both", more_keys=[last])
     names = by_cli["params"]
     assert sorted(by_service["frames"]) == sorted(by_cli["frames"]) == sorted(in_one["frames"])
     for f, params in by_cli["frames"].items():
