@@ -92,11 +92,16 @@ def wanted() -> bool:
     if setting:
         log.warning("%s=%r: use 0 or 1; solving backward runs in a second process where there are 2+ cores",
                     ENV, setting)
-    return len(os.sched_getaffinity(0)) >= 2
+    cores = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else range(os.cpu_count() or 1)
+    return len(cores) >= 2
+
+
+def _packed(message: object) -> bytes:
+    return pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL)
 
 
 def _send(stream: BinaryIO, message: object) -> None:
-    pickle.dump(message, stream, protocol=pickle.HIGHEST_PROTOCOL)
+    stream.write(_packed(message))
     stream.flush()
 
 
@@ -104,7 +109,7 @@ class BackwardProcess:
     """The child process: it builds the tracker from a recipe once, then solves the runs it is sent."""
 
     def __init__(self, recipe: TrackerRecipe):
-        payload = pickle.dumps(("recipe", recipe), protocol=pickle.HIGHEST_PROTOCOL)  # raises before any start
+        payload = _packed(("recipe", recipe))  # raises (an input that does not pickle) before any start
         env = {**os.environ, ENV: "0"}  # the child solves its runs itself
         self._proc = subprocess.Popen([sys.executable, "-m", __name__], stdin=subprocess.PIPE,
                                       stdout=subprocess.PIPE, env=env)
@@ -143,15 +148,13 @@ class BackwardProcess:
         """Start the run `ShotTracker.iter_run(key_frame, key_theta, frames, other_key=other_key)` in the child,
         through `cameras` (every solved view's, the main one first: the ones the keys refined)."""
         self._frames, self._done, self.failure = {}, False, None
-        self._write(pickle.dumps(("run", list(cameras), int(key_frame), np.asarray(key_theta, dtype=np.float64),
-                                  list(frames), (int(other_key[0]), np.asarray(other_key[1], dtype=np.float64))),
-                                 protocol=pickle.HIGHEST_PROTOCOL))
+        self._write(_packed(("run", list(cameras), int(key_frame), np.asarray(key_theta, dtype=np.float64),
+                             list(frames), (int(other_key[0]), np.asarray(other_key[1], dtype=np.float64)))))
 
     def warm(self, key_frame: int, key_theta: np.ndarray) -> None:
         """Have the child make ready what a run from this key needs first (the key's levels' texel sets), while
         the caller does other work; the run itself does the same where this was not done or guessed wrong."""
-        self._write(pickle.dumps(("warm", int(key_frame), np.asarray(key_theta, dtype=np.float64)),
-                                 protocol=pickle.HIGHEST_PROTOCOL))
+        self._write(_packed(("warm", int(key_frame), np.asarray(key_theta, dtype=np.float64))))
 
     def report(self, progress: Callable[[int, dict[str, Any]], None] | None) -> None:
         """Take in what the child has sent so far (each solved frame goes to `progress`)."""
