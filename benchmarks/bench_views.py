@@ -93,7 +93,7 @@ def track_case(shot: Shot, views: list[View], keys: dict[int, np.ndarray], setti
     return {"weak_rmse": rmse(weak), "head_tz_mm": float(acc["rigid_rmse"].get(DEPTH, float("nan"))),
             "other_rmse": rmse(other), "control_rmse": float(acc["control_rmse"]),
             "s_per_frame": elapsed / max(len(solved), 1), "key_check_s": key_check_s, "weak_controls": weak,
-            "weak_moving": [n for n in weak if n in shot.moving]}
+            "weak_moving": [n for n in weak if n in shot.moving], "weak_each": {n: rmse([n]) for n in weak}}
 
 
 def main() -> int:
@@ -152,7 +152,8 @@ def main() -> int:
                 print(f"seed {seed} views {n} {vname}: depth-weak RMSE {r['weak_rmse']:.4f} "
                       f"head_tz {r['head_tz_mm']:.3f} mm "
                       f"other RMSE {r['other_rmse']:.4f} {r['s_per_frame']:.2f} s/f, "
-                      f"key checks {r['key_check_s']:.1f} s "
+                      f"key checks {r['key_check_s']:.1f} s; "
+                      + " ".join(f"{n} {v:.4f}" for n, v in r["weak_each"].items()) + " "
                       f"(depth-weak moving: "
                       f"{', '.join(r['weak_moving']) or 'none'})", flush=True)
     print_table([("seed", lambda r: str(r["seed"])), ("views", lambda r: str(r["views"])),

@@ -224,6 +224,22 @@ def solve_levels_on_gpu(solvers: list[LevelSolver], theta: np.ndarray, free: np.
         return out
 
 
+
+def smooth_pull(h: np.ndarray, ref: float, weight: float, scale: str,
+                eig: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """The smooth pull's matrix (SolveSettings.smooth_scale) for the plate's information `h` over the expression
+    controls, both in range-scaled units; `ref` the level's median information, `eig` h's eigh if known.
+
+    "median": weight x ref on the diagonal; "own": weight x min(h_ii, ref) on it; "directions": weight x
+    V min(L, ref) V^T, so that along every direction the plate sees less than the median its say is shrunk by
+    the same 1 / (1 + weight): a split between two controls that move the mesh alike (eyeLookUp and eyeWide)
+    follows the plate as their sum does, where a diagonal pull would hold it at the frame before's."""
+    if scale == "directions":
+        evals, evecs = eig if eig is not None else np.linalg.eigh(0.5 * (h + h.T))
+        return weight * (evecs * np.clip(evals, 0.0, ref)) @ evecs.T
+    own = np.minimum(np.diag(h), ref) if scale == "own" else np.full(len(h), ref)
+    return np.diag(weight * own)
+
 class LevelSolver:
     """Solves one level: minimise the metric against the references over the free controls."""
 
@@ -464,12 +480,13 @@ class LevelSolver:
         ref = float(np.median(np.diag(h)))
         if not np.isfinite(ref) or ref <= 0:
             return
+        evals, evecs = np.linalg.eigh(0.5 * (h + h.T))
         if smooth:
             assert self.prior is not None
-            diag = np.zeros(len(cols))
-            own = np.minimum(np.diag(h), ref) if s.smooth_scale == "own" else ref
-            diag[blend] = s.smooth_weight * own / scale**2
-            self._pulls.append((np.asarray(cols).copy(), np.diag(diag),
+            pull = np.zeros((len(cols), len(cols)))
+            pull[np.ix_(blend, blend)] = (smooth_pull(h, ref, s.smooth_weight, s.smooth_scale, (evals, evecs))
+                                          / np.outer(scale, scale))
+            self._pulls.append((np.asarray(cols).copy(), pull,
                                 np.asarray(self.prior, dtype=np.float64)[cols].copy()))
             self._add_pull(ne, theta, self._pulls[-1])
         if s.pair_weight > 0:
@@ -480,7 +497,6 @@ class LevelSolver:
             self._hold_near_rest(theta, cols, blend, ne, own)
         if s.weak_weight <= 0 or target_src is None:
             return
-        evals, evecs = np.linalg.eigh(0.5 * (h + h.T))
         weak = evals < s.weak_ratio * ref
         if not weak.any():
             return

@@ -16,7 +16,7 @@ BETWEEN_KEYS = ("blend", "nearest")
 ANCHOR_KEYS = ("near", "both")
 WEAK_TARGETS = ("key", "previous")
 SMOOTH_TARGETS = ("previous", "predicted")
-SMOOTH_SCALES = ("median", "own")
+SMOOTH_SCALES = ("median", "own", "directions")
 MAX_SHADING_DEGREE = 4  # shading_normals: the highest degree of the normals' polynomials
 MAX_REFINE_FRAMES = 50  # refine_frames: at most this many frames next to each key
 
@@ -78,7 +78,9 @@ class SolveSettings:
     smooth_target: str = "previous"
     # the smooth pull on each expression control: smooth_weight x the level's median information ("median"), or
     # x the smaller of that and the control's own ("own": a control the plate sees weakly is pulled as little,
-    # relative to what the plate says of it, as one it sees well)
+    # relative to what the plate says of it, as one it sees well), or along each eigen-direction of the level's
+    # information by smooth_weight x the smaller of the median and that direction's own ("directions": two
+    # controls that move the mesh alike, such as eyeLookUp and eyeWide, keep the split the plate shows)
     smooth_scale: str = "own"
     # start each frame at prev + predict * (prev - the one before): constant velocity
     predict: float = 1.0
