@@ -537,7 +537,7 @@ def test_weak_directions_are_held_at_the_key_or_at_the_frame_before(shot, weak_t
     key, f1, f2 = shot.frames[0], shot.frames[1], shot.frames[2]
     tr = ShotTracker(rig, shot.camera_true, PlateSequence(shot.plate_pattern, shot.frames),
                      settings(weak_target=weak_target, weak_weight=0.1, smooth_weight=0.0,
-                              temporal_weight=0.0))
+                              temporal_weight=0.0, rest_weight=0.0))
     key_theta = np.append(shot.truth[key], 0.0)
     before = np.append(shot.truth[f1], 0.0)
     moved = min(0.15, float(before[jaw]))

@@ -46,9 +46,10 @@ class SolveSettings:
     default_weight: float = 0.0  # pull towards the rig defaults
     # weak directions (solve/level.py, hold_weak_directions): the expression directions whose information from
     # the plate at a level is below weak_ratio x the median control's are pulled to the key with weak_weight x
-    # that median (controls the plate cannot see, and opposing pairs' sums). 0 = off. The numpy paths only (the
-    # gpu path falls back to cpu).
-    weak_weight: float = 0.1
+    # that median (controls the plate cannot see, and opposing pairs' sums). 0 = off (the default since
+    # 2026-12-24: it froze the eyes' controls, which hold 0.1-0.3% of the median's information on the ICT face,
+    # where they animate; docs/accuracy.md). The numpy paths only (the gpu path falls back to cpu).
+    weak_weight: float = 0.0
     # where the weak directions are held: at the frame before's controls ("previous": a weak control that
     # animates is not pulled back to the key's value), or at the run's key ("key", the earlier behaviour)
     weak_target: str = "previous"
@@ -70,7 +71,7 @@ class SolveSettings:
     # the expression controls that the segment's keys leave at their lower bound and that start a level within
     # rest_band x their range of it are pulled to it with rest_weight x their own information (at most the level's
     # median): a control keyed at rest does not drift up, one that rises (a blink) still does. 0 = off.
-    rest_weight: float = 0.3
+    rest_weight: float = 1.0
     rest_band: float = 0.1
     # what the smooth pull (and the temporal one) pull towards: the frame before's controls ("previous"), or
     # where the frame's start predicts them ("predicted": constant velocity, `predict`), so that steady motion
@@ -81,7 +82,7 @@ class SolveSettings:
     # relative to what the plate says of it, as one it sees well), or along each eigen-direction of the level's
     # information by smooth_weight x the smaller of the median and that direction's own ("directions": two
     # controls that move the mesh alike, such as eyeLookUp and eyeWide, keep the split the plate shows)
-    smooth_scale: str = "own"
+    smooth_scale: str = "directions"
     # start each frame at prev + predict * (prev - the one before): constant velocity
     predict: float = 1.0
     # weight of the key frame's texture as a second reference, against the frame before's at 1 (against drift:
