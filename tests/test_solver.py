@@ -226,22 +226,56 @@ def test_forward_tracking_is_accurate_with_the_true_camera(shot):
     assert doc["params"] == shot.rig.param_names and len(doc["frames"]) == len(shot.frames)
 
 
-def test_two_keys_solve_both_ways_and_blend(shot):
+@pytest.mark.parametrize("blend_by", ["place", "cost"])
+def test_two_keys_solve_both_ways_and_blend(shot, blend_by):
+    """Between two keys each frame is solved from both and the two answers mixed: by the frame's place between
+    the keys, or by the mix (the place or a fixed one) whose texture matches both keys' best."""
     from primitex.solve.evaluate import accuracy
+    from primitex.solve.track import BLEND_MIXES
 
     frames = shot.frames
     keys = {frames[0]: shot.truth[frames[0]], frames[-1]: shot.truth[frames[-1]]}
-    tr = tracker(shot)
+    tr = tracker(shot, blend_by=blend_by)
     res = tr.track(frames, keys)
     assert res.stats[frames[0]] == {"key": True} and res.stats[frames[-1]] == {"key": True}
     np.testing.assert_array_equal(res.frames[frames[-1]], shot.truth[frames[-1]])
     mid = frames[1:-1]
     alphas = [res.stats[f]["blend"] for f in mid]
-    np.testing.assert_allclose(alphas, [(f - frames[0]) / (frames[-1] - frames[0]) for f in mid])
+    places = [(f - frames[0]) / (frames[-1] - frames[0]) for f in mid]
+    if blend_by == "place":
+        np.testing.assert_allclose(alphas, places)
+    for f, alpha, place in zip(mid, alphas, places, strict=True):
+        if blend_by == "cost" and "blend_costs" in res.stats[f]:  # the two runs disagree there
+            costs = res.stats[f]["blend_costs"]
+            assert set(costs) == {f"{t:g}" for t in {round(place, 6), *BLEND_MIXES}}
+            assert costs[f"{alpha:g}"] == min(costs.values())
+        else:
+            assert alpha == pytest.approx(place)
     for f in mid:
         assert res.stats[f]["backward"]["from_key"] == frames[-1] and res.stats[f]["from_key"] == frames[0]
     acc = accuracy(shot.rig, res.frames, shot.truth, shot.camera_true, skip=set(keys))
     assert acc["control_rmse"] < 0.05, acc
+
+
+@pytest.mark.parametrize("astray", ["forward", "backward"])
+def test_blend_by_cost_leaves_out_the_run_that_went_astray(shot, astray):
+    """blend_by "cost": where one run's answer has a control the plate does not show (the jaw opened 0.35 too
+    far), the mix that matches both keys' textures best is the other run's."""
+    frames = shot.frames
+    a, b = frames[0], frames[-1]
+    jaw = shot.rig.param_names.index("jawOpen")
+    good = {f: shot.truth[f].copy() for f in frames[1:-1]}
+    bad = {f: t.copy() for f, t in good.items()}
+    for t in bad.values():
+        t[jaw] = min(t[jaw] + 0.35, shot.rig.upper[jaw])
+    fwd, bwd = (bad, good) if astray == "forward" else (good, bad)
+    tr = tracker(shot)
+    try:
+        chosen = tr.blend_by_cost(frames[1:-1], (a, shot.truth[a]), (b, shot.truth[b]), fwd, bwd)
+    finally:
+        tr.release()
+    for f, (t, costs) in chosen.items():
+        assert (t == 1.0) if astray == "forward" else (t == 0.0), (f, t, costs)
 
 
 def test_frames_before_the_first_key_are_tracked_backward_and_solved_frames_kept(shot):

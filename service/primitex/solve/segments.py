@@ -176,12 +176,18 @@ def solve_segment(tracker: ShotTracker, segment: Segment, keys: Mapping[int, np.
             emit(f, *done[f])
         return done
     fwd, bwd = _both_ways(tracker, seg, (a, ka), (b, kb), check)
+    chosen = None
+    if tracker.settings.blend_by == "cost":
+        chosen = tracker.blend_by_cost(seg, (a, ka), (b, kb), {f: fwd[f].theta for f in seg},
+                                       {f: bwd[f].theta for f in seg})
     for f in seg:
-        alpha = (f - a) / (b - a)
+        alpha = (f - a) / (b - a) if chosen is None else chosen[f][0]
         theta = (1 - alpha) * fwd[f].theta + alpha * bwd[f].theta
         stats = dict(fwd[f].stats)
         stats["backward"] = bwd[f].stats
         stats["blend"] = alpha
+        if chosen is not None and chosen[f][1]:
+            stats["blend_costs"] = chosen[f][1]  # the mixes compared (where the two runs disagree)
         stats["time_s"] = fwd[f].stats["time_s"] + bwd[f].stats["time_s"]
         done[f] = (theta, stats)
         emit(f, theta, stats)

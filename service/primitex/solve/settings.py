@@ -13,6 +13,7 @@ BOUNDS = ("projected", "active-set", "clamp", "trf", "none")
 SOLVERS = ("auto", "gpu", "cpu", "scipy")
 PLATE_FILTERS = ("log-shading", "log-highpass", "none")
 BETWEEN_KEYS = ("blend", "nearest")
+BLEND_BY = ("place", "cost")
 ANCHOR_KEYS = ("near", "both")
 WEAK_TARGETS = ("key", "previous")
 SMOOTH_TARGETS = ("previous", "predicted")
@@ -56,6 +57,10 @@ class SolveSettings:
     # frames between two keys: "blend" solves each from both keys (forward and backward) and blends the two by
     # the frame's place between them; "nearest" solves each once, from the nearer key (half the solves)
     between_keys: str = "blend"
+    # how "blend" mixes the two: by the frame's place between the keys ("place"), or by whichever mix of the two
+    # (the place, 0, 1/4, 1/2, 3/4, 1) matches both keys' textures best at the finest level ("cost": where one
+    # run went astray the other is taken; solve/track.py blend_by_cost)
+    blend_by: str = "cost"
     # solve the head's rigid controls alone at the coarsest level before every level solves all controls: at
     # every frame (True), or only at a run's first frame, which has no motion to predict from ("first")
     pose_first: bool | str = "first"
@@ -71,7 +76,7 @@ class SolveSettings:
     # the expression controls that the segment's keys leave at their lower bound and that start a level within
     # rest_band x their range of it are pulled to it with rest_weight x their own information (at most the level's
     # median): a control keyed at rest does not drift up, one that rises (a blink) still does. 0 = off.
-    rest_weight: float = 1.0
+    rest_weight: float = 0.3
     rest_band: float = 0.1
     # what the smooth pull (and the temporal one) pull towards: the frame before's controls ("previous"), or
     # where the frame's start predicts them ("predicted": constant velocity, `predict`), so that steady motion
@@ -144,7 +149,7 @@ class SolveSettings:
     def __post_init__(self) -> None:
         for name, allowed in (("bounds", BOUNDS), ("jacobian", ("analytic", "fd")), ("solver", SOLVERS),
                               ("plate_filter", PLATE_FILTERS),
-                              ("between_keys", BETWEEN_KEYS), ("anchor_keys", ANCHOR_KEYS),
+                              ("between_keys", BETWEEN_KEYS), ("blend_by", BLEND_BY), ("anchor_keys", ANCHOR_KEYS),
                               ("weak_target", WEAK_TARGETS), ("smooth_target", SMOOTH_TARGETS),
                               ("smooth_scale", SMOOTH_SCALES)):
             value = getattr(self, name)

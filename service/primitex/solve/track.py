@@ -43,6 +43,12 @@ log = logging.getLogger("primitex.solve")
 
 MIN_VALID_FRACTION = 0.05  # of the texels the reference sees
 MIN_VALID_TEXELS = 64  # below this a level carries no usable signal
+# blend_by "cost": the mixes of a between-keys frame's forward (0) and backward (1) answers compared, with the
+# frame's place between the keys; only where the two differ by more than BLEND_GATE of some expression
+# control's range (elsewhere the place is kept: no evaluation); at the finest level up to BLEND_LEVEL
+BLEND_MIXES = (0.0, 0.5, 1.0)
+BLEND_GATE = 0.05
+BLEND_LEVEL = 512
 
 
 @cache
@@ -648,6 +654,48 @@ class ShotTracker:
             if self.progress:
                 self.progress(f, o.stats)
             yield f, o
+
+    def blend_by_cost(self, frames: Sequence[int], left: tuple[int, np.ndarray], right: tuple[int, np.ndarray],
+                      forward: Mapping[int, np.ndarray], backward: Mapping[int, np.ndarray],
+                      size: int | None = None) -> dict[int, tuple[float, dict[str, float]]]:
+        """Between two keys (settings.between_keys "blend", blend_by "cost"): for each frame the mix t of the
+        forward run's controls (0) and the backward run's (1) whose texture matches both keys' textures best at
+        the finest level up to BLEND_LEVEL (or `size`), among the frame's place between the keys and BLEND_MIXES.
+        A run that went astray (a control the other run, from the far key, does not raise) matches the keys
+        worse than the other. Frames whose two answers agree within BLEND_GATE keep their place (no costs).
+        Returns {frame: (t, {candidate: cost})}; the data's cost alone, no pulls."""
+        (a, ka), (b, kb) = left, right
+        ka, kb = np.asarray(ka, dtype=np.float64), np.asarray(kb, dtype=np.float64)
+        self._show(a, ka)
+        levels = self.levels_for(a, ka)
+        if size is None:
+            size = max([lv for lv in levels if lv <= BLEND_LEVEL] or levels[:1])
+        span = np.where(self.rig.upper > self.rig.lower, self.rig.upper - self.rig.lower, 1.0)
+        expression = ~self.rig.is_rigid()
+        saved, self.levels = self.levels, (size,)
+        plain = replace(self.settings, temporal_weight=0.0, default_weight=0.0, weak_weight=0.0, smooth_weight=0.0,
+                        pair_weight=0.0, rest_weight=0.0, robust_c=0.0)
+        try:
+            refs = []
+            for frame, theta in ((a, ka), (b, kb)):
+                self._show(frame, theta)
+                refs.append(self.references(theta)[size])
+            out: dict[int, tuple[float, dict[str, float]]] = {}
+            for f in frames:
+                place = (f - a) / (b - a)
+                fw, bw = np.asarray(forward[f], dtype=np.float64), np.asarray(backward[f], dtype=np.float64)
+                if not np.any(np.abs(fw - bw)[expression] > BLEND_GATE * span[expression]):
+                    out[f] = (place, {})
+                    continue
+                mixes = sorted({round(place, 6), *BLEND_MIXES})
+                self._show(f, (1 - place) * fw + place * bw)
+                solver = self._level_solver(size, refs, plain, None, None, None)
+                costs = {t: solver.evaluate((1 - t) * fw + t * bw, self.free, jacobian=False).cost for t in mixes}
+                best = min(mixes, key=lambda t: (costs[t], abs(t - place)))
+                out[f] = (best, {f"{t:g}": c for t, c in costs.items()})
+            return out
+        finally:
+            self.levels = saved
 
     def track(self, frames: list[int], keys: Mapping[int, np.ndarray], already: Mapping[int, np.ndarray] | None = None
               ) -> TrackResult:
