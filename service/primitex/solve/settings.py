@@ -60,7 +60,7 @@ class SolveSettings:
     # how "blend" mixes the two: by the frame's place between the keys ("place"), or by whichever mix of the two
     # (the place, 0, 1/4, 1/2, 3/4, 1) matches both keys' textures best at the finest level ("cost": where one
     # run went astray the other is taken; solve/track.py blend_by_cost)
-    blend_by: str = "cost"
+    blend_by: str = "place"
     # solve the head's rigid controls alone at the coarsest level before every level solves all controls: at
     # every frame (True), or only at a run's first frame, which has no motion to predict from ("first")
     pose_first: bool | str = "first"
