@@ -57,9 +57,10 @@ class SolveSettings:
     # frames between two keys: "blend" solves each from both keys (forward and backward) and blends the two by
     # the frame's place between them; "nearest" solves each once, from the nearer key (half the solves)
     between_keys: str = "blend"
-    # how "blend" mixes the two: by the frame's place between the keys ("place"), or by whichever mix of the two
-    # (the place, 0, 1/4, 1/2, 3/4, 1) matches both keys' textures best at the finest level ("cost": where one
-    # run went astray the other is taken; solve/track.py blend_by_cost)
+    # how "blend" mixes the two: by the frame's place between the keys ("place"), or, where the two differ, by
+    # whichever mix of them (the place, 0, 1/2, 1) matches both keys' textures best at the finest level up to
+    # 512² ("cost": where one run went astray the other is taken; solve/track.py blend_by_cost; opt-in: it
+    # cured one long shot and harmed another, docs/design-notes.md)
     blend_by: str = "place"
     # solve the head's rigid controls alone at the coarsest level before every level solves all controls: at
     # every frame (True), or only at a run's first frame, which has no motion to predict from ("first")
