@@ -224,7 +224,6 @@ def solve_levels_on_gpu(solvers: list[LevelSolver], theta: np.ndarray, free: np.
         return out
 
 
-
 def smooth_pull(h: np.ndarray, ref: float, weight: float, scale: str,
                 eig: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """The smooth pull's matrix (SolveSettings.smooth_scale) for the plate's information `h` over the expression
@@ -239,6 +238,7 @@ def smooth_pull(h: np.ndarray, ref: float, weight: float, scale: str,
         return weight * (evecs * np.clip(evals, 0.0, ref)) @ evecs.T
     own = np.minimum(np.diag(h), ref) if scale == "own" else np.full(len(h), ref)
     return np.diag(weight * own)
+
 
 class LevelSolver:
     """Solves one level: minimise the metric against the references over the free controls."""

@@ -29,7 +29,7 @@ from .backward_process import BackwardProcess, LevelMasks, TrackerRecipe, ViewRe
 from .backward_process import wanted as backward_wanted
 from .errors import TrackError
 from .footprint import resolvable_levels, texel_footprint_px
-from .level import LevelResult, LevelSolver, resolve_solver, solve_levels_on_gpu, uses_gpu
+from .level import MIN_SPAN, LevelResult, LevelSolver, resolve_solver, solve_levels_on_gpu, uses_gpu
 from .level_data import LevelData, rest_frame_vertex_normals
 from .metric import Reference
 from .prefilter import EPS as PLATE_EPS
@@ -670,7 +670,7 @@ class ShotTracker:
         levels = self.levels_for(a, ka)
         if size is None:
             size = max([lv for lv in levels if lv <= BLEND_LEVEL] or levels[:1])
-        span = np.where(self.rig.upper > self.rig.lower, self.rig.upper - self.rig.lower, 1.0)
+        span = np.maximum(self.rig.upper - self.rig.lower, MIN_SPAN)
         expression = ~self.rig.is_rigid()
         saved, self.levels = self.levels, (size,)
         plain = replace(self.settings, temporal_weight=0.0, default_weight=0.0, weak_weight=0.0, smooth_weight=0.0,
