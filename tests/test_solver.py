@@ -257,6 +257,38 @@ def test_two_keys_solve_both_ways_and_blend(shot, blend_by):
     assert acc["control_rmse"] < 0.05, acc
 
 
+@pytest.mark.parametrize("rest_mix", [0.0, 0.5])
+def test_controls_both_keys_rest_lean_to_the_lower_run(shot, rest_mix):
+    """A control both keys leave at its lower bound takes, between them, the lower of the forward and backward
+    runs' values plus rest_mix of the way to their mix by place (its error is one-sided at the bound); every
+    other control is mixed by place."""
+    frames = shot.frames
+    a, b, mid = frames[0], frames[-1], frames[1:-1]
+    rig = shot.rig
+    moving = np.ptp(np.stack([shot.truth[f] for f in frames]), axis=0) * ~rig.is_rigid()
+    c = int(np.argmax(moving))  # the expression control that moves most: keyed at rest, the runs disagree on it
+    ka, kb = shot.truth[a].copy(), shot.truth[b].copy()
+    ka[c] = kb[c] = rig.lower[c]
+    tr = tracker(shot, rest_mix=rest_mix)
+    try:
+        rest = tr.rested_by(ka, kb)
+        assert rest[c] and not rest[rig.is_rigid()].any()
+        np.testing.assert_array_equal(rest, (np.maximum(ka, kb) - rig.lower <= 1e-6) & ~rig.is_rigid())
+        res = tr.track(frames, {a: ka, b: kb})
+        tr.prepare_keys({a: ka, b: kb})
+        fwd = {f: o.theta for f, o in tr.iter_run(a, ka, mid, other_key=(b, kb))}
+        bwd = {f: o.theta for f, o in tr.iter_run(b, kb, mid[::-1], other_key=(a, ka))}
+    finally:
+        tr.release()
+    assert any(abs(fwd[f][c] - bwd[f][c]) > 1e-4 for f in mid)
+    for f in mid:
+        place = (f - a) / (b - a)
+        mix = (1 - place) * fwd[f] + place * bwd[f]
+        lower = np.minimum(fwd[f], bwd[f])
+        np.testing.assert_allclose(res.frames[f][rest], (lower + rest_mix * (mix - lower))[rest], atol=1e-9)
+        np.testing.assert_allclose(res.frames[f][~rest], mix[~rest], atol=1e-9)
+
+
 @pytest.mark.parametrize("astray", ["forward", "backward"])
 def test_blend_by_cost_leaves_out_the_run_that_went_astray(shot, astray):
     """blend_by "cost": where one run's answer has a control the plate does not show (the jaw opened 0.35 too
@@ -946,3 +978,9 @@ def test_a_control_near_its_rest_is_pulled_to_it(shot, start_ghost, rest_weight,
 def test_rest_settings_must_not_be_negative(name):
     with pytest.raises(ValueError, match=f"{name} must be 0"):
         SolveSettings(**{name: -0.5})
+
+
+@pytest.mark.parametrize("value", [-0.1, 1.5, float("nan")])
+def test_rest_mix_must_be_a_share(value):
+    with pytest.raises(ValueError, match="rest_mix must be a number from 0 to 1"):
+        SolveSettings(rest_mix=value)

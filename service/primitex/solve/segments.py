@@ -180,9 +180,14 @@ def solve_segment(tracker: ShotTracker, segment: Segment, keys: Mapping[int, np.
     if tracker.settings.blend_by == "cost":
         chosen = tracker.blend_by_cost(seg, (a, ka), (b, kb), {f: fwd[f].theta for f in seg},
                                        {f: bwd[f].theta for f in seg})
+    rest_mix = tracker.settings.rest_mix
+    rest = tracker.rested_by(ka, kb) if rest_mix < 1 else None
     for f in seg:
         alpha = (f - a) / (b - a) if chosen is None else chosen[f][0]
         theta = (1 - alpha) * fwd[f].theta + alpha * bwd[f].theta
+        if rest is not None:  # the controls both keys rest: part way from the lower run's value to the mix
+            lower = np.minimum(fwd[f].theta[rest], bwd[f].theta[rest])
+            theta[rest] = lower + rest_mix * (theta[rest] - lower)
         stats = dict(fwd[f].stats)
         stats["backward"] = bwd[f].stats
         stats["blend"] = alpha

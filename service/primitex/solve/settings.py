@@ -62,6 +62,11 @@ class SolveSettings:
     # 512² ("cost": where one run went astray the other is taken; solve/track.py blend_by_cost; opt-in: it
     # cured one long shot and harmed another, docs/design-notes.md)
     blend_by: str = "place"
+    # the expression controls both keys of a segment leave at their lower bound (at rest), between them: the share
+    # of the mix kept above the lower of the two runs' values (1: mixed like every other control; 0: the lower
+    # run's value). Such a control's error is one-sided at its bound, where the lower run is the better guess, and
+    # two-sided once it moves (a blink each run follows late), where the mix is: 0.5 gives the two even odds
+    rest_mix: float = 0.5
     # solve the head's rigid controls alone at the coarsest level before every level solves all controls: at
     # every frame (True), or only at a run's first frame, which has no motion to predict from ("first")
     pose_first: bool | str = "first"
@@ -161,6 +166,8 @@ class SolveSettings:
         for name in ("pair_weight", "rest_weight", "rest_band", "smooth_weight", "weak_weight"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be 0 (off) or positive, got {getattr(self, name)!r}")
+        if not 0 <= self.rest_mix <= 1:
+            raise ValueError(f"rest_mix must be a number from 0 to 1, got {self.rest_mix!r}")
         if not self.robust_c >= 0:
             raise ValueError(f"robust_c must be 0 (off) or positive, got {self.robust_c!r}")
         if isinstance(self.shading_normals, bool) or self.shading_normals not in range(MAX_SHADING_DEGREE + 1):

@@ -655,6 +655,13 @@ class ShotTracker:
                 self.progress(f, o.stats)
             yield f, o
 
+    def rested_by(self, *keys: np.ndarray) -> np.ndarray:
+        """The expression controls (a boolean mask over the rig's) that every one of `keys` leaves at its lower bound:
+        those a performance keyed at rest (settings.rest_mix)."""
+        rig = self.rig
+        at_rest = np.all(np.stack([np.asarray(k, dtype=np.float64) for k in keys]) - rig.lower <= 1e-6, axis=0)
+        return at_rest & ~rig.is_rigid()
+
     def blend_by_cost(self, frames: Sequence[int], left: tuple[int, np.ndarray], right: tuple[int, np.ndarray],
                       forward: Mapping[int, np.ndarray], backward: Mapping[int, np.ndarray],
                       size: int | None = None) -> dict[int, tuple[float, dict[str, float]]]:
