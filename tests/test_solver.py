@@ -984,3 +984,33 @@ def test_rest_settings_must_not_be_negative(name):
 def test_rest_mix_must_be_a_share(value):
     with pytest.raises(ValueError, match="rest_mix must be a number from 0 to 1"):
         SolveSettings(rest_mix=value)
+
+
+def test_grazing_texels_weigh_less(shot):
+    """grazing_cos: a texel whose normal is turned from its ray to the camera by more than acos(grazing_cos) weighs
+    its view cosine over grazing_cos, down to 0 at 90 deg; the texels seen nearer face-on keep their weight."""
+    f = shot.frames[1]
+    tr, refs = _frame_problem(shot, f, grazing_cos=0.3)
+    try:
+        size = tr.levels[-1]
+        solver = tr._level_solver(size, [refs[size]], tr.settings, None, None, None)
+        solver.evaluate(shot.truth[shot.frames[0]], tr.free, jacobian=False)
+        data, pr = solver.data, solver.projector
+        cos = data.view_cosines(pr.vertices, pr.camera.position)
+        # the same angle from each texel's flat triangle, through its centroid: the interpolated normals agree
+        tri = pr.vertices[shot.rig.faces[data.tri]]
+        flat = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        ray = pr.camera.position - tri.mean(axis=1)
+        flat_cos = np.einsum("nd,nd->n", flat, ray) / (np.linalg.norm(flat, axis=1) * np.linalg.norm(ray, axis=1))
+        assert np.corrcoef(cos, np.clip(flat_cos, 0, 1))[0, 1] > 0.95
+        assert 0 <= cos.min() and cos.max() <= 1 and (cos < 0.3).sum() > 20 and (cos >= 0.3).sum() > 1000
+        np.testing.assert_allclose(solver.weights, data.weights * np.minimum(cos / 0.3, 1.0))
+        assert np.all(solver.weights[cos >= 0.3] == data.weights[cos >= 0.3])
+    finally:
+        tr.release()
+
+
+@pytest.mark.parametrize("value", [-0.1, 1.0])
+def test_grazing_cos_must_be_a_cosine_below_one(value):
+    with pytest.raises(ValueError, match="grazing_cos must be a cosine"):
+        SolveSettings(grazing_cos=value)

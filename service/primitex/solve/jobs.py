@@ -54,6 +54,7 @@ _RANGES: dict[str, tuple[str, float, float, str]] = {
     "rest_weight": ("float", 0, math.inf, "a number >= 0 (0 = off)"),
     "rest_band": ("float", 0, 1, "a number from 0 to 1"),
     "rest_mix": ("float", 0, 1, "a number from 0 to 1"),
+    "grazing_cos": ("float", 0, 0.999, "a cosine from 0 (off) up to 0.999"),
     "predict": ("float", 0, 10, "a number from 0 to 10"),
     "min_texel_px": ("float", 0, 100, "a number from 0 (every level) to 100 (plate pixels)"),
     "fd_step": ("float", 1e-9, 1, "a number above 0, at most 1"),

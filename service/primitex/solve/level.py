@@ -176,7 +176,8 @@ def uses_gpu(settings: SolveSettings, n_cols: int) -> bool:
     fd Jacobians and relevance regions need the per-texel Jacobian on the host, so they reduce with numpy.
     """
     if (resolve_solver(settings) != "gpu" or settings.jacobian != "analytic" or settings.relevance
-            or settings.robust_c > 0 or settings.plate_filter == "log-shading" or settings.weak_weight > 0
+            or settings.robust_c > 0 or settings.grazing_cos > 0 or settings.plate_filter == "log-shading"
+            or settings.weak_weight > 0
             or settings.smooth_weight > 0 or settings.pair_weight > 0 or settings.rest_weight > 0):
         return False
     if GPU_HEALTH.reduction_failed and settings.solver == "auto":
@@ -300,12 +301,14 @@ class LevelSolver:
         rgb = samples[:, :3].astype(np.float64)
         valid = samples[:, 3] > VALID
         basis = self._shading_bases(theta) if s.plate_filter == "log-shading" else None
-        if not self.sigma:
-            self.sigma = [texture_sigmas(ref.rgb, rgb, ref.valid & valid & (self.data.weights > 0), self.data.weights,
+        if not self.sigma:  # the sigmas and the texel weights are fixed for the level's solve
+            if s.grazing_cos > 0:
+                self.weights = self.data.weights * self._facing(s.grazing_cos)
+            self.sigma = [texture_sigmas(ref.rgb, rgb, ref.valid & valid & (self.weights > 0), self.weights,
                                          basis_of(basis, i)) for i, ref in enumerate(self.references)]
-            if s.robust_c > 0:  # fixed for the level's solve, as the sigmas are
-                self.weights = self.data.weights * robust_weights(self.references, rgb, valid, self.data.weights,
-                                                                  self.sigma, s.robust_c)
+            if s.robust_c > 0:
+                self.weights = self.weights * robust_weights(self.references, rgb, valid, self.weights, self.sigma,
+                                                             s.robust_c)
         reg = NormalEquations.zeros(len(cols))
         self._regularise(reg, theta, cols)
         if analytic:
@@ -338,6 +341,12 @@ class LevelSolver:
             ne.jtr = full.jtr + reg.jtr
 
         return Evaluation(total, finish_fd, lambda: self.nfev == generation)
+
+    def _facing(self, grazing_cos: float) -> np.ndarray:
+        """Per texel 1, or less where the mesh as last sampled is seen at a grazing angle (settings.grazing_cos):
+        the view cosine over grazing_cos, at most 1."""
+        cos = self.data.view_cosines(self.projector.vertices, self.projector.camera.position)
+        return np.minimum(cos / grazing_cos, 1.0)
 
     def _known_grams(self, basis: Basis) -> list[tuple[np.ndarray, np.ndarray] | None] | None:
         """Per reference its basis's Gram under its own texel weights (metric.weighted_gram), made once a level:

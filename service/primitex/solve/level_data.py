@@ -113,6 +113,14 @@ class LevelData:
         normals = self._interp @ vertex_normals
         return normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
 
+    def view_cosines(self, vertices: np.ndarray, eye: np.ndarray) -> np.ndarray:
+        """Per texel the cosine between its normal on the posed mesh `vertices` (V, 3, world) and its ray to the
+        camera centre `eye` (3,): 1 face-on, 0 at grazing (and for texels turned away)."""
+        normals = self.texel_normals(self.rig.vertex_normals(vertices))
+        to = np.asarray(eye, dtype=np.float64)[None, :] - self._interp @ vertices
+        cos = np.einsum("nd,nd->n", normals, to) / np.maximum(np.linalg.norm(to, axis=1), 1e-12)
+        return np.clip(cos, 0.0, 1.0)
+
     def gpu_lm(self, projector: Projector) -> GpuLevelLM:
         """This level's LM loop on the GPU (made on first use)."""
         if self._lm is None:

@@ -131,6 +131,11 @@ class SolveSettings:
     # lip, occluders) pull less. 0 = off: it helps some shots and hurts others (docs/accuracy.md). The numpy
     # paths only (the gpu path falls back to cpu).
     robust_c: float = 0.0
+    # texels seen at a grazing angle weigh less: where the cosine between a texel's normal and its ray to the
+    # camera is below grazing_cos, its weight falls linearly to 0 at 90 deg (each view's own, set at a level's first
+    # evaluation from its starting pose). Such a texel samples the plate over a long smear that changes fast as
+    # the head turns, and it is about to leave the valid set. 0 = off. The numpy paths only
+    grazing_cos: float = 0.0
     filter_sigma_px: float = 8.0
     # LM stops when a step's actual and predicted reductions are both below ftol x the cost (MINPACK's test, on
     # accepted and rejected steps)
@@ -168,6 +173,8 @@ class SolveSettings:
                 raise ValueError(f"{name} must be 0 (off) or positive, got {getattr(self, name)!r}")
         if not 0 <= self.rest_mix <= 1:
             raise ValueError(f"rest_mix must be a number from 0 to 1, got {self.rest_mix!r}")
+        if not 0 <= self.grazing_cos < 1:
+            raise ValueError(f"grazing_cos must be a cosine from 0 (off) up to 1, got {self.grazing_cos!r}")
         if not self.robust_c >= 0:
             raise ValueError(f"robust_c must be 0 (off) or positive, got {self.robust_c!r}")
         if isinstance(self.shading_normals, bool) or self.shading_normals not in range(MAX_SHADING_DEGREE + 1):
