@@ -134,8 +134,9 @@ class SolveSettings:
     # texels seen at a grazing angle weigh less: where the cosine between a texel's normal and its ray to the
     # camera is below grazing_cos, its weight falls linearly to 0 at 90 deg (each view's own, set at a level's first
     # evaluation from its starting pose). Such a texel samples the plate over a long smear that changes fast as
-    # the head turns, and it is about to leave the valid set. 0 = off. The numpy paths only
-    grazing_cos: float = 0.0
+    # the head turns, and it is about to leave the valid set. 0 = off (0.3, 72.5 deg, the default since
+    # 2026-12-24). The numpy paths only
+    grazing_cos: float = 0.3
     filter_sigma_px: float = 8.0
     # LM stops when a step's actual and predicted reductions are both below ftol x the cost (MINPACK's test, on
     # accepted and rejected steps)
