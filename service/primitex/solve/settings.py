@@ -175,7 +175,7 @@ class SolveSettings:
         if not 0 <= self.rest_mix <= 1:
             raise ValueError(f"rest_mix must be a number from 0 to 1, got {self.rest_mix!r}")
         if not 0 <= self.grazing_cos < 1:
-            raise ValueError(f"grazing_cos must be a cosine from 0 (off) up to 1, got {self.grazing_cos!r}")
+            raise ValueError(f"grazing_cos must be a cosine from 0 (off) to below 1, got {self.grazing_cos!r}")
         if not self.robust_c >= 0:
             raise ValueError(f"robust_c must be 0 (off) or positive, got {self.robust_c!r}")
         if isinstance(self.shading_normals, bool) or self.shading_normals not in range(MAX_SHADING_DEGREE + 1):
