@@ -162,8 +162,10 @@ def test_projected_bounds_hold_controls_at_zero_in_one_lm_run(shot):
     rig = shot.rig
     results = {}
     for bounds in ("projected", "active-set"):
-        # the bounds alone: no pull to rest (it would hold the controls this test starts at 0)
-        tr, refs = _frame_problem(shot, f, bounds=bounds, max_nfev=8, rest_weight=0.0, pair_weight=0.0)
+        # the bounds alone: no pull to rest (it would hold the controls this test starts at 0), and every texel at
+        # full weight (the frame whose data pushes controls below their bounds)
+        tr, refs = _frame_problem(shot, f, bounds=bounds, max_nfev=8, rest_weight=0.0, pair_weight=0.0,
+                                  grazing_cos=0.0)
         start = np.where(rig.is_rigid(), shot.truth[f], 0.0)
         solver = LevelSolver(rig, tr.projector, tr._level(256), [refs[256]], tr.settings)
         results[bounds] = solver.solve(start, tr.free)
