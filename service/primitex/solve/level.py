@@ -225,6 +225,12 @@ def solve_levels_on_gpu(solvers: list[LevelSolver], theta: np.ndarray, free: np.
         return out
 
 
+def keyed_at_rest(keys: np.ndarray, lower: np.ndarray) -> np.ndarray:
+    """Per control whether every key (rows of `keys`, K x P) leaves it at its `lower` bound: the controls a
+    performance keys at rest (the rest pull, and the between-keys rest mix)."""
+    return np.all(np.asarray(keys, dtype=np.float64) - lower <= 1e-6, axis=0)
+
+
 def smooth_pull(h: np.ndarray, ref: float, weight: float, scale: str,
                 eig: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """The smooth pull's matrix (SolveSettings.smooth_scale) for the plate's information `h` over the expression
@@ -563,7 +569,7 @@ class LevelSolver:
         near = np.zeros(len(cols), bool)
         near[blend] = up[blend] < s.rest_band * span[blend]
         if self.keys is not None:
-            near &= np.all(self.keys[:, cols] - lo <= 1e-6, axis=0)
+            near &= keyed_at_rest(self.keys[:, cols], lo)
         if not near.any():
             return
         diag = np.where(near, s.rest_weight * own / span**2, 0.0)

@@ -29,7 +29,7 @@ from .backward_process import BackwardProcess, LevelMasks, TrackerRecipe, ViewRe
 from .backward_process import wanted as backward_wanted
 from .errors import TrackError
 from .footprint import resolvable_levels, texel_footprint_px
-from .level import MIN_SPAN, LevelResult, LevelSolver, resolve_solver, solve_levels_on_gpu, uses_gpu
+from .level import MIN_SPAN, LevelResult, LevelSolver, keyed_at_rest, resolve_solver, solve_levels_on_gpu, uses_gpu
 from .level_data import LevelData, rest_frame_vertex_normals
 from .metric import Reference
 from .prefilter import EPS as PLATE_EPS
@@ -658,9 +658,7 @@ class ShotTracker:
     def rested_by(self, *keys: np.ndarray) -> np.ndarray:
         """The expression controls (a boolean mask over the rig's) that every one of `keys` leaves at its lower bound:
         those a performance keyed at rest (settings.rest_mix)."""
-        rig = self.rig
-        at_rest = np.all(np.stack([np.asarray(k, dtype=np.float64) for k in keys]) - rig.lower <= 1e-6, axis=0)
-        return at_rest & ~rig.is_rigid()
+        return keyed_at_rest(np.stack(keys), self.rig.lower) & ~self.rig.is_rigid()
 
     def blend_by_cost(self, frames: Sequence[int], left: tuple[int, np.ndarray], right: tuple[int, np.ndarray],
                       forward: Mapping[int, np.ndarray], backward: Mapping[int, np.ndarray],
