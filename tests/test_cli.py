@@ -424,6 +424,7 @@ BAD_TRACK = {
         ["m.json", "M_Nope"]),
     "bad --jacobian": (lambda s, d: {"extra": ["--jacobian", "magic"]}, ["--jacobian", "magic"]),
     "negative --robust": (lambda s, d: {"extra": ["--robust", "-1"]}, ["--robust", "-1"]),
+    "negative --robust-from": (lambda s, d: {"extra": ["--robust-from", "-1"]}, ["--robust-from", "-1"]),
 }
 
 
@@ -503,7 +504,7 @@ def test_track_robust_weights(shot, tracked, tmp_path) -> None:
     assert rc0 == 0
     out = tmp_path / "robust.json"
     frames = f"{shot.frames[0]}-{shot.frames[2]}"
-    rc, _, se = run(track_argv(shot, out, "--robust", "0.5", "--no-progress", frames=frames))
+    rc, _, se = run(track_argv(shot, out, "--robust", "0.5", "--robust-from", "0", "--no-progress", frames=frames))
     assert rc == 0, se
     rig = shot.rig
     doc, plain = json.loads(out.read_text()), json.loads(base.read_text())

@@ -488,11 +488,11 @@ def test_robust_weights_are_cauchy_in_the_residual():
 
 def test_robust_weights_keep_an_occluder_from_dragging_the_solve(shot):
     """A patch of the plate that no motion explains (an occluder over part of the face): with robust weights
-    the frame's solve stays closer to the truth than without."""
+    the frame's solve stays closer to the truth than without. With robust_from above every level they are off."""
     f0, f = shot.frames[1], shot.frames[2]
     errors = {}
-    for c in (0.0, 0.5):
-        tr = tracker(shot, robust_c=c)
+    for c, start_size in ((0.0, 0), (0.5, 0), (0.5, 2 * max(LEVELS))):
+        tr = tracker(shot, robust_c=c, robust_from=start_size)
         tr._show(f0, shot.truth[f0])
         refs = tr.references(shot.truth[f0])
         plate = tr.filtered_plate(f, shot.truth[f0]).copy()
@@ -504,8 +504,9 @@ def test_robust_weights_keep_an_occluder_from_dragging_the_solve(shot):
         start = shot.truth[f0] + 0.5 * (shot.truth[f0] - shot.truth[shot.frames[0]])
         out = tr.solve_frame(f, np.clip(start, shot.rig.lower, shot.rig.upper), refs, None, shot.truth[f0])
         blend = ~shot.rig.is_rigid()
-        errors[c] = float(np.sqrt(np.mean((out.theta - shot.truth[f])[blend] ** 2)))
-    assert errors[0.5] < errors[0.0], errors
+        errors[c, start_size] = float(np.sqrt(np.mean((out.theta - shot.truth[f])[blend] ** 2)))
+    assert errors[0.5, 0] < errors[0.0, 0], errors
+    assert errors[0.5, 2 * max(LEVELS)] == errors[0.0, 0], errors
 
 
 def test_shading_basis_removes_smooth_shading_and_its_jacobian_sums_are_exact():
@@ -1016,3 +1017,9 @@ def test_grazing_texels_weigh_less(shot):
 def test_grazing_cos_must_be_a_cosine_below_one(value):
     with pytest.raises(ValueError, match="grazing_cos must be a cosine"):
         SolveSettings(grazing_cos=value)
+
+
+@pytest.mark.parametrize("value", [-1, 1.5, True])
+def test_robust_from_must_be_a_texture_size(value):
+    with pytest.raises(ValueError, match="robust_from must be 0"):
+        SolveSettings(robust_from=value)

@@ -74,6 +74,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--robust", type=float, metavar="C",
                     help="robust texel weights 1/sqrt(1 + r^2/C^2) (off by default; 0.5 for lit rigs whose shading "
                     "changes on moving lips: docs/accuracy.md)")
+    parser.add_argument("--robust-from", type=int, metavar="SIZE",
+                    help="apply --robust from this texture size up (default 512: the coarsest level, where a moved "
+                    "head's pose is found, solves unweighted); 0: every level")
     parser.add_argument("--plate-colorspace", help="convert plates from this colourspace to linear (OCIO name)")
     parser.add_argument("--plate-layer", metavar="NAME", help="read the plates' layer NAME of multi-layer EXRs "
                     "(diffuse for diffuse.R, diffuse.G, diffuse.B); needed when a plate has no plain R, G, B")
@@ -114,7 +117,8 @@ def run(args: argparse.Namespace) -> int:
         out=Path(args.out), levels=parse_levels(args.levels) if args.levels is not None else None,
         mask=Path(args.mask) if args.mask else None,
         lock=tuple(n.strip() for n in (args.lock or "").split(",") if n.strip()),
-        jacobian=args.jacobian, solver=args.solver, robust=args.robust, colorspace=args.plate_colorspace,
+        jacobian=args.jacobian, solver=args.solver, robust=args.robust, robust_from=args.robust_from,
+        colorspace=args.plate_colorspace,
         layer=args.plate_layer, rig_primitives=args.rig_primitives, rig_untracked=args.rig_untracked,
         progress=not args.no_progress, refine_keys=args.refine_keys, refine_frames=args.refine_frames,
         views=[(Path(c), pl) for c, pl in zip(cameras[1:], plates[1:], strict=True)], view_weights=weights,
@@ -142,6 +146,7 @@ class TrackRequest:
     jacobian: str | None = None
     solver: str | None = None
     robust: float | None = None
+    robust_from: int | None = None
     colorspace: str | None = None
     layer: str | None = None
     rig_primitives: list[str] | None = None
@@ -357,6 +362,10 @@ def _settings(req: TrackRequest) -> SolveSettings:
         if not req.robust >= 0:
             raise CLIError(f"--robust {req.robust!r}: use 0 (off) or a positive scale, e.g. 0.5")
         settings = replace(settings, robust_c=float(req.robust))
+    if req.robust_from is not None:
+        if req.robust_from < 0:
+            raise CLIError(f"--robust-from {req.robust_from!r}: use 0 (every level) or a texture size, e.g. 512")
+        settings = replace(settings, robust_from=int(req.robust_from))
     if req.refine_keys:
         settings = replace(settings, refine_keys=True)
     n = req.refine_frames

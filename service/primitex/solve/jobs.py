@@ -41,6 +41,7 @@ _RANGES: dict[str, tuple[str, float, float, str]] = {
     "refine_frames": ("int", 0, MAX_REFINE_FRAMES, f"an integer from 0 to {MAX_REFINE_FRAMES} (with refine_keys true)"),
     "seed": ("int", 0, _INT_MAX, "a non-negative integer"),
     "full_texels_from": ("int", 0, _LEVEL_MAX, f"0 (off) or a texture size up to {_LEVEL_MAX}"),
+    "robust_from": ("int", 0, _LEVEL_MAX, f"0 (every level) or a texture size up to {_LEVEL_MAX}"),
     "hidden_cost": ("float", 0, math.inf, "a number >= 0"),
     "temporal_weight": ("float", 0, math.inf, "a number >= 0"),
     "default_weight": ("float", 0, math.inf, "a number >= 0"),

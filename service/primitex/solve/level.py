@@ -312,7 +312,7 @@ class LevelSolver:
                 self.weights = self.data.weights * self._facing(s.grazing_cos)
             self.sigma = [texture_sigmas(ref.rgb, rgb, ref.valid & valid & (self.weights > 0), self.weights,
                                          basis_of(basis, i)) for i, ref in enumerate(self.references)]
-            if s.robust_c > 0:
+            if s.robust_c > 0 and self.data.size >= s.robust_from:
                 self.weights = self.weights * robust_weights(self.references, rgb, valid, self.weights, self.sigma,
                                                              s.robust_c)
         reg = NormalEquations.zeros(len(cols))

@@ -131,6 +131,10 @@ class SolveSettings:
     # lip, occluders) pull less. 0 = off: it helps some shots and hurts others (docs/accuracy.md). The numpy
     # paths only (the gpu path falls back to cpu).
     robust_c: float = 0.0
+    # robust weights apply from this texture size up (0: every level). The coarsest level is where a moved head's
+    # pose is found, and there its large starting residuals are motion, not shading: weighting them down loses
+    # the head (docs/accuracy.md, "Seeds the work never looked at")
+    robust_from: int = 512
     # texels seen at a grazing angle weigh less: where the cosine between a texel's normal and its ray to the
     # camera is below grazing_cos, its weight falls linearly to 0 at 90 deg (each view's own, set at a level's first
     # evaluation from its starting pose). Such a texel samples the plate over a long smear that changes fast as
@@ -181,6 +185,8 @@ class SolveSettings:
         if isinstance(self.shading_normals, bool) or self.shading_normals not in range(MAX_SHADING_DEGREE + 1):
             raise ValueError(f"shading_normals must be 0 (off) or a degree from 1 to {MAX_SHADING_DEGREE}, got "
                              f"{self.shading_normals!r}")
+        if isinstance(self.robust_from, bool) or not isinstance(self.robust_from, int) or self.robust_from < 0:
+            raise ValueError(f"robust_from must be 0 (every level) or a texture size, got {self.robust_from!r}")
         if isinstance(self.full_texels_from, bool) or not isinstance(self.full_texels_from, int) \
                 or self.full_texels_from < 0:
             raise ValueError(f"full_texels_from must be 0 (off) or a texture size, got {self.full_texels_from!r}")
