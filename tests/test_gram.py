@@ -31,7 +31,7 @@ def shot(tmp_path_factory, gl_ctx):
 # the metric the GPU's reductions and LM implement: the plate's log high-pass and diagonal priors (the
 # "log-shading" basis and the weak-direction prior are numpy's alone: solve/level.py, uses_gpu)
 GPU_METRIC = {"plate_filter": "log-highpass", "weak_weight": 0.0, "smooth_weight": 0.0, "pair_weight": 0.0,
-              "rest_weight": 0.0, "grazing_cos": 0.0}
+              "rest_weight": 0.0, "grazing_cos": 0.0, "robust_c": 0.0}
 
 
 def _settings(**kw) -> SolveSettings:
@@ -143,6 +143,7 @@ def test_paths_that_need_the_host_jacobian_fall_back_to_numpy():
     assert not uses_gpu(replace(s, smooth_weight=0.15), 20)  # the smooth pull's median is the host's
     assert not uses_gpu(replace(s, pair_weight=0.3), 20) and not uses_gpu(replace(s, rest_weight=0.3), 20)
     assert not uses_gpu(replace(s, grazing_cos=0.3), 20)  # the texel weights are made on the host
+    assert not uses_gpu(replace(s, robust_c=1.0), 20)  # so are the robust weights
     assert not uses_gpu(s, 200)  # more controls than gram.comp holds
     assert not uses_own_lm(replace(s, bounds="trf")) and not uses_own_lm(replace(s, solver="scipy"))
     with pytest.raises(ValueError, match="solver"):

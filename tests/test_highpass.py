@@ -79,7 +79,8 @@ def test_gpu_path_tracks_with_the_gpu_filter_as_the_cpu_path_does_with_numpys(sh
     for solver in ("gpu", "cpu"):
         settings = SolveSettings(levels=(64, 128), max_texels=6000, max_nfev=12, ftol=1e-4, xtol=1e-4, solver=solver,
                                  plate_filter="log-highpass", weak_weight=0.0, smooth_weight=0.0,
-                                 pair_weight=0.0, rest_weight=0.0, grazing_cos=0.0)
+                                 pair_weight=0.0, rest_weight=0.0, grazing_cos=0.0,
+                                 robust_c=0.0)
         tr = ShotTracker(shot.rig, shot.camera_true, PlateSequence(shot.plate_pattern, frames), settings)
         out[solver] = tr.track(frames, {frames[0]: shot.truth[frames[0]]})
         assert (tr._highpass is not None) == (solver == "gpu")

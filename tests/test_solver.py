@@ -1023,3 +1023,41 @@ def test_grazing_cos_must_be_a_cosine_below_one(value):
 def test_robust_from_must_be_a_texture_size(value):
     with pytest.raises(ValueError, match="robust_from must be 0"):
         SolveSettings(robust_from=value)
+
+
+def test_robust_weights_come_from_the_residual_at_robust_at(shot):
+    """set_robust_at(t2): a level solved from t1 takes its robust weights from the plate sampled with the mesh at
+    t2 (and its sigmas from t1), then evaluates at t1 again; without it the weights come from t1 itself."""
+    from primitex.solve.level import VALID, robust_weights
+
+    f = shot.frames[2]
+    tr, refs = _frame_problem(shot, f, robust_c=1.0, robust_from=0, grazing_cos=0.0)
+    try:
+        size = tr.levels[-1]
+        t1, t2 = shot.truth[shot.frames[0]], shot.truth[f]
+        at = tr._level_solver(size, [refs[size]], tr.settings, None, None, None)
+        at.set_robust_at(t2)
+        first = at.evaluate(t1, tr.free).complete()  # the Jacobian sums from t1's samples, not t2's
+        # (copies: a sample is the texel set's buffer, which the next one overwrites)
+        s1, s2 = at.sample(t1, gradient=False).copy(), at.sample(t2, gradient=False).copy()
+        valid1 = s1[:, 3] > VALID
+        expected = at.data.weights * robust_weights(at.references, s2[:, :3].astype(np.float64),
+                                                    (s2[:, 3] > VALID) & valid1, at.data.weights, at.sigma, 1.0)
+        np.testing.assert_allclose(at.weights, expected)
+        plain = tr._level_solver(size, [refs[size]], tr.settings, None, None, None)
+        plain_cost = plain.evaluate(t1, tr.free, jacobian=False).ne.cost
+        np.testing.assert_allclose(plain.weights, at.data.weights * robust_weights(
+            plain.references, s1[:, :3].astype(np.float64), valid1, at.data.weights, plain.sigma, 1.0))
+        assert not np.allclose(at.weights, plain.weights)
+        # the cost and the sums are t1's under the weights from t2: the same as a second evaluation at t1
+        again = at.evaluate(t1, tr.free).complete()
+        assert again.cost == pytest.approx(first.cost) and first.cost != pytest.approx(plain_cost)
+        np.testing.assert_allclose(first.jtj, again.jtj, rtol=1e-9)
+        np.testing.assert_allclose(first.jtr, again.jtr, rtol=1e-9, atol=1e-12)
+    finally:
+        tr.release()
+
+
+def test_robust_at_must_be_a_known_place():
+    with pytest.raises(ValueError, match="robust_at must be one of prediction, start"):
+        SolveSettings(robust_at="key")

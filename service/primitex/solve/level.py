@@ -267,6 +267,8 @@ class LevelSolver:
         # weak-direction prior, each (cols, R in theta units, target); cost (theta - target)^T R (theta - target)
         self._pulls: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
         self.span = np.maximum(rig.upper - rig.lower, MIN_SPAN)
+        # where the robust weights' residual is taken (settings.robust_at; set_robust_at); None: the level's start
+        self.robust_at: np.ndarray | None = None
         self.weights = data.weights  # the texel weights of the cost: the mask's, times the robust weights if on
         self.sigma: list[np.ndarray] = []
         self.nfev = 0
@@ -280,6 +282,10 @@ class LevelSolver:
         self._bases: list[np.ndarray] | None = None  # per reference, with shading_normals (_shading_bases)
         self._grams: list[tuple[np.ndarray, np.ndarray] | None] | None = None  # per reference (_known_grams)
         self.pass_timings: dict[str, float] | None = None  # set (benchmarks): seconds per pass of the GPU's LM loop
+
+    def set_robust_at(self, theta: np.ndarray | None) -> None:
+        """Take the robust weights' residual at `theta` instead of the level's start (settings.robust_at)."""
+        self.robust_at = None if theta is None else np.asarray(theta, dtype=np.float64).copy()
 
     # ---- evaluation -------------------------------------------------------------------------------
     def sample(self, theta: np.ndarray, gradient: bool) -> np.ndarray:
@@ -313,8 +319,14 @@ class LevelSolver:
             self.sigma = [texture_sigmas(ref.rgb, rgb, ref.valid & valid & (self.weights > 0), self.weights,
                                          basis_of(basis, i)) for i, ref in enumerate(self.references)]
             if s.robust_c > 0 and self.data.size >= s.robust_from:
-                self.weights = self.weights * robust_weights(self.references, rgb, valid, self.weights, self.sigma,
-                                                             s.robust_c)
+                at_rgb, at_valid = rgb, valid
+                if self.robust_at is not None and not np.array_equal(self.robust_at, theta):
+                    samples = samples.copy()  # the texel set's buffer, which the next sample overwrites
+                    at = self.sample(self.robust_at, gradient=False)
+                    at_rgb, at_valid = at[:, :3].astype(np.float64), (at[:, 3] > VALID) & valid
+                    self.projector.update(theta)  # the level's own pose again (texel_dx reads the projector's)
+                self.weights = self.weights * robust_weights(self.references, at_rgb, at_valid, self.weights,
+                                                             self.sigma, s.robust_c)
         reg = NormalEquations.zeros(len(cols))
         self._regularise(reg, theta, cols)
         if analytic:

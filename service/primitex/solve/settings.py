@@ -18,6 +18,7 @@ ANCHOR_KEYS = ("near", "both")
 WEAK_TARGETS = ("key", "previous")
 SMOOTH_TARGETS = ("previous", "predicted")
 SMOOTH_SCALES = ("median", "own", "directions")
+ROBUST_AT = ("prediction", "start")
 MAX_SHADING_DEGREE = 4  # shading_normals: the highest degree of the normals' polynomials
 MAX_REFINE_FRAMES = 50  # refine_frames: at most this many frames next to each key
 
@@ -126,15 +127,19 @@ class SolveSettings:
     # that rolls turns its normals to the light; the higher degrees follow an attached shadow's edge) is not read
     # as motion. 0 = off. The numpy paths only.
     shading_normals: int = 4
-    # robust weights (opt-in): each level's texels weighted by 1/sqrt(1 + r^2/c^2), r their residual where the
-    # level's solve starts (normalised units), so texels no motion explains (shading that changes on a moving
-    # lip, occluders) pull less. 0 = off: it helps some shots and hurts others (docs/accuracy.md). The numpy
-    # paths only (the gpu path falls back to cpu).
-    robust_c: float = 0.0
+    # robust weights: each level's texels weighted by 1/sqrt(1 + r^2/c^2), r their residual where the level's
+    # solve starts (normalised units), so texels no motion explains (shading that changes on a moving lip,
+    # occluders) pull less; from robust_from up. 0 = off (1.0 the default since 2026-12-24, docs/accuracy.md).
+    # The numpy paths only (the gpu path falls back to cpu).
+    robust_c: float = 1.0
     # robust weights apply from this texture size up (0: every level). The coarsest level is where a moved head's
     # pose is found, and there its large starting residuals are motion, not shading: weighting them down loses
     # the head (docs/accuracy.md, "Seeds the work never looked at")
     robust_from: int = 512
+    # where the robust weights' residual is taken: "prediction", at the level's starting head pose with the
+    # frame's predicted expressions (the coarser levels' expression changes not yet in it, so a bias they took
+    # from the lips' shading is still seen as one); "start", at the level's starting controls
+    robust_at: str = "prediction"
     # texels seen at a grazing angle weigh less: where the cosine between a texel's normal and its ray to the
     # camera is below grazing_cos, its weight falls linearly to 0 at 90 deg (each view's own, set at a level's first
     # evaluation from its starting pose). Such a texel samples the plate over a long smear that changes fast as
@@ -167,7 +172,7 @@ class SolveSettings:
                               ("plate_filter", PLATE_FILTERS),
                               ("between_keys", BETWEEN_KEYS), ("blend_by", BLEND_BY), ("anchor_keys", ANCHOR_KEYS),
                               ("weak_target", WEAK_TARGETS), ("smooth_target", SMOOTH_TARGETS),
-                              ("smooth_scale", SMOOTH_SCALES)):
+                              ("smooth_scale", SMOOTH_SCALES), ("robust_at", ROBUST_AT)):
             value = getattr(self, name)
             if value not in allowed:
                 raise ValueError(f"{name} must be one of {', '.join(allowed)}, got {value!r}")

@@ -123,6 +123,12 @@ class ViewsLevelSolver(LevelSolver):
             refs = [replace(r.views[i], weight=r.weight * weight) for r in references]
             self.parts.append(_ViewPart(rig, pr, data, refs, settings))
 
+    def set_robust_at(self, theta: np.ndarray | None) -> None:
+        """Every view's robust weights from its residual at `theta`."""
+        super().set_robust_at(theta)
+        for part in self.parts:
+            part.set_robust_at(theta)
+
     def evaluate(self, theta: np.ndarray, cols: np.ndarray, jacobian: bool = True) -> Evaluation:
         """The views' evaluations at theta summed, the regularisation added once; the Jacobian sums of each
         view are made when `complete()` asks for them (before the next evaluation)."""
