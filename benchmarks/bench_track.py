@@ -73,7 +73,7 @@ def bench_rig(name: str, rig_arg: Any, args: argparse.Namespace, root: Path) -> 
         ("default", base, frames, False, False),
         ("default, key set through the camera", base, frames, False, True),
         ("default, true camera", base, frames, True, False),
-        ("robust weights 0.5, key set through the camera", replace(base, robust_c=0.5), frames, False, True),
+        ("robust weights off, key set through the camera", replace(base, robust_c=0.0), frames, False, True),
         ("paper metric (no filter, no anchor, no shrinkage)",
          replace(base, plate_filter="none", anchor_weight=0.0, hidden_cost=0.0), frames, False, False),
         (f"analytic J, first {args.fd_frames} frames", base, fd_frames, False, False),

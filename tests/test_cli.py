@@ -499,7 +499,8 @@ def test_demo_quick_prints_the_table_and_writes_its_folder(gl_ctx, tmp_path) -> 
 
 
 def test_track_robust_weights(shot, tracked, tmp_path) -> None:
-    """--robust C solves with robust texel weights: close to the plain solve on a clean shot, and different."""
+    """--robust C --robust-from 0 solves with robust texel weights at every level: different from the default
+    (whose weights start at 512², above this shot's levels), near it on a clean shot, and as accurate."""
     base, rc0, _, _ = tracked
     assert rc0 == 0
     out = tmp_path / "robust.json"
@@ -510,7 +511,7 @@ def test_track_robust_weights(shot, tracked, tmp_path) -> None:
     doc, plain = json.loads(out.read_text()), json.loads(base.read_text())
     for f in shot.frames[1:3]:
         a, b = rig.params_from_dict(doc["frames"][str(f)]), rig.params_from_dict(plain["frames"][str(f)])
-        assert 0 < np.abs(a - b)[~rig.is_rigid()].max() < 0.1
+        assert 0 < np.abs(a - b)[~rig.is_rigid()].max() < 0.15
         assert np.sqrt(np.mean((a - shot.truth[f])[~rig.is_rigid()] ** 2)) < 0.1
 
 
