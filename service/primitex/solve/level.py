@@ -324,7 +324,7 @@ class LevelSolver:
                     samples = samples.copy()  # the texel set's buffer, which the next sample overwrites
                     at = self.sample(self.robust_at, gradient=False)
                     at_rgb, at_valid = at[:, :3].astype(np.float64), (at[:, 3] > VALID) & valid
-                    self.projector.update(theta)  # the level's own pose again (texel_dx reads the projector's)
+                    self.projector.update(theta)  # the mesh at theta again, as after any evaluation at theta
                 self.weights = self.weights * robust_weights(self.references, at_rgb, at_valid, self.weights,
                                                              self.sigma, s.robust_c)
         reg = NormalEquations.zeros(len(cols))

@@ -127,9 +127,9 @@ class SolveSettings:
     # that rolls turns its normals to the light; the higher degrees follow an attached shadow's edge) is not read
     # as motion. 0 = off. The numpy paths only.
     shading_normals: int = 4
-    # robust weights: each level's texels weighted by 1/sqrt(1 + r^2/c^2), r their residual where the level's
-    # solve starts (normalised units), so texels no motion explains (shading that changes on a moving lip,
-    # occluders) pull less; from robust_from up. 0 = off (1.0 the default since 2026-12-24, docs/accuracy.md).
+    # robust weights: each level's texels weighted by 1/sqrt(1 + r^2/c^2), r their residual (normalised units)
+    # at robust_at, fixed for the level's solve, so texels no motion explains (shading that changes on a moving
+    # lip, occluders) pull less; from robust_from up. 0 = off (1.0 the default since 2026-12-24, docs/accuracy.md).
     # The numpy paths only (the gpu path falls back to cpu).
     robust_c: float = 1.0
     # robust weights apply from this texture size up (0: every level). The coarsest level is where a moved head's
