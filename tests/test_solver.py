@@ -1025,13 +1025,15 @@ def test_robust_from_must_be_a_texture_size(value):
         SolveSettings(robust_from=value)
 
 
-def test_robust_weights_come_from_the_residual_at_robust_at(shot):
+@pytest.mark.parametrize("where", ["prediction", "both"])
+def test_robust_weights_come_from_the_residual_at_robust_at(shot, where):
     """set_robust_at(t2): a level solved from t1 takes its robust weights from the plate sampled with the mesh at
-    t2 (and its sigmas from t1), then evaluates at t1 again; without it the weights come from t1 itself."""
+    t2 (and its sigmas from t1; robust_at "both": the less of those and t1's own), then evaluates at t1 again;
+    without it the weights come from t1 itself."""
     from primitex.solve.level import VALID, robust_weights
 
     f = shot.frames[2]
-    tr, refs = _frame_problem(shot, f, robust_c=1.0, robust_from=0, grazing_cos=0.0)
+    tr, refs = _frame_problem(shot, f, robust_c=1.0, robust_from=0, grazing_cos=0.0, robust_at=where)
     try:
         size = tr.levels[-1]
         t1, t2 = shot.truth[shot.frames[0]], shot.truth[f]
@@ -1041,9 +1043,14 @@ def test_robust_weights_come_from_the_residual_at_robust_at(shot):
         # (copies: a sample is the texel set's buffer, which the next one overwrites)
         s1, s2 = at.sample(t1, gradient=False).copy(), at.sample(t2, gradient=False).copy()
         valid1 = s1[:, 3] > VALID
-        expected = at.data.weights * robust_weights(at.references, s2[:, :3].astype(np.float64),
-                                                    (s2[:, 3] > VALID) & valid1, at.data.weights, at.sigma, 1.0)
-        np.testing.assert_allclose(at.weights, expected)
+        from_t2 = robust_weights(at.references, s2[:, :3].astype(np.float64), (s2[:, 3] > VALID) & valid1,
+                                 at.data.weights, at.sigma, 1.0)
+        if where == "both":
+            from_t1 = robust_weights(at.references, s1[:, :3].astype(np.float64), valid1, at.data.weights, at.sigma,
+                                     1.0)
+            assert np.any(from_t1 < from_t2) and np.any(from_t2 < from_t1)
+            from_t2 = np.minimum(from_t2, from_t1)
+        np.testing.assert_allclose(at.weights, at.data.weights * from_t2)
         plain = tr._level_solver(size, [refs[size]], tr.settings, None, None, None)
         plain_cost = plain.evaluate(t1, tr.free, jacobian=False).ne.cost
         np.testing.assert_allclose(plain.weights, at.data.weights * robust_weights(
@@ -1059,5 +1066,5 @@ def test_robust_weights_come_from_the_residual_at_robust_at(shot):
 
 
 def test_robust_at_must_be_a_known_place():
-    with pytest.raises(ValueError, match="robust_at must be one of prediction, start"):
+    with pytest.raises(ValueError, match="robust_at must be one of both, prediction, start"):
         SolveSettings(robust_at="key")

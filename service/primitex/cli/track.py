@@ -72,9 +72,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                     "scipy (numpy + scipy's MINPACK, the reference); auto (default): gpu on a hardware GPU, cpu on "
                     "llvmpipe")
     parser.add_argument("--robust", type=float, metavar="C",
-                    help="robust texel weights 1/sqrt(1 + r^2/C^2), r a texel's residual at the frame's predicted "
-                    "expressions (default 1; 0: off): shading that changes on moving lips pulls less "
-                    "(docs/accuracy.md)")
+                    help="robust texel weights 1/sqrt(1 + r^2/C^2), r a texel's residual at a level's start or at the "
+                    "frame's predicted expressions, the larger (default 1; 0: off): shading that changes on moving "
+                    "lips pulls less (docs/accuracy.md)")
     parser.add_argument("--robust-from", type=int, metavar="SIZE",
                     help="apply --robust from this texture size up (default 512: the coarsest level, where a moved "
                     "head's pose is found, solves unweighted); 0: every level")

@@ -319,14 +319,18 @@ class LevelSolver:
             self.sigma = [texture_sigmas(ref.rgb, rgb, ref.valid & valid & (self.weights > 0), self.weights,
                                          basis_of(basis, i)) for i, ref in enumerate(self.references)]
             if s.robust_c > 0 and self.data.size >= s.robust_from:
-                at_rgb, at_valid = rgb, valid
+                at_rgb, at_valid, start_too = rgb, valid, False
                 if self.robust_at is not None and not np.array_equal(self.robust_at, theta):
+                    start_too = s.robust_at == "both"
                     samples = samples.copy()  # the texel set's buffer, which the next sample overwrites
                     at = self.sample(self.robust_at, gradient=False)
                     at_rgb, at_valid = at[:, :3].astype(np.float64), (at[:, 3] > VALID) & valid
                     self.projector.update(theta)  # the mesh at theta again, as after any evaluation at theta
-                self.weights = self.weights * robust_weights(self.references, at_rgb, at_valid, self.weights,
-                                                             self.sigma, s.robust_c)
+                w = robust_weights(self.references, at_rgb, at_valid, self.weights, self.sigma, s.robust_c)
+                if start_too:  # and the level's start's: the less of the two
+                    w = np.minimum(w, robust_weights(self.references, rgb, valid, self.weights, self.sigma,
+                                                     s.robust_c))
+                self.weights = self.weights * w
         reg = NormalEquations.zeros(len(cols))
         self._regularise(reg, theta, cols)
         if analytic:

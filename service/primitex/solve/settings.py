@@ -18,7 +18,7 @@ ANCHOR_KEYS = ("near", "both")
 WEAK_TARGETS = ("key", "previous")
 SMOOTH_TARGETS = ("previous", "predicted")
 SMOOTH_SCALES = ("median", "own", "directions")
-ROBUST_AT = ("prediction", "start")
+ROBUST_AT = ("both", "prediction", "start")
 MAX_SHADING_DEGREE = 4  # shading_normals: the highest degree of the normals' polynomials
 MAX_REFINE_FRAMES = 50  # refine_frames: at most this many frames next to each key
 
@@ -138,8 +138,9 @@ class SolveSettings:
     robust_from: int = 512
     # where the robust weights' residual is taken: "prediction", at the level's starting head pose with the
     # frame's predicted expressions (the coarser levels' expression changes not yet in it, so a bias they took
-    # from the lips' shading is still seen as one); "start", at the level's starting controls
-    robust_at: str = "prediction"
+    # from the lips' shading is still seen as one); "start", at the level's starting controls; "both": a texel
+    # weighs the less of the two, so it counts fully only where both explain it
+    robust_at: str = "both"
     # texels seen at a grazing angle weigh less: where the cosine between a texel's normal and its ray to the
     # camera is below grazing_cos, its weight falls linearly to 0 at 90 deg (each view's own, set at a level's first
     # evaluation from its starting pose). Such a texel samples the plate over a long smear that changes fast as

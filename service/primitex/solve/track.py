@@ -551,7 +551,7 @@ class ShotTracker:
             if queued is not None:
                 res = queued[level_index]
             else:
-                if s.robust_c > 0 and s.robust_at == "prediction":
+                if s.robust_c > 0 and s.robust_at in ("prediction", "both"):
                     # the robust weights' residual: this level's head pose, the frame's predicted expressions
                     solver.set_robust_at(np.where(self.rig.is_rigid(), theta, init))
                 res = solver.solve(theta, self.free, min_valid=MIN_VALID_FRACTION, min_texels=MIN_VALID_TEXELS)
