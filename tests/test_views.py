@@ -151,6 +151,25 @@ def test_two_identical_views_of_half_weight_give_the_single_view_answers(shot):
         assert float(np.max(np.abs(halves[f] - single[f]) / span)) < 1e-5, f
 
 
+def test_the_pulls_are_sized_against_one_views_information(shot):
+    """Two identical views of full weight: twice one view's data, with the pulls (temporal, smooth, opposing pairs,
+    rest) as one view's. The same answers as one view whose pulls all weigh half: a second view's data outweighs
+    the priors twice as much, instead of scaling them up with it."""
+    s = settings()
+    halved = replace(s, temporal_weight=s.temporal_weight / 2, smooth_weight=s.smooth_weight / 2,
+                     pair_weight=s.pair_weight / 2, rest_weight=s.rest_weight / 2)
+    assert min(s.temporal_weight, s.smooth_weight, s.pair_weight, s.rest_weight) > 0
+    single = track(ShotTracker(shot.rig, shot.camera_true, plates(shot.plate_pattern, shot.frames), halved), shot)
+    same = View("copy", shot.camera_true, plates(shot.plate_pattern, shot.frames), 1.0)
+    both = track(main_tracker(shot, extra_views=[same]), shot)
+    plain = track(main_tracker(shot), shot)
+    span = shot.rig.upper - shot.rig.lower
+    for f in shot.frames:
+        assert float(np.max(np.abs(both[f] - single[f]) / span)) < 1e-5, f
+    # and the pulls matter here: one view with the full pulls lands elsewhere
+    assert max(float(np.max(np.abs(plain[f] - single[f]) / span)) for f in shot.frames) > 1e-4
+
+
 def test_two_views_forty_degrees_apart_track_the_shot(shot):
     """Two views: as accurate as one, and the head's depth (translate_z), which one view sees weakly, better."""
     from primitex.solve.evaluate import accuracy

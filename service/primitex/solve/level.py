@@ -267,6 +267,9 @@ class LevelSolver:
         # weak-direction prior, each (cols, R in theta units, target); cost (theta - target)^T R (theta - target)
         self._pulls: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
         self.span = np.maximum(rig.upper - rig.lower, MIN_SPAN)
+        # the plate's information per unit of view weight (1 / the views' summed weights; 1 for one view): the
+        # pulls are sized against one view's information, so each further view's data outweighs them more
+        self.information_share = 1.0
         # where the robust weights' residual is taken (settings.robust_at; set_robust_at); None: the level's start
         self.robust_at: np.ndarray | None = None
         self.weights = data.weights  # the texel weights of the cost: the mask's, times the robust weights if on
@@ -508,6 +511,7 @@ class LevelSolver:
         h = ne.jtj[np.ix_(blend, blend)] * np.outer(scale, scale)
         # the plate's own information: the temporal and default pulls add (their weights) to the scaled diagonal
         h[np.diag_indices(len(blend))] -= (s.temporal_weight if self.prior is not None else 0.0) + s.default_weight
+        h *= self.information_share  # one view's share: the pulls a second view's data outweighs twice as much
         ref = float(np.median(np.diag(h)))
         if not np.isfinite(ref) or ref <= 0:
             return

@@ -122,6 +122,8 @@ class ViewsLevelSolver(LevelSolver):
         for i, (pr, data, weight) in enumerate(parts):
             refs = [replace(r.views[i], weight=r.weight * weight) for r in references]
             self.parts.append(_ViewPart(rig, pr, data, refs, settings))
+        # the pulls (hold_weak_directions) as strong as against one view's data: the views' J^T J is their sum
+        self.information_share = 1.0 / sum(weight for _, _, weight in parts)
 
     def set_robust_at(self, theta: np.ndarray | None) -> None:
         """Every view's robust weights from its residual at `theta`."""
