@@ -354,3 +354,30 @@ def test_the_views_sums_made_side_by_side_equal_those_made_one_after_the_other(s
     one_by_one = solve()
     for f in shot.frames:
         np.testing.assert_array_equal(side_by_side[f], one_by_one[f])
+
+
+def test_views_with_the_main_views_texels_share_its_shading_bases(shot, monkeypatch):
+    """A view whose texels are the main view's takes the main view's shading bases (made once a level); the
+    answers are bit for bit those of every view making its own."""
+    from primitex.solve import views as views_module
+
+    made = []
+    real = views_module.ViewsLevelSolver.__init__
+
+    def spy(self, *args, **kwargs):
+        real(self, *args, **kwargs)
+        made.append(self)
+
+    monkeypatch.setattr(views_module.ViewsLevelSolver, "__init__", spy)
+    shared = track(main_tracker(shot, extra_views=[left_view(shot)]), shot)
+    assert made and all(solver._same_texels == [False, True] for solver in made)
+    solved = [solver for solver in made if solver.parts[0]._bases is not None]
+    assert solved and all(solver.parts[1]._bases is solver.parts[0]._bases for solver in solved)
+    def each_its_own(self, *args, **kwargs):
+        spy(self, *args, **kwargs)
+        self._same_texels = [False] * len(self.parts)
+
+    monkeypatch.setattr(views_module.ViewsLevelSolver, "__init__", each_its_own)
+    own = track(main_tracker(shot, extra_views=[left_view(shot)]), shot)
+    for f in shot.frames:
+        np.testing.assert_array_equal(shared[f], own[f])

@@ -124,6 +124,10 @@ class ViewsLevelSolver(LevelSolver):
             self.parts.append(_ViewPart(rig, pr, data, refs, settings))
         # the pulls (hold_weak_directions) as strong as against one view's data: the views' J^T J is their sum
         self.information_share = 1.0 / sum(weight for _, _, weight in parts)
+        # the views whose texels are the main view's (the UV raster does not depend on the camera): their shading
+        # bases are the main view's too (the texels' normals at the same controls), made once for all of them
+        self._same_texels = [i > 0 and np.array_equal(d.tri, first_data.tri) and np.array_equal(d.bary, first_data.bary)
+                             for i, (_, d, _) in enumerate(parts)]
 
     def set_robust_at(self, theta: np.ndarray | None) -> None:
         """Every view's robust weights from its residual at `theta`."""
@@ -139,7 +143,11 @@ class ViewsLevelSolver(LevelSolver):
         shared = (theta.tobytes(), self.rig.deform(theta))
         for part in self.parts:
             part.shared = shared
-        evs = [part.evaluate(theta, cols, jacobian) for part in self.parts]
+        evs = []
+        for part, same in zip(self.parts, self._same_texels, strict=True):
+            if same and part._bases is None:
+                part._bases = self.parts[0]._bases
+            evs.append(part.evaluate(theta, cols, jacobian))
         reg = NormalEquations.zeros(len(cols))
         self._regularise(reg, theta, cols)
         total = NormalEquations.zeros(len(cols))
