@@ -1066,6 +1066,19 @@ def test_cli_solve_with_two_cameras(run_cli, fake: Fake, tmp_path: Path) -> None
     assert _view_requests(fake) == [("PUT", "view2/camera")]  # the same bytes: the server keeps them as they are
 
 
+def test_cli_no_refine_views_sends_the_setting(run_cli, fake: Fake, tmp_path: Path) -> None:
+    """`--no-refine-views` (as primitex track's) sends refine_views false in the solve's settings, kept beside
+    --settings; without it the solve leaves the server's default (every view refined from the keys)."""
+    w = _witness(tmp_path)
+    views = ["--camera", str(w["camera"]), "--plates", str(w["plates"])]
+    code, _, err = run_cli(*_solve_args(tmp_path), *views, "--settings", '{"max_nfev": 4}', "--no-refine-views")
+    assert code == 0, err
+    assert fake.session("shot010")["last_solve_body"]["settings"] == {"max_nfev": 4, "refine_views": False}
+    code, _, err = run_cli(*_solve_args(tmp_path), *views, "--resolve")
+    assert code == 0, err
+    assert "refine_views" not in (fake.session("shot010")["last_solve_body"].get("settings") or {})
+
+
 def test_cli_views_bad_arguments_send_nothing(run_cli, fake: Fake, tmp_path: Path) -> None:
     w = _witness(tmp_path)
     base = _solve_args(tmp_path)

@@ -210,24 +210,32 @@ def test_a_views_own_mask_is_primitex_tracks_view_mask(shot, tmp_path: Path) -> 
     assert_same_frames(by_service, by_cli)
 
 
-def test_the_service_refines_every_views_camera_as_primitex_track_does(shot, tmp_path: Path) -> None:
-    """refine_keys with two views: the service's frames, `camera` and `view_cameras` (keyed by the session's view
-    name, where `primitex track` names its views view2, view3...) equal `primitex track --refine-keys`'s."""
+@pytest.mark.parametrize(("flag", "settings"), [("--refine-keys", {"refine_keys": True}),
+                                               ("--no-refine-views", {"refine_views": False})])
+def test_the_service_refines_every_views_camera_as_primitex_track_does(shot, tmp_path: Path, flag: str,
+                                                                      settings: dict) -> None:
+    """Two views, refined by refine_keys (and by default, refine_views) or not at all (refine_views false): the
+    service's frames, `camera` and `view_cameras` (keyed by the session's view name, where `primitex track` names
+    its views view2, view3...) equal `primitex track`'s with the same flag."""
     left = shot.views["left"]
     out = tmp_path / "track.json"
     by_cli = track_result(shot_track_argv(shot, LEVELS, out, "--camera", left.camera_path, "--plates",
-                                          left.plate_pattern, "--refine-keys"), out)
-    assert set(by_cli["view_cameras"]) == {"view2"} and by_cli["camera"] != by_cli["view_cameras"]["view2"]
+                                          left.plate_pattern, flag), out)
+    if flag == "--no-refine-views":
+        assert "camera" not in by_cli and "view_cameras" not in by_cli
+    else:
+        assert set(by_cli["view_cameras"]) == {"view2"} and by_cli["camera"] != by_cli["view_cameras"]["view2"]
     srv = Server(tmp_path / "data", "--workers", "1", "--allow-root", str(shot.root))
     try:
         srv.start()
         with srv.client() as c:
             sid = make_session(c, shot, "refined-views")
             assert _ref_view(c, sid, shot).status_code == 200
-            by_service = solve_result(c, sid, {"levels": LEVELS, "settings": {"refine_keys": True}})
+            by_service = solve_result(c, sid, {"levels": LEVELS, "settings": settings})
     finally:
         srv.stop()
         shutil.rmtree(tmp_path / "data", ignore_errors=True)
-    assert by_service["camera"] == by_cli["camera"]
-    assert by_service["view_cameras"] == {"left": by_cli["view_cameras"]["view2"]}
+    assert by_service.get("camera") == by_cli.get("camera")
+    expected = {"left": by_cli["view_cameras"]["view2"]} if "view_cameras" in by_cli else None
+    assert by_service.get("view_cameras") == expected
     assert_same_frames(by_service, by_cli)

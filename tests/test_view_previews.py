@@ -38,7 +38,8 @@ def tracked(shot, tmp_path_factory):
     rc, _, se = run(["track", "--rig", shot.rig_path, "--camera", shot.camera_path, "--plates", shot.plate_pattern,
                      "--camera", v2.camera_path, "--plates", v2.plate_pattern, "--frames", shot.frame_range,
                      "--key", f"{shot.first_frame}={shot.key_path}", "--levels", ",".join(map(str, LEVELS)),
-                     "--preview-dir", out / "previews", "--out", out / "result.json", "--no-progress"])
+                     "--preview-dir", out / "previews", "--out", out / "result.json", "--no-progress",
+                     "--no-refine-views"])  # the previews through the camera files the checks below draw with
     assert rc == 0, se
     result = json.loads((out / "result.json").read_text())
     last = max(shot.frames)

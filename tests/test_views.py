@@ -143,7 +143,8 @@ def test_a_second_view_of_weight_zero_gives_the_single_view_answers(shot):
 def test_two_identical_views_of_half_weight_give_the_single_view_answers(shot):
     single = track(main_tracker(shot), shot)
     same = View("copy", shot.camera_true, plates(shot.plate_pattern, shot.frames), 0.5)
-    tr = main_tracker(shot, extra_views=[same], weight=0.5)
+    tr = ShotTracker(shot.rig, shot.camera_true, plates(shot.plate_pattern, shot.frames),
+                     settings(refine_views=False), extra_views=[same], weight=0.5)
     assert tr.several_views
     halves = track(tr, shot)
     span = shot.rig.upper - shot.rig.lower
@@ -161,7 +162,8 @@ def test_the_pulls_are_sized_against_one_views_information(shot):
     assert min(s.temporal_weight, s.smooth_weight, s.pair_weight, s.rest_weight) > 0
     single = track(ShotTracker(shot.rig, shot.camera_true, plates(shot.plate_pattern, shot.frames), halved), shot)
     same = View("copy", shot.camera_true, plates(shot.plate_pattern, shot.frames), 1.0)
-    both = track(main_tracker(shot, extra_views=[same]), shot)
+    both = track(ShotTracker(shot.rig, shot.camera_true, plates(shot.plate_pattern, shot.frames),
+                             settings(refine_views=False), extra_views=[same]), shot)
     plain = track(main_tracker(shot), shot)
     span = shot.rig.upper - shot.rig.lower
     for f in shot.frames:
@@ -202,11 +204,46 @@ def test_every_view_checks_the_keys_against_its_plates(shot):
     m[:3, 3] += 0.02 * m[:3, 0]
     moved["world_from_camera"] = m.tolist()
     off = View("left", CameraFile.from_dict(moved), plates(v.plate_pattern, shot.frames))
-    tr = main_tracker(shot, extra_views=[off])
+    tr = ShotTracker(shot.rig, shot.camera_true, plates(shot.plate_pattern, shot.frames), settings(refine_views=False),
+                     extra_views=[off])
     try:
         checks = tr.prepare_keys(key)
         assert checks[shot.frames[0]]["ok"]  # the result's key check is the main view's
         assert len(tr.key_warnings) == 1 and tr.key_warnings[0].startswith(f"view 'left': key {shot.frames[0]}")
+        assert not tr.view_cameras and tr.refined_camera is None
+    finally:
+        tr.release()
+    # by default (refine_views) every view's camera is refined from its plates at the key: the left one's lines
+    # the key up in that view again, so its check passes, and it is the result's view_cameras
+    tr = main_tracker(shot, extra_views=[off])
+    try:
+        checks = tr.prepare_keys(key)
+        assert checks[shot.frames[0]]["ok"] and not tr.key_warnings, tr.key_warnings
+        assert set(tr.view_cameras) == {"left"} and tr.refined_camera is not None
+        left = tr.other_views[0].cameras.camera(shot.frames[0]).position
+        true = v.camera_true.camera(shot.frames[0]).position
+        given = off.cameras.camera(shot.frames[0]).position
+        assert np.linalg.norm(left - true) < 0.5 * np.linalg.norm(given - true), (left, true, given)
+    finally:
+        tr.release()
+
+
+def test_a_view_whose_camera_cannot_be_refined_keeps_its_camera_file_with_a_warning(shot, tmp_path):
+    """refine_views: a view whose plates show no face (blank plates) cannot be refined; the solve goes on through
+    its camera file as given, and a key warning names the view and the reason."""
+    from primitex.plates import write_image
+
+    v = shot.views["left"]
+    for f in shot.frames:
+        write_image(tmp_path / f"blank.{f:04d}.exr", np.full((270, 480, 3), 0.3, np.float32))
+    blank = View("blank", v.camera_true, plates(str(tmp_path / "blank.####.exr"), shot.frames))
+    tr = main_tracker(shot, extra_views=[blank])
+    try:
+        tr.prepare_keys({shot.frames[0]: shot.truth[shot.frames[0]]})
+        refine = [w for w in tr.key_warnings if w.startswith("refine_views: view 'blank'")]
+        assert len(refine) == 1 and "solving through its camera file as given" in refine[0], tr.key_warnings
+        assert set(tr.view_cameras) == set() and tr.refined_camera is not None  # the main view's is refined
+        assert tr.other_views[0].cameras is tr.other_views[0].base_cameras
     finally:
         tr.release()
 
@@ -262,6 +299,14 @@ def test_track_takes_repeated_camera_and_plates_as_views(shot, tmp_path):
     assert sorted(frames) == shot.frames
     acc = accuracy(shot.rig, frames, shot.truth, shot.camera_true, skip={shot.frames[0]})
     assert acc["control_rmse"] < 0.05 and acc["vertex_error_px_mean"] < 0.5, acc
+    # every view's camera refined from the key (refine_views), said on stdout and written into the result
+    assert set(doc["view_cameras"]) == {"view2"} and "camera" in doc, sorted(doc)
+    assert "refined the camera of view 'view2'" in so and "refined the camera from the keys" in so, so
+    plain = tmp_path / "plain.json"
+    rc, so, se = run_cli([*cli_argv(shot, plain, *views), "--no-refine-views"])
+    assert rc == 0, se
+    assert "view_cameras" not in (kept := json.loads(plain.read_text())) and "camera" not in kept
+    assert "refined the camera" not in so
     # the second view at weight 0 is the first view alone
     one, zero = tmp_path / "one.json", tmp_path / "zero.json"
     assert run_cli(cli_argv(shot, one, views[0]))[0] == 0

@@ -86,6 +86,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                          "length) from the keys' outlines and eye and mouth openings against the plates' edges, "
                          "solve through it and write it into the result ('camera'; the other views' in "
                          "'view_cameras')")
+    parser.add_argument("--no-refine-views", action="store_true",
+                    help="with several views: solve through the camera files as given (by default every view's "
+                         "camera is refined from its plates at the keys, as --refine-keys does, so the views "
+                         "agree where the head is)")
     parser.add_argument("--refine-frames", type=int, metavar="N", default=0,
                     help="with --refine-keys (implied): then track N frames next to each key through the refined "
                          "camera and refine it again from the keys and those frames together (0 to "
@@ -122,6 +126,7 @@ def run(args: argparse.Namespace) -> int:
         colorspace=args.plate_colorspace,
         layer=args.plate_layer, rig_primitives=args.rig_primitives, rig_untracked=args.rig_untracked,
         progress=not args.no_progress, refine_keys=args.refine_keys, refine_frames=args.refine_frames,
+        refine_views=not args.no_refine_views,
         views=[(Path(c), pl) for c, pl in zip(cameras[1:], plates[1:], strict=True)], view_weights=weights,
         view_masks=view_masks,
         preview_dir=Path(args.preview_dir) if args.preview_dir else None,
@@ -156,6 +161,7 @@ class TrackRequest:
     progress: bool = True
     refine_keys: bool = False
     refine_frames: int = 0  # --refine-frames (implies refine_keys)
+    refine_views: bool = True  # several views: refine every view's camera from the keys (--no-refine-views)
     views: list[tuple[Path, str]] = field(default_factory=list)  # more views: (camera JSON, plate pattern) each
     view_weights: list[float] | None = None  # every view's weight, the first's first (None: 1 each)
     view_masks: list[Path] | None = None  # every view's texture-space mask, the first's first (None: `mask` for all)
@@ -369,6 +375,8 @@ def _settings(req: TrackRequest) -> SolveSettings:
         settings = replace(settings, robust_from=int(req.robust_from))
     if req.refine_keys:
         settings = replace(settings, refine_keys=True)
+    if not req.refine_views:
+        settings = replace(settings, refine_views=False)
     n = req.refine_frames
     if isinstance(n, bool) or not isinstance(n, int) or not 0 <= n <= MAX_REFINE_FRAMES:
         raise CLIError(f"--refine-frames {n!r}: use a number of frames from 0 to {MAX_REFINE_FRAMES} (0: refine "
@@ -539,12 +547,14 @@ def solve_and_write(inputs: TrackInputs, plan: TrackPlan, out_s: TextIO, err_s: 
     try:
         # the key check (and --refine-keys) first, so that its warnings come before the frames
         tracker.prepare_keys(inputs.keys, inputs.frames)
-        if settings.refine_keys:
-            source = "the keys" + (f" and {settings.refine_frames} frame(s) next to each" if settings.refine_frames
-                                    else "")
+        # with --refine-keys, or (several views) refine_views: each camera the keys refined
+        source = "the keys" + (f" and {settings.refine_frames} frame(s) next to each" if settings.refine_frames
+                                else "")
+        if tracker.refined_camera is not None:
             print(f"refined the camera from {source} ({refined_text(cameras, tracker.cameras)}); solving through it "
                   f"(written into {out} as 'camera')", file=out_s)
-            for name, other in zip([v.name for v in inputs.views if v.weight > 0], tracker.other_views, strict=True):
+        for name, other in zip([v.name for v in inputs.views if v.weight > 0], tracker.other_views, strict=True):
+            if other.refined_camera is not None:
                 print(f"refined the camera of view {name!r} ({refined_text(other.base_cameras, other.cameras)}; "
                       f"written into {out} as 'view_cameras')", file=out_s)
         for w in tracker.key_warnings:

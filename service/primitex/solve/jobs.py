@@ -114,7 +114,7 @@ def check_setting(name: str, v: Any) -> Any:
         if not (isinstance(v, bool) or v == "first"):
             raise TrackError(f"pose_first: expected true, false or \"first\", got {_show(v)}")
         return v
-    if name in ("relevance", "gpu_lm", "refine_keys"):
+    if name in ("relevance", "gpu_lm", "refine_keys", "refine_views"):
         if not isinstance(v, bool):
             raise TrackError(f"{name}: expected true or false, got {_show(v)}")
         return v

@@ -167,6 +167,11 @@ class SolveSettings:
     # camera and refit the camera to the keys and those frames together (their solved controls and plates); 0: the
     # keys alone (solve/track.py; --refine-frames)
     refine_frames: int = 0
+    # with several views and refine_keys off: refine every view's camera from its own plates at the keys, as
+    # refine_keys does, so that the views agree where the head is (camera files off together move it apart in
+    # each view); a view whose refinement fails keeps its camera file, with a key warning (solve/track.py;
+    # --no-refine-views). One view is left as its camera file says.
+    refine_views: bool = True
 
     def __post_init__(self) -> None:
         for name, allowed in (("bounds", BOUNDS), ("jacobian", ("analytic", "fd")), ("solver", SOLVERS),

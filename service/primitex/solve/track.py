@@ -381,7 +381,9 @@ class ShotTracker:
         the frames are then solved through the refined camera. Done once per set of keys, from the inputs alone
         (a resumed solve and every worker come to the same camera). With several views every solved view's camera
         is refined from its own plates (`view_cameras`) and its plates are checked: the result's `keys` are the
-        main view's, the other views' warnings name their view.
+        main view's, the other views' warnings name their view. With several views and `refine_views` (the
+        default), every view's camera is refined from the keys as with refine_keys, and a view whose
+        refinement fails keeps its camera file with a warning.
 
         `frames`: the shot's frames, where refine_frames picks the frames next to each key (default: the plate
         sequence's).
@@ -408,6 +410,7 @@ class ShotTracker:
                       ) -> dict[int, dict[str, Any]]:
         thetas = {int(f): np.asarray(th, dtype=np.float64) for f, th in keys.items()}
         self.key_warnings = []
+        refine_warnings: list[str] = []
         if self.settings.refine_keys:
             views = self.named_views
             for name, t in views:  # every solved view's camera from its own plates at the keys
@@ -418,7 +421,10 @@ class ShotTracker:
                 for name, t in views if solved else ():  # a shot of its keys alone has no frame to add
                     t._refine_camera(thetas, solved, name)
             self.view_cameras = {name: t.refined_camera for name, t in views[1:] if t.refined_camera is not None}
+        elif self.settings.refine_views and self._others:
+            refine_warnings = self._refine_views(thetas)
         checks = self._check_keys(thetas)
+        self.key_warnings = refine_warnings + self.key_warnings
         for name, other in zip(self._other_names, self._others, strict=True):  # every view's key check too
             other._check_keys(thetas)
             self.key_warnings += [f"view {name!r}: {w}" for w in other.key_warnings]
@@ -427,7 +433,22 @@ class ShotTracker:
         self._prepared = token
         return checks
 
-    def _refine_camera(self, keys: Mapping[int, np.ndarray], frames: Mapping[int, np.ndarray], view: str) -> None:
+    def _refine_views(self, keys: Mapping[int, np.ndarray]) -> list[str]:
+        """settings.refine_views (several views, refine_keys off): every view's camera refined from its own plates
+        at the keys. A view whose refinement fails keeps its camera file; the returned warnings name it."""
+        warnings = []
+        for name, t in self.named_views:
+            try:
+                t._refine_camera(keys, {}, name, flag="refine_views")
+            except TrackError as exc:
+                t.cameras, t.refined_camera, t._correction = t.base_cameras, None, None
+                warnings.append(f"{exc}; solving through its camera file as given")
+        self.view_cameras = {name: t.refined_camera for name, t in self.named_views[1:]
+                             if t.refined_camera is not None}
+        return warnings
+
+    def _refine_camera(self, keys: Mapping[int, np.ndarray], frames: Mapping[int, np.ndarray], view: str,
+                       flag: str | None = None) -> None:
         """This view's camera refined (solve/keys.py) from its plates at the keys and, with `frames` (solved
         controls), at those frames too: from the camera file as given, or (with frames) on top of the keys'."""
         from .keys import KeyAligner, KeyCheckError
@@ -440,7 +461,7 @@ class ShotTracker:
         try:
             _, corr = KeyAligner(self.rig, self.projector).refine(obs, base, plates, what)
         except KeyCheckError as exc:
-            flag = "--refine-frames" if frames else "--refine-keys"
+            flag = flag or ("--refine-frames" if frames else "--refine-keys")
             raise TrackError(f"{flag}: {where}{exc}") from None
         total = self._correction.then(corr) if frames and self._correction is not None else corr
         self._correction = total  # the one correction of the camera file as given
