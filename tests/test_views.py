@@ -33,8 +33,8 @@ def plates(pattern: str, frames: list[int]) -> PlateSequence:
     return PlateSequence(pattern, frames)
 
 
-def main_tracker(shot, **kw) -> ShotTracker:
-    return ShotTracker(shot.rig, shot.camera_true, plates(shot.plate_pattern, shot.frames), settings(), **kw)
+def main_tracker(shot, solve: SolveSettings | None = None, **kw) -> ShotTracker:
+    return ShotTracker(shot.rig, shot.camera_true, plates(shot.plate_pattern, shot.frames), solve or settings(), **kw)
 
 
 def left_view(shot, weight: float = 1.0) -> View:
@@ -143,8 +143,7 @@ def test_a_second_view_of_weight_zero_gives_the_single_view_answers(shot):
 def test_two_identical_views_of_half_weight_give_the_single_view_answers(shot):
     single = track(main_tracker(shot), shot)
     same = View("copy", shot.camera_true, plates(shot.plate_pattern, shot.frames), 0.5)
-    tr = ShotTracker(shot.rig, shot.camera_true, plates(shot.plate_pattern, shot.frames),
-                     settings(refine_views=False), extra_views=[same], weight=0.5)
+    tr = main_tracker(shot, settings(refine_views=False), extra_views=[same], weight=0.5)
     assert tr.several_views
     halves = track(tr, shot)
     span = shot.rig.upper - shot.rig.lower
@@ -160,10 +159,9 @@ def test_the_pulls_are_sized_against_one_views_information(shot):
     halved = replace(s, temporal_weight=s.temporal_weight / 2, smooth_weight=s.smooth_weight / 2,
                      pair_weight=s.pair_weight / 2, rest_weight=s.rest_weight / 2)
     assert min(s.temporal_weight, s.smooth_weight, s.pair_weight, s.rest_weight) > 0
-    single = track(ShotTracker(shot.rig, shot.camera_true, plates(shot.plate_pattern, shot.frames), halved), shot)
+    single = track(main_tracker(shot, halved), shot)
     same = View("copy", shot.camera_true, plates(shot.plate_pattern, shot.frames), 1.0)
-    both = track(ShotTracker(shot.rig, shot.camera_true, plates(shot.plate_pattern, shot.frames),
-                             settings(refine_views=False), extra_views=[same]), shot)
+    both = track(main_tracker(shot, settings(refine_views=False), extra_views=[same]), shot)
     plain = track(main_tracker(shot), shot)
     span = shot.rig.upper - shot.rig.lower
     for f in shot.frames:
@@ -204,8 +202,7 @@ def test_every_view_checks_the_keys_against_its_plates(shot):
     m[:3, 3] += 0.02 * m[:3, 0]
     moved["world_from_camera"] = m.tolist()
     off = View("left", CameraFile.from_dict(moved), plates(v.plate_pattern, shot.frames))
-    tr = ShotTracker(shot.rig, shot.camera_true, plates(shot.plate_pattern, shot.frames), settings(refine_views=False),
-                     extra_views=[off])
+    tr = main_tracker(shot, settings(refine_views=False), extra_views=[off])
     try:
         checks = tr.prepare_keys(key)
         assert checks[shot.frames[0]]["ok"]  # the result's key check is the main view's

@@ -410,19 +410,19 @@ class ShotTracker:
                       ) -> dict[int, dict[str, Any]]:
         thetas = {int(f): np.asarray(th, dtype=np.float64) for f, th in keys.items()}
         self.key_warnings = []
+        s = self.settings
         refine_warnings: list[str] = []
-        if self.settings.refine_keys:
-            views = self.named_views
-            for name, t in views:  # every solved view's camera from its own plates at the keys
-                t._refine_camera(thetas, {}, name)
-            n = self.settings.refine_frames
-            if n > 0:  # then from the keys and the frames next to them, tracked through the refined cameras
-                solved = self._first_frames(thetas, n, shot)
-                for name, t in views if solved else ():  # a shot of its keys alone has no frame to add
-                    t._refine_camera(thetas, solved, name)
-            self.view_cameras = {name: t.refined_camera for name, t in views[1:] if t.refined_camera is not None}
-        elif self.settings.refine_views and self._others:
-            refine_warnings = self._refine_views(thetas)
+        if s.refine_keys or (s.refine_views and self._others):
+            # every solved view's camera from its own plates at the keys: --refine-keys fails on a view it cannot
+            # refine, refine_views (several views) solves that view through its camera file, with a warning
+            refine_warnings = self._refine_views(thetas, {}, strict=s.refine_keys)
+            if s.refine_keys and s.refine_frames > 0:
+                # then from the keys and the frames next to them, tracked through the refined cameras
+                solved = self._first_frames(thetas, s.refine_frames, shot)
+                if solved:  # a shot of its keys alone has no frame to add
+                    self._refine_views(thetas, solved, strict=True)
+            self.view_cameras = {name: t.refined_camera for name, t in self.named_views[1:]
+                                 if t.refined_camera is not None}
         checks = self._check_keys(thetas)
         self.key_warnings = refine_warnings + self.key_warnings
         for name, other in zip(self._other_names, self._others, strict=True):  # every view's key check too
@@ -433,18 +433,21 @@ class ShotTracker:
         self._prepared = token
         return checks
 
-    def _refine_views(self, keys: Mapping[int, np.ndarray]) -> list[str]:
-        """settings.refine_views (several views, refine_keys off): every view's camera refined from its own plates
-        at the keys. A view whose refinement fails keeps its camera file; the returned warnings name it."""
+    def _refine_views(self, keys: Mapping[int, np.ndarray], frames: Mapping[int, np.ndarray], strict: bool
+                      ) -> list[str]:
+        """Every solved view's camera refined (`_refine_camera`) from its plates at the keys and `frames`. `strict`
+        (refine_keys): a view that cannot be refined fails the solve; else (refine_views) it keeps its camera file,
+        and the returned warnings name it."""
         warnings = []
         for name, t in self.named_views:
+            if strict:
+                t._refine_camera(keys, frames, name)
+                continue
             try:
-                t._refine_camera(keys, {}, name, flag="refine_views")
+                t._refine_camera(keys, frames, name, flag="refine_views")
             except TrackError as exc:
                 t.cameras, t.refined_camera, t._correction = t.base_cameras, None, None
                 warnings.append(f"{exc}; solving through its camera file as given")
-        self.view_cameras = {name: t.refined_camera for name, t in self.named_views[1:]
-                             if t.refined_camera is not None}
         return warnings
 
     def _refine_camera(self, keys: Mapping[int, np.ndarray], frames: Mapping[int, np.ndarray], view: str,
