@@ -39,6 +39,13 @@ def test_levels_finer_than_the_plate_resolves_are_left_out():
     assert resolvable_levels(levels, 2.2, 0.0) == levels  # 0: every level
     assert resolvable_levels(levels, float("nan"), 0.5) == levels  # unknown: every level
     assert resolvable_levels((512, 2048), 1.2, 0.5) == (512,)
+    # the default rule, a texel per plate pixel at most: the ICT face at 720p (2.29 px at 256²) solves 256² and
+    # 512² (1.15 px), not 1024² (0.57 px); a plate twice as sharp keeps 1024²
+    from primitex.solve.settings import SolveSettings
+
+    rule = SolveSettings().min_texel_px
+    assert resolvable_levels(levels, 2.29, rule) == (256, 512)
+    assert resolvable_levels(levels, 4.58, rule) == (256, 512, 1024)
 
 
 def _measured(rig: Rig, cam) -> tuple[float, float, int]:

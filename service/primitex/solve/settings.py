@@ -31,8 +31,8 @@ class SolveSettings:
     levels: tuple[int, ...] = (256, 512, 1024, 2048)
     # levels finer than the plate resolves are left out: a run solves the `levels` whose texels span at least this
     # many plate pixels at its key (median over the visible texels; the coarsest is always solved;
-    # solve/footprint.py). 0 = every level.
-    min_texel_px: float = 0.5
+    # solve/footprint.py): 1.0 since 2026-12-24 (was 0.5), a texel per pixel at most. 0 = every level.
+    min_texel_px: float = 1.0
     # texels per level used by the solve (a fixed random subset above this); one number for every level or
     # one per level, coarse to fine
     max_texels: int | tuple[int, ...] = 24576
