@@ -498,6 +498,21 @@ def test_demo_quick_prints_the_table_and_writes_its_folder(gl_ctx, tmp_path) -> 
     assert sorted(map(int, doc["frames"])) == [1001, 1002, 1003]
 
 
+def test_demo_without_levels_solves_the_levels_its_plate_resolves(gl_ctx, tmp_path) -> None:
+    """Without --levels (and --quick) the demo tracks as `primitex track` does by default: the pyramid less the
+    levels whose texels span under a plate pixel (at 320x180 the finer ones), and accuracy.json names them."""
+    out = tmp_path / "demo"
+    rc, so, se = run(["demo", "--out", out, "--frames", 2, "--size", "320x180"])
+    assert rc == 0, se
+    assert "(the levels the plate resolves)" in so
+    doc = json.loads((out / "result.json").read_text())
+    solved = sorted({int(size) for st in doc["stats"].values() for size in st.get("cost", {})})
+    pyramid = [256, 512, 1024, 2048]
+    assert 1 <= len(solved) < len(pyramid) and solved == pyramid[:len(solved)], solved
+    assert json.loads((out / "accuracy.json").read_text())["levels"] == solved
+    assert (out / "previews" / "pyramid_2048.png").is_file()  # the previews still show the whole pyramid
+
+
 def test_track_robust_weights(shot, tracked, tmp_path) -> None:
     """--robust C --robust-from 0 solves with robust texel weights at every level: different from the default
     (whose weights start at 512², above this shot's levels), near it on a clean shot, and as accurate."""

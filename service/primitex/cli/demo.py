@@ -69,11 +69,15 @@ def run(args: argparse.Namespace) -> int:
     views = [("main", 0.0), ("left", 40.0), ("right", -40.0)][: args.views]
     from ..solve.settings import SolveSettings
 
+    # without --levels the main job's defaults: the pyramid less the levels the plate does not resolve
+    solve_levels = levels
     levels = levels or SolveSettings().levels
     albedo = 512 if args.quick else 2048
     t_all = time.perf_counter()
+    which = "" if solve_levels else " (the levels the plate resolves)"
     print(f"primitex demo: a synthetic shot of {n_frames} frames at {size[0]}x{size[1]}, pyramid "
-          f"{','.join(map(str, levels))}{f', {args.views} views' if args.views > 1 else ''}, into {out}", flush=True)
+          f"{','.join(map(str, levels))}{which}{f', {args.views} views' if args.views > 1 else ''}, into {out}",
+          flush=True)
     from ..synth.shot import FPS, make_shot
 
     t0 = time.perf_counter()
@@ -91,7 +95,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"key: frame {shot.first_frame} from {key_path.name} (the true expressions, the head lined up with the "
           "plate through the tracker's camera)", flush=True)
     req = TrackRequest(rig=shot.rig_path, camera=shot.camera_path, plates=shot.plate_pattern, frames=shot.frames,
-                       keys={shot.first_frame: key_path}, out=result_path, levels=levels,
+                       keys={shot.first_frame: key_path}, out=result_path, levels=solve_levels,
                        views=[(v.camera_path, v.plate_pattern) for v in shot.views.values()])
     summary = run_track(req)
     report(summary, sys.stdout, sys.stderr)
@@ -116,8 +120,9 @@ def run(args: argparse.Namespace) -> int:
         plates = PlateSequence(v.plate_pattern, shot.frames)
         written += _demo_previews(summary, shot.last_frame, levels, out / "previews" / "views" / name,
                                   v.camera, plates)
+    solved = sorted({int(size) for st in summary.result.stats.values() for size in st.get("cost", {})})
     (out / "accuracy.json").write_text(json.dumps({**acc, "seconds_per_frame": summary.seconds_per_frame,
-                                                   "levels": list(levels), "frames": n_frames,
+                                                   "levels": solved, "frames": n_frames,
                                                    "resolution": list(size)}, indent=1, default=json_default) + "\n")
     written.append(out / "accuracy.json")
     print(f"wrote {out.resolve()}/ in {time.perf_counter() - t_all:.0f} s: "
