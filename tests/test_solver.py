@@ -216,7 +216,7 @@ def test_locked_controls_stay_at_their_key(shot):
 def test_forward_tracking_is_accurate_with_the_true_camera(shot):
     from primitex.solve.evaluate import accuracy
 
-    tr = tracker(shot)
+    tr = tracker(shot, min_texel_px=0.0)  # both levels, as `--levels` names them (the rule would leave 256 out)
     res = tr.track(shot.frames, {shot.frames[0]: shot.truth[shot.frames[0]]})
     acc = accuracy(shot.rig, res.frames, shot.truth, shot.camera_true, skip={shot.frames[0]})
     assert acc["control_rmse"] < 0.05 and acc["vertex_error_px_mean"] < 0.5, acc

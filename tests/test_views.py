@@ -174,15 +174,17 @@ def test_two_views_forty_degrees_apart_track_the_shot(shot):
     """Two views: as accurate as one, and the head's depth (translate_z), which one view sees weakly, better."""
     from primitex.solve.evaluate import accuracy
 
+    both_levels = settings(min_texel_px=0.0)  # as `--levels` names them (the level rule would leave 256 out)
     tr = ShotTracker.from_views(shot.rig, [View("main", shot.camera_true, plates(shot.plate_pattern, shot.frames)),
-                                           left_view(shot)], settings())
+                                           left_view(shot)], both_levels)
     res = tr.track(shot.frames, {shot.frames[0]: shot.truth[shot.frames[0]]})
     tr.release()
     acc = accuracy(shot.rig, res.frames, shot.truth, shot.camera_true, skip={shot.frames[0]})
     assert acc["control_rmse"] < 0.05 and acc["vertex_error_px_mean"] < 0.5, acc
     for f in shot.frames[1:]:
         assert set(res.stats[f]["cost"]) == {"128", "256"} and not res.stats[f]["warnings"]
-    one = accuracy(shot.rig, track(main_tracker(shot), shot), shot.truth, shot.camera_true, skip={shot.frames[0]})
+    one = accuracy(shot.rig, track(main_tracker(shot, both_levels), shot), shot.truth, shot.camera_true,
+                   skip={shot.frames[0]})
     depth = "translate_z (mm)"
     assert acc["rigid_rmse"][depth] < 0.5 * one["rigid_rmse"][depth], (acc["rigid_rmse"], one["rigid_rmse"])
 
