@@ -18,7 +18,7 @@ against the truth:
     python benchmarks/bench_views.py [--seeds 0 1] [--frames 8] [--yaw 40] [--rig auto|head|ict]
         [--speed 1.5] [--resolution 1280x720] [--true-camera] [--view-calibration rig|independent]
         [--focal-error 0.03] [--position-error-mm 5] [--rotation-error-deg 0.5]
-        [--variant name=setting:value,...] [--json out.json]
+        [--variant name=setting:value,...] [--variant-both name=setting:value,...] [--json out.json]
 """
 
 from __future__ import annotations
@@ -112,6 +112,9 @@ def main() -> int:
     ap.add_argument("--rotation-error-deg", type=float, default=0.5)
     ap.add_argument("--variant", action="append", default=[],
                     help="name=setting:value,... : the two-view case again with these settings (repeatable)")
+    ap.add_argument("--variant-both", action="append", default=[],
+                    help="name=setting:value,... : the one-view and two-view cases again with these settings (a "
+                         "change that is not about views, measured in both; repeatable)")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
     picked = pick_rig(args.rig)
@@ -138,6 +141,8 @@ def main() -> int:
             side = shot.views["side"]
             pairs = [(shot.camera, shot.camera_true), (side.camera, side.camera_true)]
             variants = [(1, "default", {}), (2, "default", {})] + [(2, *parse_variant(v)) for v in args.variant]
+            for text in args.variant_both:
+                variants += [(1, *parse_variant(text)), (2, *parse_variant(text))]
             for n, vname, over in variants:
                 if args.true_camera:
                     keys = {f: shot.truth[f] for f in ends}

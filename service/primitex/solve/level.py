@@ -40,6 +40,7 @@ from ..gl.programs import ShaderError
 from ..gl.projector import Projector
 from ..rig.model import Rig
 from .level_data import LevelData, gram_columns, gram_layout, robust_weights, texel_dx
+from .light import KeyLight
 from .lm import AT_BOUND, DIAG_FLOOR, levenberg_marquardt
 from .metric import (
     Basis,
@@ -283,6 +284,9 @@ class LevelSolver:
         self._shift: list[np.ndarray] = []
         self.weak_directions = 0  # how many directions hold_weak_directions held at this level
         self._bases: list[np.ndarray] | None = None  # per reference, with shading_normals (_shading_bases)
+        # the run's key light (solve/light.py): its shading at the frame's and each reference's normals is one more
+        # column of each reference's shading basis; None: none
+        self.light: KeyLight | None = None
         self._grams: list[tuple[np.ndarray, np.ndarray] | None] | None = None  # per reference (_known_grams)
         self.pass_timings: dict[str, float] | None = None  # set (benchmarks): seconds per pass of the GPU's LM loop
 
@@ -397,12 +401,29 @@ class LevelSolver:
             return base
         if self._bases is None:
             degree = self.settings.shading_normals
+            light = self.light if all(r.light is not None for r in self.references if r.normals is not None) else None
+            normals = self.data.model_normals(theta)
+            cols = normal_monomials(normals, degree)
+            if light is not None:  # the key light's shading at the frame's normals, in the world
+                head, _ = self.rig.rigid_transform(theta)
+                cols = np.hstack([cols, light.column(normals @ head.T)[:, None]])
             # the frame's columns once for every reference, then each reference's own outside their span
-            frame = orthonormal_basis(normal_monomials(self.data.model_normals(theta), degree), against=base)
-            out = [base if r.normals is None else orthonormal_basis(r.normal_monomials(degree), against=frame)
-                   for r in self.references]
+            frame = orthonormal_basis(cols, against=base)
+            out = []
+            for r in self.references:
+                if r.normals is None:
+                    out.append(base)
+                    continue
+                own = r.normal_monomials(degree)
+                if light is not None and r.light is not None:
+                    own = np.hstack([own, r.light[:, None]])
+                out.append(orthonormal_basis(own, against=frame))
             self._bases = out
         return self._bases
+
+    def set_light(self, light: KeyLight | None) -> None:
+        """Use the run's key light in the shading bases (made at the level's first evaluation)."""
+        self.light = light
 
     def _gpu_normal_equations(self, theta: np.ndarray, cols: np.ndarray, jacobian: bool) -> NormalEquations:
         """normal_equations with the sums made on the GPU: only a few kilobytes come back."""

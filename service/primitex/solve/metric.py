@@ -41,6 +41,9 @@ class Reference:
     # normal_monomials of `normals` by degree, made on first use; shared by the copies `replace` makes (a run's key
     # is matched at every frame)
     monomials: dict[int, np.ndarray] = field(default_factory=dict, repr=False, compare=False)
+    # the run's key light's log shading (N,) at the reference's controls (solve/light.py), a shading basis column;
+    # None: no light estimated
+    light: np.ndarray | None = None
 
     def normal_monomials(self, degree: int) -> np.ndarray:
         """`normal_monomials` of this reference's normals (cached)."""

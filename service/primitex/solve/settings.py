@@ -19,6 +19,7 @@ WEAK_TARGETS = ("key", "previous")
 SMOOTH_TARGETS = ("previous", "predicted")
 SMOOTH_SCALES = ("median", "own", "directions")
 ROBUST_AT = ("both", "prediction", "start")
+SHADING_LIGHTS = ("key", "off")
 MAX_SHADING_DEGREE = 4  # shading_normals: the highest degree of the normals' polynomials
 MAX_REFINE_FRAMES = 50  # refine_frames: at most this many frames next to each key
 
@@ -127,6 +128,11 @@ class SolveSettings:
     # that rolls turns its normals to the light; the higher degrees follow an attached shadow's edge) is not read
     # as motion. 0 = off. The numpy paths only.
     shading_normals: int = 4
+    # with shading_normals: "key", each run estimates a light fixed in the world from its key's texture (a direction
+    # and the direct light's strength over the ambient's; solve/light.py) and every texture's shading under it is one
+    # more basis column, so the shading change a lip makes across the light's terminator is not read as motion;
+    # "off": none
+    shading_light: str = "key"
     # robust weights: each level's texels weighted by 1/sqrt(1 + r^2/c^2), r their residual (normalised units)
     # at robust_at, fixed for the level's solve, so texels no motion explains (shading that changes on a moving
     # lip, occluders) pull less; from robust_from up. 0 = off (1.0 the default since 2026-12-24, docs/accuracy.md).
@@ -178,7 +184,8 @@ class SolveSettings:
                               ("plate_filter", PLATE_FILTERS),
                               ("between_keys", BETWEEN_KEYS), ("blend_by", BLEND_BY), ("anchor_keys", ANCHOR_KEYS),
                               ("weak_target", WEAK_TARGETS), ("smooth_target", SMOOTH_TARGETS),
-                              ("smooth_scale", SMOOTH_SCALES), ("robust_at", ROBUST_AT)):
+                              ("smooth_scale", SMOOTH_SCALES), ("robust_at", ROBUST_AT),
+                              ("shading_light", SHADING_LIGHTS)):
             value = getattr(self, name)
             if value not in allowed:
                 raise ValueError(f"{name} must be one of {', '.join(allowed)}, got {value!r}")

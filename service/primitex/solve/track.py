@@ -31,6 +31,7 @@ from .errors import TrackError
 from .footprint import resolvable_levels, texel_footprint_px
 from .level import MIN_SPAN, LevelResult, LevelSolver, keyed_at_rest, resolve_solver, solve_levels_on_gpu, uses_gpu
 from .level_data import LevelData, rest_frame_vertex_normals
+from .light import KeyLight, estimate_light
 from .metric import Reference
 from .prefilter import EPS as PLATE_EPS
 from .prefilter import log_highpass
@@ -147,6 +148,8 @@ class ShotTracker:
         self._prepared: tuple[Any, ...] | None = None
         # the levels the current run solves: settings.levels up to what the plate resolves (levels_for)
         self.levels: tuple[int, ...] = tuple(settings.levels)
+        # the current run's key light (estimate_light; settings.shading_light): a basis column of every texture
+        self.light: KeyLight | None = None
         # the other solved views: a tracker each (its projector, plates, texel sets), driven by this one
         self._others = [ShotTracker(rig, v.cameras, v.plates, settings, v.mask, locked, projector_settings)
                         for v in solved]
@@ -336,7 +339,7 @@ class ShotTracker:
             own = self._references(theta)
             others = []
             for other in self._others:
-                other.levels = self.levels
+                other.levels, other.light = self.levels, self.light
                 others.append(other._references(theta))
             return {size: ViewsReference((own[size], *(o[size] for o in others))) for size in self.levels}
         return self._references(theta)
@@ -351,12 +354,33 @@ class ShotTracker:
         vertex_normals = None  # the shading basis's normal columns (shading_normals): made once for every level
         if self.settings.shading_normals and self.settings.plate_filter == "log-shading":
             vertex_normals = rest_frame_vertex_normals(self.rig, theta)
+        head, _ = self.rig.rigid_transform(theta)
         for size in self.levels:
             data = self._level(size)
             s = self.projector.sample(data.texels, gradient=False)
-            out[size] = Reference(s[:, :3].astype(np.float64), s[:, 3] > 0.5,
-                                  normals=None if vertex_normals is None else data.texel_normals(vertex_normals))
+            normals = None if vertex_normals is None else data.texel_normals(vertex_normals)
+            light = None if self.light is None or normals is None else self.light.column(normals @ head.T)
+            out[size] = Reference(s[:, :3].astype(np.float64), s[:, 3] > 0.5, normals=normals, light=light)
         return out
+
+    def estimate_light(self, theta: np.ndarray, size: int) -> KeyLight | None:
+        """The light fixed in the world that best explains the shown key's texture at level `size` (controls
+        theta; settings.shading_light "key"), made the tracker's light for the references that follow; None (and
+        no light) when the settings use none or no light explains the key (solve/light.py)."""
+        self.light = None
+        s = self.settings
+        if (s.shading_light != "key" or not s.shading_normals or s.plate_filter != "log-shading"
+                or uses_gpu(s, len(self.free))):  # the GPU's sums hold no shading basis
+            return None
+        saved, self.levels = self.levels, (size,)
+        try:
+            ref = self._references(theta)[size]
+        finally:
+            self.levels = saved
+        assert ref.normals is not None
+        head, _ = self.rig.rigid_transform(theta)
+        self.light = estimate_light(ref.rgb, ref.valid, self._level(size).weights, ref.normals @ head.T)
+        return self.light
 
     def levels_for(self, frame: int, theta: np.ndarray) -> tuple[int, ...]:
         """The levels a run from the key (`frame`, `theta`) solves: settings.levels less those whose texels span
@@ -602,11 +626,15 @@ class ShotTracker:
                       hold: np.ndarray | None, keys: np.ndarray | None = None) -> LevelSolver:
         """The level's solver with `settings` (the frame's: a run's first frame has a larger budget): against the
         main view alone, or (several views) against every solved view."""
+        solver: LevelSolver
         if not self.several_views:
-            return LevelSolver(self.rig, self.projector, self._level(size), refs, settings, prior, hold, keys)
-        parts = [(self.projector, self._level(size), self._weights[0])]
-        parts += [(o.projector, o._level(size), w) for o, w in zip(self._others, self._weights[1:], strict=True)]
-        return ViewsLevelSolver(self.rig, parts, refs, settings, prior, hold, keys)
+            solver = LevelSolver(self.rig, self.projector, self._level(size), refs, settings, prior, hold, keys)
+        else:
+            parts = [(self.projector, self._level(size), self._weights[0])]
+            parts += [(o.projector, o._level(size), w) for o, w in zip(self._others, self._weights[1:], strict=True)]
+            solver = ViewsLevelSolver(self.rig, parts, refs, settings, prior, hold, keys)
+        solver.set_light(self.light)
+        return solver
 
     def run(self, key_frame: int, key_theta: np.ndarray, frames: list[int],
             known: Mapping[int, np.ndarray] | None = None, sequence: list[int] | None = None
@@ -636,6 +664,9 @@ class ShotTracker:
              other_key: tuple[int, np.ndarray] | None = None) -> Iterator[tuple[int, FrameOutcome]]:
         self._show(key_frame, key_theta)
         self.levels = self.levels_for(key_frame, key_theta)
+        # the key's light, from the main view at the coarsest level (a function of the key alone: a resumed run and
+        # the second process's backward run find the same)
+        self.estimate_light(key_theta, self.levels[0])
         far: list[dict[int, Reference]] = []  # the far key's textures (anchor_keys "both")
         if other_key is not None and self.settings.anchor_keys == "both":
             far_frame, far_theta = other_key
@@ -676,6 +707,8 @@ class ShotTracker:
             o = self.solve_frame(f, init, previous, anchor, prior, hold, far_anchors=far,
                                  first_of_run=older is None, keys=keys)
             o.stats["from_key"] = key_frame
+            if n == 0 and self.light is not None:  # the light the run's shading bases use (solve/light.py)
+                o.stats["key_light"] = self.light.to_dict()
             previous = self.references(o.theta)
             older, prev_theta, prev_frame = prev_theta, o.theta, f
             if self.progress:
@@ -700,6 +733,7 @@ class ShotTracker:
         ka, kb = np.asarray(ka, dtype=np.float64), np.asarray(kb, dtype=np.float64)
         self._show(a, ka)
         levels = self.levels_for(a, ka)
+        self.estimate_light(ka, levels[0])  # the left key's light, as its forward run had it
         if size is None:
             size = max([lv for lv in levels if lv <= BLEND_LEVEL] or levels[:1])
         span = np.maximum(self.rig.upper - self.rig.lower, MIN_SPAN)

@@ -23,6 +23,7 @@ from ..rig.model import Rig
 from .errors import TrackError
 from .level import Evaluation, LevelSolver
 from .level_data import LevelData
+from .light import KeyLight
 from .metric import NormalEquations, Reference
 from .settings import SolveSettings
 
@@ -128,6 +129,13 @@ class ViewsLevelSolver(LevelSolver):
         # bases are the main view's too (the texels' normals at the same controls), made once for all of them
         self._same_texels = [i > 0 and np.array_equal(d.tri, first_data.tri) and np.array_equal(d.bary, first_data.bary)
                              for i, (_, d, _) in enumerate(parts)]
+
+    def set_light(self, light: KeyLight | None) -> None:
+        """Every view's shading bases with the run's key light (a light fixed in the world lights every view's
+        texels alike)."""
+        super().set_light(light)
+        for part in self.parts:
+            part.set_light(light)
 
     def set_robust_at(self, theta: np.ndarray | None) -> None:
         """Every view's robust weights from its residual at `theta`."""
