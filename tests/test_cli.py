@@ -425,6 +425,7 @@ BAD_TRACK = {
     "bad --jacobian": (lambda s, d: {"extra": ["--jacobian", "magic"]}, ["--jacobian", "magic"]),
     "negative --robust": (lambda s, d: {"extra": ["--robust", "-1"]}, ["--robust", "-1"]),
     "negative --robust-from": (lambda s, d: {"extra": ["--robust-from", "-1"]}, ["--robust-from", "-1"]),
+    "bad --shading-light": (lambda s, d: {"extra": ["--shading-light", "sun"]}, ["--shading-light", "sun"]),
 }
 
 
@@ -590,3 +591,24 @@ def test_readme_lists_every_serve_option_and_gitignore_has_the_data_dir() -> Non
     synopsis = synopsis[:synopsis.index("```")]
     assert not sorted(o for o in options if o not in synopsis), synopsis
     assert "/primitex-data/" in (REPO / ".gitignore").read_text().splitlines()
+
+
+def test_track_shading_light_off_solves_without_the_keys_light(shot, tracked, tmp_path) -> None:
+    """By default the run's first frame reports the light it fitted to the key (`key_light`); --shading-light off
+    fits none, reports none and solves with the normals' polynomials alone: other answers, as accurate."""
+    base, rc0, _, _ = tracked
+    assert rc0 == 0
+    out = tmp_path / "nolight.json"
+    frames = f"{shot.frames[0]}-{shot.frames[2]}"
+    rc, _, se = run(track_argv(shot, out, "--shading-light", "off", "--no-progress", frames=frames))
+    assert rc == 0, se
+    rig = shot.rig
+    doc, plain = json.loads(out.read_text()), json.loads(base.read_text())
+    first = str(shot.frames[1])
+    light = plain["stats"][first]["key_light"]
+    assert len(light["direction"]) == 3 and light["ratio"] > 0 and 0.2 <= light["r2"] <= 1
+    assert "key_light" not in doc["stats"][first]
+    for f in shot.frames[1:3]:
+        a, b = rig.params_from_dict(doc["frames"][str(f)]), rig.params_from_dict(plain["frames"][str(f)])
+        assert np.abs(a - b)[~rig.is_rigid()].max() > 0
+        assert np.sqrt(np.mean((a - shot.truth[f])[~rig.is_rigid()] ** 2)) < 0.1

@@ -78,6 +78,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--robust-from", type=int, metavar="SIZE",
                     help="apply --robust from this texture size up (default 512: the coarsest level, where a moved "
                     "head's pose is found, solves unweighted); 0: every level")
+    parser.add_argument("--shading-light", choices=("key", "off"),
+                        help="key (default): each run fits a light fixed in the world to its key's plate and its "
+                        "shading is taken out with the rest (a lip moving across the light's terminator is not read "
+                        "as motion); off: the normals' polynomials alone, e.g. for a light that moves with the face")
     parser.add_argument("--plate-colorspace", help="convert plates from this colourspace to linear (OCIO name)")
     parser.add_argument("--plate-layer", metavar="NAME", help="read the plates' layer NAME of multi-layer EXRs "
                     "(diffuse for diffuse.R, diffuse.G, diffuse.B); needed when a plate has no plain R, G, B")
@@ -123,6 +127,7 @@ def run(args: argparse.Namespace) -> int:
         mask=Path(args.mask) if args.mask else None,
         lock=tuple(n.strip() for n in (args.lock or "").split(",") if n.strip()),
         jacobian=args.jacobian, solver=args.solver, robust=args.robust, robust_from=args.robust_from,
+        shading_light=args.shading_light,
         colorspace=args.plate_colorspace,
         layer=args.plate_layer, rig_primitives=args.rig_primitives, rig_untracked=args.rig_untracked,
         progress=not args.no_progress, refine_keys=args.refine_keys, refine_frames=args.refine_frames,
@@ -153,6 +158,7 @@ class TrackRequest:
     solver: str | None = None
     robust: float | None = None
     robust_from: int | None = None
+    shading_light: str | None = None
     colorspace: str | None = None
     layer: str | None = None
     rig_primitives: list[str] | None = None
@@ -351,7 +357,7 @@ def _view_inputs(req: TrackRequest, camera: Path, pattern: str, frames: list[int
 
 def _settings(req: TrackRequest) -> SolveSettings:
     """The request's solve settings: its SolveSettings (or the defaults) with the command line's overrides."""
-    from ..solve.settings import MAX_REFINE_FRAMES, SOLVERS, SolveSettings
+    from ..solve.settings import MAX_REFINE_FRAMES, SHADING_LIGHTS, SOLVERS, SolveSettings
 
     settings = req.settings or SolveSettings()
     if req.levels is not None:
@@ -373,6 +379,10 @@ def _settings(req: TrackRequest) -> SolveSettings:
         if req.robust_from < 0:
             raise CLIError(f"--robust-from {req.robust_from!r}: use 0 (every level) or a texture size, e.g. 512")
         settings = replace(settings, robust_from=int(req.robust_from))
+    if req.shading_light is not None:
+        if req.shading_light not in SHADING_LIGHTS:
+            raise CLIError(f"--shading-light {req.shading_light!r}: use {' or '.join(SHADING_LIGHTS)}")
+        settings = replace(settings, shading_light=req.shading_light)
     if req.refine_keys:
         settings = replace(settings, refine_keys=True)
     if not req.refine_views:
