@@ -138,3 +138,16 @@ def test_a_run_finds_the_shots_light_and_every_texture_carries_its_column(lit_sh
 def test_shading_light_is_key_or_off():
     with pytest.raises(ValueError, match="shading_light"):
         SolveSettings(shading_light="sun")
+
+
+def test_textures_that_differ_in_the_last_bits_give_the_same_light():
+    """The fit converges tightly and rounds what it finds, so two solves of one shot whose key textures differ by
+    rounding (another process's sums, a segment solved apart) use the same light to the last digit."""
+    rng = np.random.default_rng(5)
+    n = _face_normals(5000)
+    d = np.array([0.2, 0.3, 0.9]) / np.linalg.norm([0.2, 0.3, 0.9])
+    log_rgb = rng.normal(0.0, 0.1, (len(n), 3)) + np.log1p(2.5 * np.maximum(n @ d, 0.0))[:, None]
+    nudged = log_rgb * (1.0 + rng.choice([-1.0, 1.0], log_rgb.shape) * 4e-16)
+    assert np.any(nudged != log_rgb)
+    seen, w = np.ones(len(n), bool), np.ones(len(n))
+    assert estimate_light(log_rgb, seen, w, n) == estimate_light(nudged, seen, w, n)

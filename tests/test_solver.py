@@ -604,9 +604,11 @@ def test_weak_directions_are_held_at_the_key_or_at_the_frame_before(shot, weak_t
     jaw = rig0.param_names.index("jawOpen")
     rig = rig0.with_params([*rig0.params, replace(rig0.params[jaw], name="jawGhost")])
     key, f1, f2 = shot.frames[0], shot.frames[1], shot.frames[2]
+    # the key's light off: its column changes the data term's LM path, and so how far the pull has moved the
+    # direction no data sees within the frame's budget (0.021 from the key's value without it, 0.028 with it)
     tr = ShotTracker(rig, shot.camera_true, PlateSequence(shot.plate_pattern, shot.frames),
                      settings(weak_target=weak_target, weak_weight=0.1, smooth_weight=0.0,
-                              temporal_weight=0.0, rest_weight=0.0))
+                              temporal_weight=0.0, rest_weight=0.0, shading_light="off"))
     key_theta = np.append(shot.truth[key], 0.0)
     before = np.append(shot.truth[f1], 0.0)
     moved = min(0.15, float(before[jaw]))

@@ -22,6 +22,8 @@ RATIOS = (0.5, 1.0, 2.0, 4.0, 8.0, 16.0)
 N_DIRECTIONS = 300  # candidate directions, spread evenly over the sphere
 MIN_R2 = 0.2  # a fit that explains less of the key's log luminance than this is no light: no column
 FIT_TEXELS = 4000  # the fit uses at most this many of the seen texels, evenly strided (three numbers to find)
+ROUND_DIRECTION = 4  # decimals the fitted direction's components keep (1e-4: under 0.01 deg)
+ROUND_RATIO = 4  # significant digits the fitted ratio keeps
 
 
 @dataclass(frozen=True)
@@ -102,15 +104,18 @@ def estimate_light(log_rgb: np.ndarray, seen: np.ndarray, weight: np.ndarray, wo
         return a @ coef - y * sw
 
     start = np.concatenate([best[1], [np.log(best[2])]])
-    fit = least_squares(residual, start, method="lm", max_nfev=200)
-    d = _unit(fit.x[:3])
+    # converged tightly, then rounded: two solves of one shot whose textures differ in the last bits (the whole
+    # shot against its segments solved apart, another process's sums) find the same light to the last digit
+    fit = least_squares(residual, start, method="lm", max_nfev=1000, ftol=1e-14, xtol=1e-14, gtol=1e-14)
+    d = _unit(np.round(_unit(fit.x[:3]), ROUND_DIRECTION))
     ratio = float(np.exp(np.clip(fit.x[3], np.log(1e-3), np.log(1e3))))
+    ratio = float(np.format_float_positional(ratio, precision=ROUND_RATIO, unique=False, fractional=False))
     r2 = float(_explained(np.log1p(ratio * np.maximum(n @ d, 0.0))[:, None], y, w)[0])
     if r2 < best[0]:  # the refinement cannot lose what the grid found
         d, ratio, r2 = best[1], float(best[2]), best[0]
     if r2 < MIN_R2:
         return None
-    return KeyLight((float(d[0]), float(d[1]), float(d[2])), ratio, r2)
+    return KeyLight((float(d[0]), float(d[1]), float(d[2])), ratio, round(r2, 6))
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
