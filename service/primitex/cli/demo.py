@@ -61,7 +61,9 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out or DEFAULT_DEMO_DIR)
     n_frames = args.frames if args.frames is not None else (6 if args.quick else 24)
     size = parse_size(args.size) if args.size else ((640, 360) if args.quick else (1280, 720))
-    levels = parse_levels(args.levels) if args.levels is not None else ((256, 512) if args.quick else None)
+    # the levels named (--levels, or --quick's); None: the main job's default, the pyramid less the levels the
+    # plate does not resolve
+    named_levels = parse_levels(args.levels) if args.levels is not None else ((256, 512) if args.quick else None)
     if n_frames < 2:
         raise CLIError(f"--frames {n_frames}: the demo needs at least 2 frames (a key and one to solve)")
     if not 1 <= args.views <= 3:
@@ -69,12 +71,10 @@ def run(args: argparse.Namespace) -> int:
     views = [("main", 0.0), ("left", 40.0), ("right", -40.0)][: args.views]
     from ..solve.settings import SolveSettings
 
-    # without --levels the main job's defaults: the pyramid less the levels the plate does not resolve
-    solve_levels = levels
-    levels = levels or SolveSettings().levels
+    levels = named_levels or SolveSettings().levels  # the pyramid shown (previews)
     albedo = 512 if args.quick else 2048
     t_all = time.perf_counter()
-    which = "" if solve_levels else " (the levels the plate resolves)"
+    which = "" if named_levels else " (the levels the plate resolves)"
     print(f"primitex demo: a synthetic shot of {n_frames} frames at {size[0]}x{size[1]}, pyramid "
           f"{','.join(map(str, levels))}{which}{f', {args.views} views' if args.views > 1 else ''}, into {out}",
           flush=True)
@@ -95,7 +95,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"key: frame {shot.first_frame} from {key_path.name} (the true expressions, the head lined up with the "
           "plate through the tracker's camera)", flush=True)
     req = TrackRequest(rig=shot.rig_path, camera=shot.camera_path, plates=shot.plate_pattern, frames=shot.frames,
-                       keys={shot.first_frame: key_path}, out=result_path, levels=solve_levels,
+                       keys={shot.first_frame: key_path}, out=result_path, levels=named_levels,
                        views=[(v.camera_path, v.plate_pattern) for v in shot.views.values()])
     summary = run_track(req)
     report(summary, sys.stdout, sys.stderr)
