@@ -1079,6 +1079,19 @@ def test_cli_no_refine_views_sends_the_setting(run_cli, fake: Fake, tmp_path: Pa
     assert "refine_views" not in (fake.session("shot010")["last_solve_body"].get("settings") or {})
 
 
+def test_cli_refine_views_as_sends_the_setting(run_cli, fake: Fake, tmp_path: Path) -> None:
+    """`--refine-views-as each` (as primitex track's) sends refine_views_as in the solve's settings; a choice the
+    server does not know is refused before anything is sent."""
+    w = _witness(tmp_path)
+    views = ["--camera", str(w["camera"]), "--plates", str(w["plates"])]
+    code, _, err = run_cli(*_solve_args(tmp_path), *views, "--refine-views-as", "each")
+    assert code == 0, err
+    assert fake.session("shot010")["last_solve_body"]["settings"] == {"refine_views_as": "each"}
+    fake.log.clear()
+    code, _, err = run_cli(*_solve_args(tmp_path), *views, "--refine-views-as", "both")
+    assert code == 2 and "invalid choice: 'both'" in err and not fake.log, err
+
+
 def test_cli_views_bad_arguments_send_nothing(run_cli, fake: Fake, tmp_path: Path) -> None:
     w = _witness(tmp_path)
     base = _solve_args(tmp_path)

@@ -205,7 +205,8 @@ def test_names_ids_settings_and_event_ids(env):
                         ({"hidden_cost": 10 ** 400}, "hidden_cost"), ({"pose_first": "always"}, "pose_first"),
                         ({"smooth_weight": -1}, "smooth_weight"), ({"first_frame_nfev": 0}, "first_frame_nfev"),
                         ({"shading_normals": 5}, "shading_normals"), ({"smooth_scale": "mean"}, "smooth_scale"),
-                        ({"refine_views": "yes"}, "refine_views")]
+                        ({"refine_views": "yes"}, "refine_views"), ({"refine_views_as": "both"}, "refine_views_as"),
+                        ({"refine_views_as": 1}, "refine_views_as")]
         for settings, word in bad_settings:
             _detail(c.post("/v1/sessions", json={"name": "set1", "rig_path": rig, "camera_path": cam,
                                                  "settings": settings}), 400, "settings", word)

@@ -212,12 +212,18 @@ def test_every_view_checks_the_keys_against_its_plates(shot):
         assert not tr.view_cameras and tr.refined_camera is None
     finally:
         tr.release()
-    # by default (refine_views) every view's camera is refined from its plates at the key: the left one's lines
-    # the key up in that view again, so its check passes, and it is the result's view_cameras
+    # by default (refine_views) every view's camera is refined from its plates at the key, as one rig and each on
+    # its own: the left file's place on the rig is 2 cm off, so the rig lines the key up clearly worse, and each
+    # view's own refinement is kept, with a warning. The left one's lines the key up in that view again, so its
+    # check passes, and it is the result's view_cameras
     tr = main_tracker(shot, extra_views=[off])
     try:
         checks = tr.prepare_keys(key)
-        assert checks[shot.frames[0]]["ok"] and not tr.key_warnings, tr.key_warnings
+        assert checks[shot.frames[0]]["ok"], tr.key_warnings
+        assert len(tr.key_warnings) == 1, tr.key_warnings
+        assert tr.key_warnings[0].startswith("refine_views_as rig: the views' camera files do not hold as one rig")
+        assert tr.key_warnings[0].endswith("each view's camera is refined on its own (--refine-views-as each does so "
+                                           "from the start)")
         assert set(tr.view_cameras) == {"left"} and tr.refined_camera is not None
         left = tr.other_views[0].cameras.camera(shot.frames[0]).position
         true = v.camera_true.camera(shot.frames[0]).position
@@ -227,16 +233,95 @@ def test_every_view_checks_the_keys_against_its_plates(shot):
         tr.release()
 
 
+def test_a_rig_correction_moves_every_camera_on_the_rig_alike():
+    """CameraCorrection.seen_from: a correction of the rig's reference camera, seen from a camera fixed to it,
+    moves that camera so that its place relative to the reference is unchanged, and scales its focal alike."""
+    from scipy.spatial.transform import Rotation
+
+    from primitex.camera import Camera
+    from primitex.solve.keys import CameraCorrection, mount_of
+
+    def cam(rotvec, position) -> Camera:
+        m = np.eye(4)
+        m[:3, :3] = Rotation.from_rotvec(rotvec).as_matrix()
+        m[:3, 3] = position
+        return Camera(width=640, height=360, fx=800.0, fy=800.0, cx=320.0, cy=180.0, world_from_camera=m)
+
+    reference, other = cam([0.0, 0.1, 0.0], [0.0, 0.0, 0.6]), cam([0.05, -0.6, 0.02], [0.35, 0.01, 0.45])
+    corr = CameraCorrection(np.array([0.01, -0.02, 0.005, 0.004, -0.003, 0.006, 0.03]))
+    mount = mount_of(reference, other)
+    moved_ref, moved_other = corr.apply(reference), corr.seen_from(mount).apply(other)
+    np.testing.assert_allclose(mount_of(moved_ref, moved_other), mount, atol=1e-12)
+    assert moved_other.fx == pytest.approx(other.fx * np.exp(0.03)) and moved_ref.fx == pytest.approx(moved_other.fx)
+    assert corr.seen_from(None) is corr
+    np.testing.assert_allclose(corr.seen_from(np.eye(4)).params, corr.params, atol=1e-12)
+    # the same correction applied to the other camera in its own frame would move it off the rig
+    assert np.abs(mount_of(moved_ref, corr.apply(other)) - mount).max() > 1e-3
+
+
+def test_the_views_cameras_are_refined_as_one_rig_by_default(shot):
+    """refine_views_as "rig" (the default): both camera files off together (3% focal, 5 mm, 0.5 deg), the key
+    lined up best through both; the cameras are refined at once, so their places relative to each other stay as
+    the files say and their focal lengths stay equal, and the key lands on the face in both views, closer than
+    when each view is refined on its own ("each")."""
+    from primitex.solve.keys import mount_of
+    from primitex.synth.shot import key_through_cameras
+
+    f, v = shot.frames[0], shot.views["left"]
+    key = key_through_cameras(shot.rig, shot.truth[f], [(shot.camera, shot.camera_true), (v.camera, v.camera_true)], f)
+    true_px = [c.camera(f).project(shot.rig.deform(shot.truth[f]))[0] for c in (shot.camera_true, v.camera_true)]
+
+    def refined(how: str) -> tuple[list[float], np.ndarray, list[float]]:
+        tr = ShotTracker(shot.rig, shot.camera, plates(shot.plate_pattern, shot.frames),
+                         settings(refine_views_as=how),
+                         extra_views=[View("left", v.camera, plates(v.plate_pattern, shot.frames))])
+        try:
+            tr.prepare_keys({f: key})
+            assert not tr.key_warnings, tr.key_warnings
+            cams = [tr.cameras.camera(f), tr.other_views[0].cameras.camera(f)]
+        finally:
+            tr.release()
+        misfit = [float(np.linalg.norm(c.project(shot.rig.deform(key))[0] - t, axis=1).mean())
+                  for c, t in zip(cams, true_px, strict=True)]
+        return misfit, mount_of(*cams), [c.fx for c in cams]
+
+    given = [float(np.linalg.norm(c.camera(f).project(shot.rig.deform(key))[0] - t, axis=1).mean())
+             for c, t in zip((shot.camera, v.camera), true_px, strict=True)]
+    rig, rig_mount, rig_fx = refined("rig")
+    each, _, each_fx = refined("each")
+    np.testing.assert_allclose(rig_mount, mount_of(shot.camera.camera(f), v.camera.camera(f)), atol=1e-9)
+    assert rig_fx[0] == pytest.approx(rig_fx[1], rel=1e-12)
+    assert rig_fx[0] == pytest.approx(shot.camera_true.camera(f).fx, rel=0.005)  # the 3% focal error found
+    assert max(rig) < 0.25 * min(given), (rig, given)
+    assert np.mean(rig) < np.mean(each), (rig, each)
+    with pytest.raises(ValueError, match="refine_views_as must be one of rig, each, got 'both'"):
+        settings(refine_views_as="both")
+
+
 def test_a_view_whose_camera_cannot_be_refined_keeps_its_camera_file_with_a_warning(shot, tmp_path):
-    """refine_views: a view whose plates show no face (blank plates) cannot be refined; the solve goes on through
-    its camera file as given, and a key warning names the view and the reason."""
+    """refine_views, each view on its own: a view whose plates show no face (blank plates) cannot be refined; the
+    solve goes on through its camera file as given, and a key warning names the view and the reason. As one rig
+    (the default) the other views' plates refine the rig, and the blank view moves with it; its key check says
+    that its plates show nothing to check."""
     from primitex.plates import write_image
+    from primitex.solve.keys import mount_of
 
     v = shot.views["left"]
     for f in shot.frames:
         write_image(tmp_path / f"blank.{f:04d}.exr", np.full((270, 480, 3), 0.3, np.float32))
     blank = View("blank", v.camera_true, plates(str(tmp_path / "blank.####.exr"), shot.frames))
     tr = main_tracker(shot, extra_views=[blank])
+    try:
+        f = shot.frames[0]
+        tr.prepare_keys({f: shot.truth[f]})
+        assert not [w for w in tr.key_warnings if w.startswith("refine_views")], tr.key_warnings
+        assert [w for w in tr.key_warnings if w.startswith(f"view 'blank': key {f}: not checked")], tr.key_warnings
+        assert set(tr.view_cameras) == {"blank"} and tr.refined_camera is not None
+        np.testing.assert_allclose(mount_of(tr.cameras.camera(f), tr.other_views[0].cameras.camera(f)),
+                                   mount_of(shot.camera_true.camera(f), v.camera_true.camera(f)), atol=1e-9)
+    finally:
+        tr.release()
+    tr = main_tracker(shot, settings(refine_views_as="each"), extra_views=[blank])
     try:
         tr.prepare_keys({shot.frames[0]: shot.truth[shot.frames[0]]})
         refine = [w for w in tr.key_warnings if w.startswith("refine_views: view 'blank'")]
@@ -301,6 +386,17 @@ def test_track_takes_repeated_camera_and_plates_as_views(shot, tmp_path):
     # every view's camera refined from the key (refine_views), said on stdout and written into the result
     assert set(doc["view_cameras"]) == {"view2"} and "camera" in doc, sorted(doc)
     assert "refined the camera of view 'view2'" in so and "refined the camera from the keys" in so, so
+    # as one rig (refine_views_as "rig", the default): the two cameras' relative place is the files'
+    from primitex.camera import CameraFile
+    from primitex.solve.keys import mount_of
+
+    f = shot.frames[0]
+    got = [CameraFile.from_dict(d).camera(f) for d in (doc["camera"], doc["view_cameras"]["view2"])]
+    np.testing.assert_allclose(mount_of(*got), mount_of(shot.camera_true.camera(f), left.camera_true.camera(f)),
+                               atol=1e-9)
+    assert "as one rig with the first view" in so
+    rc, _, se = run_cli([*cli_argv(shot, tmp_path / "bad.json", *views), "--refine-views-as", "both"])
+    assert rc == 2 and "--refine-views-as: invalid choice: 'both'" in se, se
     plain = tmp_path / "plain.json"
     rc, so, se = run_cli([*cli_argv(shot, plain, *views), "--no-refine-views"])
     assert rc == 0, se

@@ -302,6 +302,8 @@ def cmd_solve(args: argparse.Namespace) -> int:
         settings = {**(settings or {}), "refine_keys": True}
     if args.no_refine_views:
         settings = {**(settings or {}), "refine_views": False}
+    if args.refine_views_as is not None:
+        settings = {**(settings or {}), "refine_views_as": args.refine_views_as}
     if args.refine_frames is not None:  # implies --refine-keys; the server checks the range (0 to 50)
         settings = {**(settings or {}), "refine_keys": True, "refine_frames": args.refine_frames}
     lock = [x for item in args.lock or [] for x in item.split(",") if x]
@@ -457,6 +459,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-refine-views", action="store_true",
                    help="with several views: solve through the camera files as given, as primitex track "
                         "--no-refine-views (by default the server refines every view's camera from the keys)")
+    p.add_argument("--refine-views-as", choices=("rig", "each"), default=None,
+                   help="with several views: refine their cameras as one rig (the server's default) or each on its "
+                        "own, as primitex track --refine-views-as")
     p.add_argument("--refine-frames", type=int, metavar="N", default=None,
                    help="with --refine-keys (implied): the server then tracks N frames next to each key and refines "
                         "the camera again from the keys and those frames, as primitex track --refine-frames N")

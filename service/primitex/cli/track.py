@@ -94,6 +94,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                     help="with several views: solve through the camera files as given (by default every view's "
                          "camera is refined from its plates at the keys, as --refine-keys does, so the views "
                          "agree where the head is)")
+    parser.add_argument("--refine-views-as", choices=("rig", "each"),
+                    help="how several views' cameras are refined: rig (default), all at once as one rig, their "
+                         "places relative to the first camera as the files say (a stereo head-mounted rig, or "
+                         "cameras calibrated together); each, every view on its own (witness cameras calibrated "
+                         "apart)")
     parser.add_argument("--refine-frames", type=int, metavar="N", default=0,
                     help="with --refine-keys (implied): then track N frames next to each key through the refined "
                          "camera and refine it again from the keys and those frames together (0 to "
@@ -131,7 +136,7 @@ def run(args: argparse.Namespace) -> int:
         colorspace=args.plate_colorspace,
         layer=args.plate_layer, rig_primitives=args.rig_primitives, rig_untracked=args.rig_untracked,
         progress=not args.no_progress, refine_keys=args.refine_keys, refine_frames=args.refine_frames,
-        refine_views=not args.no_refine_views,
+        refine_views=not args.no_refine_views, refine_views_as=args.refine_views_as,
         views=[(Path(c), pl) for c, pl in zip(cameras[1:], plates[1:], strict=True)], view_weights=weights,
         view_masks=view_masks,
         preview_dir=Path(args.preview_dir) if args.preview_dir else None,
@@ -168,6 +173,7 @@ class TrackRequest:
     refine_keys: bool = False
     refine_frames: int = 0  # --refine-frames (implies refine_keys)
     refine_views: bool = True  # several views: refine every view's camera from the keys (--no-refine-views)
+    refine_views_as: str | None = None  # --refine-views-as: "rig" or "each" (None: the settings' default, rig)
     views: list[tuple[Path, str]] = field(default_factory=list)  # more views: (camera JSON, plate pattern) each
     view_weights: list[float] | None = None  # every view's weight, the first's first (None: 1 each)
     view_masks: list[Path] | None = None  # every view's texture-space mask, the first's first (None: `mask` for all)
@@ -357,7 +363,7 @@ def _view_inputs(req: TrackRequest, camera: Path, pattern: str, frames: list[int
 
 def _settings(req: TrackRequest) -> SolveSettings:
     """The request's solve settings: its SolveSettings (or the defaults) with the command line's overrides."""
-    from ..solve.settings import MAX_REFINE_FRAMES, SHADING_LIGHTS, SOLVERS, SolveSettings
+    from ..solve.settings import MAX_REFINE_FRAMES, REFINE_VIEWS_AS, SHADING_LIGHTS, SOLVERS, SolveSettings
 
     settings = req.settings or SolveSettings()
     if req.levels is not None:
@@ -387,6 +393,10 @@ def _settings(req: TrackRequest) -> SolveSettings:
         settings = replace(settings, refine_keys=True)
     if not req.refine_views:
         settings = replace(settings, refine_views=False)
+    if req.refine_views_as is not None:
+        if req.refine_views_as not in REFINE_VIEWS_AS:
+            raise CLIError(f"--refine-views-as {req.refine_views_as!r}: use {' or '.join(REFINE_VIEWS_AS)}")
+        settings = replace(settings, refine_views_as=req.refine_views_as)
     n = req.refine_frames
     if isinstance(n, bool) or not isinstance(n, int) or not 0 <= n <= MAX_REFINE_FRAMES:
         raise CLIError(f"--refine-frames {n!r}: use a number of frames from 0 to {MAX_REFINE_FRAMES} (0: refine "
@@ -565,7 +575,8 @@ def solve_and_write(inputs: TrackInputs, plan: TrackPlan, out_s: TextIO, err_s: 
                   f"(written into {out} as 'camera')", file=out_s)
         for name, other in zip([v.name for v in inputs.views if v.weight > 0], tracker.other_views, strict=True):
             if other.refined_camera is not None:
-                print(f"refined the camera of view {name!r} ({refined_text(other.base_cameras, other.cameras)}; "
+                rig = "; as one rig with the first view" if settings.refine_views_as == "rig" else ""
+                print(f"refined the camera of view {name!r} ({refined_text(other.base_cameras, other.cameras)}{rig}; "
                       f"written into {out} as 'view_cameras')", file=out_s)
         for w in tracker.key_warnings:
             err(f"warning: {w}", err_s)

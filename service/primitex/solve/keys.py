@@ -39,6 +39,10 @@ from ..camera import Camera, CameraFile
 from ..rig.model import Rig
 
 KEY_OK_PX = 4.0  # a key whose mesh lands further than this from the face is reported not ok
+# several views refined as one rig: a key that the rig's cameras leave more than this further off its plate (mean
+# px at REFERENCE_WIDTH, by the key check) than every view's camera refined on its own shows that the files do not
+# hold as one rig; the views' cameras are then refined each on its own
+RIG_AGREE_PX = 1.0
 REFERENCE_WIDTH = 1280.0  # the stage sizes below are in pixels of a plate this wide (scaled to the plate)
 # (blur sigma, search half-width, Gauss-Newton rounds) per stage, coarse to fine
 STAGES = ((6.0, 40.0, 4), (3.0, 14.0, 4), (1.5, 6.0, 4), (1.0, 3.0, 3))
@@ -81,6 +85,17 @@ class CameraCorrection:
         m = self.matrix() @ other.matrix()
         p = np.concatenate([Rotation.from_matrix(m[:3, :3]).as_rotvec(), m[:3, 3], [self.params[6] + other.params[6]]])
         return CameraCorrection(p)
+
+    def seen_from(self, mount: np.ndarray | None) -> CameraCorrection:
+        """The same move of a camera rig expressed in the frame of a camera mounted at `mount` (4x4: the rig's
+        reference camera from this one; None: the reference itself): a correction of the reference camera moves
+        every camera fixed to it, and scales every focal length alike."""
+        if mount is None:
+            return self
+        mount = np.asarray(mount, dtype=np.float64)
+        m = np.linalg.inv(mount) @ self.matrix() @ mount
+        return CameraCorrection(np.concatenate([Rotation.from_matrix(m[:3, :3]).as_rotvec(), m[:3, 3],
+                                                [self.params[6]]]))
 
     def apply(self, cam: Camera) -> Camera:
         """`cam` with the correction: moved and turned in its own frame, focal length scaled."""
@@ -140,6 +155,20 @@ class _Observation:
     theta: np.ndarray
     camera: Camera
     plate: np.ndarray
+    # with several cameras fitted as one rig: this camera's place on it (the reference camera from this one,
+    # 4x4; None: the reference) and the projector that renders through it (None: the aligner's)
+    mount: np.ndarray | None = None
+    projector: Any = None
+
+    def corrected(self, c: np.ndarray) -> Camera:
+        """This observation's camera under the rig correction `c` (in the reference camera's frame)."""
+        return CameraCorrection(c).seen_from(self.mount).apply(self.camera)
+
+
+def mount_of(reference: Camera, cam: Camera) -> np.ndarray:
+    """Where `cam` sits on a rig whose reference camera is `reference`: the reference camera from `cam`, 4x4."""
+    return np.linalg.inv(np.asarray(reference.world_from_camera, dtype=np.float64)) @ \
+        np.asarray(cam.world_from_camera, dtype=np.float64)
 
 
 def plate_edges(plate: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
@@ -163,11 +192,13 @@ class KeyAligner:
         self._edges, self._owners = edges, owners  # (E, 2) vertex ids, (E, 2) face ids (-1: boundary)
 
     # ---- geometry -------------------------------------------------------------------------------------
-    def _depth(self, theta: np.ndarray, cam: Camera) -> np.ndarray:
-        """The mesh's depth map at `theta` through `cam` (linear depth, huge where no surface)."""
-        self.projector.set_camera(cam)
-        self.projector.update(theta)
-        return self.projector.shadow_depth()
+    def _depth(self, theta: np.ndarray, cam: Camera, projector: Any = None) -> np.ndarray:
+        """The mesh's depth map at `theta` through `cam` (linear depth, huge where no surface), rendered by
+        `projector` (default: the aligner's)."""
+        projector = self.projector if projector is None else projector
+        projector.set_camera(cam)
+        projector.update(theta)
+        return projector.shadow_depth()
 
     def contour(self, verts: np.ndarray, cam: Camera, depth: np.ndarray, spacing_px: float, side_px: float = 2.5
                 ) -> tuple[np.ndarray, np.ndarray]:
@@ -264,18 +295,18 @@ class KeyAligner:
                 rows_j, rows_t, rows_w, seen, seen_limits = [], [], [], [], []
                 corr = CameraCorrection(c)
                 for o, verts, (gx, gy), level, limit in zip(observations, meshes, edges, levels, limits, strict=True):
-                    cam = corr.apply(o.camera)
-                    depth = self._depth(o.theta, cam)
+                    cam = o.corrected(corr.params)
+                    depth = self._depth(o.theta, cam, o.projector)
                     pts, ends = self.contour(verts, cam, depth, SAMPLE_SPACING_PX * max(scale, 0.5))
                     if len(pts) == 0:
                         continue
                     px, normal = _image_normals(cam, pts, ends)
                     offset, strength = _edge_offsets(gx, gy, px, normal, reach_px)
-                    jac = _normal_jacobian(o.camera, c, pts, px, normal)
+                    jac = _normal_jacobian(o, c, pts, px, normal)
                     rows_j.append(jac)
                     rows_t.append(offset)
                     rows_w.append(strength)
-                    seen.append((o.camera, pts, ends, gx, gy, level))
+                    seen.append((o, pts, ends, gx, gy, level))
                     seen_limits.append(limit)
                 if not rows_j:
                     raise KeyCheckError(f"{what}: the camera sees no contour of the mesh (outline, eye or mouth "
@@ -299,9 +330,9 @@ class KeyAligner:
                 else:
                     break  # no step along this direction helps: the stage has converged (or cannot go on)
                 c = c + step
-                for (cam0, pts, _, _, _, _), limit in zip(seen, seen_limits, strict=True):
-                    a, _ = cam0.project(pts)
-                    b, _ = CameraCorrection(c).apply(cam0).project(pts)
+                for (o, pts, _, _, _, _), limit in zip(seen, seen_limits, strict=True):
+                    a, _ = o.camera.project(pts)
+                    b, _ = o.corrected(c).project(pts)
                     shift = float(np.linalg.norm(a - b, axis=1).mean())
                     if shift > limit:
                         raise KeyCheckError(
@@ -321,7 +352,7 @@ class KeyAligner:
         score = np.zeros((len(grid), len(grid)))
         rows_j, rows_d = [], []
         for o, verts in zip(observations, meshes, strict=True):
-            depth = self._depth(o.theta, o.camera)
+            depth = self._depth(o.theta, o.camera, o.projector)
             pts, ends = self.contour(verts, o.camera, depth, SAMPLE_SPACING_PX * max(scale, 0.5))
             if len(pts) == 0:
                 continue
@@ -338,8 +369,8 @@ class KeyAligner:
             for k in range(2):  # image motion of a turn about the camera's x and y axes
                 dp, dm = np.zeros(7), np.zeros(7)
                 dp[k], dm[k] = 1e-4, -1e-4
-                a, _ = CameraCorrection(dp).apply(o.camera).project(pts)
-                b, _ = CameraCorrection(dm).apply(o.camera).project(pts)
+                a, _ = o.corrected(dp).project(pts)
+                b, _ = o.corrected(dm).project(pts)
                 rows_j.append((a - b) / 2e-4)
             rows_d.append(len(pts))
         if not rows_d:
@@ -372,6 +403,25 @@ class KeyAligner:
         corr, used = self.fit([_Observation(frame, theta, cam, plate)], f"key {frame}")
         mis = self.displacement_px(theta, cam, corr)
         return KeyCheck(frame, mis, mis < self.threshold_px, used, corr)
+
+    def refine_rig(self, keys: Mapping[int, np.ndarray],
+                   views: Sequence[tuple[CameraFile, Mapping[int, np.ndarray], Any]], what: str | None = None
+                   ) -> CameraCorrection:
+        """One correction of a rig of cameras from all keys (or solved frames) seen by all of them at once: the
+        rig moved and turned as a whole and every focal length scaled alike, the cameras' places on it as their
+        files say. `views`: per camera its file, its plates by frame and the projector that renders through it,
+        the rig's reference camera first. Returns the correction in the reference camera's frame (a camera's
+        own: `seen_from(mount_of(reference, camera))`)."""
+        if not keys:
+            raise KeyCheckError("no key to refine the cameras from")
+        obs = []
+        for i, (cameras, plates, projector) in enumerate(views):
+            for f, th in sorted(keys.items()):
+                cam = cameras.camera(f)
+                mount = None if i == 0 else mount_of(views[0][0].camera(f), cam)
+                obs.append(_Observation(f, np.asarray(th, dtype=np.float64), cam, plates[f], mount, projector))
+        corr, _ = self.fit(obs, what or "keys " + ", ".join(str(f) for f in sorted(keys)))
+        return corr
 
     def refine(self, keys: Mapping[int, np.ndarray], cameras: CameraFile, plates: Mapping[int, np.ndarray],
                what: str | None = None) -> tuple[CameraFile, CameraCorrection]:
@@ -412,14 +462,13 @@ def _extent_px(verts: np.ndarray, cam: Camera) -> float:
     return float(np.max(px.max(axis=0) - px.min(axis=0)))
 
 
-def _edge_score(seen: Sequence[tuple[Camera, np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]], c: np.ndarray
-                ) -> float:
+def _edge_score(seen: Sequence[tuple[_Observation, np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]],
+                c: np.ndarray) -> float:
     """How strongly the plate's edges lie under the contour samples through the corrected camera (mean of the
     normal gradient over its image median, capped): what a step of the fit must not lower."""
-    corr = CameraCorrection(c)
     total, count = 0.0, 0
-    for cam0, pts, ends, gx, gy, level in seen:
-        px, normal = _image_normals(corr.apply(cam0), pts, ends)
+    for o, pts, ends, gx, gy, level in seen:
+        px, normal = _image_normals(o.corrected(c), pts, ends)
         coords = [px[:, 1] - 0.5, px[:, 0] - 0.5]
         sx = map_coordinates(gx, coords, order=1, mode="nearest")
         sy = map_coordinates(gy, coords, order=1, mode="nearest")
@@ -464,7 +513,8 @@ def _edge_offsets(gx: np.ndarray, gy: np.ndarray, px: np.ndarray, normal: np.nda
     return offset, strength
 
 
-def _normal_jacobian(cam: Camera, c: np.ndarray, pts: np.ndarray, px: np.ndarray, normal: np.ndarray) -> np.ndarray:
+def _normal_jacobian(o: _Observation, c: np.ndarray, pts: np.ndarray, px: np.ndarray, normal: np.ndarray
+                     ) -> np.ndarray:
     """d(normal . pixel)/d(correction) of each contour point (M, 7), by central differences."""
     steps = np.array([1e-4] * 3 + [1e-4] * 3 + [1e-4])
     out = np.zeros((len(pts), 7))
@@ -472,8 +522,8 @@ def _normal_jacobian(cam: Camera, c: np.ndarray, pts: np.ndarray, px: np.ndarray
         dp, dm = c.copy(), c.copy()
         dp[k] += steps[k]
         dm[k] -= steps[k]
-        a, _ = CameraCorrection(dp).apply(cam).project(pts)
-        b, _ = CameraCorrection(dm).apply(cam).project(pts)
+        a, _ = o.corrected(dp).project(pts)
+        b, _ = o.corrected(dm).project(pts)
         out[:, k] = np.einsum("md,md->m", (a - b) / (2 * steps[k]), normal)
     return out
 

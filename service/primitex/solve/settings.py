@@ -20,6 +20,7 @@ SMOOTH_TARGETS = ("previous", "predicted")
 SMOOTH_SCALES = ("median", "own", "directions")
 ROBUST_AT = ("both", "prediction", "start")
 SHADING_LIGHTS = ("key", "off")
+REFINE_VIEWS_AS = ("rig", "each")
 MAX_SHADING_DEGREE = 4  # shading_normals: the highest degree of the normals' polynomials
 MAX_REFINE_FRAMES = 50  # refine_frames: at most this many frames next to each key
 
@@ -178,6 +179,12 @@ class SolveSettings:
     # each view); a view whose refinement fails keeps its camera file, with a key warning (solve/track.py;
     # --no-refine-views). One view is left as its camera file says.
     refine_views: bool = True
+    # how several views' cameras are refined (refine_views, refine_keys): "rig", all at once as one rig, their
+    # places relative to the main camera as the files say (a stereo head-mounted rig, or cameras calibrated
+    # together), one move of the whole rig and one focal scale fitted to every view's plates; "each", every view
+    # on its own (witness cameras calibrated apart). A rig whose refinement fails is refined view by view, with a
+    # key warning (solve/track.py; --refine-views-as)
+    refine_views_as: str = "rig"
 
     def __post_init__(self) -> None:
         for name, allowed in (("bounds", BOUNDS), ("jacobian", ("analytic", "fd")), ("solver", SOLVERS),
@@ -185,7 +192,7 @@ class SolveSettings:
                               ("between_keys", BETWEEN_KEYS), ("blend_by", BLEND_BY), ("anchor_keys", ANCHOR_KEYS),
                               ("weak_target", WEAK_TARGETS), ("smooth_target", SMOOTH_TARGETS),
                               ("smooth_scale", SMOOTH_SCALES), ("robust_at", ROBUST_AT),
-                              ("shading_light", SHADING_LIGHTS)):
+                              ("shading_light", SHADING_LIGHTS), ("refine_views_as", REFINE_VIEWS_AS)):
             value = getattr(self, name)
             if value not in allowed:
                 raise ValueError(f"{name} must be one of {', '.join(allowed)}, got {value!r}")

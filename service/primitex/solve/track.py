@@ -29,6 +29,7 @@ from .backward_process import BackwardProcess, LevelMasks, TrackerRecipe, ViewRe
 from .backward_process import wanted as backward_wanted
 from .errors import TrackError
 from .footprint import resolvable_levels, texel_footprint_px
+from .keys import REFERENCE_WIDTH, RIG_AGREE_PX
 from .level import MIN_SPAN, LevelResult, LevelSolver, keyed_at_rest, resolve_solver, solve_levels_on_gpu, uses_gpu
 from .level_data import LevelData, rest_frame_vertex_normals
 from .light import KeyLight, estimate_light
@@ -91,6 +92,19 @@ class TrackResult:
         return out
 
 
+def _rig_worse(rig: Mapping[tuple[str, int], float], each: Mapping[tuple[str, int], float]) -> str | None:
+    """Where the key checks through the cameras refined as one rig leave a key's mesh more than RIG_AGREE_PX
+    further off its plate than through every view refined on its own (the worst, in words); None where the rig
+    does as well. Both sets of checks leave the keys' own errors; a view whose file sits elsewhere on the rig
+    adds its own."""
+    worst = max(((rig[k] - each[k], k) for k in rig.keys() & each.keys()), default=None)
+    if worst is None or worst[0] <= RIG_AGREE_PX:
+        return None
+    (name, f) = worst[1]
+    return (f"view {name!r} at key {f}: {rig[worst[1]]:.2f} px off through the rig, {each[worst[1]]:.2f} px on its "
+            "own")
+
+
 def _camera_json(cameras: CameraFile) -> dict[str, Any]:
     """A camera file as plain JSON data (DESIGN.md's camera JSON)."""
     from ..camera import _jsonable
@@ -145,6 +159,8 @@ class ShotTracker:
         self.refined_camera: dict[str, Any] | None = None  # set by prepare_keys with refine_keys
         self.view_cameras: dict[str, dict[str, Any]] = {}  # the other views' refined cameras (refine_keys)
         self._correction: Any = None  # the refined camera's CameraCorrection of the camera file as given
+        self._as_rig = False  # several views: the keys refined the cameras as one rig (refine_views_as "rig")
+        self._checked: list[Any] = []  # the last two key checks: ((cameras, keys), checks, warnings)
         self._prepared: tuple[Any, ...] | None = None
         # the levels the current run solves: settings.levels up to what the plate resolves (levels_for)
         self.levels: tuple[int, ...] = tuple(settings.levels)
@@ -444,7 +460,7 @@ class ShotTracker:
                 # then from the keys and the frames next to them, tracked through the refined cameras
                 solved = self._first_frames(thetas, s.refine_frames, shot)
                 if solved:  # a shot of its keys alone has no frame to add
-                    self._refine_views(thetas, solved, strict=True)
+                    self._refine_views(thetas, solved, strict=True, first=False)
             self.view_cameras = {name: t.refined_camera for name, t in self.named_views[1:]
                                  if t.refined_camera is not None}
         checks = self._check_keys(thetas)
@@ -457,11 +473,48 @@ class ShotTracker:
         self._prepared = token
         return checks
 
-    def _refine_views(self, keys: Mapping[int, np.ndarray], frames: Mapping[int, np.ndarray], strict: bool
-                      ) -> list[str]:
-        """Every solved view's camera refined (`_refine_camera`) from its plates at the keys and `frames`. `strict`
-        (refine_keys): a view that cannot be refined fails the solve; else (refine_views) it keeps its camera file,
-        and the returned warnings name it."""
+    def _refine_views(self, keys: Mapping[int, np.ndarray], frames: Mapping[int, np.ndarray], strict: bool,
+                      first: bool = True) -> list[str]:
+        """Every solved view's camera refined from its plates at the keys and `frames`: each on its own
+        (`_refine_camera`), or with several views and `refine_views_as` "rig" all at once as one rig
+        (`_refine_rig`), kept unless refining each view on its own lines the keys up clearly better in some view
+        (the files do not hold as a rig). `strict` (refine_keys): a view that cannot be refined fails the solve;
+        else (refine_views) it keeps its camera file, and the returned warnings name it. `first`: the first
+        refinement (from the camera files)."""
+        if not (self._others and self.settings.refine_views_as == "rig" and (first or self._as_rig)):
+            return self._refine_each(keys, frames, strict)
+        self._as_rig = False
+        try:
+            self._refine_rig(keys, frames)
+        except TrackError as exc:
+            if strict:
+                raise
+            if not first:  # the frames' pass of a rig that the keys refined: keep the keys' cameras
+                self._as_rig = True
+                return [f"{exc}; keeping the cameras refined from the keys"]
+            return [f"{exc}; refining each view's camera on its own", *self._refine_each(keys, frames, strict)]
+        self._as_rig = True
+        if not first:
+            return []
+        # the rig against every view on its own: the key checks' residual moves through both
+        as_rig = [(t.cameras, t.refined_camera, t._correction) for _, t in self.named_views]
+        rig_px = self._key_residuals(keys)
+        for _, t in self.named_views:
+            t.cameras, t.refined_camera, t._correction = t.base_cameras, None, None
+        each_warnings = self._refine_each(keys, frames, strict=False)
+        worse = None if each_warnings else _rig_worse(rig_px, self._key_residuals(keys))
+        if worse is None:
+            for (_, t), state in zip(self.named_views, as_rig, strict=True):
+                t.cameras, t.refined_camera, t._correction = state
+            return []
+        self._as_rig = False
+        return [f"refine_views_as rig: the views' camera files do not hold as one rig ({worse}, more than "
+                f"{RIG_AGREE_PX:g} px at {REFERENCE_WIDTH:g} px wide); each view's camera is refined on its own "
+                "(--refine-views-as each does so from the start)"]
+
+    def _refine_each(self, keys: Mapping[int, np.ndarray], frames: Mapping[int, np.ndarray], strict: bool
+                     ) -> list[str]:
+        """Every solved view's camera refined on its own (`_refine_camera`); `strict` as `_refine_views`."""
         warnings = []
         for name, t in self.named_views:
             if strict:
@@ -473,6 +526,45 @@ class ShotTracker:
                 t.cameras, t.refined_camera, t._correction = t.base_cameras, None, None
                 warnings.append(f"{exc}; solving through its camera file as given")
         return warnings
+
+    def _key_residuals(self, keys: Mapping[int, np.ndarray]) -> dict[tuple[str, int], float]:
+        """Every view's key checks through its current camera: how far each key's mesh would still move on its
+        plate (px at REFERENCE_WIDTH), by (view, frame); keys that cannot be checked are left out. The checks
+        are kept for `_check_keys`."""
+        out = {}
+        for name, t in self.named_views:
+            for f, check in t._check_keys(keys).items():
+                if check["misalignment_px"] is not None:
+                    out[(name, f)] = float(check["misalignment_px"]) * REFERENCE_WIDTH / t.cameras.camera(f).width
+        return out
+
+    def _refine_rig(self, keys: Mapping[int, np.ndarray], frames: Mapping[int, np.ndarray]) -> None:
+        """Every solved view's camera refined at once, as one rig (solve/keys.py `refine_rig`): the views' places
+        relative to the main camera as their files say, one move of the whole rig and one focal scale fitted to
+        every view's plates at the keys and, with `frames` (solved controls), at those frames too (on top of the
+        keys' refinement)."""
+        from .keys import KeyAligner, KeyCheckError, mount_of
+
+        obs = {**{int(f): th for f, th in frames.items()}, **keys}
+        views = [(t.cameras if frames else t.base_cameras, {f: t._plate(f) for f in sorted(obs)}, t.projector)
+                 for _, t in self.named_views]
+        what = None if not frames else "keys and frames " + ", ".join(map(str, sorted(obs)))
+        try:
+            corr = KeyAligner(self.rig, self.projector).refine_rig(obs, views, what)
+        except KeyCheckError as exc:
+            flag = "--refine-frames" if frames else ("--refine-keys" if self.settings.refine_keys else "refine_views")
+            raise TrackError(f"{flag}: the views as one rig: {exc}") from None
+        at = min(obs)
+        reference = views[0][0].camera(at)
+        for (name, t), (cameras, _, _) in zip(self.named_views, views, strict=True):
+            own = corr.seen_from(None if t is self else mount_of(reference, cameras.camera(at)))
+            total = t._correction.then(own) if frames and t._correction is not None else own
+            t._correction = total
+            t.cameras = total.apply_file(t.base_cameras)
+            t.refined_camera = _camera_json(t.cameras)
+            log.info("%srefined the camera as one rig with the other views from %s %s: %s",
+                     "" if name == MAIN else f"view {name!r}: ", "keys and frames" if frames else "key(s)",
+                     ", ".join(map(str, sorted(obs))), total.describe())
 
     def _refine_camera(self, keys: Mapping[int, np.ndarray], frames: Mapping[int, np.ndarray], view: str,
                        flag: str | None = None) -> None:
@@ -534,6 +626,12 @@ class ShotTracker:
         `key_warnings`."""
         from .keys import KeyAligner, KeyCheckError
 
+        memo = (self.cameras, tuple((int(f), np.asarray(th, dtype=np.float64).tobytes())
+                                    for f, th in sorted(thetas.items())))
+        for (cams, frames), checks, warnings in self._checked:
+            if cams is memo[0] and frames == memo[1]:  # checked already through these cameras (refine_views_as)
+                self.key_checks, self.key_warnings = dict(checks), list(warnings)
+                return self.key_checks
         aligner = KeyAligner(self.rig, self.projector)
         self.key_warnings = []
         checks: dict[int, dict[str, Any]] = {}
@@ -549,6 +647,7 @@ class ShotTracker:
             if not kc.ok:
                 self.key_warnings.append(kc.warning(aligner.threshold_px))
         self.key_checks = checks
+        self._checked = [*self._checked[-1:], (memo, dict(checks), list(self.key_warnings))]
         return checks
 
     # ---- one frame ------------------------------------------------------------------------------------
