@@ -74,6 +74,9 @@ def track_case(shot: Shot, views: list[View], keys: dict[int, np.ndarray], setti
         tracker.prepare_keys(keys)  # every view's key check, once per shot: timed apart from the frames
         t0 = time.perf_counter()
         result = tracker.track(shot.frames, keys)
+        key_px = [max((c["misalignment_px"] or 0.0) for c in t.key_checks.values())
+                  for t in [tracker, *tracker.other_views]]
+        warnings = list(tracker.key_warnings)
     finally:
         tracker.release()
     elapsed = time.perf_counter() - t0
@@ -92,7 +95,8 @@ def track_case(shot: Shot, views: list[View], keys: dict[int, np.ndarray], setti
 
     return {"weak_rmse": rmse(weak), "head_tz_mm": float(acc["rigid_rmse"].get(DEPTH, float("nan"))),
             "other_rmse": rmse(other), "control_rmse": float(acc["control_rmse"]),
-            "s_per_frame": elapsed / max(len(solved), 1), "key_check_s": key_check_s, "weak_controls": weak,
+            "s_per_frame": elapsed / max(len(solved), 1), "key_check_s": key_check_s, "key_px": key_px,
+            "key_warnings": warnings, "weak_controls": weak,
             "weak_moving": [n for n in weak if n in shot.moving], "weak_each": {n: rmse([n]) for n in weak}}
 
 
@@ -157,10 +161,13 @@ def main() -> int:
                 print(f"seed {seed} views {n} {vname}: depth-weak RMSE {r['weak_rmse']:.4f} "
                       f"head_tz {r['head_tz_mm']:.3f} mm "
                       f"other RMSE {r['other_rmse']:.4f} {r['s_per_frame']:.2f} s/f, "
-                      f"key checks {r['key_check_s']:.1f} s; "
+                      f"key checks {r['key_check_s']:.1f} s, "
+                      f"{' / '.join(f'{px:.2f}' for px in r['key_px'])} px; "
                       + " ".join(f"{n} {v:.4f}" for n, v in r["weak_each"].items()) + " "
                       f"(depth-weak moving: "
                       f"{', '.join(r['weak_moving']) or 'none'})", flush=True)
+                for w in r["key_warnings"]:
+                    print(f"  key warning: {w}", flush=True)
     print_table([("seed", lambda r: str(r["seed"])), ("views", lambda r: str(r["views"])),
                  ("variant", lambda r: r["variant"]), ("depth-weak RMSE", lambda r: f"{r['weak_rmse']:.4f}"),
                  ("head_tz (mm)", lambda r: f"{r['head_tz_mm']:.3f}"),
