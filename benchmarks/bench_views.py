@@ -166,8 +166,8 @@ def main() -> int:
                       + " ".join(f"{n} {v:.4f}" for n, v in r["weak_each"].items()) + " "
                       f"(depth-weak moving: "
                       f"{', '.join(r['weak_moving']) or 'none'})", flush=True)
-                for w in r["key_warnings"]:
-                    print(f"  key warning: {w}", flush=True)
+                for warning in r["key_warnings"]:
+                    print(f"  key warning: {warning}", flush=True)
     print_table([("seed", lambda r: str(r["seed"])), ("views", lambda r: str(r["views"])),
                  ("variant", lambda r: r["variant"]), ("depth-weak RMSE", lambda r: f"{r['weak_rmse']:.4f}"),
                  ("head_tz (mm)", lambda r: f"{r['head_tz_mm']:.3f}"),
