@@ -212,25 +212,31 @@ def test_every_view_checks_the_keys_against_its_plates(shot):
         assert not tr.view_cameras and tr.refined_camera is None
     finally:
         tr.release()
-    # by default (refine_views) every view's camera is refined from its plates at the key, as one rig and each on
-    # its own: the left file's place on the rig is 2 cm off, so the rig lines the key up clearly worse, and each
-    # view's own refinement is kept, with a warning. The left one's lines the key up in that view again, so its
-    # check passes, and it is the result's view_cameras
-    tr = main_tracker(shot, extra_views=[off])
-    try:
-        checks = tr.prepare_keys(key)
-        assert checks[shot.frames[0]]["ok"], tr.key_warnings
-        assert len(tr.key_warnings) == 1, tr.key_warnings
-        assert tr.key_warnings[0].startswith("refine_views_as rig: the views' camera files do not hold as one rig")
-        assert tr.key_warnings[0].endswith("each view's camera is refined on its own (--refine-views-as each does so "
-                                           "from the start)")
-        assert set(tr.view_cameras) == {"left"} and tr.refined_camera is not None
-        left = tr.other_views[0].cameras.camera(shot.frames[0]).position
-        true = v.camera_true.camera(shot.frames[0]).position
-        given = off.cameras.camera(shot.frames[0]).position
-        assert np.linalg.norm(left - true) < 0.5 * np.linalg.norm(given - true), (left, true, given)
-    finally:
-        tr.release()
+    # by default (refine_views, refine_views_as "each") every view's camera is refined from its own plates at the
+    # key: the left one's lines the key up in that view again, so its check passes without a warning, and it is
+    # the result's view_cameras. As one rig ("rig") the left file's place on the rig is 2 cm off, so the rig lines
+    # the key up clearly worse than each view on its own, and each view's own refinement is kept, with a warning
+    true = v.camera_true.camera(shot.frames[0]).position
+    given = off.cameras.camera(shot.frames[0]).position
+    for how in ("each", "rig"):
+        tr = main_tracker(shot, settings(refine_views_as=how) if how == "rig" else None, extra_views=[off])
+        try:
+            checks = tr.prepare_keys(key)
+            assert checks[shot.frames[0]]["ok"], tr.key_warnings
+            if how == "each":
+                assert not tr.key_warnings, tr.key_warnings
+            else:
+                assert len(tr.key_warnings) == 1, tr.key_warnings
+                assert tr.key_warnings[0].startswith("refine_views_as rig: the views' camera files do not hold as "
+                                                     "one rig")
+                assert tr.key_warnings[0].endswith("each view's camera is refined on its own (--refine-views-as "
+                                                   "each does so from the start)")
+            assert not tr.views_refined_as_rig
+            assert set(tr.view_cameras) == {"left"} and tr.refined_camera is not None
+            left = tr.other_views[0].cameras.camera(shot.frames[0]).position
+            assert np.linalg.norm(left - true) < 0.5 * np.linalg.norm(given - true), (how, left, true, given)
+        finally:
+            tr.release()
 
 
 def test_a_rig_correction_moves_every_camera_on_the_rig_alike():
@@ -259,8 +265,8 @@ def test_a_rig_correction_moves_every_camera_on_the_rig_alike():
     assert np.abs(mount_of(moved_ref, corr.apply(other)) - mount).max() > 1e-3
 
 
-def test_the_views_cameras_are_refined_as_one_rig_by_default(shot):
-    """refine_views_as "rig" (the default): both camera files off together (3% focal, 5 mm, 0.5 deg), the key
+def test_the_views_cameras_can_be_refined_as_one_rig(shot):
+    """refine_views_as "rig": both camera files off together (3% focal, 5 mm, 0.5 deg), the key
     lined up best through both; the cameras are refined at once, so their places relative to each other stay as
     the files say and their focal lengths stay equal, and the key lands on the face in both views, closer than
     when each view is refined on its own ("each")."""
@@ -278,6 +284,7 @@ def test_the_views_cameras_are_refined_as_one_rig_by_default(shot):
         try:
             tr.prepare_keys({f: key})
             assert not tr.key_warnings, tr.key_warnings
+            assert tr.views_refined_as_rig == (how == "rig")
             cams = [tr.cameras.camera(f), tr.other_views[0].cameras.camera(f)]
         finally:
             tr.release()
@@ -299,10 +306,10 @@ def test_the_views_cameras_are_refined_as_one_rig_by_default(shot):
 
 
 def test_a_view_whose_camera_cannot_be_refined_keeps_its_camera_file_with_a_warning(shot, tmp_path):
-    """refine_views, each view on its own: a view whose plates show no face (blank plates) cannot be refined; the
-    solve goes on through its camera file as given, and a key warning names the view and the reason. As one rig
-    (the default) the other views' plates refine the rig, and the blank view moves with it; its key check says
-    that its plates show nothing to check."""
+    """refine_views, each view on its own (the default): a view whose plates show no face (blank plates) cannot be
+    refined; the solve goes on through its camera file as given, and a key warning names the view and the reason.
+    As one rig the other views' plates refine the rig, and the blank view moves with it; its key check says that
+    its plates show nothing to check."""
     from primitex.plates import write_image
     from primitex.solve.keys import mount_of
 
@@ -310,7 +317,7 @@ def test_a_view_whose_camera_cannot_be_refined_keeps_its_camera_file_with_a_warn
     for f in shot.frames:
         write_image(tmp_path / f"blank.{f:04d}.exr", np.full((270, 480, 3), 0.3, np.float32))
     blank = View("blank", v.camera_true, plates(str(tmp_path / "blank.####.exr"), shot.frames))
-    tr = main_tracker(shot, extra_views=[blank])
+    tr = main_tracker(shot, settings(refine_views_as="rig"), extra_views=[blank])
     try:
         f = shot.frames[0]
         tr.prepare_keys({f: shot.truth[f]})
@@ -321,7 +328,7 @@ def test_a_view_whose_camera_cannot_be_refined_keeps_its_camera_file_with_a_warn
                                    mount_of(shot.camera_true.camera(f), v.camera_true.camera(f)), atol=1e-9)
     finally:
         tr.release()
-    tr = main_tracker(shot, settings(refine_views_as="each"), extra_views=[blank])
+    tr = main_tracker(shot, extra_views=[blank])
     try:
         tr.prepare_keys({shot.frames[0]: shot.truth[shot.frames[0]]})
         refine = [w for w in tr.key_warnings if w.startswith("refine_views: view 'blank'")]
@@ -376,7 +383,7 @@ def test_track_takes_repeated_camera_and_plates_as_views(shot, tmp_path):
     left = shot.views["left"]
     views = [(shot.camera_true_path, shot.plate_pattern), (left.camera_true_path, left.plate_pattern)]
     out = tmp_path / "two.json"
-    rc, so, se = run_cli(cli_argv(shot, out, *views))
+    rc, so, se = run_cli([*cli_argv(shot, out, *views), "--refine-views-as", "rig"])
     assert rc == 0, se
     doc = json.loads(out.read_text())
     frames = {int(f): shot.rig.params_from_dict(v) for f, v in doc["frames"].items()}
@@ -386,7 +393,7 @@ def test_track_takes_repeated_camera_and_plates_as_views(shot, tmp_path):
     # every view's camera refined from the key (refine_views), said on stdout and written into the result
     assert set(doc["view_cameras"]) == {"view2"} and "camera" in doc, sorted(doc)
     assert "refined the camera of view 'view2'" in so and "refined the camera from the keys" in so, so
-    # as one rig (refine_views_as "rig", the default): the two cameras' relative place is the files'
+    # as one rig (--refine-views-as rig): the two cameras' relative place is the files'
     from primitex.camera import CameraFile
     from primitex.solve.keys import mount_of
 

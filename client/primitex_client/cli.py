@@ -460,8 +460,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with several views: solve through the camera files as given, as primitex track "
                         "--no-refine-views (by default the server refines every view's camera from the keys)")
     p.add_argument("--refine-views-as", choices=("rig", "each"), default=None,
-                   help="with several views: refine their cameras as one rig (the server's default) or each on its "
-                        "own, as primitex track --refine-views-as")
+                   help="with several views: refine their cameras each on its own (the server's default) or as "
+                        "one rig, as primitex track --refine-views-as")
     p.add_argument("--refine-frames", type=int, metavar="N", default=None,
                    help="with --refine-keys (implied): the server then tracks N frames next to each key and refines "
                         "the camera again from the keys and those frames, as primitex track --refine-frames N")

@@ -95,10 +95,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                          "camera is refined from its plates at the keys, as --refine-keys does, so the views "
                          "agree where the head is)")
     parser.add_argument("--refine-views-as", choices=("rig", "each"),
-                    help="how several views' cameras are refined: rig (default), all at once as one rig, their "
-                         "places relative to the first camera as the files say (a stereo head-mounted rig, or "
-                         "cameras calibrated together); each, every view on its own (witness cameras calibrated "
-                         "apart)")
+                    help="how several views' cameras are refined: each (default), every view on its own (witness "
+                         "cameras calibrated apart); rig, all at once as one rig, their places relative to the "
+                         "first camera as the files say (a stereo head-mounted rig, or cameras calibrated "
+                         "together), each view on its own instead where that lines the keys up over 1 px better")
     parser.add_argument("--refine-frames", type=int, metavar="N", default=0,
                     help="with --refine-keys (implied): then track N frames next to each key through the refined "
                          "camera and refine it again from the keys and those frames together (0 to "
@@ -173,7 +173,7 @@ class TrackRequest:
     refine_keys: bool = False
     refine_frames: int = 0  # --refine-frames (implies refine_keys)
     refine_views: bool = True  # several views: refine every view's camera from the keys (--no-refine-views)
-    refine_views_as: str | None = None  # --refine-views-as: "rig" or "each" (None: the settings' default, rig)
+    refine_views_as: str | None = None  # --refine-views-as: "rig" or "each" (None: the settings' default, each)
     views: list[tuple[Path, str]] = field(default_factory=list)  # more views: (camera JSON, plate pattern) each
     view_weights: list[float] | None = None  # every view's weight, the first's first (None: 1 each)
     view_masks: list[Path] | None = None  # every view's texture-space mask, the first's first (None: `mask` for all)
@@ -575,7 +575,7 @@ def solve_and_write(inputs: TrackInputs, plan: TrackPlan, out_s: TextIO, err_s: 
                   f"(written into {out} as 'camera')", file=out_s)
         for name, other in zip([v.name for v in inputs.views if v.weight > 0], tracker.other_views, strict=True):
             if other.refined_camera is not None:
-                rig = "; as one rig with the first view" if settings.refine_views_as == "rig" else ""
+                rig = "; as one rig with the first view" if tracker.views_refined_as_rig else ""
                 print(f"refined the camera of view {name!r} ({refined_text(other.base_cameras, other.cameras)}{rig}; "
                       f"written into {out} as 'view_cameras')", file=out_s)
         for w in tracker.key_warnings:

@@ -179,12 +179,14 @@ class SolveSettings:
     # each view); a view whose refinement fails keeps its camera file, with a key warning (solve/track.py;
     # --no-refine-views). One view is left as its camera file says.
     refine_views: bool = True
-    # how several views' cameras are refined (refine_views, refine_keys): "rig", all at once as one rig, their
-    # places relative to the main camera as the files say (a stereo head-mounted rig, or cameras calibrated
-    # together), one move of the whole rig and one focal scale fitted to every view's plates; "each", every view
-    # on its own (witness cameras calibrated apart). A rig whose refinement fails is refined view by view, with a
-    # key warning (solve/track.py; --refine-views-as)
-    refine_views_as: str = "rig"
+    # how several views' cameras are refined (refine_views, refine_keys): "each", every view on its own (witness
+    # cameras calibrated apart; the default: as good as "rig" on rig-calibrated files and half the key checks'
+    # time, docs/accuracy.md "The cameras refined as one rig"); "rig", all at once as one rig, their places
+    # relative to the main camera as the files say (a stereo head-mounted rig, or cameras calibrated together),
+    # one move of the whole rig and one focal scale fitted to every view's plates, kept unless refining each
+    # view on its own lines the keys up over RIG_AGREE_PX better in some view, and refined view by view where
+    # it fails, with a key warning (solve/track.py; --refine-views-as)
+    refine_views_as: str = "each"
 
     def __post_init__(self) -> None:
         for name, allowed in (("bounds", BOUNDS), ("jacobian", ("analytic", "fd")), ("solver", SOLVERS),

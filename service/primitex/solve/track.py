@@ -185,6 +185,11 @@ class ShotTracker:
         return list(self._others)
 
     @property
+    def views_refined_as_rig(self) -> bool:
+        """Whether the keys refined several views' cameras as one rig (refine_views_as "rig", kept)."""
+        return self._as_rig
+
+    @property
     def named_views(self) -> list[tuple[str, ShotTracker]]:
         """Every solved view's name and tracker, the main view (this tracker) first (for previews per view)."""
         return [(MAIN, self), *zip(self._other_names, self._others, strict=True)]
