@@ -13,11 +13,17 @@ against the truth:
   or those of them the rig has);
 - head_tz: RMSE of the head's depth translation (mm);
 - RMSE of the other expression controls;
-- seconds a frame (the shot's set-up and the key checks excluded; the key checks' seconds apart).
+- seconds a frame (the shot's set-up and the key checks excluded; the key checks' seconds apart);
+- on each case's line, every depth-weak control's RMSE and the pucker/funnel split's: the RMSE of
+  (mouthPucker error - mouthFunnel error) / sqrt(2), the direction in which the two trade off.
+
+`--side-alone` tracks the second view alone too (through its own camera file, keys posed through it), and
+`--flat` renders the plates unlit (no shading to model): together they tell what each view sees of a control
+from what its shading costs it.
 
     python benchmarks/bench_views.py [--seeds 0 1] [--frames 8] [--yaw 40] [--rig auto|head|ict]
         [--speed 1.5] [--resolution 1280x720] [--true-camera] [--view-calibration rig|independent]
-        [--focal-error 0.03] [--position-error-mm 5] [--rotation-error-deg 0.5]
+        [--focal-error 0.03] [--position-error-mm 5] [--rotation-error-deg 0.5] [--side-alone] [--flat]
         [--variant name=setting:value,...] [--variant-both name=setting:value,...] [--json out.json]
 """
 
@@ -57,6 +63,10 @@ def weak_of(rig: Any) -> list[str]:
 
 def views_of(shot: Shot, n: int, true_camera: bool) -> list[View]:
     """The shot's first `n` views (main first), through the tracker's cameras or the true ones."""
+    if n == 0:  # the second view alone
+        side = list(shot.views.values())[0]
+        cam = side.camera_true if true_camera else side.camera
+        return [View(side.name, cam, PlateSequence(side.plate_pattern, shot.frames))]
     main = shot.camera_true if true_camera else shot.camera
     out = [View("main", main, PlateSequence(shot.plate_pattern, shot.frames))]
     for v in list(shot.views.values())[: n - 1]:
@@ -93,11 +103,19 @@ def track_case(shot: Shot, views: list[View], keys: dict[int, np.ndarray], setti
         err = np.array([result.frames[f][idx] - shot.truth[f][idx] for f in solved])
         return float(np.sqrt(np.mean(err**2))) if err.size else float("nan")
 
+    split = float("nan")
+    if "mouthPucker" in names and "mouthFunnel" in names and solved:
+        ip, jf = names.index("mouthPucker"), names.index("mouthFunnel")
+        d = np.array([(result.frames[f][ip] - shot.truth[f][ip]) - (result.frames[f][jf] - shot.truth[f][jf])
+                      for f in solved]) / np.sqrt(2.0)
+        split = float(np.sqrt(np.mean(d**2)))
+
     return {"weak_rmse": rmse(weak), "head_tz_mm": float(acc["rigid_rmse"].get(DEPTH, float("nan"))),
             "other_rmse": rmse(other), "control_rmse": float(acc["control_rmse"]),
             "s_per_frame": elapsed / max(len(solved), 1), "key_check_s": key_check_s, "key_px": key_px,
             "key_warnings": warnings, "weak_controls": weak,
-            "weak_moving": [n for n in weak if n in shot.moving], "weak_each": {n: rmse([n]) for n in weak}}
+            "weak_moving": [n for n in weak if n in shot.moving], "weak_each": {n: rmse([n]) for n in weak},
+            "pucker_funnel_split_rmse": split}
 
 
 def main() -> int:
@@ -114,6 +132,8 @@ def main() -> int:
     ap.add_argument("--focal-error", type=float, default=0.03, help="the camera files' focal error (0.03: 3%%)")
     ap.add_argument("--position-error-mm", type=float, default=5.0)
     ap.add_argument("--rotation-error-deg", type=float, default=0.5)
+    ap.add_argument("--side-alone", action="store_true", help="track the second view alone too")
+    ap.add_argument("--flat", action="store_true", help="unlit plates: no shading to model")
     ap.add_argument("--variant", action="append", default=[],
                     help="name=setting:value,... : the two-view case again with these settings (repeatable)")
     ap.add_argument("--variant-both", action="append", default=[],
@@ -140,30 +160,33 @@ def main() -> int:
                              position_error_m=args.position_error_mm / 1000.0,
                              rotation_error_deg=args.rotation_error_deg, seed=seed,
                              views=[("main", 0.0), ("side", args.yaw)], animate=weak_of(rig_arg),
-                             view_calibration=args.view_calibration)
+                             view_calibration=args.view_calibration, flat=args.flat)
             ends = [shot.frames[0], shot.frames[-1]]
             side = shot.views["side"]
             pairs = [(shot.camera, shot.camera_true), (side.camera, side.camera_true)]
             variants = [(1, "default", {}), (2, "default", {})] + [(2, *parse_variant(v)) for v in args.variant]
+            if args.side_alone:
+                variants.insert(1, (0, "side alone", {}))
             for text in args.variant_both:
                 variants += [(1, *parse_variant(text)), (2, *parse_variant(text))]
             for n, vname, over in variants:
                 if args.true_camera:
                     keys = {f: shot.truth[f] for f in ends}
-                elif n == 1:
-                    keys = {f: key_through_camera(shot.rig, shot.truth[f], shot.camera, shot.camera_true, f)
-                            for f in ends}
+                elif n <= 1:
+                    cam, true = pairs[0] if n == 1 else pairs[1]
+                    keys = {f: key_through_camera(shot.rig, shot.truth[f], cam, true, f) for f in ends}
                 else:  # keyed with both views in sight: the head lined up best in both
                     keys = {f: key_through_cameras(shot.rig, shot.truth[f], pairs, f) for f in ends}
                 r = track_case(shot, views_of(shot, n, args.true_camera), keys, SolveSettings(**over))
-                r.update(seed=seed, views=n, rig=rig_name, variant=vname)
+                r.update(seed=seed, views=max(n, 1), rig=rig_name, variant=vname)
                 rows.append(r)
-                print(f"seed {seed} views {n} {vname}: depth-weak RMSE {r['weak_rmse']:.4f} "
+                print(f"seed {seed} views {r['views']} {vname}: depth-weak RMSE {r['weak_rmse']:.4f} "
                       f"head_tz {r['head_tz_mm']:.3f} mm "
                       f"other RMSE {r['other_rmse']:.4f} {r['s_per_frame']:.2f} s/f, "
                       f"key checks {r['key_check_s']:.1f} s, "
                       f"{' / '.join(f'{px:.2f}' for px in r['key_px'])} px; "
                       + " ".join(f"{n} {v:.4f}" for n, v in r["weak_each"].items()) + " "
+                      f"pucker/funnel split {r['pucker_funnel_split_rmse']:.4f} "
                       f"(depth-weak moving: "
                       f"{', '.join(r['weak_moving']) or 'none'})", flush=True)
                 for warning in r["key_warnings"]:
@@ -172,6 +195,7 @@ def main() -> int:
                  ("variant", lambda r: r["variant"]), ("depth-weak RMSE", lambda r: f"{r['weak_rmse']:.4f}"),
                  ("head_tz (mm)", lambda r: f"{r['head_tz_mm']:.3f}"),
                  ("other controls' RMSE", lambda r: f"{r['other_rmse']:.4f}"),
+                 ("pucker/funnel split", lambda r: f"{r['pucker_funnel_split_rmse']:.4f}"),
                  ("s/frame", lambda r: f"{r['s_per_frame']:.2f}")], rows)
     write_rows(args.json, rows)
     return 0
