@@ -32,6 +32,7 @@ from __future__ import annotations
 import argparse
 import tempfile
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -61,18 +62,12 @@ def weak_of(rig: Any) -> list[str]:
     return [n for n in DEPTH_WEAK if n in names]
 
 
-def views_of(shot: Shot, n: int, true_camera: bool) -> list[View]:
-    """The shot's first `n` views (main first), through the tracker's cameras or the true ones."""
-    if n == 0:  # the second view alone
-        side = list(shot.views.values())[0]
-        cam = side.camera_true if true_camera else side.camera
-        return [View(side.name, cam, PlateSequence(side.plate_pattern, shot.frames))]
-    main = shot.camera_true if true_camera else shot.camera
-    out = [View("main", main, PlateSequence(shot.plate_pattern, shot.frames))]
-    for v in list(shot.views.values())[: n - 1]:
-        cam = v.camera_true if true_camera else v.camera
-        out.append(View(v.name, cam, PlateSequence(v.plate_pattern, shot.frames)))
-    return out
+def views_of(shot: Shot, which: Sequence[int], true_camera: bool) -> list[View]:
+    """The shot's views by index (0 the main one, 1 the second...), through the tracker's cameras or the true ones."""
+    every = [("main", shot.camera, shot.camera_true, shot.plate_pattern)] + [
+        (v.name, v.camera, v.camera_true, v.plate_pattern) for v in shot.views.values()]
+    return [View(name, true if true_camera else cam, PlateSequence(pattern, shot.frames))
+            for name, cam, true, pattern in (every[i] for i in which)]
 
 
 def track_case(shot: Shot, views: list[View], keys: dict[int, np.ndarray], settings: SolveSettings
@@ -164,21 +159,24 @@ def main() -> int:
             ends = [shot.frames[0], shot.frames[-1]]
             side = shot.views["side"]
             pairs = [(shot.camera, shot.camera_true), (side.camera, side.camera_true)]
-            variants = [(1, "default", {}), (2, "default", {})] + [(2, *parse_variant(v)) for v in args.variant]
+            # (the views tracked, by index: 0 main, 1 the second; the variant's name; its settings)
+            main, both = (0,), (0, 1)
+            variants = [(main, "default", {}), (both, "default", {})] + [
+                (both, *parse_variant(v)) for v in args.variant]
             if args.side_alone:
-                variants.insert(1, (0, "side alone", {}))
+                variants.insert(1, ((1,), "side alone", {}))
             for text in args.variant_both:
-                variants += [(1, *parse_variant(text)), (2, *parse_variant(text))]
-            for n, vname, over in variants:
+                variants += [(main, *parse_variant(text)), (both, *parse_variant(text))]
+            for which, vname, over in variants:
                 if args.true_camera:
                     keys = {f: shot.truth[f] for f in ends}
-                elif n <= 1:
-                    cam, true = pairs[0] if n == 1 else pairs[1]
+                elif len(which) == 1:  # posed through the one view's camera file
+                    cam, true = pairs[which[0]]
                     keys = {f: key_through_camera(shot.rig, shot.truth[f], cam, true, f) for f in ends}
                 else:  # keyed with both views in sight: the head lined up best in both
                     keys = {f: key_through_cameras(shot.rig, shot.truth[f], pairs, f) for f in ends}
-                r = track_case(shot, views_of(shot, n, args.true_camera), keys, SolveSettings(**over))
-                r.update(seed=seed, views=max(n, 1), rig=rig_name, variant=vname)
+                r = track_case(shot, views_of(shot, which, args.true_camera), keys, SolveSettings(**over))
+                r.update(seed=seed, views=len(which), rig=rig_name, variant=vname)
                 rows.append(r)
                 print(f"seed {seed} views {r['views']} {vname}: depth-weak RMSE {r['weak_rmse']:.4f} "
                       f"head_tz {r['head_tz_mm']:.3f} mm "
